@@ -1,0 +1,357 @@
+//! The interchange formats, one reader and one writer each:
+//! - PSD stream CSV: header `t`, then per PSD `<id>.x`, `<id>.y` (module volts) and optionally
+//!   `<id>.sum`, or raw electrode currents `<id>.i1` .. `<id>.i4` (converted by Eq. 1-2).
+//! - Calibration JSON (see `sensor::calibration`).
+//! - Capture JSON: `{"exposure_start_s", "exposure_end_s"}` in the stream's time base.
+//! - PSF grid: `psf_grid.npy` (float32, shape (Gy, Gx, k, k)) with `psf_grid.json` beside it.
+//!
+//! Errors name the source, and the line and column (CSV) or field (JSON) that was wrong.
+
+use std::collections::BTreeMap;
+use std::io::{Read, Write};
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::psf::PsfGrid;
+use crate::sensor::calibration::CalibrationRecord;
+use crate::sensor::psd::{position_from_currents, sum_from_currents};
+use crate::sensor::{Calibration, PsdChannel, PsdStream};
+use crate::{Error, Result};
+
+/// The columns a PSD has in the CSV header.
+#[derive(Debug, Default)]
+struct PsdColumns {
+    x: Option<usize>,
+    y: Option<usize>,
+    sum: Option<usize>,
+    currents: [Option<usize>; 4],
+}
+
+/// Reads a PSD stream CSV. Every PSD id must be in `calibration` (whose `L_mm` and `range_v`
+/// convert currents to module volts: `V = X / (L/2) * range_v` with `X` from Eq. 1). Times must
+/// be strictly increasing; a non-numeric or non-finite cell is an error naming its line and column.
+pub fn read_psd_csv<R: Read>(reader: R, source: &str, calibration: &Calibration) -> Result<PsdStream> {
+    let mut csv = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .comment(Some(b'#'))
+        .flexible(false)
+        .from_reader(reader);
+    let header = csv
+        .headers()
+        .map_err(|e| Error::input(source, "line 1", format!("cannot read the header: {e}")))?
+        .clone();
+    let mut t_col = None;
+    let mut psds: BTreeMap<String, PsdColumns> = BTreeMap::new();
+    let mut order: Vec<String> = Vec::new();
+    for (i, name) in header.iter().enumerate() {
+        if name == "t" {
+            t_col = Some(i);
+            continue;
+        }
+        let Some((id, field)) = name.rsplit_once('.') else {
+            return Err(Error::input(source, "line 1", format!("column '{name}' is neither 't' nor '<psd id>.<field>'")));
+        };
+        if !psds.contains_key(id) {
+            order.push(id.to_string());
+        }
+        let cols = psds.entry(id.to_string()).or_default();
+        let slot = match field {
+            "x" => &mut cols.x,
+            "y" => &mut cols.y,
+            "sum" => &mut cols.sum,
+            "i1" => &mut cols.currents[0],
+            "i2" => &mut cols.currents[1],
+            "i3" => &mut cols.currents[2],
+            "i4" => &mut cols.currents[3],
+            _ => {
+                return Err(Error::input(source, "line 1", format!("column '{name}': unknown field '{field}' (x, y, sum, i1..i4)")))
+            }
+        };
+        if slot.replace(i).is_some() {
+            return Err(Error::input(source, "line 1", format!("column '{name}' appears twice")));
+        }
+    }
+    let t_col = t_col.ok_or_else(|| Error::input(source, "line 1", "missing column 't'"))?;
+    if psds.is_empty() {
+        return Err(Error::input(source, "line 1", "no PSD columns (expected <id>.x and <id>.y)"));
+    }
+    let unknown: Vec<&str> = order.iter().filter(|id| calibration.psd(id).is_none()).map(String::as_str).collect();
+    if !unknown.is_empty() {
+        let known: Vec<&str> = calibration.psds.iter().map(|p| p.id.as_str()).collect();
+        return Err(Error::input(
+            source,
+            "line 1",
+            format!("PSD ids {unknown:?} are not in the calibration (which has {known:?})"),
+        ));
+    }
+    enum Kind {
+        Volts { x: usize, y: usize, sum: Option<usize> },
+        Currents { i: [usize; 4], half_l: f64, range_v: f64 },
+    }
+    let mut kinds = Vec::with_capacity(order.len());
+    for id in &order {
+        let c = &psds[id];
+        let has_currents = c.currents.iter().any(Option::is_some);
+        let kind = match (c.x, c.y, has_currents) {
+            (Some(x), Some(y), false) => Kind::Volts { x, y, sum: c.sum },
+            (None, None, true) => {
+                let Some(i) = c.currents.iter().copied().collect::<Option<Vec<_>>>() else {
+                    return Err(Error::input(source, "line 1", format!("PSD '{id}': currents need all of {id}.i1 .. {id}.i4")));
+                };
+                let cal = calibration.psd(id).expect("checked above");
+                Kind::Currents { i: [i[0], i[1], i[2], i[3]], half_l: cal.l_mm / 2.0, range_v: cal.range_v }
+            }
+            (Some(_), None, false) => return Err(Error::input(source, "line 1", format!("PSD '{id}' has {id}.x but no {id}.y column"))),
+            (None, Some(_), false) => return Err(Error::input(source, "line 1", format!("PSD '{id}' has {id}.y but no {id}.x column"))),
+            _ => {
+                return Err(Error::input(
+                    source,
+                    "line 1",
+                    format!("PSD '{id}': give either {id}.x/{id}.y volts or {id}.i1..i4 currents, not both"),
+                ))
+            }
+        };
+        kinds.push(kind);
+    }
+    let mut t = Vec::new();
+    let mut channels: Vec<PsdChannel> = order
+        .iter()
+        .zip(&kinds)
+        .map(|(id, k)| PsdChannel {
+            id: id.clone(),
+            x: Vec::new(),
+            y: Vec::new(),
+            sum: match k {
+                Kind::Volts { sum: None, .. } => None,
+                _ => Some(Vec::new()),
+            },
+        })
+        .collect();
+    let mut record = csv::StringRecord::new();
+    loop {
+        let more = csv.read_record(&mut record).map_err(|e| {
+            let line = e.position().map(|p| p.line()).unwrap_or(0);
+            Error::input(source, format!("line {line}"), format!("malformed row: {e}"))
+        })?;
+        if !more {
+            break;
+        }
+        let line = record.position().map(|p| p.line()).unwrap_or(0);
+        let cell = |i: usize| -> Result<f64> {
+            let text = &record[i];
+            let v: f64 = text.parse().map_err(|_| {
+                Error::input(source, format!("line {line}, column '{}'", &header[i]), format!("cannot parse '{text}' as a number"))
+            })?;
+            if !v.is_finite() {
+                return Err(Error::input(source, format!("line {line}, column '{}'", &header[i]), format!("non-finite value '{text}'")));
+            }
+            Ok(v)
+        };
+        let time = cell(t_col)?;
+        if let Some(&prev) = t.last() {
+            if time <= prev {
+                return Err(Error::input(
+                    source,
+                    format!("line {line}, column 't'"),
+                    format!("time {time} does not increase (previous sample {prev}): duplicated or out-of-order timestamp"),
+                ));
+            }
+        }
+        t.push(time);
+        for (ch, kind) in channels.iter_mut().zip(&kinds) {
+            match *kind {
+                Kind::Volts { x, y, sum } => {
+                    ch.x.push(cell(x)?);
+                    ch.y.push(cell(y)?);
+                    if let (Some(s), Some(col)) = (ch.sum.as_mut(), sum) {
+                        s.push(cell(col)?);
+                    }
+                }
+                Kind::Currents { i, half_l, range_v } => {
+                    let c = [cell(i[0])?, cell(i[1])?, cell(i[2])?, cell(i[3])?];
+                    let to_volts = range_v / half_l;
+                    ch.x.push(position_from_currents(c[0], c[1], 2.0 * half_l) * to_volts);
+                    ch.y.push(position_from_currents(c[2], c[3], 2.0 * half_l) * to_volts);
+                    ch.sum.as_mut().expect("currents give a sum").push(sum_from_currents(c));
+                }
+            }
+        }
+    }
+    if t.len() < 2 {
+        return Err(Error::input(source, "rows", format!("{} sample(s): a stream needs at least two", t.len())));
+    }
+    Ok(PsdStream { t, channels })
+}
+
+/// Reads a PSD stream CSV file.
+pub fn read_psd_csv_file(path: &Path, calibration: &Calibration) -> Result<PsdStream> {
+    let name = path.display().to_string();
+    let file = std::fs::File::open(path).map_err(|e| Error::io(format!("opening {name}"), e))?;
+    read_psd_csv(std::io::BufReader::new(file), &name, calibration)
+}
+
+/// Writes a stream as voltage columns (`t`, `<id>.x`, `<id>.y`, `<id>.sum` where known).
+pub fn write_psd_csv<W: Write>(stream: &PsdStream, writer: W) -> Result<()> {
+    let io_err = |e: std::io::Error| Error::io("writing PSD CSV", e);
+    let mut w = std::io::BufWriter::new(writer);
+    let mut header = vec!["t".to_string()];
+    for ch in &stream.channels {
+        header.push(format!("{}.x", ch.id));
+        header.push(format!("{}.y", ch.id));
+        if ch.sum.is_some() {
+            header.push(format!("{}.sum", ch.id));
+        }
+    }
+    writeln!(w, "{}", header.join(",")).map_err(io_err)?;
+    let mut line = String::new();
+    for j in 0..stream.len() {
+        use std::fmt::Write as _;
+        line.clear();
+        let _ = write!(line, "{}", stream.t[j]);
+        for ch in &stream.channels {
+            let _ = write!(line, ",{},{}", ch.x[j], ch.y[j]);
+            if let Some(s) = &ch.sum {
+                let _ = write!(line, ",{}", s[j]);
+            }
+        }
+        writeln!(w, "{line}").map_err(io_err)?;
+    }
+    w.flush().map_err(io_err)
+}
+
+fn json_err(source: &str, e: serde_json::Error) -> Error {
+    Error::input(source, format!("line {}, column {}", e.line(), e.column()), e.to_string())
+}
+
+/// Parses and validates a calibration JSON document.
+pub fn parse_calibration(text: &str, source: &str) -> Result<Calibration> {
+    let record: CalibrationRecord = serde_json::from_str(text).map_err(|e| json_err(source, e))?;
+    Calibration::from_record(&record).map_err(|e| match e {
+        Error::Input { location, message, .. } => Error::Input { source_name: source.to_string(), location, message },
+        other => other,
+    })
+}
+
+pub fn read_calibration_file(path: &Path) -> Result<Calibration> {
+    let name = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(format!("reading {name}"), e))?;
+    parse_calibration(&text, &name)
+}
+
+/// The calibration as JSON (pairs where known, and the derived values).
+pub fn calibration_to_json(calibration: &Calibration) -> String {
+    serde_json::to_string_pretty(&calibration.to_record()).expect("calibration serialises")
+}
+
+/// Capture metadata: the exposure window in the stream's time base (default: the whole stream).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Capture {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exposure_start_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exposure_end_s: Option<f64>,
+}
+
+impl Capture {
+    /// The window, with the stream's ends where a bound is not given.
+    pub fn window(&self, stream: &PsdStream) -> Option<[f64; 2]> {
+        if self.exposure_start_s.is_none() && self.exposure_end_s.is_none() {
+            return None;
+        }
+        Some([
+            self.exposure_start_s.unwrap_or(stream.t[0]),
+            self.exposure_end_s.unwrap_or(stream.t[stream.len() - 1]),
+        ])
+    }
+}
+
+pub fn parse_capture(text: &str, source: &str) -> Result<Capture> {
+    let capture: Capture = serde_json::from_str(text).map_err(|e| json_err(source, e))?;
+    for (field, v) in [("exposure_start_s", capture.exposure_start_s), ("exposure_end_s", capture.exposure_end_s)] {
+        if v.is_some_and(|v| !v.is_finite()) {
+            return Err(Error::input(source, field, "must be finite"));
+        }
+    }
+    Ok(capture)
+}
+
+pub fn read_capture_file(path: &Path) -> Result<Capture> {
+    let name = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(format!("reading {name}"), e))?;
+    parse_capture(&text, &name)
+}
+
+pub fn capture_to_json(capture: &Capture) -> String {
+    serde_json::to_string_pretty(capture).expect("capture serialises")
+}
+
+/// `psf_grid.json`: the grid's geometry beside `psf_grid.npy`, plus whatever the producer
+/// records (`extra`: model, counts of invalid samples and fallbacks, derived calibration).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PsfGridMeta {
+    pub width: usize,
+    pub height: usize,
+    pub grid_x: Vec<f64>,
+    pub grid_y: Vec<f64>,
+    pub k: usize,
+    #[serde(flatten)]
+    pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+/// Writes `dir/psf_grid.npy` and `dir/psf_grid.json`.
+pub fn write_psf_grid(grid: &PsfGrid, dir: &Path, extra: serde_json::Map<String, serde_json::Value>) -> Result<()> {
+    use npyz::WriterBuilder;
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(format!("creating {}", dir.display()), e))?;
+    let npy_path = dir.join("psf_grid.npy");
+    let io_err = |e: std::io::Error| Error::io(format!("writing {}", npy_path.display()), e);
+    let file = std::io::BufWriter::new(std::fs::File::create(&npy_path).map_err(io_err)?);
+    let shape = [grid.gy() as u64, grid.gx() as u64, grid.k as u64, grid.k as u64];
+    let mut writer = npyz::WriteOptions::new().default_dtype().shape(&shape).writer(file).begin_nd().map_err(io_err)?;
+    writer.extend(grid.kernels.iter().copied()).map_err(io_err)?;
+    writer.finish().map_err(io_err)?;
+    let meta = PsfGridMeta {
+        width: grid.width,
+        height: grid.height,
+        grid_x: grid.grid_x.clone(),
+        grid_y: grid.grid_y.clone(),
+        k: grid.k,
+        extra,
+    };
+    let json_path = dir.join("psf_grid.json");
+    std::fs::write(&json_path, serde_json::to_string_pretty(&meta).expect("meta serialises"))
+        .map_err(|e| Error::io(format!("writing {}", json_path.display()), e))
+}
+
+/// Reads a PSF grid written by [`write_psf_grid`] (or by numpy with the same layout).
+pub fn read_psf_grid(dir: &Path) -> Result<(PsfGrid, PsfGridMeta)> {
+    let json_path = dir.join("psf_grid.json");
+    let json_name = json_path.display().to_string();
+    let text = std::fs::read_to_string(&json_path).map_err(|e| Error::io(format!("reading {json_name}"), e))?;
+    let meta: PsfGridMeta = serde_json::from_str(&text).map_err(|e| json_err(&json_name, e))?;
+    let npy_path = dir.join("psf_grid.npy");
+    let npy_name = npy_path.display().to_string();
+    let bytes = std::fs::read(&npy_path).map_err(|e| Error::io(format!("reading {npy_name}"), e))?;
+    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| Error::input(&npy_name, "header", e.to_string()))?;
+    let expect = [meta.grid_y.len() as u64, meta.grid_x.len() as u64, meta.k as u64, meta.k as u64];
+    if npy.shape() != expect {
+        return Err(Error::input(&npy_name, "shape", format!("{:?} does not match psf_grid.json ({expect:?})", npy.shape())));
+    }
+    if meta.k % 2 == 0 {
+        return Err(Error::input(&json_name, "k", "kernel size must be odd"));
+    }
+    let kernels: Vec<f32> = npy.into_vec().map_err(|e| Error::input(&npy_name, "data", format!("expected float32: {e}")))?;
+    if let Some(i) = kernels.iter().position(|v| !v.is_finite()) {
+        return Err(Error::input(&npy_name, format!("element {i}"), "non-finite value"));
+    }
+    let grid = PsfGrid {
+        width: meta.width,
+        height: meta.height,
+        grid_x: meta.grid_x.clone(),
+        grid_y: meta.grid_y.clone(),
+        k: meta.k,
+        kernels,
+    };
+    Ok((grid, meta))
+}

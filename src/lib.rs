@@ -1,0 +1,16 @@
+//! svdeblur: restoration of images blurred by spatially-variant platform motion.
+//!
+//! The method follows Olivas, Šorel & Ford, "Platform motion blur image restoration system"
+//! (Applied Optics, 2012). Modules follow the data flow:
+//! `sensor` (PSD samples, validity, calibration) -> `motion` (per-instant fit, trajectory)
+//! -> `psf` (rasterise, grid, interpolation) -> `operator` -> `restore` -> `service`.
+//! `io` holds the interchange formats shared by the CLI, the simulator and the service.
+
+pub mod error;
+pub mod geometry;
+pub mod io;
+pub mod motion;
+pub mod psf;
+pub mod sensor;
+
+pub use error::{Error, Result};

@@ -1,0 +1,354 @@
+//! The image motion over one exposure: `M(t)` per PSD sample, mapping a pixel's position at
+//! exposure start to its position at `t` (so `M(t_start) = I`, which registers the restored image
+//! to the scene at exposure start).
+//!
+//! Two compositions (section 4): `direct` fits every instant against the exposure-start PSD
+//! positions and does not accumulate drift; `recursive` is the paper's, fitting consecutive
+//! samples and composing the step transforms. Instants no PSD can fit are interpolated.
+//! [`Trajectory::dwell_points`] compresses the path into dwell-time-weighted points for the PSF
+//! rasteriser (Fig. 7).
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use super::fit::{fit_instant, FitKind, MotionModel};
+use crate::geometry::Affine;
+use crate::sensor::stream::ValidityReport;
+use crate::sensor::{Calibration, PsdStream};
+use crate::{Error, Result};
+
+/// How per-instant transforms are obtained from the PSD positions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Composition {
+    /// Fit each instant against the exposure-start positions (no drift accumulates).
+    #[default]
+    Direct,
+    /// Fit consecutive samples and compose the step transforms (the paper's scheme).
+    Recursive,
+}
+
+/// What the motion estimate rests on: sample validity, fits by model, fallbacks.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct MotionReport {
+    pub model: Option<MotionModel>,
+    pub composition: Option<Composition>,
+    /// Exposure window used, in the stream's time base.
+    pub window_s: [f64; 2],
+    pub instants: usize,
+    pub validity: ValidityReport,
+    /// Instants fitted with each model (fallbacks show as the simpler kinds).
+    pub fits: BTreeMap<FitKind, usize>,
+    /// Instants where the affine layout was too ill-conditioned and a two-point model was used.
+    pub ill_conditioned: usize,
+    /// Instants with no usable PSD, filled by interpolation of their neighbours.
+    pub interpolated: usize,
+    pub warnings: Vec<String>,
+}
+
+/// The motion of one exposure: times (window start first) and `M(t)` at each.
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    pub t: Vec<f64>,
+    pub transforms: Vec<Affine>,
+    pub report: MotionReport,
+}
+
+/// One point of the compressed path: a share of the exposure (weights sum to 1) spent at the
+/// position given by `transform` (the dwell-weighted mean of the maps it stands for).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DwellPoint {
+    pub weight: f64,
+    pub transform: Affine,
+}
+
+/// PSD positions in pixels at each instant of the window; `None` where the sample is invalid.
+struct Instants {
+    t: Vec<f64>,
+    /// `pos[c][j]`.
+    pos: Vec<Vec<Option<[f64; 2]>>>,
+}
+
+fn window_instants(
+    stream: &PsdStream,
+    calibration: &Calibration,
+    window: [f64; 2],
+    valid: &[Vec<bool>],
+) -> Instants {
+    let t = &stream.t;
+    let [t0, t1] = window;
+    // Samples strictly inside, plus the window ends interpolated between their neighbours.
+    let first_inside = t.partition_point(|&s| s <= t0);
+    let last_inside = t.partition_point(|&s| s < t1);
+    let mut times = vec![t0];
+    times.extend_from_slice(&t[first_inside..last_inside]);
+    times.push(t1);
+    let at = |c: usize, tq: f64| -> Option<[f64; 2]> {
+        let ch = &stream.channels[c];
+        let cal = calibration.psd(&ch.id).expect("channels match the calibration");
+        let hi = t.partition_point(|&s| s < tq).min(t.len() - 1);
+        if t[hi] == tq {
+            return valid[c][hi].then(|| cal.to_px(ch.x[hi], ch.y[hi]));
+        }
+        let lo = hi.checked_sub(1)?;
+        if !(valid[c][lo] && valid[c][hi]) {
+            return None;
+        }
+        let w = (tq - t[lo]) / (t[hi] - t[lo]);
+        let vx = ch.x[lo] + w * (ch.x[hi] - ch.x[lo]);
+        let vy = ch.y[lo] + w * (ch.y[hi] - ch.y[lo]);
+        Some(cal.to_px(vx, vy))
+    };
+    let pos = (0..stream.channels.len())
+        .map(|c| {
+            let mut col = Vec::with_capacity(times.len());
+            col.push(at(c, t0));
+            for j in first_inside..last_inside {
+                col.push(valid[c][j].then(|| {
+                    let ch = &stream.channels[c];
+                    calibration.psd(&ch.id).expect("checked").to_px(ch.x[j], ch.y[j])
+                }));
+            }
+            col.push(at(c, t1));
+            col
+        })
+        .collect();
+    Instants { t: times, pos }
+}
+
+impl Trajectory {
+    /// Estimates `M(t)` over `window` (default: the whole stream).
+    pub fn from_stream(
+        stream: &PsdStream,
+        calibration: &Calibration,
+        window: Option<[f64; 2]>,
+        model: MotionModel,
+        composition: Composition,
+    ) -> Result<Self> {
+        if stream.len() < 2 {
+            return Err(Error::Motion("the stream needs at least two samples".into()));
+        }
+        let (first, last) = (stream.t[0], stream.t[stream.len() - 1]);
+        let window = window.unwrap_or([first, last]);
+        let tol = 1e-9 * (last - first).abs().max(1.0);
+        if !(window[0] < window[1]) || window[0] < first - tol || window[1] > last + tol {
+            return Err(Error::input(
+                "capture",
+                "exposure_start_s/exposure_end_s",
+                format!(
+                    "exposure window [{}, {}] s is empty or outside the stream [{first}, {last}] s",
+                    window[0], window[1]
+                ),
+            ));
+        }
+        let window = [window[0].max(first), window[1].min(last)];
+        let validity = stream.validity(calibration);
+        let inst = window_instants(stream, calibration, window, &validity.valid);
+        let n = inst.t.len();
+        let mut report = MotionReport {
+            model: Some(model),
+            composition: Some(composition),
+            window_s: window,
+            instants: n,
+            validity: validity.report,
+            ..Default::default()
+        };
+        let fitted = match composition {
+            Composition::Direct => fit_direct(&inst, model, &mut report)?,
+            Composition::Recursive => fit_recursive(&inst, model, &mut report),
+        };
+        let transforms = fill_gaps(fitted, &inst.t, &mut report)?;
+        Ok(Trajectory { t: inst.t, transforms, report })
+    }
+
+    /// Builds a trajectory from known maps (simulation, tests).
+    pub fn from_transforms(t: Vec<f64>, transforms: Vec<Affine>) -> Self {
+        let report = MotionReport {
+            window_s: [t[0], t[t.len() - 1]],
+            instants: t.len(),
+            ..Default::default()
+        };
+        Trajectory { t, transforms, report }
+    }
+
+    /// Compresses the path into dwell points no wider than `tol_px` anywhere on a `width` x
+    /// `height` frame. Between instants the motion is taken as linear in time, so each interval's
+    /// duration is spread evenly along it (subdivided where it moves more than `tol_px`); then
+    /// consecutive pieces that stay within `tol_px` of the first are merged into their
+    /// dwell-weighted mean, which is exact for every pixel because the maps are affine.
+    pub fn dwell_points(&self, width: f64, height: f64, tol_px: f64) -> Vec<DwellPoint> {
+        let total = self.t[self.t.len() - 1] - self.t[0];
+        let mut out: Vec<DwellPoint> = Vec::new();
+        let mut group_start = Affine::IDENTITY;
+        let mut acc = Affine::ZERO;
+        let mut acc_w = 0.0;
+        let mut push = |weight: f64, m: Affine, out: &mut Vec<DwellPoint>| {
+            if acc_w > 0.0 && m.max_distance_on_rect(&group_start, width, height) > tol_px {
+                out.push(DwellPoint { weight: acc_w, transform: scale(&acc, 1.0 / acc_w) });
+                acc = Affine::ZERO;
+                acc_w = 0.0;
+            }
+            if acc_w == 0.0 {
+                group_start = m;
+            }
+            acc = acc.add_scaled(&m, weight);
+            acc_w += weight;
+        };
+        for j in 0..self.t.len() - 1 {
+            let (m0, m1) = (&self.transforms[j], &self.transforms[j + 1]);
+            let dt = if total > 0.0 { (self.t[j + 1] - self.t[j]) / total } else { 0.0 };
+            let pieces = (m0.max_distance_on_rect(m1, width, height) / tol_px).ceil().max(1.0);
+            let pieces = pieces.min(1e6) as usize;
+            for k in 0..pieces {
+                let w = (k as f64 + 0.5) / pieces as f64;
+                push(dt / pieces as f64, m0.lerp(m1, w), &mut out);
+            }
+        }
+        if acc_w > 0.0 {
+            out.push(DwellPoint { weight: acc_w, transform: scale(&acc, 1.0 / acc_w) });
+        }
+        if out.is_empty() {
+            out.push(DwellPoint { weight: 1.0, transform: Affine::IDENTITY });
+        }
+        out
+    }
+}
+
+fn scale(m: &Affine, s: f64) -> Affine {
+    Affine::ZERO.add_scaled(m, s)
+}
+
+fn record(report: &mut MotionReport, fit: &super::fit::InstantFit) {
+    *report.fits.entry(fit.kind).or_default() += 1;
+    report.ill_conditioned += usize::from(fit.ill_conditioned);
+}
+
+/// Rejects reference layouts in which two PSDs sit at the same place: no model can use them.
+fn check_distinct(refs: &[(usize, [f64; 2])]) -> Result<()> {
+    for (i, (ci, pi)) in refs.iter().enumerate() {
+        for (cj, pj) in &refs[i + 1..] {
+            if (pi[0] - pj[0]).hypot(pi[1] - pj[1]) < 1e-6 {
+                return Err(Error::Motion(format!(
+                    "PSD channels {ci} and {cj} report the same position ({:.3}, {:.3}) px: duplicated or coincident PSDs cannot determine the motion",
+                    pi[0], pi[1]
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Direct composition: `M(t_j)` fitted from reference positions to positions at `t_j`. A PSD not
+/// valid at exposure start gets its reference by mapping its first valid position back through
+/// the transform fitted from the others at that instant.
+fn fit_direct(inst: &Instants, model: MotionModel, report: &mut MotionReport) -> Result<Vec<Option<Affine>>> {
+    let channels = inst.pos.len();
+    let n = inst.t.len();
+    let mut reference: Vec<Option<[f64; 2]>> = (0..channels).map(|c| inst.pos[c][0]).collect();
+    let start = (0..n).find(|&j| (0..channels).any(|c| inst.pos[c][j].is_some()));
+    let Some(start) = start else {
+        return Err(Error::Motion("no valid PSD sample in the exposure window".into()));
+    };
+    if start > 0 {
+        report.warnings.push(format!(
+            "no PSD is valid at exposure start; the image is registered to t = {:.6} s instead",
+            inst.t[start]
+        ));
+        for c in 0..channels {
+            reference[c] = inst.pos[c][start];
+        }
+    }
+    let refs: Vec<(usize, [f64; 2])> = reference.iter().enumerate().filter_map(|(c, r)| r.map(|r| (c, r))).collect();
+    check_distinct(&refs)?;
+    let mut out = vec![None; n];
+    let (mut src, mut dst) = (Vec::with_capacity(channels), Vec::with_capacity(channels));
+    for j in start..n {
+        src.clear();
+        dst.clear();
+        for c in 0..channels {
+            if let (Some(r), Some(p)) = (reference[c], inst.pos[c][j]) {
+                src.push(r);
+                dst.push(p);
+            }
+        }
+        let Some(fit) = fit_instant(model, &src, &dst) else { continue };
+        record(report, &fit);
+        out[j] = Some(fit.transform);
+        for c in 0..channels {
+            if let (None, Some(p)) = (reference[c], inst.pos[c][j]) {
+                if let Some(inv) = fit.transform.inverse() {
+                    reference[c] = Some(inv.apply(p));
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Recursive composition (the paper): step transforms between consecutive usable instants,
+/// composed `M_j = S_j ∘ M_prev`. A step with no PSD valid at both ends bridges to the last
+/// fitted instant that shares a valid PSD.
+fn fit_recursive(inst: &Instants, model: MotionModel, report: &mut MotionReport) -> Vec<Option<Affine>> {
+    let channels = inst.pos.len();
+    let n = inst.t.len();
+    let mut out = vec![None; n];
+    let Some(start) = (0..n).find(|&j| (0..channels).any(|c| inst.pos[c][j].is_some())) else {
+        return out;
+    };
+    out[start] = Some(Affine::IDENTITY);
+    let mut prev = start;
+    let (mut src, mut dst) = (Vec::with_capacity(channels), Vec::with_capacity(channels));
+    for j in start + 1..n {
+        src.clear();
+        dst.clear();
+        for c in 0..channels {
+            if let (Some(p), Some(q)) = (inst.pos[c][prev], inst.pos[c][j]) {
+                src.push(p);
+                dst.push(q);
+            }
+        }
+        let Some(fit) = fit_instant(model, &src, &dst) else { continue };
+        record(report, &fit);
+        let m_prev = out[prev].expect("prev is fitted");
+        out[j] = Some(fit.transform.compose(&m_prev));
+        prev = j;
+    }
+    out
+}
+
+/// Interpolates unfitted instants linearly in time between fitted neighbours (held constant at the ends).
+fn fill_gaps(fitted: Vec<Option<Affine>>, t: &[f64], report: &mut MotionReport) -> Result<Vec<Affine>> {
+    let known: Vec<usize> = (0..fitted.len()).filter(|&j| fitted[j].is_some()).collect();
+    if known.is_empty() {
+        return Err(Error::Motion("no valid PSD sample in the exposure window".into()));
+    }
+    let mut out = Vec::with_capacity(fitted.len());
+    let mut next = 0usize;
+    for (j, f) in fitted.iter().enumerate() {
+        if let Some(m) = f {
+            out.push(*m);
+            next += 1;
+            continue;
+        }
+        report.interpolated += 1;
+        let m = match (next.checked_sub(1).map(|i| known[i]), known.get(next)) {
+            (Some(a), Some(&b)) => {
+                let w = (t[j] - t[a]) / (t[b] - t[a]);
+                fitted[a].unwrap().lerp(&fitted[b].unwrap(), w)
+            }
+            (Some(a), None) => fitted[a].unwrap(),
+            (None, Some(&b)) => fitted[b].unwrap(),
+            (None, None) => unreachable!("known is not empty"),
+        };
+        out.push(m);
+    }
+    if report.interpolated > 0 {
+        report.warnings.push(format!(
+            "{} of {} instants had no usable PSD and were interpolated",
+            report.interpolated,
+            fitted.len()
+        ));
+    }
+    Ok(out)
+}
