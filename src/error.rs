@@ -21,7 +21,10 @@ pub enum Error {
     Motion(String),
     /// Unsupported or corrupt image, or one over a limit.
     #[error("image {source_name}: {message}")]
-    Image { source_name: String, message: String },
+    Image {
+        source_name: String,
+        message: String,
+    },
     /// A numerical failure a solver detected (non-finite values, breakdown).
     #[error("numerics: {0}")]
     Numerics(String),

@@ -6,10 +6,13 @@
 //! -> `psf` (rasterise, grid, interpolation) -> `operator` -> `restore` -> `service`.
 //! `io` holds the interchange formats shared by the CLI, the simulator and the service.
 
+pub mod cli;
 pub mod error;
 pub mod geometry;
 pub mod io;
 pub mod motion;
+pub mod pipeline;
+pub mod progress;
 pub mod psf;
 pub mod sensor;
 

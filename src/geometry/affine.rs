@@ -15,10 +15,21 @@ pub struct Affine {
 }
 
 impl Affine {
-    pub const IDENTITY: Affine = Affine { a: 1.0, b: 0.0, c: 0.0, d: 0.0, e: 1.0, f: 0.0 };
+    pub const IDENTITY: Affine = Affine {
+        a: 1.0,
+        b: 0.0,
+        c: 0.0,
+        d: 0.0,
+        e: 1.0,
+        f: 0.0,
+    };
 
     pub fn translation(dx: f64, dy: f64) -> Self {
-        Affine { c: dx, f: dy, ..Self::IDENTITY }
+        Affine {
+            c: dx,
+            f: dy,
+            ..Self::IDENTITY
+        }
     }
 
     /// Rotation by `angle` (radians, x toward y) and uniform `scale` about `center`, then a shift.
@@ -70,7 +81,14 @@ impl Affine {
             return None;
         }
         let (a, b, d, e) = (self.e / det, -self.b / det, -self.d / det, self.a / det);
-        Some(Affine { a, b, c: -(a * self.c + b * self.f), d, e, f: -(d * self.c + e * self.f) })
+        Some(Affine {
+            a,
+            b,
+            c: -(a * self.c + b * self.f),
+            d,
+            e,
+            f: -(d * self.c + e * self.f),
+        })
     }
 
     /// Linear interpolation of the parameters: `(1 - w) self + w other`.
@@ -99,10 +117,19 @@ impl Affine {
         }
     }
 
-    pub const ZERO: Affine = Affine { a: 0.0, b: 0.0, c: 0.0, d: 0.0, e: 0.0, f: 0.0 };
+    pub const ZERO: Affine = Affine {
+        a: 0.0,
+        b: 0.0,
+        c: 0.0,
+        d: 0.0,
+        e: 0.0,
+        f: 0.0,
+    };
 
     pub fn is_finite(&self) -> bool {
-        [self.a, self.b, self.c, self.d, self.e, self.f].iter().all(|v| v.is_finite())
+        [self.a, self.b, self.c, self.d, self.e, self.f]
+            .iter()
+            .all(|v| v.is_finite())
     }
 
     /// Largest distance between the images of a point under `self` and `other` over the
@@ -126,7 +153,14 @@ mod tests {
     #[test]
     fn compose_and_inverse_agree_with_pointwise_application() {
         let m = Affine::similarity_about([10.0, 20.0], 0.1, 1.02, [3.0, -1.0]);
-        let n = Affine { a: 1.01, b: 0.02, c: -4.0, d: -0.03, e: 0.99, f: 2.0 };
+        let n = Affine {
+            a: 1.01,
+            b: 0.02,
+            c: -4.0,
+            d: -0.03,
+            e: 0.99,
+            f: 2.0,
+        };
         let p = [7.0, -3.0];
         let q = m.compose(&n).apply(p);
         let r = m.apply(n.apply(p));

@@ -9,7 +9,9 @@ use super::Affine;
 
 fn centroid(points: &[[f64; 2]]) -> [f64; 2] {
     let n = points.len() as f64;
-    let (sx, sy) = points.iter().fold((0.0, 0.0), |(x, y), p| (x + p[0], y + p[1]));
+    let (sx, sy) = points
+        .iter()
+        .fold((0.0, 0.0), |(x, y), p| (x + p[0], y + p[1]));
     [sx / n, sy / n]
 }
 
@@ -147,16 +149,35 @@ mod tests {
         let src = [[10.0, 10.0], [90.0, 15.0], [40.0, 80.0], [70.0, 60.0]];
         let sim = Affine::similarity_about([50.0, 50.0], 0.05, 1.01, [2.0, -3.0]);
         let rigid = Affine::similarity_about([50.0, 50.0], -0.2, 1.0, [5.0, 1.0]);
-        let aff = Affine { a: 1.01, b: 0.03, c: 2.0, d: -0.02, e: 0.98, f: -1.0 };
+        let aff = Affine {
+            a: 1.01,
+            b: 0.03,
+            c: 2.0,
+            d: -0.02,
+            e: 0.98,
+            f: -1.0,
+        };
         let map = |m: &Affine| src.iter().map(|&p| m.apply(p)).collect::<Vec<_>>();
         assert!(close(&fit_affine(&src, &map(&aff)).unwrap(), &aff, 1e-9));
-        assert!(close(&fit_similarity(&src, &map(&sim)).unwrap(), &sim, 1e-9));
+        assert!(close(
+            &fit_similarity(&src, &map(&sim)).unwrap(),
+            &sim,
+            1e-9
+        ));
         assert!(close(&fit_rigid(&src, &map(&rigid)).unwrap(), &rigid, 1e-9));
         let t = Affine::translation(3.0, 4.0);
         assert!(close(&fit_translation(&src, &map(&t)).unwrap(), &t, 1e-12));
         // Rigid and similarity from only two points.
-        assert!(close(&fit_rigid(&src[..2], &map(&rigid)[..2]).unwrap(), &rigid, 1e-9));
-        assert!(close(&fit_similarity(&src[..2], &map(&sim)[..2]).unwrap(), &sim, 1e-9));
+        assert!(close(
+            &fit_rigid(&src[..2], &map(&rigid)[..2]).unwrap(),
+            &rigid,
+            1e-9
+        ));
+        assert!(close(
+            &fit_similarity(&src[..2], &map(&sim)[..2]).unwrap(),
+            &sim,
+            1e-9
+        ));
     }
 
     #[test]

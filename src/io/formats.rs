@@ -31,7 +31,11 @@ struct PsdColumns {
 /// Reads a PSD stream CSV. Every PSD id must be in `calibration` (whose `L_mm` and `range_v`
 /// convert currents to module volts: `V = X / (L/2) * range_v` with `X` from Eq. 1). Times must
 /// be strictly increasing; a non-numeric or non-finite cell is an error naming its line and column.
-pub fn read_psd_csv<R: Read>(reader: R, source: &str, calibration: &Calibration) -> Result<PsdStream> {
+pub fn read_psd_csv<R: Read>(
+    reader: R,
+    source: &str,
+    calibration: &Calibration,
+) -> Result<PsdStream> {
     let mut csv = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
         .comment(Some(b'#'))
@@ -50,7 +54,11 @@ pub fn read_psd_csv<R: Read>(reader: R, source: &str, calibration: &Calibration)
             continue;
         }
         let Some((id, field)) = name.rsplit_once('.') else {
-            return Err(Error::input(source, "line 1", format!("column '{name}' is neither 't' nor '<psd id>.<field>'")));
+            return Err(Error::input(
+                source,
+                "line 1",
+                format!("column '{name}' is neither 't' nor '<psd id>.<field>'"),
+            ));
         };
         if !psds.contains_key(id) {
             order.push(id.to_string());
@@ -65,18 +73,34 @@ pub fn read_psd_csv<R: Read>(reader: R, source: &str, calibration: &Calibration)
             "i3" => &mut cols.currents[2],
             "i4" => &mut cols.currents[3],
             _ => {
-                return Err(Error::input(source, "line 1", format!("column '{name}': unknown field '{field}' (x, y, sum, i1..i4)")))
+                return Err(Error::input(
+                    source,
+                    "line 1",
+                    format!("column '{name}': unknown field '{field}' (x, y, sum, i1..i4)"),
+                ))
             }
         };
         if slot.replace(i).is_some() {
-            return Err(Error::input(source, "line 1", format!("column '{name}' appears twice")));
+            return Err(Error::input(
+                source,
+                "line 1",
+                format!("column '{name}' appears twice"),
+            ));
         }
     }
     let t_col = t_col.ok_or_else(|| Error::input(source, "line 1", "missing column 't'"))?;
     if psds.is_empty() {
-        return Err(Error::input(source, "line 1", "no PSD columns (expected <id>.x and <id>.y)"));
+        return Err(Error::input(
+            source,
+            "line 1",
+            "no PSD columns (expected <id>.x and <id>.y)",
+        ));
     }
-    let unknown: Vec<&str> = order.iter().filter(|id| calibration.psd(id).is_none()).map(String::as_str).collect();
+    let unknown: Vec<&str> = order
+        .iter()
+        .filter(|id| calibration.psd(id).is_none())
+        .map(String::as_str)
+        .collect();
     if !unknown.is_empty() {
         let known: Vec<&str> = calibration.psds.iter().map(|p| p.id.as_str()).collect();
         return Err(Error::input(
@@ -86,8 +110,16 @@ pub fn read_psd_csv<R: Read>(reader: R, source: &str, calibration: &Calibration)
         ));
     }
     enum Kind {
-        Volts { x: usize, y: usize, sum: Option<usize> },
-        Currents { i: [usize; 4], half_l: f64, range_v: f64 },
+        Volts {
+            x: usize,
+            y: usize,
+            sum: Option<usize>,
+        },
+        Currents {
+            i: [usize; 4],
+            half_l: f64,
+            range_v: f64,
+        },
     }
     let mut kinds = Vec::with_capacity(order.len());
     for id in &order {
@@ -97,20 +129,40 @@ pub fn read_psd_csv<R: Read>(reader: R, source: &str, calibration: &Calibration)
             (Some(x), Some(y), false) => Kind::Volts { x, y, sum: c.sum },
             (None, None, true) => {
                 let Some(i) = c.currents.iter().copied().collect::<Option<Vec<_>>>() else {
-                    return Err(Error::input(source, "line 1", format!("PSD '{id}': currents need all of {id}.i1 .. {id}.i4")));
+                    return Err(Error::input(
+                        source,
+                        "line 1",
+                        format!("PSD '{id}': currents need all of {id}.i1 .. {id}.i4"),
+                    ));
                 };
                 let cal = calibration.psd(id).expect("checked above");
-                Kind::Currents { i: [i[0], i[1], i[2], i[3]], half_l: cal.l_mm / 2.0, range_v: cal.range_v }
+                Kind::Currents {
+                    i: [i[0], i[1], i[2], i[3]],
+                    half_l: cal.l_mm / 2.0,
+                    range_v: cal.range_v,
+                }
             }
-            (Some(_), None, false) => return Err(Error::input(source, "line 1", format!("PSD '{id}' has {id}.x but no {id}.y column"))),
-            (None, Some(_), false) => return Err(Error::input(source, "line 1", format!("PSD '{id}' has {id}.y but no {id}.x column"))),
-            _ => {
+            (Some(_), None, false) => {
                 return Err(Error::input(
                     source,
                     "line 1",
-                    format!("PSD '{id}': give either {id}.x/{id}.y volts or {id}.i1..i4 currents, not both"),
+                    format!("PSD '{id}' has {id}.x but no {id}.y column"),
                 ))
             }
+            (None, Some(_), false) => {
+                return Err(Error::input(
+                    source,
+                    "line 1",
+                    format!("PSD '{id}' has {id}.y but no {id}.x column"),
+                ))
+            }
+            _ => return Err(Error::input(
+                source,
+                "line 1",
+                format!(
+                    "PSD '{id}': give either {id}.x/{id}.y volts or {id}.i1..i4 currents, not both"
+                ),
+            )),
         };
         kinds.push(kind);
     }
@@ -132,7 +184,11 @@ pub fn read_psd_csv<R: Read>(reader: R, source: &str, calibration: &Calibration)
     loop {
         let more = csv.read_record(&mut record).map_err(|e| {
             let line = e.position().map(|p| p.line()).unwrap_or(0);
-            Error::input(source, format!("line {line}"), format!("malformed row: {e}"))
+            Error::input(
+                source,
+                format!("line {line}"),
+                format!("malformed row: {e}"),
+            )
         })?;
         if !more {
             break;
@@ -141,10 +197,18 @@ pub fn read_psd_csv<R: Read>(reader: R, source: &str, calibration: &Calibration)
         let cell = |i: usize| -> Result<f64> {
             let text = &record[i];
             let v: f64 = text.parse().map_err(|_| {
-                Error::input(source, format!("line {line}, column '{}'", &header[i]), format!("cannot parse '{text}' as a number"))
+                Error::input(
+                    source,
+                    format!("line {line}, column '{}'", &header[i]),
+                    format!("cannot parse '{text}' as a number"),
+                )
             })?;
             if !v.is_finite() {
-                return Err(Error::input(source, format!("line {line}, column '{}'", &header[i]), format!("non-finite value '{text}'")));
+                return Err(Error::input(
+                    source,
+                    format!("line {line}, column '{}'", &header[i]),
+                    format!("non-finite value '{text}'"),
+                ));
             }
             Ok(v)
         };
@@ -173,13 +237,20 @@ pub fn read_psd_csv<R: Read>(reader: R, source: &str, calibration: &Calibration)
                     let to_volts = range_v / half_l;
                     ch.x.push(position_from_currents(c[0], c[1], 2.0 * half_l) * to_volts);
                     ch.y.push(position_from_currents(c[2], c[3], 2.0 * half_l) * to_volts);
-                    ch.sum.as_mut().expect("currents give a sum").push(sum_from_currents(c));
+                    ch.sum
+                        .as_mut()
+                        .expect("currents give a sum")
+                        .push(sum_from_currents(c));
                 }
             }
         }
     }
     if t.len() < 2 {
-        return Err(Error::input(source, "rows", format!("{} sample(s): a stream needs at least two", t.len())));
+        return Err(Error::input(
+            source,
+            "rows",
+            format!("{} sample(s): a stream needs at least two", t.len()),
+        ));
     }
     Ok(PsdStream { t, channels })
 }
@@ -221,21 +292,32 @@ pub fn write_psd_csv<W: Write>(stream: &PsdStream, writer: W) -> Result<()> {
 }
 
 fn json_err(source: &str, e: serde_json::Error) -> Error {
-    Error::input(source, format!("line {}, column {}", e.line(), e.column()), e.to_string())
+    Error::input(
+        source,
+        format!("line {}, column {}", e.line(), e.column()),
+        e.to_string(),
+    )
 }
 
 /// Parses and validates a calibration JSON document.
 pub fn parse_calibration(text: &str, source: &str) -> Result<Calibration> {
     let record: CalibrationRecord = serde_json::from_str(text).map_err(|e| json_err(source, e))?;
     Calibration::from_record(&record).map_err(|e| match e {
-        Error::Input { location, message, .. } => Error::Input { source_name: source.to_string(), location, message },
+        Error::Input {
+            location, message, ..
+        } => Error::Input {
+            source_name: source.to_string(),
+            location,
+            message,
+        },
         other => other,
     })
 }
 
 pub fn read_calibration_file(path: &Path) -> Result<Calibration> {
     let name = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(format!("reading {name}"), e))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| Error::io(format!("reading {name}"), e))?;
     parse_calibration(&text, &name)
 }
 
@@ -269,7 +351,10 @@ impl Capture {
 
 pub fn parse_capture(text: &str, source: &str) -> Result<Capture> {
     let capture: Capture = serde_json::from_str(text).map_err(|e| json_err(source, e))?;
-    for (field, v) in [("exposure_start_s", capture.exposure_start_s), ("exposure_end_s", capture.exposure_end_s)] {
+    for (field, v) in [
+        ("exposure_start_s", capture.exposure_start_s),
+        ("exposure_end_s", capture.exposure_end_s),
+    ] {
         if v.is_some_and(|v| !v.is_finite()) {
             return Err(Error::input(source, field, "must be finite"));
         }
@@ -279,7 +364,8 @@ pub fn parse_capture(text: &str, source: &str) -> Result<Capture> {
 
 pub fn read_capture_file(path: &Path) -> Result<Capture> {
     let name = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(format!("reading {name}"), e))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| Error::io(format!("reading {name}"), e))?;
     parse_capture(&text, &name)
 }
 
@@ -301,15 +387,32 @@ pub struct PsfGridMeta {
 }
 
 /// Writes `dir/psf_grid.npy` and `dir/psf_grid.json`.
-pub fn write_psf_grid(grid: &PsfGrid, dir: &Path, extra: serde_json::Map<String, serde_json::Value>) -> Result<()> {
+pub fn write_psf_grid(
+    grid: &PsfGrid,
+    dir: &Path,
+    extra: serde_json::Map<String, serde_json::Value>,
+) -> Result<()> {
     use npyz::WriterBuilder;
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(format!("creating {}", dir.display()), e))?;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| Error::io(format!("creating {}", dir.display()), e))?;
     let npy_path = dir.join("psf_grid.npy");
     let io_err = |e: std::io::Error| Error::io(format!("writing {}", npy_path.display()), e);
     let file = std::io::BufWriter::new(std::fs::File::create(&npy_path).map_err(io_err)?);
-    let shape = [grid.gy() as u64, grid.gx() as u64, grid.k as u64, grid.k as u64];
-    let mut writer = npyz::WriteOptions::new().default_dtype().shape(&shape).writer(file).begin_nd().map_err(io_err)?;
-    writer.extend(grid.kernels.iter().copied()).map_err(io_err)?;
+    let shape = [
+        grid.gy() as u64,
+        grid.gx() as u64,
+        grid.k as u64,
+        grid.k as u64,
+    ];
+    let mut writer = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&shape)
+        .writer(file)
+        .begin_nd()
+        .map_err(io_err)?;
+    writer
+        .extend(grid.kernels.iter().copied())
+        .map_err(io_err)?;
     writer.finish().map_err(io_err)?;
     let meta = PsfGridMeta {
         width: grid.width,
@@ -320,30 +423,54 @@ pub fn write_psf_grid(grid: &PsfGrid, dir: &Path, extra: serde_json::Map<String,
         extra,
     };
     let json_path = dir.join("psf_grid.json");
-    std::fs::write(&json_path, serde_json::to_string_pretty(&meta).expect("meta serialises"))
-        .map_err(|e| Error::io(format!("writing {}", json_path.display()), e))
+    std::fs::write(
+        &json_path,
+        serde_json::to_string_pretty(&meta).expect("meta serialises"),
+    )
+    .map_err(|e| Error::io(format!("writing {}", json_path.display()), e))
 }
 
 /// Reads a PSF grid written by [`write_psf_grid`] (or by numpy with the same layout).
 pub fn read_psf_grid(dir: &Path) -> Result<(PsfGrid, PsfGridMeta)> {
     let json_path = dir.join("psf_grid.json");
     let json_name = json_path.display().to_string();
-    let text = std::fs::read_to_string(&json_path).map_err(|e| Error::io(format!("reading {json_name}"), e))?;
+    let text = std::fs::read_to_string(&json_path)
+        .map_err(|e| Error::io(format!("reading {json_name}"), e))?;
     let meta: PsfGridMeta = serde_json::from_str(&text).map_err(|e| json_err(&json_name, e))?;
     let npy_path = dir.join("psf_grid.npy");
     let npy_name = npy_path.display().to_string();
-    let bytes = std::fs::read(&npy_path).map_err(|e| Error::io(format!("reading {npy_name}"), e))?;
-    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| Error::input(&npy_name, "header", e.to_string()))?;
-    let expect = [meta.grid_y.len() as u64, meta.grid_x.len() as u64, meta.k as u64, meta.k as u64];
+    let bytes =
+        std::fs::read(&npy_path).map_err(|e| Error::io(format!("reading {npy_name}"), e))?;
+    let npy = npyz::NpyFile::new(&bytes[..])
+        .map_err(|e| Error::input(&npy_name, "header", e.to_string()))?;
+    let expect = [
+        meta.grid_y.len() as u64,
+        meta.grid_x.len() as u64,
+        meta.k as u64,
+        meta.k as u64,
+    ];
     if npy.shape() != expect {
-        return Err(Error::input(&npy_name, "shape", format!("{:?} does not match psf_grid.json ({expect:?})", npy.shape())));
+        return Err(Error::input(
+            &npy_name,
+            "shape",
+            format!(
+                "{:?} does not match psf_grid.json ({expect:?})",
+                npy.shape()
+            ),
+        ));
     }
-    if meta.k % 2 == 0 {
+    if meta.k.is_multiple_of(2) {
         return Err(Error::input(&json_name, "k", "kernel size must be odd"));
     }
-    let kernels: Vec<f32> = npy.into_vec().map_err(|e| Error::input(&npy_name, "data", format!("expected float32: {e}")))?;
+    let kernels: Vec<f32> = npy
+        .into_vec()
+        .map_err(|e| Error::input(&npy_name, "data", format!("expected float32: {e}")))?;
     if let Some(i) = kernels.iter().position(|v| !v.is_finite()) {
-        return Err(Error::input(&npy_name, format!("element {i}"), "non-finite value"));
+        return Err(Error::input(
+            &npy_name,
+            format!("element {i}"),
+            "non-finite value",
+        ));
     }
     let grid = PsfGrid {
         width: meta.width,

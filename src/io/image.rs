@@ -37,7 +37,10 @@ pub struct ImageLimits {
 
 impl Default for ImageLimits {
     fn default() -> Self {
-        ImageLimits { max_pixels: 64_000_000, max_side: 32_768 }
+        ImageLimits {
+            max_pixels: 64_000_000,
+            max_side: 32_768,
+        }
     }
 }
 
@@ -45,7 +48,12 @@ impl Image {
     /// A gray image from one plane.
     pub fn gray(width: usize, height: usize, plane: Vec<f32>, depth: SampleDepth) -> Self {
         assert_eq!(plane.len(), width * height);
-        Image { width, height, channels: vec![plane], depth }
+        Image {
+            width,
+            height,
+            channels: vec![plane],
+            depth,
+        }
     }
 
     /// Mean over channels (for overlays and plots).
@@ -58,7 +66,10 @@ impl Image {
 }
 
 fn img_err(name: &str, message: impl Into<String>) -> Error {
-    Error::Image { source_name: name.to_string(), message: message.into() }
+    Error::Image {
+        source_name: name.to_string(),
+        message: message.into(),
+    }
 }
 
 fn check_size(name: &str, w: u32, h: u32, limits: &ImageLimits) -> Result<()> {
@@ -95,9 +106,20 @@ pub fn read_image(path: &std::path::Path, limits: &ImageLimits) -> Result<Image>
     decode_image(&bytes, &name, limits)
 }
 
-fn planes_from<T: Copy>(data: &[T], channels_in: usize, keep: usize, conv: impl Fn(T) -> f32) -> Vec<Vec<f32>> {
+fn planes_from<T: Copy>(
+    data: &[T],
+    channels_in: usize,
+    keep: usize,
+    conv: impl Fn(T) -> f32,
+) -> Vec<Vec<f32>> {
     (0..keep)
-        .map(|c| data.iter().skip(c).step_by(channels_in).map(|&v| conv(v)).collect())
+        .map(|c| {
+            data.iter()
+                .skip(c)
+                .step_by(channels_in)
+                .map(|&v| conv(v))
+                .collect()
+        })
         .collect()
 }
 
@@ -107,7 +129,8 @@ fn decode_png(bytes: &[u8], name: &str, limits: &ImageLimits) -> Result<Image> {
         .map_err(|e| img_err(name, format!("corrupt PNG: {e}")))?;
     let (w, h) = decoder.dimensions();
     check_size(name, w, h, limits)?;
-    let dynamic = DynamicImage::from_decoder(decoder).map_err(|e| img_err(name, format!("corrupt PNG: {e}")))?;
+    let dynamic = DynamicImage::from_decoder(decoder)
+        .map_err(|e| img_err(name, format!("corrupt PNG: {e}")))?;
     let (width, height) = (w as usize, h as usize);
     let to8 = |v: u8| v as f32 / 255.0;
     let to16 = |v: u16| v as f32 / 65535.0;
@@ -120,9 +143,17 @@ fn decode_png(bytes: &[u8], name: &str, limits: &ImageLimits) -> Result<Image> {
         DynamicImage::ImageLumaA16(b) => (planes_from(b.as_raw(), 2, 1, to16), SampleDepth::U16),
         DynamicImage::ImageRgb16(b) => (planes_from(b.as_raw(), 3, 3, to16), SampleDepth::U16),
         DynamicImage::ImageRgba16(b) => (planes_from(b.as_raw(), 4, 3, to16), SampleDepth::U16),
-        other => (planes_from(other.to_rgb32f().as_raw(), 3, 3, |v| v), SampleDepth::F32),
+        other => (
+            planes_from(other.to_rgb32f().as_raw(), 3, 3, |v| v),
+            SampleDepth::F32,
+        ),
     };
-    Ok(Image { width, height, channels, depth })
+    Ok(Image {
+        width,
+        height,
+        channels,
+        depth,
+    })
 }
 
 fn decode_tiff(bytes: &[u8], name: &str, limits: &ImageLimits) -> Result<Image> {
@@ -140,20 +171,48 @@ fn decode_tiff(bytes: &[u8], name: &str, limits: &ImageLimits) -> Result<Image> 
         ColorType::GrayA(_) => (2, 1),
         ColorType::RGB(_) => (3, 3),
         ColorType::RGBA(_) => (4, 3),
-        other => return Err(img_err(name, format!("unsupported TIFF colour type {other:?} (gray or RGB only)"))),
+        other => {
+            return Err(img_err(
+                name,
+                format!("unsupported TIFF colour type {other:?} (gray or RGB only)"),
+            ))
+        }
     };
     let (channels, depth) = match decoder.read_image().map_err(bad)? {
-        DecodingResult::U8(d) => (planes_from(&d, channels_in, keep, |v| v as f32 / 255.0), SampleDepth::U8),
-        DecodingResult::U16(d) => (planes_from(&d, channels_in, keep, |v| v as f32 / 65535.0), SampleDepth::U16),
+        DecodingResult::U8(d) => (
+            planes_from(&d, channels_in, keep, |v| v as f32 / 255.0),
+            SampleDepth::U8,
+        ),
+        DecodingResult::U16(d) => (
+            planes_from(&d, channels_in, keep, |v| v as f32 / 65535.0),
+            SampleDepth::U16,
+        ),
         DecodingResult::F32(d) => (planes_from(&d, channels_in, keep, |v| v), SampleDepth::F32),
-        DecodingResult::F64(d) => (planes_from(&d, channels_in, keep, |v| v as f32), SampleDepth::F32),
-        _ => return Err(img_err(name, "unsupported TIFF sample type (8/16-bit unsigned or 32/64-bit float only)")),
+        DecodingResult::F64(d) => (
+            planes_from(&d, channels_in, keep, |v| v as f32),
+            SampleDepth::F32,
+        ),
+        _ => {
+            return Err(img_err(
+                name,
+                "unsupported TIFF sample type (8/16-bit unsigned or 32/64-bit float only)",
+            ))
+        }
     };
-    let image = Image { width: w as usize, height: h as usize, channels, depth };
+    let image = Image {
+        width: w as usize,
+        height: h as usize,
+        channels,
+        depth,
+    };
     if let Some((c, i)) = first_non_finite(&image) {
         return Err(img_err(
             name,
-            format!("non-finite value at pixel (x {}, y {}) of channel {c}", i % image.width, i / image.width),
+            format!(
+                "non-finite value at pixel (x {}, y {}) of channel {c}",
+                i % image.width,
+                i / image.width
+            ),
         ));
     }
     Ok(image)
@@ -171,7 +230,10 @@ fn first_non_finite(image: &Image) -> Option<(usize, usize)> {
 /// Whether a path names a TIFF file (by extension); anything else is written as PNG.
 fn is_tiff(path: &std::path::Path) -> bool {
     matches!(
-        path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
+        path.extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .as_deref(),
         Some("tif" | "tiff")
     )
 }
@@ -186,10 +248,18 @@ pub fn write_image(image: &Image, path: &std::path::Path, depth: SampleDepth) ->
 }
 
 /// Interleaves and encodes; returns (clipped samples, file bytes).
-pub fn encode_image(image: &Image, tiff: bool, depth: SampleDepth, name: &str) -> Result<(usize, Vec<u8>)> {
+pub fn encode_image(
+    image: &Image,
+    tiff: bool,
+    depth: SampleDepth,
+    name: &str,
+) -> Result<(usize, Vec<u8>)> {
     let nch = image.channels.len();
     if nch != 1 && nch != 3 {
-        return Err(img_err(name, format!("{nch} channels: only gray or RGB can be written")));
+        return Err(img_err(
+            name,
+            format!("{nch} channels: only gray or RGB can be written"),
+        ));
     }
     let n = image.width * image.height;
     let mut clipped = 0usize;
@@ -206,7 +276,11 @@ pub fn encode_image(image: &Image, tiff: bool, depth: SampleDepth, name: &str) -
                 if !(0.0..=1.0).contains(&v) {
                     clipped += 1;
                 }
-                let v = if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 };
+                let v = if v.is_finite() {
+                    v.clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
                 (v * max).round() as u32
             })
             .collect()
@@ -218,11 +292,35 @@ pub fn encode_image(image: &Image, tiff: bool, depth: SampleDepth, name: &str) -
         use tiff::encoder::{colortype, TiffEncoder};
         let mut enc = TiffEncoder::new(&mut out).map_err(|e| enc_err(e.to_string()))?;
         let r = match (depth, nch) {
-            (SampleDepth::U8, 1) => enc.write_image::<colortype::Gray8>(w, h, &quantise(255.0).iter().map(|&v| v as u8).collect::<Vec<_>>()),
-            (SampleDepth::U8, _) => enc.write_image::<colortype::RGB8>(w, h, &quantise(255.0).iter().map(|&v| v as u8).collect::<Vec<_>>()),
-            (SampleDepth::U16, 1) => enc.write_image::<colortype::Gray16>(w, h, &quantise(65535.0).iter().map(|&v| v as u16).collect::<Vec<_>>()),
-            (SampleDepth::U16, _) => enc.write_image::<colortype::RGB16>(w, h, &quantise(65535.0).iter().map(|&v| v as u16).collect::<Vec<_>>()),
-            (SampleDepth::F32, 1) => enc.write_image::<colortype::Gray32Float>(w, h, &interleaved_f),
+            (SampleDepth::U8, 1) => enc.write_image::<colortype::Gray8>(
+                w,
+                h,
+                &quantise(255.0).iter().map(|&v| v as u8).collect::<Vec<_>>(),
+            ),
+            (SampleDepth::U8, _) => enc.write_image::<colortype::RGB8>(
+                w,
+                h,
+                &quantise(255.0).iter().map(|&v| v as u8).collect::<Vec<_>>(),
+            ),
+            (SampleDepth::U16, 1) => enc.write_image::<colortype::Gray16>(
+                w,
+                h,
+                &quantise(65535.0)
+                    .iter()
+                    .map(|&v| v as u16)
+                    .collect::<Vec<_>>(),
+            ),
+            (SampleDepth::U16, _) => enc.write_image::<colortype::RGB16>(
+                w,
+                h,
+                &quantise(65535.0)
+                    .iter()
+                    .map(|&v| v as u16)
+                    .collect::<Vec<_>>(),
+            ),
+            (SampleDepth::F32, 1) => {
+                enc.write_image::<colortype::Gray32Float>(w, h, &interleaved_f)
+            }
             (SampleDepth::F32, _) => enc.write_image::<colortype::RGB32Float>(w, h, &interleaved_f),
         };
         r.map_err(|e| enc_err(e.to_string()))?;
@@ -233,13 +331,31 @@ pub fn encode_image(image: &Image, tiff: bool, depth: SampleDepth, name: &str) -
         let r = match depth {
             SampleDepth::U8 => {
                 let data: Vec<u8> = quantise(255.0).iter().map(|&v| v as u8).collect();
-                enc.write_image(&data, w, h, color(ExtendedColorType::L8, ExtendedColorType::Rgb8))
+                enc.write_image(
+                    &data,
+                    w,
+                    h,
+                    color(ExtendedColorType::L8, ExtendedColorType::Rgb8),
+                )
             }
             SampleDepth::U16 => {
-                let data: Vec<u8> = quantise(65535.0).iter().flat_map(|&v| (v as u16).to_ne_bytes()).collect();
-                enc.write_image(&data, w, h, color(ExtendedColorType::L16, ExtendedColorType::Rgb16))
+                let data: Vec<u8> = quantise(65535.0)
+                    .iter()
+                    .flat_map(|&v| (v as u16).to_ne_bytes())
+                    .collect();
+                enc.write_image(
+                    &data,
+                    w,
+                    h,
+                    color(ExtendedColorType::L16, ExtendedColorType::Rgb16),
+                )
             }
-            SampleDepth::F32 => return Err(img_err(name, "PNG cannot hold 32-bit float samples: write a .tif")),
+            SampleDepth::F32 => {
+                return Err(img_err(
+                    name,
+                    "PNG cannot hold 32-bit float samples: write a .tif",
+                ))
+            }
         };
         r.map_err(|e| enc_err(e.to_string()))?;
     }
@@ -253,9 +369,18 @@ mod tests {
     fn ramp(nch: usize, depth: SampleDepth) -> Image {
         let (w, h) = (7, 5);
         let channels = (0..nch)
-            .map(|c| (0..w * h).map(|i| ((i * (c + 1)) % 35) as f32 / 34.0).collect())
+            .map(|c| {
+                (0..w * h)
+                    .map(|i| ((i * (c + 1)) % 35) as f32 / 34.0)
+                    .collect()
+            })
             .collect();
-        Image { width: w, height: h, channels, depth }
+        Image {
+            width: w,
+            height: h,
+            channels,
+            depth,
+        }
     }
 
     #[test]
@@ -287,19 +412,34 @@ mod tests {
     fn limits_are_checked_before_decoding_and_clipping_is_counted() {
         let img = ramp(1, SampleDepth::U8);
         let (_, bytes) = encode_image(&img, false, SampleDepth::U8, "t").unwrap();
-        let tiny = ImageLimits { max_pixels: 10, max_side: 100 };
-        let msg = decode_image(&bytes, "up.png", &tiny).unwrap_err().to_string();
+        let tiny = ImageLimits {
+            max_pixels: 10,
+            max_side: 100,
+        };
+        let msg = decode_image(&bytes, "up.png", &tiny)
+            .unwrap_err()
+            .to_string();
         assert!(msg.contains("up.png") && msg.contains("exceeds"), "{msg}");
-        let msg = decode_image(b"GIF89a....", "x.gif", &ImageLimits::default()).unwrap_err().to_string();
+        let msg = decode_image(b"GIF89a....", "x.gif", &ImageLimits::default())
+            .unwrap_err()
+            .to_string();
         assert!(msg.contains("not a PNG or TIFF"), "{msg}");
         let mut hot = img.clone();
         hot.channels[0][3] = 1.5;
         hot.channels[0][4] = -0.2;
-        assert_eq!(encode_image(&hot, false, SampleDepth::U8, "t").unwrap().0, 2);
+        assert_eq!(
+            encode_image(&hot, false, SampleDepth::U8, "t").unwrap().0,
+            2
+        );
         let mut nan = img;
         nan.channels[0][8] = f32::NAN;
         let (_, bytes) = encode_image(&nan, true, SampleDepth::F32, "t").unwrap();
-        let msg = decode_image(&bytes, "n.tif", &ImageLimits::default()).unwrap_err().to_string();
-        assert!(msg.contains("non-finite") && msg.contains("x 1, y 1"), "{msg}");
+        let msg = decode_image(&bytes, "n.tif", &ImageLimits::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("non-finite") && msg.contains("x 1, y 1"),
+            "{msg}"
+        );
     }
 }

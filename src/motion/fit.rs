@@ -3,7 +3,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::pointfit::{fit_affine, fit_rigid, fit_similarity, fit_translation, spread_condition};
+use crate::geometry::pointfit::{
+    fit_affine, fit_rigid, fit_similarity, fit_translation, spread_condition,
+};
 use crate::geometry::Affine;
 
 /// The motion model a user selects.
@@ -53,7 +55,11 @@ pub fn fit_instant(model: MotionModel, src: &[[f64; 2]], dst: &[[f64; 2]]) -> Op
     if model == MotionModel::Affine && src.len() >= 3 {
         if spread_condition(src) <= MAX_AFFINE_CONDITION {
             if let Some(transform) = fit_affine(src, dst) {
-                return Some(InstantFit { transform, kind: FitKind::Affine, ill_conditioned });
+                return Some(InstantFit {
+                    transform,
+                    kind: FitKind::Affine,
+                    ill_conditioned,
+                });
             }
         }
         ill_conditioned = true;
@@ -65,7 +71,11 @@ pub fn fit_instant(model: MotionModel, src: &[[f64; 2]], dst: &[[f64; 2]]) -> Op
             fit_similarity(src, dst).map(|t| (t, FitKind::Similarity))
         };
         if let Some((transform, kind)) = two_point {
-            return Some(InstantFit { transform, kind, ill_conditioned });
+            return Some(InstantFit {
+                transform,
+                kind,
+                ill_conditioned,
+            });
         }
     }
     fit_translation(src, dst).map(|transform| InstantFit {
@@ -84,10 +94,26 @@ mod tests {
         let src = [[0.0, 0.0], [100.0, 0.0], [0.0, 100.0]];
         let m = Affine::translation(1.0, 2.0);
         let dst: Vec<_> = src.iter().map(|&p| m.apply(p)).collect();
-        assert_eq!(fit_instant(MotionModel::Affine, &src, &dst).unwrap().kind, FitKind::Affine);
-        assert_eq!(fit_instant(MotionModel::Affine, &src[..2], &dst[..2]).unwrap().kind, FitKind::Similarity);
-        assert_eq!(fit_instant(MotionModel::Rigid, &src, &dst).unwrap().kind, FitKind::Rigid);
-        assert_eq!(fit_instant(MotionModel::Affine, &src[..1], &dst[..1]).unwrap().kind, FitKind::Translation);
+        assert_eq!(
+            fit_instant(MotionModel::Affine, &src, &dst).unwrap().kind,
+            FitKind::Affine
+        );
+        assert_eq!(
+            fit_instant(MotionModel::Affine, &src[..2], &dst[..2])
+                .unwrap()
+                .kind,
+            FitKind::Similarity
+        );
+        assert_eq!(
+            fit_instant(MotionModel::Rigid, &src, &dst).unwrap().kind,
+            FitKind::Rigid
+        );
+        assert_eq!(
+            fit_instant(MotionModel::Affine, &src[..1], &dst[..1])
+                .unwrap()
+                .kind,
+            FitKind::Translation
+        );
         assert!(fit_instant(MotionModel::Affine, &[], &[]).is_none());
         let collinear = [[0.0, 0.0], [50.0, 50.0 + 1e-9], [100.0, 100.0]];
         let dst: Vec<_> = collinear.iter().map(|&p| m.apply(p)).collect();

@@ -86,7 +86,9 @@ fn window_instants(
     times.push(t1);
     let at = |c: usize, tq: f64| -> Option<[f64; 2]> {
         let ch = &stream.channels[c];
-        let cal = calibration.psd(&ch.id).expect("channels match the calibration");
+        let cal = calibration
+            .psd(&ch.id)
+            .expect("channels match the calibration");
         let hi = t.partition_point(|&s| s < tq).min(t.len() - 1);
         if t[hi] == tq {
             return valid[c][hi].then(|| cal.to_px(ch.x[hi], ch.y[hi]));
@@ -107,7 +109,10 @@ fn window_instants(
             for j in first_inside..last_inside {
                 col.push(valid[c][j].then(|| {
                     let ch = &stream.channels[c];
-                    calibration.psd(&ch.id).expect("checked").to_px(ch.x[j], ch.y[j])
+                    calibration
+                        .psd(&ch.id)
+                        .expect("checked")
+                        .to_px(ch.x[j], ch.y[j])
                 }));
             }
             col.push(at(c, t1));
@@ -127,12 +132,14 @@ impl Trajectory {
         composition: Composition,
     ) -> Result<Self> {
         if stream.len() < 2 {
-            return Err(Error::Motion("the stream needs at least two samples".into()));
+            return Err(Error::Motion(
+                "the stream needs at least two samples".into(),
+            ));
         }
         let (first, last) = (stream.t[0], stream.t[stream.len() - 1]);
         let window = window.unwrap_or([first, last]);
         let tol = 1e-9 * (last - first).abs().max(1.0);
-        if !(window[0] < window[1]) || window[0] < first - tol || window[1] > last + tol {
+        if window[0] >= window[1] || window[0].is_nan() || window[0] < first - tol || window[1] > last + tol {
             return Err(Error::input(
                 "capture",
                 "exposure_start_s/exposure_end_s",
@@ -159,7 +166,11 @@ impl Trajectory {
             Composition::Recursive => fit_recursive(&inst, model, &mut report),
         };
         let transforms = fill_gaps(fitted, &inst.t, &mut report)?;
-        Ok(Trajectory { t: inst.t, transforms, report })
+        Ok(Trajectory {
+            t: inst.t,
+            transforms,
+            report,
+        })
     }
 
     /// Builds a trajectory from known maps (simulation, tests).
@@ -169,7 +180,11 @@ impl Trajectory {
             instants: t.len(),
             ..Default::default()
         };
-        Trajectory { t, transforms, report }
+        Trajectory {
+            t,
+            transforms,
+            report,
+        }
     }
 
     /// Compresses the path into dwell points no wider than `tol_px` anywhere on a `width` x
@@ -185,7 +200,10 @@ impl Trajectory {
         let mut acc_w = 0.0;
         let mut push = |weight: f64, m: Affine, out: &mut Vec<DwellPoint>| {
             if acc_w > 0.0 && m.max_distance_on_rect(&group_start, width, height) > tol_px {
-                out.push(DwellPoint { weight: acc_w, transform: scale(&acc, 1.0 / acc_w) });
+                out.push(DwellPoint {
+                    weight: acc_w,
+                    transform: scale(&acc, 1.0 / acc_w),
+                });
                 acc = Affine::ZERO;
                 acc_w = 0.0;
             }
@@ -197,8 +215,14 @@ impl Trajectory {
         };
         for j in 0..self.t.len() - 1 {
             let (m0, m1) = (&self.transforms[j], &self.transforms[j + 1]);
-            let dt = if total > 0.0 { (self.t[j + 1] - self.t[j]) / total } else { 0.0 };
-            let pieces = (m0.max_distance_on_rect(m1, width, height) / tol_px).ceil().max(1.0);
+            let dt = if total > 0.0 {
+                (self.t[j + 1] - self.t[j]) / total
+            } else {
+                0.0
+            };
+            let pieces = (m0.max_distance_on_rect(m1, width, height) / tol_px)
+                .ceil()
+                .max(1.0);
             let pieces = pieces.min(1e6) as usize;
             for k in 0..pieces {
                 let w = (k as f64 + 0.5) / pieces as f64;
@@ -206,10 +230,16 @@ impl Trajectory {
             }
         }
         if acc_w > 0.0 {
-            out.push(DwellPoint { weight: acc_w, transform: scale(&acc, 1.0 / acc_w) });
+            out.push(DwellPoint {
+                weight: acc_w,
+                transform: scale(&acc, 1.0 / acc_w),
+            });
         }
         if out.is_empty() {
-            out.push(DwellPoint { weight: 1.0, transform: Affine::IDENTITY });
+            out.push(DwellPoint {
+                weight: 1.0,
+                transform: Affine::IDENTITY,
+            });
         }
         out
     }
@@ -242,13 +272,19 @@ fn check_distinct(refs: &[(usize, [f64; 2])]) -> Result<()> {
 /// Direct composition: `M(t_j)` fitted from reference positions to positions at `t_j`. A PSD not
 /// valid at exposure start gets its reference by mapping its first valid position back through
 /// the transform fitted from the others at that instant.
-fn fit_direct(inst: &Instants, model: MotionModel, report: &mut MotionReport) -> Result<Vec<Option<Affine>>> {
+fn fit_direct(
+    inst: &Instants,
+    model: MotionModel,
+    report: &mut MotionReport,
+) -> Result<Vec<Option<Affine>>> {
     let channels = inst.pos.len();
     let n = inst.t.len();
     let mut reference: Vec<Option<[f64; 2]>> = (0..channels).map(|c| inst.pos[c][0]).collect();
     let start = (0..n).find(|&j| (0..channels).any(|c| inst.pos[c][j].is_some()));
     let Some(start) = start else {
-        return Err(Error::Motion("no valid PSD sample in the exposure window".into()));
+        return Err(Error::Motion(
+            "no valid PSD sample in the exposure window".into(),
+        ));
     };
     if start > 0 {
         report.warnings.push(format!(
@@ -259,7 +295,11 @@ fn fit_direct(inst: &Instants, model: MotionModel, report: &mut MotionReport) ->
             reference[c] = inst.pos[c][start];
         }
     }
-    let refs: Vec<(usize, [f64; 2])> = reference.iter().enumerate().filter_map(|(c, r)| r.map(|r| (c, r))).collect();
+    let refs: Vec<(usize, [f64; 2])> = reference
+        .iter()
+        .enumerate()
+        .filter_map(|(c, r)| r.map(|r| (c, r)))
+        .collect();
     check_distinct(&refs)?;
     let mut out = vec![None; n];
     let (mut src, mut dst) = (Vec::with_capacity(channels), Vec::with_capacity(channels));
@@ -272,7 +312,9 @@ fn fit_direct(inst: &Instants, model: MotionModel, report: &mut MotionReport) ->
                 dst.push(p);
             }
         }
-        let Some(fit) = fit_instant(model, &src, &dst) else { continue };
+        let Some(fit) = fit_instant(model, &src, &dst) else {
+            continue;
+        };
         record(report, &fit);
         out[j] = Some(fit.transform);
         for c in 0..channels {
@@ -289,7 +331,11 @@ fn fit_direct(inst: &Instants, model: MotionModel, report: &mut MotionReport) ->
 /// Recursive composition (the paper): step transforms between consecutive usable instants,
 /// composed `M_j = S_j ∘ M_prev`. A step with no PSD valid at both ends bridges to the last
 /// fitted instant that shares a valid PSD.
-fn fit_recursive(inst: &Instants, model: MotionModel, report: &mut MotionReport) -> Vec<Option<Affine>> {
+fn fit_recursive(
+    inst: &Instants,
+    model: MotionModel,
+    report: &mut MotionReport,
+) -> Vec<Option<Affine>> {
     let channels = inst.pos.len();
     let n = inst.t.len();
     let mut out = vec![None; n];
@@ -308,7 +354,9 @@ fn fit_recursive(inst: &Instants, model: MotionModel, report: &mut MotionReport)
                 dst.push(q);
             }
         }
-        let Some(fit) = fit_instant(model, &src, &dst) else { continue };
+        let Some(fit) = fit_instant(model, &src, &dst) else {
+            continue;
+        };
         record(report, &fit);
         let m_prev = out[prev].expect("prev is fitted");
         out[j] = Some(fit.transform.compose(&m_prev));
@@ -318,10 +366,16 @@ fn fit_recursive(inst: &Instants, model: MotionModel, report: &mut MotionReport)
 }
 
 /// Interpolates unfitted instants linearly in time between fitted neighbours (held constant at the ends).
-fn fill_gaps(fitted: Vec<Option<Affine>>, t: &[f64], report: &mut MotionReport) -> Result<Vec<Affine>> {
+fn fill_gaps(
+    fitted: Vec<Option<Affine>>,
+    t: &[f64],
+    report: &mut MotionReport,
+) -> Result<Vec<Affine>> {
     let known: Vec<usize> = (0..fitted.len()).filter(|&j| fitted[j].is_some()).collect();
     if known.is_empty() {
-        return Err(Error::Motion("no valid PSD sample in the exposure window".into()));
+        return Err(Error::Motion(
+            "no valid PSD sample in the exposure window".into(),
+        ));
     }
     let mut out = Vec::with_capacity(fitted.len());
     let mut next = 0usize;

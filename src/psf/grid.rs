@@ -56,16 +56,32 @@ fn locate(nodes: &[f64], v: f64) -> (usize, f64) {
 impl PsfGrid {
     /// Rasterises the PSF at every grid point of a `gx` x `gy` grid (each clamped to the frame
     /// size so a 1-pixel-wide frame gets one column), in parallel.
-    pub fn from_dwell(dwell: &[DwellPoint], width: usize, height: usize, gx: usize, gy: usize) -> Self {
+    pub fn from_dwell(
+        dwell: &[DwellPoint],
+        width: usize,
+        height: usize,
+        gx: usize,
+        gy: usize,
+    ) -> Self {
         let grid_x = grid_positions(gx.clamp(1, width.max(1)), width);
         let grid_y = grid_positions(gy.clamp(1, height.max(1)), height);
         let k = 2 * kernel_radius(dwell, width as f64, height as f64) + 1;
         let mut kernels = vec![0.0f32; grid_x.len() * grid_y.len() * k * k];
         let nx = grid_x.len();
-        kernels.par_chunks_mut(k * k).enumerate().for_each(|(i, out)| {
-            rasterize(dwell, [grid_x[i % nx], grid_y[i / nx]], k, out);
-        });
-        PsfGrid { width, height, grid_x, grid_y, k, kernels }
+        kernels
+            .par_chunks_mut(k * k)
+            .enumerate()
+            .for_each(|(i, out)| {
+                rasterize(dwell, [grid_x[i % nx], grid_y[i / nx]], k, out);
+            });
+        PsfGrid {
+            width,
+            height,
+            grid_x,
+            grid_y,
+            k,
+            kernels,
+        }
     }
 
     pub fn gx(&self) -> usize {

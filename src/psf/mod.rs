@@ -2,6 +2,7 @@
 //! (Fig. 7), `grid` holds kernels on a G x G grid and interpolates between them (Eq. 9-11).
 
 pub mod grid;
+pub mod overlay;
 pub mod raster;
 
 pub use grid::PsfGrid;

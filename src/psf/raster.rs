@@ -31,7 +31,10 @@ pub fn rasterize(dwell: &[DwellPoint], p: [f64; 2], k: usize, out: &mut [f32]) {
         if !(x >= 0.0 && y >= 0.0 && x <= limit && y <= limit) {
             continue;
         }
-        let (x0, y0) = (x.floor().min(limit - 1.0).max(0.0), y.floor().min(limit - 1.0).max(0.0));
+        let (x0, y0) = (
+            x.floor().min(limit - 1.0).max(0.0),
+            y.floor().min(limit - 1.0).max(0.0),
+        );
         let (fx, fy) = (x - x0, y - y0);
         let (ix, iy) = (x0 as usize, y0 as usize);
         let w = d.weight;

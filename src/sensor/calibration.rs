@@ -118,7 +118,11 @@ impl Calibration {
         let mut psds = Vec::with_capacity(record.psds.len());
         for (i, p) in record.psds.iter().enumerate() {
             if p.id.is_empty() {
-                return Err(Error::input("calibration", format!("psds[{i}].id"), "empty id"));
+                return Err(Error::input(
+                    "calibration",
+                    format!("psds[{i}].id"),
+                    "empty id",
+                ));
             }
             if record.psds[..i].iter().any(|q| q.id == p.id) {
                 return Err(Error::Calibration {
@@ -177,18 +181,30 @@ fn derive_psd(p: &PsdRecord) -> Result<PsdCalibration> {
     let sum_valid_v = p.sum_valid_v.unwrap_or(DEFAULT_SUM_VALID_V);
     let l_mm = p.l_mm.unwrap_or(DEFAULT_L_MM);
     if !(range_v.is_finite() && range_v > 0.0) {
-        return Err(calib_err(id, format!("range_v must be positive and finite, got {range_v}")));
+        return Err(calib_err(
+            id,
+            format!("range_v must be positive and finite, got {range_v}"),
+        ));
     }
     if !(sum_valid_v.iter().all(|v| v.is_finite()) && sum_valid_v[0] < sum_valid_v[1]) {
-        return Err(calib_err(id, format!("sum_valid_v must be an increasing finite interval, got {sum_valid_v:?}")));
+        return Err(calib_err(
+            id,
+            format!("sum_valid_v must be an increasing finite interval, got {sum_valid_v:?}"),
+        ));
     }
     if !(l_mm.is_finite() && l_mm > 0.0) {
-        return Err(calib_err(id, format!("L_mm must be positive and finite, got {l_mm}")));
+        return Err(calib_err(
+            id,
+            format!("L_mm must be positive and finite, got {l_mm}"),
+        ));
     }
     let direct = match (p.scale_px_per_v, p.theta_rad, p.center_px) {
         (Some(s), Some(t), Some(c)) => {
-            if !(s.is_finite() && s > 0.0) || !t.is_finite() || !c.iter().all(|v| v.is_finite()) {
-                return Err(calib_err(id, "scale_px_per_v must be positive; theta_rad and center_px finite"));
+            if !(s.is_finite() && s > 0.0 && t.is_finite() && c.iter().all(|v| v.is_finite())) {
+                return Err(calib_err(
+                    id,
+                    "scale_px_per_v must be positive; theta_rad and center_px finite",
+                ));
             }
             Some((s, t, c))
         }
@@ -263,7 +279,10 @@ fn fit_pairs(id: &str, pairs: &[CalibrationPair]) -> Result<(f64, f64, [f64; 2])
         return Err(calib_err(id, format!("the pairs' voltages coincide (|V| = {spread_v:.3e} V): the LED must be imaged at two distinct places")));
     }
     if spread_p < MIN_PAIR_SEPARATION {
-        return Err(calib_err(id, format!("the pairs' pixel positions coincide (|P| = {spread_p:.3e} px)")));
+        return Err(calib_err(
+            id,
+            format!("the pairs' pixel positions coincide (|P| = {spread_p:.3e} px)"),
+        ));
     }
     let m = fit_similarity(&volts, &px)
         .ok_or_else(|| calib_err(id, "pairs give no usable similarity"))?;
@@ -281,7 +300,10 @@ mod tests {
 
     fn record_with_pairs(pairs: Vec<CalibrationPair>) -> CalibrationRecord {
         CalibrationRecord {
-            image: ImageSize { width: 100, height: 80 },
+            image: ImageSize {
+                width: 100,
+                height: 80,
+            },
             psds: vec![PsdRecord {
                 id: "a".into(),
                 pairs,
@@ -310,8 +332,14 @@ mod tests {
         let v1 = [-3.0, 1.5];
         let v2 = [4.0, -2.0];
         let pairs = vec![
-            CalibrationPair { volts: v1, px: truth.to_px(v1[0], v1[1]) },
-            CalibrationPair { volts: v2, px: truth.to_px(v2[0], v2[1]) },
+            CalibrationPair {
+                volts: v1,
+                px: truth.to_px(v1[0], v1[1]),
+            },
+            CalibrationPair {
+                volts: v2,
+                px: truth.to_px(v2[0], v2[1]),
+            },
         ];
         let cal = Calibration::from_record(&record_with_pairs(pairs)).unwrap();
         let p = &cal.psds[0];
@@ -326,15 +354,31 @@ mod tests {
 
     #[test]
     fn degenerate_pairs_are_rejected_naming_the_psd() {
-        let same = CalibrationPair { volts: [1.0, 1.0], px: [10.0, 10.0] };
+        let same = CalibrationPair {
+            volts: [1.0, 1.0],
+            px: [10.0, 10.0],
+        };
         let err = Calibration::from_record(&record_with_pairs(vec![same, same])).unwrap_err();
         let msg = err.to_string();
         assert!(msg.contains("PSD 'a'") && msg.contains("coincide"), "{msg}");
-        let nan = CalibrationPair { volts: [f64::NAN, 1.0], px: [10.0, 10.0] };
-        let other = CalibrationPair { volts: [2.0, 1.0], px: [30.0, 10.0] };
-        let msg = Calibration::from_record(&record_with_pairs(vec![nan, other])).unwrap_err().to_string();
-        assert!(msg.contains("PSD 'a'") && msg.contains("non-finite"), "{msg}");
-        let msg = Calibration::from_record(&record_with_pairs(vec![other])).unwrap_err().to_string();
+        let nan = CalibrationPair {
+            volts: [f64::NAN, 1.0],
+            px: [10.0, 10.0],
+        };
+        let other = CalibrationPair {
+            volts: [2.0, 1.0],
+            px: [30.0, 10.0],
+        };
+        let msg = Calibration::from_record(&record_with_pairs(vec![nan, other]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("PSD 'a'") && msg.contains("non-finite"),
+            "{msg}"
+        );
+        let msg = Calibration::from_record(&record_with_pairs(vec![other]))
+            .unwrap_err()
+            .to_string();
         assert!(msg.contains("two pairs"), "{msg}");
     }
 }

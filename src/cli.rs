@@ -1,0 +1,203 @@
+//! The command line: one subcommand per job the engine does. Each subcommand parses its files
+//! with the shared readers in `io::formats` and calls `pipeline`, so the CLI and the service
+//! give the same results. Errors print the file, line or field and exit non-zero.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::io::formats::{self, Capture};
+use crate::io::image::{self, ImageLimits, SampleDepth};
+use crate::motion::{Composition, MotionModel};
+use crate::pipeline::{self, Measurements, PsfOptions};
+use crate::progress::{CancelFlag, Progress};
+use crate::{Error, Result};
+
+#[derive(Parser)]
+#[command(
+    name = "svdeblur",
+    version,
+    about = "Restore images blurred by spatially-variant platform motion, from PSD streams"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Compute the spatially-variant PSF grid from a PSD stream and calibration.
+    Psf(PsfArgs),
+}
+
+/// The inputs every PSF-based command reads.
+#[derive(Args, Clone)]
+pub struct MeasurementArgs {
+    /// PSD sample stream (CSV: t, <id>.x, <id>.y[, <id>.sum] or <id>.i1..i4).
+    #[arg(long)]
+    pub psd: PathBuf,
+    /// Rig calibration record (JSON).
+    #[arg(long)]
+    pub calibration: PathBuf,
+    /// Capture metadata with the exposure window (JSON); default: the whole stream.
+    #[arg(long)]
+    pub capture: Option<PathBuf>,
+}
+
+impl MeasurementArgs {
+    pub fn load(&self) -> Result<Measurements> {
+        let calibration = formats::read_calibration_file(&self.calibration)?;
+        let stream = formats::read_psd_csv_file(&self.psd, &calibration)?;
+        let capture = match &self.capture {
+            Some(p) => formats::read_capture_file(p)?,
+            None => Capture::default(),
+        };
+        Ok(Measurements {
+            stream,
+            calibration,
+            capture,
+        })
+    }
+}
+
+/// How PSFs are computed.
+#[derive(Args, Clone)]
+pub struct PsfOptionArgs {
+    /// Grid points per side (G x G PSFs, Eq. 9-11).
+    #[arg(long, default_value_t = pipeline::DEFAULT_GRID)]
+    pub grid: usize,
+    #[arg(long, value_enum, default_value_t = MotionModel::Affine)]
+    pub model: MotionModel,
+    #[arg(long, value_enum, default_value_t = Composition::Direct)]
+    pub composition: Composition,
+}
+
+impl PsfOptionArgs {
+    pub fn options(&self) -> PsfOptions {
+        PsfOptions {
+            grid: self.grid,
+            model: self.model,
+            composition: self.composition,
+        }
+    }
+}
+
+#[derive(Args)]
+struct PsfArgs {
+    #[command(flatten)]
+    measurements: MeasurementArgs,
+    #[command(flatten)]
+    psf: PsfOptionArgs,
+    /// Blurred image: sets the frame size check and is the background of the overlay PNG.
+    #[arg(long)]
+    image: Option<PathBuf>,
+    /// Output directory (psf_grid.npy, psf_grid.json, psf_overlay.png with --image).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// A progress bar on stderr when it is a terminal, nothing otherwise.
+pub struct BarProgress(indicatif::ProgressBar);
+
+impl BarProgress {
+    pub fn new() -> Self {
+        let bar = indicatif::ProgressBar::with_draw_target(
+            Some(1000),
+            indicatif::ProgressDrawTarget::stderr(),
+        );
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} {msg:12} [{bar:40}] {percent:>3}% {elapsed}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        BarProgress(bar)
+    }
+
+    pub fn finish(&self) {
+        self.0.finish_and_clear();
+    }
+}
+
+impl Default for BarProgress {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Progress for BarProgress {
+    fn update(&self, fraction: f64, stage: &str) {
+        self.0
+            .set_position((fraction.clamp(0.0, 1.0) * 1000.0) as u64);
+        self.0.set_message(stage.to_string());
+    }
+}
+
+fn create_dir(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(format!("creating {}", dir.display()), e))
+}
+
+fn run_psf(args: &PsfArgs) -> Result<()> {
+    let inputs = args.measurements.load()?;
+    let img = match &args.image {
+        Some(p) => Some(image::read_image(p, &ImageLimits::default())?),
+        None => None,
+    };
+    let (w, h) = match &img {
+        Some(i) => (i.width, i.height),
+        None => (
+            inputs.calibration.image.width as usize,
+            inputs.calibration.image.height as usize,
+        ),
+    };
+    let bar = BarProgress::new();
+    let stage =
+        pipeline::compute_psf(&inputs, w, h, &args.psf.options(), &bar, &CancelFlag::new())?;
+    bar.finish();
+    create_dir(&args.out)?;
+    formats::write_psf_grid(&stage.grid, &args.out, stage.metadata(&inputs.calibration))?;
+    if let Some(img) = &img {
+        let overlay = crate::psf::overlay::render(Some(&img.luminance()), &stage.grid);
+        image::write_image(&overlay, &args.out.join("psf_overlay.png"), SampleDepth::U8)?;
+    }
+    let s = stage.summary();
+    let report = &stage.trajectory.report;
+    eprintln!(
+        "PSF grid {} x {}, kernels {k} x {k}, {:.1} kB, max extent {:.1} px, {} dwell points, {:.3} s",
+        s.gx,
+        s.gy,
+        s.memory_bytes as f64 / 1000.0,
+        s.max_extent_px,
+        stage.dwell.len(),
+        stage.seconds,
+        k = s.k
+    );
+    eprintln!(
+        "{} of {} samples invalid; fits {:?}; {} interpolated instants",
+        report.validity.total_invalid(),
+        report.validity.samples * inputs.stream.channels.len(),
+        report.fits,
+        report.interpolated
+    );
+    for w in &report.warnings {
+        eprintln!("warning: {w}");
+    }
+    Ok(())
+}
+
+/// Entry point of the binary.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Psf(a) => run_psf(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
