@@ -15,5 +15,6 @@ pub mod pipeline;
 pub mod progress;
 pub mod psf;
 pub mod sensor;
+pub mod simulate;
 
 pub use error::{Error, Result};

@@ -156,13 +156,15 @@ pub fn read_psd_csv<R: Read>(
                     format!("PSD '{id}' has {id}.y but no {id}.x column"),
                 ))
             }
-            _ => return Err(Error::input(
-                source,
-                "line 1",
-                format!(
+            _ => {
+                return Err(Error::input(
+                    source,
+                    "line 1",
+                    format!(
                     "PSD '{id}': give either {id}.x/{id}.y volts or {id}.i1..i4 currents, not both"
                 ),
-            )),
+                ))
+            }
         };
         kinds.push(kind);
     }

@@ -139,7 +139,11 @@ impl Trajectory {
         let (first, last) = (stream.t[0], stream.t[stream.len() - 1]);
         let window = window.unwrap_or([first, last]);
         let tol = 1e-9 * (last - first).abs().max(1.0);
-        if window[0] >= window[1] || window[0].is_nan() || window[0] < first - tol || window[1] > last + tol {
+        if window[0] >= window[1]
+            || window[0].is_nan()
+            || window[0] < first - tol
+            || window[1] > last + tol
+        {
             return Err(Error::input(
                 "capture",
                 "exposure_start_s/exposure_end_s",

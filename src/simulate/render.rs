@@ -1,0 +1,116 @@
+//! Exact forward rendering for simulation and tests, independent of the PSF-grid model:
+//! the blurred frame integrates the warped scene over the exposure (Eq. 5 without any PSF
+//! approximation), and the PSD stream reports where each tracking feature is at every sample.
+
+use rayon::prelude::*;
+
+use crate::geometry::Affine;
+use crate::sensor::{Calibration, PsdChannel, PsdStream};
+
+/// A scene larger than the frame: `data` is `width x height`, and frame pixel `(0, 0)` sits at
+/// canvas pixel `(margin, margin)`, so light can enter the frame from outside it.
+#[derive(Debug, Clone)]
+pub struct Canvas {
+    pub width: usize,
+    pub height: usize,
+    pub margin: usize,
+    pub data: Vec<f32>,
+}
+
+impl Canvas {
+    /// Bilinear sample at frame coordinates `(x, y)`; zero outside the canvas.
+    #[inline]
+    pub fn sample(&self, x: f64, y: f64) -> f32 {
+        let (cx, cy) = (x + self.margin as f64, y + self.margin as f64);
+        if !(cx >= 0.0 && cy >= 0.0) {
+            return 0.0;
+        }
+        let (x0, y0) = (cx.floor() as usize, cy.floor() as usize);
+        if x0 + 1 >= self.width || y0 + 1 >= self.height {
+            return 0.0;
+        }
+        let (fx, fy) = ((cx - x0 as f64) as f32, (cy - y0 as f64) as f32);
+        let i = y0 * self.width + x0;
+        let d = &self.data;
+        let top = d[i] + fx * (d[i + 1] - d[i]);
+        let bottom = d[i + self.width] + fx * (d[i + self.width + 1] - d[i + self.width]);
+        top + fy * (bottom - top)
+    }
+
+    /// The frame as the scene was at exposure start (the truth a restoration aims at).
+    pub fn frame(&self, width: usize, height: usize) -> Vec<f32> {
+        let m = self.margin;
+        (0..height)
+            .flat_map(|y| (0..width).map(move |x| (x, y)))
+            .map(|(x, y)| self.data[(y + m) * self.width + x + m])
+            .collect()
+    }
+}
+
+/// The blurred frame `z(p) = mean_t u(M_t^{-1} p)` over the given instants (equal dwell each;
+/// pass the mid-points of equal time steps). `M_t` maps exposure-start positions to positions at
+/// `t`, so frame pixel `p` sees at `t` the scene point that started at `M_t^{-1} p`.
+pub fn warp_integrate(
+    canvas: &Canvas,
+    transforms: &[Affine],
+    width: usize,
+    height: usize,
+) -> Vec<f32> {
+    let inverses: Vec<Affine> = transforms
+        .iter()
+        .map(|m| m.inverse().expect("simulated motion maps are invertible"))
+        .collect();
+    let norm = 1.0 / inverses.len().max(1) as f32;
+    let mut out = vec![0.0f32; width * height];
+    out.par_chunks_mut(width).enumerate().for_each(|(y, row)| {
+        for inv in &inverses {
+            // Along a row the source point moves by (a, d) per pixel.
+            let start = inv.apply([0.0, y as f64]);
+            let (mut sx, mut sy) = (start[0], start[1]);
+            for v in row.iter_mut() {
+                *v += canvas.sample(sx, sy);
+                sx += inv.a;
+                sy += inv.d;
+            }
+        }
+        row.iter_mut().for_each(|v| *v *= norm);
+    });
+    out
+}
+
+/// The noise-free PSD stream of features at exposure-start pixel positions `features` (one per
+/// calibrated PSD, in calibration order), moving with `transforms` at times `t`: each reading
+/// is the feature's pixel position mapped to volts by the inverse of Eq. (A1). `sum_v` is the
+/// sum output reported for a fully tracked spot.
+pub fn psd_stream(
+    calibration: &Calibration,
+    features: &[[f64; 2]],
+    t: &[f64],
+    transforms: &[Affine],
+    sum_v: f64,
+) -> PsdStream {
+    let channels = calibration
+        .psds
+        .iter()
+        .zip(features)
+        .map(|(cal, &f)| {
+            let (x, y): (Vec<f64>, Vec<f64>) = transforms
+                .iter()
+                .map(|m| {
+                    let v = cal.to_volts(m.apply(f));
+                    (v[0], v[1])
+                })
+                .unzip();
+            PsdChannel {
+                id: cal.id.clone(),
+                x,
+                y,
+                sum: Some(vec![sum_v; t.len()]),
+            }
+        })
+        .collect();
+    PsdStream {
+        t: t.to_vec(),
+        channels,
+    }
+}
