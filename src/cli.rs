@@ -29,6 +29,26 @@ pub struct Cli {
 enum Command {
     /// Compute the spatially-variant PSF grid from a PSD stream and calibration.
     Psf(PsfArgs),
+    /// Run the restoration service (HTTP API, job queue, workers).
+    Serve(crate::service::config::ServeArgs),
+    /// Manage the service's station tokens.
+    Token {
+        #[command(subcommand)]
+        action: TokenCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum TokenCommand {
+    /// Create a bearer token for a ground station: printed once, only its hash is stored.
+    Create {
+        /// Station name (its captures and jobs are visible to its tokens only).
+        #[arg(long)]
+        station: String,
+        /// The service's data directory.
+        #[arg(long, env = "SVDEBLUR_DATA_DIR", default_value = "./data")]
+        data_dir: PathBuf,
+    },
 }
 
 /// The inputs every PSF-based command reads.
@@ -192,6 +212,10 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Psf(a) => run_psf(a),
+        Command::Serve(a) => crate::service::serve_command(a.clone()),
+        Command::Token {
+            action: TokenCommand::Create { station, data_dir },
+        } => crate::service::create_token(data_dir, station).map(|token| println!("{token}")),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -15,6 +15,7 @@ pub mod pipeline;
 pub mod progress;
 pub mod psf;
 pub mod sensor;
+pub mod service;
 pub mod simulate;
 
 pub use error::{Error, Result};

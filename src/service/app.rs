@@ -1,0 +1,220 @@
+//! The application: shared state, the router, and the server's life — open the store, re-queue
+//! jobs a crash interrupted, start the workers, serve, and on SIGINT/SIGTERM stop accepting, let
+//! running jobs finish within the grace period and re-queue the rest.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::DefaultBodyLimit;
+use axum::http::{StatusCode, Uri};
+use axum::routing::{get, post};
+use axum::Router;
+use tokio::sync::{watch, RwLock, Semaphore};
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::trace::TraceLayer;
+use utoipa_swagger_ui::SwaggerUi;
+
+use super::blobs::BlobStore;
+use super::config::ServeArgs;
+use super::jobs::{WorkerConfig, Workers};
+use super::problem::{panic_response, Problem};
+use super::routes::{calibrations, captures, jobs, ops, processes};
+use super::store::Store;
+
+/// What every handler can reach.
+#[derive(Clone)]
+pub struct AppState {
+    pub store: Store,
+    pub blobs: BlobStore,
+    pub workers: Workers,
+    pub config: Arc<ServeArgs>,
+    /// No token exists: every request is the anonymous station (loopback only).
+    pub open: bool,
+    /// Bounds how many uploads are decoded for validation at once (memory).
+    pub validation: Arc<Semaphore>,
+    /// Held (shared) while an upload commits blobs, (exclusive) while retention deletes them.
+    pub blob_lock: Arc<RwLock<()>>,
+    /// Turns true when the server is shutting down (ends event streams).
+    pub shutdown: watch::Receiver<bool>,
+}
+
+async fn not_found(uri: Uri) -> Problem {
+    Problem::new(
+        StatusCode::NOT_FOUND,
+        "not-found",
+        format!("no resource at {}", uri.path()),
+    )
+}
+
+async fn method_not_allowed() -> Problem {
+    Problem::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method-not-allowed",
+        "this resource does not take that method",
+    )
+}
+
+/// The routes.
+pub fn router(state: AppState) -> Router {
+    let json_limit = DefaultBodyLimit::max(state.config.max_json_bytes as usize);
+    let upload_limit = DefaultBodyLimit::max(state.config.max_body_bytes as usize);
+    Router::new()
+        .route("/", get(ops::landing))
+        .route("/conformance", get(ops::conformance))
+        .route("/healthz", get(ops::healthz))
+        .route("/readyz", get(ops::readyz))
+        .route("/metrics", get(ops::metrics))
+        .route(
+            "/calibrations",
+            post(calibrations::create).layer(json_limit),
+        )
+        .route("/calibrations/{id}", get(calibrations::get))
+        .route("/captures", post(captures::create).layer(upload_limit))
+        .route(
+            "/captures/{id}",
+            get(captures::get).delete(captures::delete),
+        )
+        .route("/processes", get(processes::list))
+        .route("/processes/{id}", get(processes::get))
+        .route(
+            "/processes/{id}/execution",
+            post(processes::execute).layer(json_limit),
+        )
+        .route("/jobs", get(jobs::list))
+        .route("/jobs/{id}", get(jobs::get).delete(jobs::dismiss))
+        .route("/jobs/{id}/results", get(jobs::results))
+        .route("/jobs/{id}/results/{name}", get(jobs::result_file))
+        .route("/jobs/{id}/provenance", get(jobs::provenance))
+        .route("/jobs/{id}/events", get(jobs::events))
+        .merge(SwaggerUi::new("/swagger-ui").url("/openapi.json", super::openapi::document()))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(CatchPanicLayer::custom(panic_response))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// Resolves on SIGINT or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}
+
+/// Deletes finished jobs past the retention age, then blobs nothing refers to.
+async fn sweep(state: &AppState, age: Duration) {
+    match state.store.purge_finished(age).await {
+        Ok(n) if n > 0 => tracing::info!(jobs = n, "retention: finished jobs deleted"),
+        Ok(_) => {}
+        Err(e) => tracing::error!("retention: deleting jobs failed: {e}"),
+    }
+    let _exclusive = state.blob_lock.write().await;
+    match state.store.take_unreferenced_blobs().await {
+        Ok(hashes) => {
+            for h in &hashes {
+                if let Err(e) = state.blobs.remove(h) {
+                    tracing::error!(blob = %h, "retention: deleting a blob failed: {e}");
+                }
+            }
+            if !hashes.is_empty() {
+                tracing::info!(
+                    blobs = hashes.len(),
+                    "retention: unreferenced blobs deleted"
+                );
+            }
+        }
+        Err(e) => tracing::error!("retention: finding unreferenced blobs failed: {e}"),
+    }
+}
+
+/// Runs the service until SIGINT/SIGTERM.
+pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&args.data_dir)?;
+    let store = Store::open(&args.database_path()).await?;
+    let blobs = BlobStore::open(&args.data_dir)?;
+    let open = store.token_count().await? == 0;
+    if open {
+        anyhow::ensure!(
+            args.bind.ip().is_loopback(),
+            "no station token exists, and the service runs open only on a loopback address: \
+             create one with `svdeblur token create --station NAME --data-dir {}` or bind to 127.0.0.1",
+            args.data_dir.display()
+        );
+        tracing::warn!(
+            "no station token exists: serving OPEN (no authentication) on loopback only"
+        );
+    }
+    let requeued = store.requeue_interrupted().await?;
+    if requeued > 0 {
+        tracing::warn!(
+            jobs = requeued,
+            "re-queued jobs interrupted by the last stop"
+        );
+    }
+    let workers = Workers::start(
+        store.clone(),
+        blobs.clone(),
+        WorkerConfig {
+            workers: args.workers,
+            compute_threads: args.compute_threads,
+            lease: Duration::from_secs(args.lease_seconds),
+            limits: args.image_limits(),
+        },
+    )?;
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let grace = Duration::from_secs(args.shutdown_grace_seconds);
+    let retention = Duration::from_secs(args.retention_hours * 3600);
+    let listener = tokio::net::TcpListener::bind(args.bind).await?;
+    let addr = listener.local_addr()?;
+    let state = AppState {
+        store: store.clone(),
+        blobs,
+        workers: workers.clone(),
+        config: Arc::new(args),
+        open,
+        validation: Arc::new(Semaphore::new(1)),
+        blob_lock: Arc::new(RwLock::new(())),
+        shutdown: stop_rx.clone(),
+    };
+    if !retention.is_zero() {
+        let (state, mut stop) = (state.clone(), stop_rx.clone());
+        let every = (retention / 4).clamp(Duration::from_secs(60), Duration::from_secs(3600));
+        tokio::spawn(async move {
+            loop {
+                sweep(&state, retention).await;
+                tokio::select! { _ = tokio::time::sleep(every) => {}, _ = stop.changed() => return }
+            }
+        });
+    }
+    tracing::info!(%addr, workers = state.config.workers, "listening");
+    // The one line on stdout: scripts and tests read the bound address from it.
+    println!("listening on http://{addr}");
+    let draining = {
+        let workers = workers.clone();
+        let mut stop = stop_rx;
+        tokio::spawn(async move {
+            let _ = stop.changed().await;
+            workers.shutdown(grace).await;
+        })
+    };
+    axum::serve(listener, router(state))
+        .with_graceful_shutdown(async move {
+            shutdown_signal().await;
+            tracing::info!("shutting down: no new requests; running jobs get {grace:?}");
+            stop_tx.send_replace(true);
+        })
+        .await?;
+    draining.await?;
+    store.close().await;
+    tracing::info!("stopped");
+    Ok(())
+}

@@ -1,0 +1,141 @@
+//! The content-addressed blob store: every uploaded part and every job output is a file named by
+//! its SHA-256 under `blobs/sha256/ab/abcdef...`. Uploads stream into a temporary file in
+//! `tmp/` (same file system) while they are hashed and counted; the file is fsynced, renamed into
+//! place and the directory fsynced, so a blob is either whole or absent. Identical content is
+//! stored once, which also makes re-run jobs idempotent.
+
+use std::fs::File;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use sha2::{Digest, Sha256};
+use tempfile::NamedTempFile;
+
+/// Where blobs and temporary files live.
+#[derive(Debug, Clone)]
+pub struct BlobStore {
+    root: PathBuf,
+    tmp: PathBuf,
+}
+
+/// A blob being written: bytes go to a temporary file and into the hash.
+pub struct BlobWriter {
+    file: NamedTempFile,
+    hasher: Sha256,
+    size: u64,
+}
+
+/// A fully written, fsynced temporary file and its hash, not yet in the store.
+pub struct PendingBlob {
+    file: NamedTempFile,
+    pub sha256: String,
+    pub size: u64,
+}
+
+fn fsync_dir(dir: &Path) -> std::io::Result<()> {
+    File::open(dir)?.sync_all()
+}
+
+impl BlobStore {
+    /// Creates `data_dir/blobs/sha256` and `data_dir/tmp` (emptying stale temporary files).
+    pub fn open(data_dir: &Path) -> std::io::Result<Self> {
+        let root = data_dir.join("blobs").join("sha256");
+        let tmp = data_dir.join("tmp");
+        std::fs::create_dir_all(&root)?;
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp)?;
+        }
+        std::fs::create_dir_all(&tmp)?;
+        Ok(BlobStore { root, tmp })
+    }
+
+    /// The file of blob `sha256` (which must be a hash this store produced).
+    pub fn path(&self, sha256: &str) -> PathBuf {
+        self.root.join(&sha256[..2]).join(sha256)
+    }
+
+    /// A scratch directory for a job's outputs, removed when dropped.
+    pub fn scratch_dir(&self) -> std::io::Result<tempfile::TempDir> {
+        tempfile::Builder::new()
+            .prefix("job-")
+            .tempdir_in(&self.tmp)
+    }
+
+    pub fn writer(&self) -> std::io::Result<BlobWriter> {
+        Ok(BlobWriter {
+            file: NamedTempFile::new_in(&self.tmp)?,
+            hasher: Sha256::new(),
+            size: 0,
+        })
+    }
+
+    /// Moves a pending blob into place (durably); content already stored is kept as it is.
+    pub fn commit(&self, pending: PendingBlob) -> std::io::Result<()> {
+        let target = self.path(&pending.sha256);
+        let dir = target.parent().expect("blob paths have a parent");
+        std::fs::create_dir_all(dir)?;
+        if target.exists() {
+            return Ok(());
+        }
+        pending.file.persist(&target).map_err(|e| e.error)?;
+        fsync_dir(dir)?;
+        fsync_dir(&self.root)
+    }
+
+    /// Hashes and stores an existing file (a job output), returning `(sha256, size)`.
+    pub fn ingest_file(&self, path: &Path) -> std::io::Result<(String, u64)> {
+        let mut w = self.writer()?;
+        let mut src = File::open(path)?;
+        let mut buf = vec![0u8; 1 << 16];
+        loop {
+            let n = src.read(&mut buf)?;
+            if n == 0 {
+                break;
+            }
+            w.write(&buf[..n])?;
+        }
+        let pending = w.finish()?;
+        let out = (pending.sha256.clone(), pending.size);
+        self.commit(pending)?;
+        Ok(out)
+    }
+
+    /// Deletes a blob's file (after the store forgot it).
+    pub fn remove(&self, sha256: &str) -> std::io::Result<()> {
+        match std::fs::remove_file(self.path(sha256)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
+            _ => Ok(()),
+        }
+    }
+}
+
+impl BlobWriter {
+    pub fn write(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        self.file.write_all(bytes)?;
+        self.hasher.update(bytes);
+        self.size += bytes.len() as u64;
+        Ok(())
+    }
+
+    pub fn size(&self) -> u64 {
+        self.size
+    }
+
+    /// Flushes and fsyncs the data.
+    pub fn finish(mut self) -> std::io::Result<PendingBlob> {
+        self.file.flush()?;
+        self.file.as_file().sync_all()?;
+        Ok(PendingBlob {
+            sha256: hex::encode(self.hasher.finalize()),
+            size: self.size,
+            file: self.file,
+        })
+    }
+}
+
+impl PendingBlob {
+    /// The temporary file, for validation before the blob is committed.
+    pub fn path(&self) -> &Path {
+        self.file.path()
+    }
+}

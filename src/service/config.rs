@@ -1,0 +1,76 @@
+//! `svdeblur serve` settings: command-line flags, each also read from an `SVDEBLUR_*` environment
+//! variable (a flag wins). Limits are checked before anything is decoded.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::Args;
+
+use crate::io::image::ImageLimits;
+
+/// Flags of `svdeblur serve`.
+#[derive(Args, Debug, Clone)]
+pub struct ServeArgs {
+    /// Address to listen on (port 0 picks a free port; the address is logged).
+    #[arg(long, env = "SVDEBLUR_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+    /// Directory of the SQLite database and the blob store (created on first start).
+    #[arg(long, env = "SVDEBLUR_DATA_DIR", default_value = "./data")]
+    pub data_dir: PathBuf,
+    /// Jobs run at once.
+    #[arg(long, env = "SVDEBLUR_WORKERS", default_value_t = 1)]
+    pub workers: usize,
+    /// Threads of the compute (rayon) pool shared by the running jobs; 0: one per core.
+    #[arg(long, env = "SVDEBLUR_COMPUTE_THREADS", default_value_t = 0)]
+    pub compute_threads: usize,
+    /// Largest request body in bytes (a whole multipart upload).
+    #[arg(long, env = "SVDEBLUR_MAX_BODY_BYTES", default_value_t = 512 * 1024 * 1024)]
+    pub max_body_bytes: u64,
+    /// Largest image part in bytes.
+    #[arg(long, env = "SVDEBLUR_MAX_IMAGE_BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub max_image_bytes: u64,
+    /// Largest PSD stream part in bytes.
+    #[arg(long, env = "SVDEBLUR_MAX_PSD_BYTES", default_value_t = 128 * 1024 * 1024)]
+    pub max_psd_bytes: u64,
+    /// Largest JSON body or `meta` part in bytes.
+    #[arg(long, env = "SVDEBLUR_MAX_JSON_BYTES", default_value_t = 1024 * 1024)]
+    pub max_json_bytes: u64,
+    /// Largest image in pixels (width x height), checked from the header.
+    #[arg(long, env = "SVDEBLUR_MAX_PIXELS", default_value_t = 64_000_000)]
+    pub max_pixels: u64,
+    /// Largest image side in pixels, checked from the header.
+    #[arg(long, env = "SVDEBLUR_MAX_SIDE", default_value_t = 32_768)]
+    pub max_side: u32,
+    /// A running job whose worker has not reported for this many seconds may be taken over.
+    #[arg(long, env = "SVDEBLUR_LEASE_SECONDS", default_value_t = 60)]
+    pub lease_seconds: u64,
+    /// On shutdown, how long running jobs may take to finish before they are re-queued.
+    #[arg(long, env = "SVDEBLUR_SHUTDOWN_GRACE_SECONDS", default_value_t = 30)]
+    pub shutdown_grace_seconds: u64,
+    /// Delete finished jobs (and blobs nothing else uses) this many hours after they finished;
+    /// 0 keeps everything.
+    #[arg(long, env = "SVDEBLUR_RETENTION_HOURS", default_value_t = 0)]
+    pub retention_hours: u64,
+    /// `/readyz` fails when the data directory's file system has less free space than this.
+    #[arg(long, env = "SVDEBLUR_MIN_FREE_BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub min_free_bytes: u64,
+}
+
+impl ServeArgs {
+    pub fn image_limits(&self) -> ImageLimits {
+        ImageLimits {
+            max_pixels: self.max_pixels,
+            max_side: self.max_side,
+        }
+    }
+
+    /// The SQLite file.
+    pub fn database_path(&self) -> PathBuf {
+        database_file(&self.data_dir)
+    }
+}
+
+/// The SQLite file of a data directory.
+pub fn database_file(data_dir: &std::path::Path) -> PathBuf {
+    data_dir.join("svdeblur.sqlite")
+}

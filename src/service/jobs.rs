@@ -1,0 +1,525 @@
+//! The job queue's consumers. `workers` async tasks each claim a job from the [`Store`] (highest
+//! priority, then FIFO), hand its computation to a bounded rayon pool — never the async
+//! runtime's threads, so polling stays fast while every worker is busy — and meanwhile renew the
+//! job's lease and copy its progress into the row twice a second. A job that no longer belongs to
+//! its worker (dismissed, or taken over) has its [`CancelFlag`] set and stops within one solver
+//! iteration. Errors and panics fail the job with a message; the server never dies with a job.
+//!
+//! Delivery is at-least-once: a job interrupted by a crash is re-queued at the next start and
+//! re-run from its inputs; outputs are content-addressed, so a re-run gives the same results.
+//! [`run_process`] is the one place a process id becomes pipeline calls.
+
+use std::collections::{BTreeMap, HashMap};
+use std::panic::AssertUnwindSafe;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde::Deserialize;
+use serde_json::{json, Map, Value};
+use tokio::sync::{oneshot, watch, Notify};
+use tokio::task::JoinSet;
+
+use super::blobs::BlobStore;
+use super::processes::{JobInputs, ProcessId};
+use super::store::{CalibrationRow, CaptureRow, JobRow, Outcome, ResultRow, Store};
+use crate::io::formats::{self, Capture};
+use crate::io::image::{self, ImageLimits, SampleDepth};
+use crate::pipeline::{self, Measurements};
+use crate::progress::{CancelFlag, Progress};
+use crate::{Error, Result};
+
+/// How often a running job's progress and lease are written.
+const HEARTBEAT: Duration = Duration::from_millis(500);
+/// How often an idle worker looks for jobs queued by another node.
+const IDLE_POLL: Duration = Duration::from_secs(1);
+
+/// The capture metadata as stored: exposure window and free-form tags.
+#[derive(Debug, Clone, Deserialize)]
+pub struct StoredMeta {
+    pub capture: Capture,
+}
+
+/// Count and total seconds of finished jobs, per process (for metrics).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DurationStats {
+    pub count: u64,
+    pub sum_seconds: f64,
+}
+
+struct Inner {
+    store: Store,
+    blobs: BlobStore,
+    compute: rayon::ThreadPool,
+    lease: Duration,
+    limits: ImageLimits,
+    node: String,
+    wake: Notify,
+    running: Mutex<HashMap<String, CancelFlag>>,
+    durations: Mutex<BTreeMap<String, DurationStats>>,
+    stop_claiming: watch::Sender<bool>,
+    /// Set when shutdown cancels running jobs: they go back to the queue, not to 'dismissed'.
+    requeue_cancelled: AtomicBool,
+}
+
+/// The worker pool of one node.
+#[derive(Clone)]
+pub struct Workers {
+    inner: Arc<Inner>,
+    tasks: Arc<tokio::sync::Mutex<JoinSet<()>>>,
+}
+
+/// Worker settings.
+pub struct WorkerConfig {
+    pub workers: usize,
+    pub compute_threads: usize,
+    pub lease: Duration,
+    pub limits: ImageLimits,
+}
+
+impl Workers {
+    /// Starts `config.workers` claiming tasks on the current runtime.
+    pub fn start(store: Store, blobs: BlobStore, config: WorkerConfig) -> std::io::Result<Self> {
+        let compute = rayon::ThreadPoolBuilder::new()
+            .num_threads(config.compute_threads)
+            .thread_name(|i| format!("svdeblur-compute-{i}"))
+            .build()
+            .map_err(std::io::Error::other)?;
+        let inner = Arc::new(Inner {
+            store,
+            blobs,
+            compute,
+            lease: config.lease,
+            limits: config.limits,
+            node: uuid::Uuid::new_v4().to_string(),
+            wake: Notify::new(),
+            running: Mutex::new(HashMap::new()),
+            durations: Mutex::new(BTreeMap::new()),
+            stop_claiming: watch::channel(false).0,
+            requeue_cancelled: AtomicBool::new(false),
+        });
+        let mut tasks = JoinSet::new();
+        for i in 0..config.workers {
+            tasks.spawn(worker_loop(inner.clone(), format!("{}/{i}", inner.node)));
+        }
+        Ok(Workers {
+            inner,
+            tasks: Arc::new(tokio::sync::Mutex::new(tasks)),
+        })
+    }
+
+    /// A job was queued: wake an idle worker.
+    pub fn wake(&self) {
+        self.inner.wake.notify_one();
+    }
+
+    /// Stops job `id` if it runs on this node (its row is already 'dismissed').
+    pub fn cancel(&self, id: &str) {
+        if let Some(flag) = self.inner.running.lock().expect("running map").get(id) {
+            flag.cancel();
+        }
+    }
+
+    pub fn running(&self) -> usize {
+        self.inner.running.lock().expect("running map").len()
+    }
+
+    pub fn durations(&self) -> BTreeMap<String, DurationStats> {
+        self.inner.durations.lock().expect("durations").clone()
+    }
+
+    /// Graceful stop: claim nothing more, give running jobs `grace` to finish, then cancel them
+    /// and put them back in the queue.
+    pub async fn shutdown(&self, grace: Duration) {
+        self.inner.stop_claiming.send_replace(true);
+        self.inner.wake.notify_waiters();
+        let mut tasks = self.tasks.lock().await;
+        let all_done = async { while tasks.join_next().await.is_some() {} };
+        if tokio::time::timeout(grace, all_done).await.is_err() {
+            tracing::warn!(
+                running = self.running(),
+                "shutdown grace period over: re-queueing the running jobs"
+            );
+            self.inner.requeue_cancelled.store(true, Ordering::SeqCst);
+            for flag in self.inner.running.lock().expect("running map").values() {
+                flag.cancel();
+            }
+            while tasks.join_next().await.is_some() {}
+        }
+    }
+}
+
+async fn worker_loop(inner: Arc<Inner>, worker: String) {
+    let mut stop = inner.stop_claiming.subscribe();
+    loop {
+        if *stop.borrow() {
+            return;
+        }
+        match inner.store.claim_job(&worker, inner.lease).await {
+            Ok(Some(job)) => run_claimed(&inner, &worker, job).await,
+            Ok(None) => {
+                tokio::select! {
+                    _ = inner.wake.notified() => {}
+                    _ = tokio::time::sleep(IDLE_POLL) => {}
+                    _ = stop.changed() => {}
+                }
+            }
+            Err(e) => {
+                tracing::error!(%worker, "claiming a job failed: {e}");
+                tokio::time::sleep(IDLE_POLL).await;
+            }
+        }
+    }
+}
+
+/// Latest progress of a running job, written by the compute thread, read by the heartbeat.
+#[derive(Default)]
+struct SharedProgress(Mutex<(f64, String)>);
+
+impl Progress for SharedProgress {
+    fn update(&self, fraction: f64, stage: &str) {
+        let mut p = self.0.lock().expect("progress");
+        p.0 = fraction.clamp(0.0, 1.0);
+        p.1.clear();
+        p.1.push_str(stage);
+    }
+}
+
+/// What one job's computation produced.
+struct JobOutput {
+    results: Vec<ResultRow>,
+    provenance: Value,
+}
+
+async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
+    let started = Instant::now();
+    tracing::info!(job = %job.id, process = %job.process, attempt = job.attempts, "job started");
+    let loaded = async {
+        let capture = inner.store.capture(&job.station, &job.capture_id).await?;
+        let calibration = match &capture {
+            Some(c) => {
+                inner
+                    .store
+                    .calibration(&job.station, &c.calibration_id)
+                    .await?
+            }
+            None => None,
+        };
+        Ok::<_, sqlx::Error>((capture, calibration))
+    }
+    .await;
+    let (capture, calibration) = match loaded {
+        Ok((Some(c), Some(k))) => (c, k),
+        Ok(_) => {
+            let outcome = Outcome::Failed {
+                message: format!(
+                    "capture '{}' or its calibration no longer exists",
+                    job.capture_id
+                ),
+            };
+            record(inner, worker, &job, &outcome, started).await;
+            return;
+        }
+        Err(e) => {
+            tracing::error!(job = %job.id, "loading the job's capture failed: {e}; re-queueing");
+            let _ = inner.store.requeue_job(&job.id, worker).await;
+            return;
+        }
+    };
+
+    let cancel = CancelFlag::new();
+    inner
+        .running
+        .lock()
+        .expect("running map")
+        .insert(job.id.clone(), cancel.clone());
+    let progress = Arc::new(SharedProgress::default());
+    let (tx, mut rx) = oneshot::channel();
+    {
+        let (inner2, job2, progress2, cancel2) =
+            (inner.clone(), job.clone(), progress.clone(), cancel.clone());
+        inner.compute.spawn(move || {
+            let r = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                execute(
+                    &inner2,
+                    &job2,
+                    &capture,
+                    &calibration,
+                    progress2.as_ref(),
+                    &cancel2,
+                )
+            }));
+            let _ = tx.send(r);
+        });
+    }
+    let mut tick = tokio::time::interval(HEARTBEAT);
+    let result = loop {
+        tokio::select! {
+            r = &mut rx => break r,
+            _ = tick.tick() => {
+                let (fraction, stage) = progress.0.lock().expect("progress").clone();
+                let stage = if stage.is_empty() { "starting".to_string() } else { stage };
+                match inner.store.heartbeat(&job.id, worker, fraction, &stage).await {
+                    Ok(true) => {}
+                    Ok(false) => cancel.cancel(),
+                    Err(e) => tracing::warn!(job = %job.id, "heartbeat failed: {e}"),
+                }
+            }
+        }
+    };
+    inner.running.lock().expect("running map").remove(&job.id);
+    let outcome = match result {
+        Ok(Ok(Ok(out))) => Outcome::Successful {
+            results: out.results,
+            provenance: out.provenance.to_string(),
+        },
+        Ok(Ok(Err(Error::Cancelled))) => {
+            if inner.requeue_cancelled.load(Ordering::SeqCst) {
+                let _ = inner.store.requeue_job(&job.id, worker).await;
+                tracing::info!(job = %job.id, "job re-queued at shutdown");
+            } else {
+                tracing::info!(job = %job.id, "job stopped: dismissed or taken over");
+            }
+            return;
+        }
+        Ok(Ok(Err(e))) => Outcome::Failed {
+            message: e.to_string(),
+        },
+        Ok(Err(panic)) => {
+            let what = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            Outcome::Failed {
+                message: format!("internal error: the computation panicked: {what}"),
+            }
+        }
+        Err(_) => Outcome::Failed {
+            message: "internal error: the compute pool dropped the job".into(),
+        },
+    };
+    record(inner, worker, &job, &outcome, started).await;
+}
+
+async fn record(inner: &Inner, worker: &str, job: &JobRow, outcome: &Outcome, started: Instant) {
+    match inner.store.finish_job(&job.id, worker, outcome).await {
+        Ok(true) => {
+            let secs = started.elapsed().as_secs_f64();
+            let mut d = inner.durations.lock().expect("durations");
+            let s = d.entry(job.process.clone()).or_default();
+            s.count += 1;
+            s.sum_seconds += secs;
+            match outcome {
+                Outcome::Successful { .. } => tracing::info!(job = %job.id, secs, "job successful"),
+                Outcome::Failed { message } => {
+                    tracing::warn!(job = %job.id, secs, "job failed: {message}")
+                }
+            }
+        }
+        Ok(false) => {
+            tracing::info!(job = %job.id, "job result dropped: the job was dismissed or taken over")
+        }
+        Err(e) => tracing::error!(job = %job.id, "recording the job's end failed: {e}"),
+    }
+}
+
+/// Seconds since `t`.
+fn secs(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64()
+}
+
+/// Loads a job's inputs from the blob store, runs it and stores its outputs. Runs on the
+/// compute pool.
+fn execute(
+    inner: &Inner,
+    job: &JobRow,
+    capture: &CaptureRow,
+    calibration_row: &CalibrationRow,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<JobOutput> {
+    let t_load = Instant::now();
+    let bad_row = |what: &str, e: serde_json::Error| {
+        Error::Numerics(format!("stored {what} unreadable: {e}"))
+    };
+    let process = ProcessId::parse(&job.process).ok_or_else(|| {
+        Error::input(
+            "job",
+            "process",
+            format!("unknown process '{}'", job.process),
+        )
+    })?;
+    let inputs: JobInputs = serde_json::from_str(&job.inputs).map_err(|e| bad_row("inputs", e))?;
+    let meta: StoredMeta =
+        serde_json::from_str(&capture.meta).map_err(|e| bad_row("capture metadata", e))?;
+    progress.update(0.0, "loading");
+    let calibration = formats::parse_calibration(&calibration_row.document, "calibration")?;
+    let psd_path = inner.blobs.path(&capture.psd_sha256);
+    let psd_file = std::fs::File::open(&psd_path)
+        .map_err(|e| Error::io(format!("opening {}", psd_path.display()), e))?;
+    let stream = formats::read_psd_csv(std::io::BufReader::new(psd_file), "psd", &calibration)?;
+    let image_path = inner.blobs.path(&capture.image_sha256);
+    let bytes = std::fs::read(&image_path)
+        .map_err(|e| Error::io(format!("reading {}", image_path.display()), e))?;
+    let image = image::decode_image(&bytes, &capture.image_name, &inner.limits)?;
+    drop(bytes);
+    let measurements = Measurements {
+        stream,
+        calibration,
+        capture: meta.capture,
+    };
+    let load_s = secs(t_load);
+    cancel.check()?;
+
+    let scratch = inner
+        .blobs
+        .scratch_dir()
+        .map_err(|e| Error::io("creating a job directory", e))?;
+    let mut report = run_process(
+        process,
+        &measurements,
+        &image,
+        &inputs,
+        scratch.path(),
+        progress,
+        cancel,
+    )?;
+    cancel.check()?;
+
+    let t_store = Instant::now();
+    progress.update(1.0, "storing results");
+    let mut results = Vec::new();
+    for (name, media_type, _) in process.outputs() {
+        let path = scratch.path().join(name);
+        let (sha256, size) = inner
+            .blobs
+            .ingest_file(&path)
+            .map_err(|e| Error::io(format!("storing output {name}"), e))?;
+        results.push(ResultRow {
+            name: name.to_string(),
+            sha256,
+            media_type: media_type.to_string(),
+            size: size as i64,
+        });
+    }
+    report.timings.insert("load_s".into(), load_s.into());
+    report
+        .timings
+        .insert("store_s".into(), secs(t_store).into());
+    let outputs: Map<String, Value> = results
+        .iter()
+        .map(|r| (r.name.clone(), json!({"sha256": r.sha256, "size": r.size})))
+        .collect();
+    let provenance = json!({
+        "job": job.id,
+        "process": process.id(),
+        "parameters": inputs,
+        "attempt": job.attempts,
+        "inputs": {
+            "capture": capture.id,
+            "image": {"sha256": capture.image_sha256, "name": capture.image_name,
+                      "width": capture.width, "height": capture.height},
+            "psd": {"sha256": capture.psd_sha256, "samples": capture.samples},
+            "calibration": {"id": calibration_row.id, "sha256": calibration_row.sha256},
+            "exposure": measurements.capture,
+        },
+        "software": {
+            "name": env!("CARGO_PKG_NAME"),
+            "version": env!("CARGO_PKG_VERSION"),
+            "git_commit": env!("SVDEBLUR_GIT_COMMIT"),
+        },
+        "timings_s": report.timings,
+        "psf_grid": report.psf_grid,
+        "motion": report.motion,
+        "invalid_samples": report.invalid_samples,
+        "fallbacks": report.fallbacks,
+        "solver": report.solver,
+        "warnings": report.warnings,
+        "outputs": outputs,
+    });
+    Ok(JobOutput {
+        results,
+        provenance,
+    })
+}
+
+/// What [`run_process`] reports for the provenance.
+#[derive(Debug, Default)]
+pub struct ProcessReport {
+    pub timings: Map<String, Value>,
+    pub psf_grid: Value,
+    pub motion: Value,
+    pub invalid_samples: usize,
+    /// Instants fitted with a simpler model or interpolated.
+    pub fallbacks: Value,
+    /// Solver diagnostics (restorations only).
+    pub solver: Value,
+    pub warnings: Vec<String>,
+}
+
+/// THE DISPATCH: runs `process` on loaded inputs and writes every file named in
+/// `process.outputs()` into `dir`.
+///
+/// Restorations: once `pipeline::restore` exists, replace the marked arm with
+/// `pipeline::restore(&image, &stage, &options, progress, cancel)` (options deserialised from
+/// `inputs.restore`), write `restored.tiff` and `report.json` into `dir`, put the serialised
+/// report into `report.solver`, and make `ProcessId::is_available` return true for them.
+pub fn run_process(
+    process: ProcessId,
+    measurements: &Measurements,
+    image: &image::Image,
+    inputs: &JobInputs,
+    dir: &Path,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<ProcessReport> {
+    let psf_share = if process.is_restoration() { 0.2 } else { 0.9 };
+    let t_psf = Instant::now();
+    let stage = pipeline::compute_psf(
+        measurements,
+        image.width,
+        image.height,
+        &inputs.psf,
+        &crate::progress::SubProgress {
+            parent: progress,
+            start: 0.0,
+            span: psf_share,
+        },
+        cancel,
+    )?;
+    let psf_s = secs(t_psf);
+    cancel.check()?;
+    let t_write = Instant::now();
+    progress.update(psf_share, "writing psf grid");
+    formats::write_psf_grid(&stage.grid, dir, stage.metadata(&measurements.calibration))?;
+    let overlay = crate::psf::overlay::render(Some(&image.luminance()), &stage.grid);
+    image::write_image(&overlay, &dir.join("psf_overlay.png"), SampleDepth::U8)?;
+    let report = &stage.trajectory.report;
+    let mut out = ProcessReport {
+        psf_grid: serde_json::to_value(stage.summary()).expect("summary serialises"),
+        motion: serde_json::to_value(report).expect("motion report serialises"),
+        invalid_samples: report.validity.total_invalid(),
+        fallbacks: json!({
+            "fits": report.fits,
+            "ill_conditioned": report.ill_conditioned,
+            "interpolated": report.interpolated,
+        }),
+        warnings: report.warnings.clone(),
+        ..Default::default()
+    };
+    out.timings.insert("psf_s".into(), psf_s.into());
+    out.timings.insert("write_s".into(), secs(t_write).into());
+    match process {
+        ProcessId::Psf => Ok(out),
+        // MERGE: call pipeline::restore here (see the doc comment above).
+        ProcessId::RestoreTv | ProcessId::RestoreLr | ProcessId::RestoreLrPixel => {
+            Err(Error::input(
+                "process",
+                process.id(),
+                "restoration is not available in this build",
+            ))
+        }
+    }
+}

@@ -1,0 +1,210 @@
+//! RFC 9457 problem details: every 4xx/5xx the service sends is an `application/problem+json`
+//! body naming what was wrong (`source` is the upload part or input, `location` the line, column,
+//! field or sample). Crate errors, axum's extractor rejections and panics all end up here.
+
+use axum::extract::rejection::{JsonRejection, QueryRejection};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::Error;
+
+/// The media type of every error body.
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+/// An RFC 9457 problem details object.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Problem {
+    /// A URI naming the kind of problem (`urn:svdeblur:problem:<kind>`).
+    #[serde(rename = "type")]
+    pub kind: String,
+    pub title: String,
+    pub status: u16,
+    /// What was wrong, for a human.
+    pub detail: String,
+    /// The upload part, input or file the problem is in.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
+    /// Line, column, field or sample within `source`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub location: Option<String>,
+}
+
+impl Problem {
+    /// A problem of `kind` (the last part of its type URI) with HTTP `status`.
+    pub fn new(status: StatusCode, kind: &str, detail: impl Into<String>) -> Self {
+        Problem {
+            kind: format!("urn:svdeblur:problem:{kind}"),
+            title: status.canonical_reason().unwrap_or("Error").to_string(),
+            status: status.as_u16(),
+            detail: detail.into(),
+            source: None,
+            location: None,
+        }
+    }
+
+    /// Names the input and the place in it.
+    pub fn at(mut self, source: impl Into<String>, location: impl Into<String>) -> Self {
+        self.source = Some(source.into());
+        self.location = Some(location.into());
+        self
+    }
+
+    pub fn bad_request(kind: &str, detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::BAD_REQUEST, kind, detail)
+    }
+
+    pub fn unprocessable(kind: &str, detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::UNPROCESSABLE_ENTITY, kind, detail)
+    }
+
+    pub fn not_found(what: &str, id: &str) -> Self {
+        Self::new(
+            StatusCode::NOT_FOUND,
+            "not-found",
+            format!("no {what} '{id}'"),
+        )
+    }
+
+    pub fn too_large(source: &str, limit: u64) -> Self {
+        Self::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too-large",
+            format!("{source} is over the limit of {limit} bytes"),
+        )
+        .at(source, "size")
+    }
+
+    /// A server-side failure; the detail is logged and also returned (no secrets are in it).
+    pub fn internal(detail: impl Into<String>) -> Self {
+        let detail = detail.into();
+        tracing::error!("internal error: {detail}");
+        Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", detail)
+    }
+
+    pub fn status_code(&self) -> StatusCode {
+        StatusCode::from_u16(self.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR)
+    }
+}
+
+impl IntoResponse for Problem {
+    fn into_response(self) -> Response {
+        let status = self.status_code();
+        let body = serde_json::to_vec(&self).expect("problem serialises");
+        (
+            status,
+            [(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON))],
+            body,
+        )
+            .into_response()
+    }
+}
+
+/// I/O failures: a full disk is 507 (nothing half-written is kept), anything else 500.
+pub fn io_problem(context: &str, e: &std::io::Error) -> Problem {
+    if e.kind() == std::io::ErrorKind::StorageFull || e.raw_os_error() == Some(libc::ENOSPC) {
+        tracing::error!("disk full: {context}: {e}");
+        Problem::new(
+            StatusCode::INSUFFICIENT_STORAGE,
+            "storage-full",
+            format!("{context}: the disk is full; nothing was stored"),
+        )
+    } else {
+        Problem::internal(format!("{context}: {e}"))
+    }
+}
+
+impl From<Error> for Problem {
+    fn from(e: Error) -> Self {
+        match e {
+            Error::Input {
+                source_name,
+                location,
+                message,
+            } => Problem::unprocessable(
+                "invalid-input",
+                format!("{source_name}: {location}: {message}"),
+            )
+            .at(source_name, location),
+            Error::Calibration { ref psd, .. } => {
+                let location = format!("psds[id={psd}]");
+                Problem::unprocessable("invalid-calibration", e.to_string())
+                    .at("calibration", location)
+            }
+            Error::Image {
+                ref source_name, ..
+            } => {
+                let source = source_name.clone();
+                Problem::unprocessable("invalid-image", e.to_string()).at(source, "header")
+            }
+            Error::Motion(m) => Problem::unprocessable("motion", m),
+            Error::Numerics(m) => Problem::internal(format!("numerics: {m}")),
+            Error::Cancelled => {
+                Problem::new(StatusCode::CONFLICT, "cancelled", "the job was dismissed")
+            }
+            Error::Io { context, source } => io_problem(&context, &source),
+        }
+    }
+}
+
+impl From<sqlx::Error> for Problem {
+    fn from(e: sqlx::Error) -> Self {
+        if let sqlx::Error::Database(db) = &e {
+            if db.message().contains("full") {
+                return Problem::new(
+                    StatusCode::INSUFFICIENT_STORAGE,
+                    "storage-full",
+                    format!("database: {}", db.message()),
+                );
+            }
+        }
+        Problem::internal(format!("database: {e}"))
+    }
+}
+
+impl From<JsonRejection> for Problem {
+    fn from(r: JsonRejection) -> Self {
+        let status = r.status();
+        let kind = if status == StatusCode::PAYLOAD_TOO_LARGE {
+            "too-large"
+        } else if status == StatusCode::UNSUPPORTED_MEDIA_TYPE {
+            "unsupported-media-type"
+        } else {
+            "invalid-json"
+        };
+        Problem::new(status, kind, r.body_text()).at("body", "json")
+    }
+}
+
+impl From<QueryRejection> for Problem {
+    fn from(r: QueryRejection) -> Self {
+        Problem::bad_request("invalid-query", r.body_text()).at("query", "parameters")
+    }
+}
+
+/// A JSON body whose rejections are problems.
+#[derive(axum::extract::FromRequest)]
+#[from_request(via(axum::Json), rejection(Problem))]
+pub struct Json<T>(pub T);
+
+impl<T: Serialize> IntoResponse for Json<T> {
+    fn into_response(self) -> Response {
+        axum::Json(self.0).into_response()
+    }
+}
+
+/// A query string whose rejections are problems.
+#[derive(axum::extract::FromRequestParts)]
+#[from_request(via(axum::extract::Query), rejection(Problem))]
+pub struct Query<T>(pub T);
+
+/// Turns a panic inside a handler into a 500 problem (the server keeps serving).
+pub fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Response {
+    let what = panic
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| panic.downcast_ref::<&str>().copied())
+        .unwrap_or("unknown panic");
+    Problem::internal(format!("handler panicked: {what}")).into_response()
+}

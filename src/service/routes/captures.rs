@@ -1,0 +1,475 @@
+//! `POST /captures` (multipart `image`, `psd`, `meta`), `GET /captures/{id}` and
+//! `DELETE /captures/{id}`. Parts stream to temporary files (hashed as they arrive, never held in
+//! memory), are validated with the shared readers (`io::formats`, `io::image`), then fsynced into
+//! the blob store and committed with the capture row before the 201 is sent. A retried upload
+//! with the same `Idempotency-Key` gets the first response back.
+
+use axum::extract::multipart::{Field, MultipartError, MultipartRejection};
+use axum::extract::{Multipart, Path, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use serde_json::{json, Map, Value};
+use sha2::{Digest, Sha256};
+use utoipa::ToSchema;
+
+use super::{idempotency_key, replay, Link};
+use crate::io::formats::{self, Capture};
+use crate::io::image;
+use crate::service::app::AppState;
+use crate::service::auth::Station;
+use crate::service::blobs::{BlobWriter, PendingBlob};
+use crate::service::problem::{io_problem, Json, Problem};
+use crate::service::store::{BlobRef, CaptureDeletion, CaptureRow, Inserted};
+
+/// The parts of a capture upload (for the API description).
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct CaptureUpload {
+    /// The blurred image, PNG or TIFF (8/16-bit integer or 32-bit float).
+    #[schema(value_type = String, format = Binary)]
+    image: Vec<u8>,
+    /// The PSD stream CSV: `t`, then `<id>.x`, `<id>.y` [, `<id>.sum`] or `<id>.i1`..`<id>.i4`.
+    #[schema(value_type = String, format = Binary)]
+    psd: Vec<u8>,
+    /// JSON: `calibration_id`, optional `exposure_start_s`, `exposure_end_s`, `tags` (object).
+    #[schema(value_type = Object)]
+    meta: Value,
+}
+
+/// A stored capture.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CaptureInfo {
+    pub id: String,
+    pub calibration_id: String,
+    #[schema(value_type = Object)]
+    pub image: Value,
+    #[schema(value_type = Object)]
+    pub psd: Value,
+    /// Exposure window in the stream's time base (absent bounds: the stream's ends).
+    #[schema(value_type = Object)]
+    pub exposure: Value,
+    #[schema(value_type = Object)]
+    pub tags: Value,
+    pub created: String,
+    pub links: Vec<Link>,
+}
+
+fn info(row: &CaptureRow) -> CaptureInfo {
+    let meta: Value = serde_json::from_str(&row.meta).expect("stored metadata is JSON");
+    CaptureInfo {
+        id: row.id.clone(),
+        calibration_id: row.calibration_id.clone(),
+        image: json!({"sha256": row.image_sha256, "name": row.image_name, "width": row.width, "height": row.height}),
+        psd: json!({"sha256": row.psd_sha256, "samples": row.samples}),
+        exposure: meta["capture"].clone(),
+        tags: meta["tags"].clone(),
+        created: row.created_at.clone(),
+        links: vec![
+            Link::new(
+                format!("/captures/{}", row.id),
+                "self",
+                Some("application/json"),
+            ),
+            Link::new(
+                format!("/calibrations/{}", row.calibration_id),
+                "calibration",
+                Some("application/json"),
+            ),
+        ],
+    }
+}
+
+fn multipart_problem(e: MultipartError, limit: u64) -> Problem {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        Problem::too_large("body", limit)
+    } else {
+        Problem::bad_request(
+            "invalid-multipart",
+            format!("malformed multipart body: {}", e.body_text()),
+        )
+        .at("body", "multipart")
+    }
+}
+
+/// Streams a file part into a blob writer, refusing it past `limit` bytes.
+async fn stream_part(
+    state: &AppState,
+    mut field: Field<'_>,
+    part: &str,
+    limit: u64,
+) -> Result<BlobWriter, Problem> {
+    let mut w = state
+        .blobs
+        .writer()
+        .map_err(|e| io_problem("creating an upload file", &e))?;
+    while let Some(chunk) = field
+        .chunk()
+        .await
+        .map_err(|e| multipart_problem(e, state.config.max_body_bytes))?
+    {
+        if w.size() + chunk.len() as u64 > limit {
+            return Err(Problem::too_large(part, limit));
+        }
+        tokio::task::block_in_place(|| w.write(&chunk))
+            .map_err(|e| io_problem("writing an upload", &e))?;
+    }
+    Ok(w)
+}
+
+/// What the three parts were checked to be.
+struct Checked {
+    width: usize,
+    height: usize,
+    samples: usize,
+}
+
+fn meta_problem(location: &str, detail: impl Into<String>) -> Problem {
+    Problem::unprocessable("invalid-meta", detail).at("meta", location)
+}
+
+/// Validates the stored parts against the calibration (on a blocking thread).
+fn check_parts(
+    image_path: &std::path::Path,
+    image_name: &str,
+    psd_path: &std::path::Path,
+    calibration_doc: &str,
+    capture: &Capture,
+    limits: &image::ImageLimits,
+) -> Result<Checked, Problem> {
+    let calibration = formats::parse_calibration(calibration_doc, "calibration")?;
+    let psd = std::fs::File::open(psd_path).map_err(|e| io_problem("reopening the upload", &e))?;
+    let stream = formats::read_psd_csv(std::io::BufReader::new(psd), "psd", &calibration)?;
+    let (first, last) = (stream.t[0], stream.t[stream.len() - 1]);
+    for (field, v) in [
+        ("exposure_start_s", capture.exposure_start_s),
+        ("exposure_end_s", capture.exposure_end_s),
+    ] {
+        if let Some(v) = v.filter(|v| *v < first || *v > last) {
+            return Err(meta_problem(
+                field,
+                format!("meta.{field} = {v} s is outside the stream [{first}, {last}] s"),
+            ));
+        }
+    }
+    if let Some([s, e]) = capture.window(&stream) {
+        if s >= e {
+            return Err(meta_problem(
+                "exposure_end_s",
+                format!("the exposure window [{s}, {e}] s is empty"),
+            ));
+        }
+    }
+    let bytes = std::fs::read(image_path).map_err(|e| io_problem("reopening the upload", &e))?;
+    let img = image::decode_image(&bytes, image_name, limits)?;
+    let want = calibration.image;
+    if (img.width, img.height) != (want.width as usize, want.height as usize) {
+        return Err(Problem::unprocessable(
+            "invalid-image",
+            format!(
+                "the image is {} x {} but its calibration is for {} x {}",
+                img.width, img.height, want.width, want.height
+            ),
+        )
+        .at("image", "size"));
+    }
+    Ok(Checked {
+        width: img.width,
+        height: img.height,
+        samples: stream.len(),
+    })
+}
+
+/// Splits `meta` into the calibration id, the exposure window (read by `io::formats`) and tags.
+fn parse_meta(bytes: &[u8]) -> Result<(String, Capture, Map<String, Value>), Problem> {
+    let mut obj: Map<String, Value> = serde_json::from_slice(bytes).map_err(|e| {
+        Problem::unprocessable("invalid-meta", format!("meta is not a JSON object: {e}"))
+            .at("meta", format!("line {}, column {}", e.line(), e.column()))
+    })?;
+    let calibration_id = match obj.remove("calibration_id") {
+        Some(Value::String(s)) => s,
+        Some(other) => {
+            return Err(meta_problem(
+                "calibration_id",
+                format!("meta.calibration_id must be a string, not {other}"),
+            ))
+        }
+        None => {
+            return Err(meta_problem(
+                "calibration_id",
+                "meta.calibration_id is required",
+            ))
+        }
+    };
+    let tags = match obj.remove("tags") {
+        None => Map::new(),
+        Some(Value::Object(t)) => t,
+        Some(other) => {
+            return Err(meta_problem(
+                "tags",
+                format!("meta.tags must be an object, not {other}"),
+            ))
+        }
+    };
+    let capture = formats::parse_capture(&Value::Object(obj).to_string(), "meta")?;
+    Ok((calibration_id, capture, tags))
+}
+
+/// Upload a capture.
+#[utoipa::path(post, path = "/captures", tag = "data",
+    request_body(content = CaptureUpload, content_type = "multipart/form-data"),
+    params(("Idempotency-Key" = Option<String>, Header, description = "a retry with the same key returns the first response")),
+    responses(
+        (status = 201, description = "stored (or the first response to this Idempotency-Key)", body = CaptureInfo),
+        (status = 400, description = "missing, duplicate or unknown part", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "a part or the body over its limit", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "invalid image, stream or metadata (names part, line, field)", body = Problem, content_type = "application/problem+json"),
+        (status = 507, description = "disk full; nothing was stored", body = Problem, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = [])))]
+pub async fn create(
+    State(state): State<AppState>,
+    Station(station): Station,
+    headers: HeaderMap,
+    multipart: Result<Multipart, MultipartRejection>,
+) -> Result<Response, Problem> {
+    let key = idempotency_key(&headers, "captures", String::new())?;
+    if let Some(key) = &key {
+        if let Some(first) = state.store.idempotent_response(&station, key).await? {
+            return Ok(replay(first));
+        }
+    }
+    let mut multipart = multipart.map_err(|r| {
+        Problem::bad_request("invalid-multipart", r.body_text()).at("body", "content-type")
+    })?;
+    let cfg = &state.config;
+    let (mut image_part, mut psd_part, mut meta): (
+        Option<(BlobWriter, String)>,
+        Option<BlobWriter>,
+        Option<Vec<u8>>,
+    ) = (None, None, None);
+    while let Some(field) = multipart
+        .next_field()
+        .await
+        .map_err(|e| multipart_problem(e, cfg.max_body_bytes))?
+    {
+        let name = field.name().unwrap_or("").to_string();
+        let duplicate = || {
+            Problem::bad_request("invalid-multipart", format!("part '{name}' given twice"))
+                .at(name.clone(), "part")
+        };
+        match name.as_str() {
+            "image" => {
+                if image_part.is_some() {
+                    return Err(duplicate());
+                }
+                let file_name = field.file_name().unwrap_or("image").to_string();
+                image_part = Some((
+                    stream_part(&state, field, "image", cfg.max_image_bytes).await?,
+                    file_name,
+                ));
+            }
+            "psd" => {
+                if psd_part.is_some() {
+                    return Err(duplicate());
+                }
+                psd_part = Some(stream_part(&state, field, "psd", cfg.max_psd_bytes).await?);
+            }
+            "meta" => {
+                if meta.is_some() {
+                    return Err(duplicate());
+                }
+                let mut field = field;
+                let mut buf = Vec::new();
+                while let Some(chunk) = field
+                    .chunk()
+                    .await
+                    .map_err(|e| multipart_problem(e, cfg.max_body_bytes))?
+                {
+                    if (buf.len() + chunk.len()) as u64 > cfg.max_json_bytes {
+                        return Err(Problem::too_large("meta", cfg.max_json_bytes));
+                    }
+                    buf.extend_from_slice(&chunk);
+                }
+                meta = Some(buf);
+            }
+            other => {
+                return Err(Problem::bad_request(
+                    "invalid-multipart",
+                    format!("unknown part '{other}' (expected image, psd, meta)"),
+                )
+                .at(other.to_string(), "part"))
+            }
+        }
+    }
+    let missing = |part: &str| {
+        Problem::bad_request("invalid-multipart", format!("the '{part}' part is missing"))
+            .at(part.to_string(), "part")
+    };
+    let (image_w, image_name) = image_part.ok_or_else(|| missing("image"))?;
+    let psd_w = psd_part.ok_or_else(|| missing("psd"))?;
+    let meta = meta.ok_or_else(|| missing("meta"))?;
+    let (calibration_id, capture, tags) = parse_meta(&meta)?;
+    let calibration = state
+        .store
+        .calibration(&station, &calibration_id)
+        .await?
+        .ok_or_else(|| {
+            meta_problem(
+                "calibration_id",
+                format!("no calibration '{calibration_id}'"),
+            )
+        })?;
+
+    let _validating = state
+        .validation
+        .acquire()
+        .await
+        .expect("semaphore is never closed");
+    let limits = cfg.image_limits();
+    let (image_blob, psd_blob, checked) = {
+        let (name, doc) = (image_name.clone(), calibration.document.clone());
+        tokio::task::spawn_blocking(
+            move || -> Result<(PendingBlob, PendingBlob, Checked), Problem> {
+                let image_blob = image_w
+                    .finish()
+                    .map_err(|e| io_problem("storing the image", &e))?;
+                let psd_blob = psd_w
+                    .finish()
+                    .map_err(|e| io_problem("storing the PSD stream", &e))?;
+                let checked = check_parts(
+                    image_blob.path(),
+                    &name,
+                    psd_blob.path(),
+                    &doc,
+                    &capture,
+                    &limits,
+                )?;
+                Ok((image_blob, psd_blob, checked))
+            },
+        )
+        .await
+        .map_err(|e| Problem::internal(format!("validation task: {e}")))??
+    };
+    drop(_validating);
+
+    let refs = [
+        BlobRef {
+            sha256: image_blob.sha256.clone(),
+            size: image_blob.size,
+        },
+        BlobRef {
+            sha256: psd_blob.sha256.clone(),
+            size: psd_blob.size,
+        },
+    ];
+    let row = CaptureRow {
+        id: uuid::Uuid::new_v4().to_string(),
+        station: station.clone(),
+        calibration_id,
+        image_sha256: image_blob.sha256.clone(),
+        image_name,
+        psd_sha256: psd_blob.sha256.clone(),
+        width: checked.width as i64,
+        height: checked.height as i64,
+        samples: checked.samples as i64,
+        meta: serde_json::to_string(&json!({"capture": capture, "tags": tags}))
+            .expect("meta serialises"),
+        created_at: state.store.now().await?,
+    };
+    let fingerprint = hex::encode(Sha256::digest(format!(
+        "{}:{}:{}",
+        refs[0].sha256, refs[1].sha256, row.meta
+    )));
+    let key = key.map(|k| crate::service::store::IdempotencyKey { fingerprint, ..k });
+    let location = format!("/captures/{}", row.id);
+    let body = serde_json::to_string(&info(&row)).expect("capture info serialises");
+    // Blobs become visible and referenced under the retention sweep's lock, so a sweep cannot
+    // delete a blob between its commit and the row that refers to it.
+    let _blobs = state.blob_lock.read().await;
+    let blobs = state.blobs.clone();
+    tokio::task::spawn_blocking(move || {
+        blobs.commit(image_blob)?;
+        blobs.commit(psd_blob)
+    })
+    .await
+    .map_err(|e| Problem::internal(format!("storing task: {e}")))?
+    .map_err(|e| io_problem("storing the upload", &e))?;
+    match state
+        .store
+        .insert_capture(&row, &refs, key.as_ref(), &location, &body)
+        .await?
+    {
+        Inserted::Replay(first) => Ok(replay(first)),
+        Inserted::New => {
+            tracing::info!(capture = %row.id, station = %station, "capture stored");
+            Ok((
+                StatusCode::CREATED,
+                [
+                    (header::LOCATION, location),
+                    (header::CONTENT_TYPE, "application/json".into()),
+                ],
+                body,
+            )
+                .into_response())
+        }
+    }
+}
+
+/// A stored capture.
+#[utoipa::path(get, path = "/captures/{id}", tag = "data",
+    params(("id" = String, Path, description = "capture id")),
+    responses((status = 200, body = CaptureInfo), (status = 404, body = Problem, content_type = "application/problem+json")),
+    security(("bearer" = [])))]
+pub async fn get(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Path(id): Path<String>,
+) -> Result<Json<CaptureInfo>, Problem> {
+    let row = state
+        .store
+        .capture(&station, &id)
+        .await?
+        .ok_or_else(|| Problem::not_found("capture", &id))?;
+    Ok(Json(info(&row)))
+}
+
+/// Delete a capture (refused while a job uses it).
+#[utoipa::path(delete, path = "/captures/{id}", tag = "data",
+    params(("id" = String, Path, description = "capture id")),
+    responses(
+        (status = 204, description = "deleted, with its finished jobs; blobs go at the next retention sweep"),
+        (status = 404, body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "an unfinished job uses it", body = Problem, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = [])))]
+pub async fn delete(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Path(id): Path<String>,
+) -> Result<StatusCode, Problem> {
+    match state.store.delete_capture(&station, &id).await? {
+        CaptureDeletion::Deleted => Ok(StatusCode::NO_CONTENT),
+        CaptureDeletion::NotFound => Err(Problem::not_found("capture", &id)),
+        CaptureDeletion::InUse(n) => Err(Problem::new(
+            StatusCode::CONFLICT,
+            "capture-in-use",
+            format!("capture '{id}' is used by {n} unfinished job(s); dismiss them first"),
+        )),
+    }
+}
+
+/// Keeps `jobs::StoredMeta` (what jobs read) in step with what `create` writes.
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn stored_meta_reads_what_create_writes() {
+        let capture = crate::io::formats::Capture {
+            exposure_start_s: Some(0.1),
+            exposure_end_s: None,
+        };
+        let text = serde_json::json!({"capture": capture, "tags": {"station": "a"}}).to_string();
+        let back: crate::service::jobs::StoredMeta = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.capture, capture);
+    }
+}

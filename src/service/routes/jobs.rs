@@ -1,0 +1,348 @@
+//! Jobs (OGC job-list and dismiss): `GET /jobs`, `GET /jobs/{id}` (with `Retry-After` while not
+//! final), `GET /jobs/{id}/results` and the result files, `GET /jobs/{id}/provenance`,
+//! `DELETE /jobs/{id}` (stops a running job within one solver iteration) and
+//! `GET /jobs/{id}/events` (server-sent progress events until the job is final).
+
+use std::convert::Infallible;
+use std::time::Duration;
+
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use futures_util::Stream;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Map, Value};
+use tokio::io::AsyncReadExt;
+use utoipa::{IntoParams, ToSchema};
+
+use super::{Link, StatusInfo};
+use crate::service::app::AppState;
+use crate::service::auth::Station;
+use crate::service::problem::{io_problem, Json, Problem, Query};
+use crate::service::store::{JobRow, JobStatus};
+
+/// How often the event stream looks at the job.
+const EVENT_POLL: Duration = Duration::from_millis(250);
+/// Seconds a client should wait before polling an unfinished job again.
+const RETRY_AFTER_S: &str = "1";
+
+/// A page of jobs.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobList {
+    pub jobs: Vec<StatusInfo>,
+    pub links: Vec<Link>,
+}
+
+/// `GET /jobs` query.
+#[derive(Debug, Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct JobQuery {
+    /// Only jobs in this status.
+    pub status: Option<String>,
+    /// Page size, 1-1000 (default 100).
+    pub limit: Option<i64>,
+    /// Jobs to skip (newest first).
+    pub offset: Option<i64>,
+}
+
+async fn job_or_404(state: &AppState, station: &str, id: &str) -> Result<JobRow, Problem> {
+    state
+        .store
+        .job(station, id)
+        .await?
+        .ok_or_else(|| Problem::not_found("job", id))
+}
+
+/// The jobs of the caller's station, newest first.
+#[utoipa::path(get, path = "/jobs", tag = "jobs", params(JobQuery),
+    responses((status = 200, body = JobList), (status = 400, body = Problem, content_type = "application/problem+json")),
+    security(("bearer" = [])))]
+pub async fn list(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Query(q): Query<JobQuery>,
+) -> Result<Json<JobList>, Problem> {
+    let status = q
+        .status
+        .as_deref()
+        .map(str::parse::<JobStatus>)
+        .transpose()
+        .map_err(|e| Problem::bad_request("invalid-query", e).at("query", "status"))?;
+    let limit = q.limit.unwrap_or(100);
+    if !(1..=1000).contains(&limit) {
+        return Err(Problem::bad_request(
+            "invalid-query",
+            format!("limit must be in 1..=1000, not {limit}"),
+        )
+        .at("query", "limit"));
+    }
+    let offset = q.offset.unwrap_or(0);
+    if offset < 0 {
+        return Err(
+            Problem::bad_request("invalid-query", "offset must not be negative")
+                .at("query", "offset"),
+        );
+    }
+    let rows = state
+        .store
+        .list_jobs(&station, status, limit, offset)
+        .await?;
+    let filter = q.status.map(|s| format!("&status={s}")).unwrap_or_default();
+    let mut links = vec![Link::new(
+        format!("/jobs?limit={limit}&offset={offset}{filter}"),
+        "self",
+        Some("application/json"),
+    )];
+    if rows.len() as i64 == limit {
+        links.push(Link::new(
+            format!("/jobs?limit={limit}&offset={}{filter}", offset + limit),
+            "next",
+            Some("application/json"),
+        ));
+    }
+    Ok(Json(JobList {
+        jobs: rows.iter().map(StatusInfo::from).collect(),
+        links,
+    }))
+}
+
+/// The status of a job.
+#[utoipa::path(get, path = "/jobs/{id}", tag = "jobs",
+    params(("id" = String, Path, description = "job id")),
+    responses(
+        (status = 200, description = "status; Retry-After while not final", body = StatusInfo),
+        (status = 404, body = Problem, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = [])))]
+pub async fn get(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Path(id): Path<String>,
+) -> Result<Response, Problem> {
+    let job = job_or_404(&state, &station, &id).await?;
+    let mut response = Json(StatusInfo::from(&job)).into_response();
+    if !job.status.is_final() {
+        response
+            .headers_mut()
+            .insert(header::RETRY_AFTER, HeaderValue::from_static(RETRY_AFTER_S));
+    }
+    Ok(response)
+}
+
+/// Why there are no results (yet).
+fn no_results(job: &JobRow) -> Problem {
+    match job.status {
+        JobStatus::Failed => Problem::new(
+            StatusCode::CONFLICT,
+            "job-failed",
+            format!(
+                "job '{}' failed: {}",
+                job.id,
+                job.message.as_deref().unwrap_or("no message")
+            ),
+        ),
+        JobStatus::Dismissed => Problem::new(
+            StatusCode::GONE,
+            "job-dismissed",
+            format!("job '{}' was dismissed", job.id),
+        ),
+        _ => Problem::new(
+            StatusCode::NOT_FOUND,
+            "result-not-ready",
+            format!(
+                "job '{}' is {}; poll /jobs/{} until it is successful",
+                job.id,
+                job.status.as_str(),
+                job.id
+            ),
+        ),
+    }
+}
+
+/// Links to a successful job's outputs, and its provenance.
+#[utoipa::path(get, path = "/jobs/{id}/results", tag = "jobs",
+    params(("id" = String, Path, description = "job id")),
+    responses(
+        (status = 200, description = "output name -> link (href, type, sha256, size); `provenance` inline", body = Object),
+        (status = 404, description = "no such job, or not finished", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "the job failed (the message says why)", body = Problem, content_type = "application/problem+json"),
+        (status = 410, description = "the job was dismissed", body = Problem, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = [])))]
+pub async fn results(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, Problem> {
+    let job = job_or_404(&state, &station, &id).await?;
+    if job.status != JobStatus::Successful {
+        return Err(no_results(&job));
+    }
+    let mut doc = Map::new();
+    for r in state.store.job_results(&id).await? {
+        doc.insert(
+            r.name.clone(),
+            json!({"href": format!("/jobs/{id}/results/{}", r.name), "type": r.media_type, "sha256": r.sha256, "size": r.size}),
+        );
+    }
+    let provenance: Value = job
+        .provenance
+        .as_deref()
+        .map(serde_json::from_str)
+        .transpose()
+        .map_err(|e| Problem::internal(format!("stored provenance: {e}")))?
+        .unwrap_or(Value::Null);
+    doc.insert("provenance".into(), json!({"href": format!("/jobs/{id}/provenance"), "type": "application/json", "value": provenance}));
+    Ok(Json(Value::Object(doc)))
+}
+
+/// One output file.
+#[utoipa::path(get, path = "/jobs/{id}/results/{name}", tag = "jobs",
+    params(("id" = String, Path, description = "job id"), ("name" = String, Path, description = "output name, e.g. psf_grid.npy")),
+    responses(
+        (status = 200, description = "the file; ETag is its SHA-256", content_type = "application/octet-stream"),
+        (status = 404, body = Problem, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = [])))]
+pub async fn result_file(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Path((id, name)): Path<(String, String)>,
+) -> Result<Response, Problem> {
+    let job = job_or_404(&state, &station, &id).await?;
+    if job.status != JobStatus::Successful {
+        return Err(no_results(&job));
+    }
+    let result = state
+        .store
+        .job_results(&id)
+        .await?
+        .into_iter()
+        .find(|r| r.name == name)
+        .ok_or_else(|| Problem::not_found("result", &name))?;
+    let file = tokio::fs::File::open(state.blobs.path(&result.sha256))
+        .await
+        .map_err(|e| io_problem("opening a result", &e))?;
+    let stream = futures_util::stream::unfold(Some(file), |file| async move {
+        let mut file = file?;
+        let mut buf = vec![0u8; 1 << 16];
+        match file.read(&mut buf).await {
+            Ok(0) => None,
+            Ok(n) => {
+                buf.truncate(n);
+                Some((Ok::<_, std::io::Error>(Bytes::from(buf)), Some(file)))
+            }
+            Err(e) => Some((Err(e), None)),
+        }
+    });
+    Ok((
+        [
+            (header::CONTENT_TYPE, result.media_type),
+            (header::CONTENT_LENGTH, result.size.to_string()),
+            (header::ETAG, format!("\"{}\"", result.sha256)),
+        ],
+        Body::from_stream(stream),
+    )
+        .into_response())
+}
+
+/// The provenance of a successful job: input hashes, process and parameters, software version
+/// and commit, stage timings, PSF grid summary, invalid-sample and fallback counts, warnings.
+#[utoipa::path(get, path = "/jobs/{id}/provenance", tag = "jobs",
+    params(("id" = String, Path, description = "job id")),
+    responses((status = 200, body = Object), (status = 404, body = Problem, content_type = "application/problem+json")),
+    security(("bearer" = [])))]
+pub async fn provenance(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Path(id): Path<String>,
+) -> Result<Response, Problem> {
+    let job = job_or_404(&state, &station, &id).await?;
+    match (job.status, &job.provenance) {
+        (JobStatus::Successful, Some(p)) => {
+            Ok(([(header::CONTENT_TYPE, "application/json")], p.clone()).into_response())
+        }
+        _ => Err(no_results(&job)),
+    }
+}
+
+/// Dismiss a job: a queued or running one stops, a finished one loses its results.
+#[utoipa::path(delete, path = "/jobs/{id}", tag = "jobs",
+    params(("id" = String, Path, description = "job id")),
+    responses((status = 200, description = "dismissed", body = StatusInfo), (status = 404, body = Problem, content_type = "application/problem+json")),
+    security(("bearer" = [])))]
+pub async fn dismiss(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Path(id): Path<String>,
+) -> Result<Json<StatusInfo>, Problem> {
+    let job = state
+        .store
+        .dismiss_job(&station, &id)
+        .await?
+        .ok_or_else(|| Problem::not_found("job", &id))?;
+    state.workers.cancel(&id);
+    tracing::info!(job = %id, "job dismissed");
+    Ok(Json(StatusInfo::from(&job)))
+}
+
+/// Server-sent events: a `status` event (statusInfo JSON) at every change, until final.
+#[utoipa::path(get, path = "/jobs/{id}/events", tag = "jobs",
+    params(("id" = String, Path, description = "job id")),
+    responses((status = 200, description = "event stream of statusInfo", content_type = "text/event-stream"), (status = 404, body = Problem, content_type = "application/problem+json")),
+    security(("bearer" = [])))]
+pub async fn events(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Path(id): Path<String>,
+) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, Problem> {
+    let first = job_or_404(&state, &station, &id).await?;
+    struct Watch {
+        state: AppState,
+        station: String,
+        id: String,
+        last: Option<(JobStatus, u8, Option<String>)>,
+        next: Option<JobRow>,
+        done: bool,
+    }
+    let start = Watch {
+        state,
+        station,
+        id,
+        last: None,
+        next: Some(first),
+        done: false,
+    };
+    let stream = futures_util::stream::unfold(start, |mut w| async move {
+        loop {
+            if w.done {
+                return None;
+            }
+            let job = match w.next.take() {
+                Some(j) => j,
+                None => {
+                    tokio::time::sleep(EVENT_POLL).await;
+                    match w.state.store.job(&w.station, &w.id).await {
+                        Ok(Some(j)) => j,
+                        Ok(None) | Err(_) => return None,
+                    }
+                }
+            };
+            let info = StatusInfo::from(&job);
+            let key = (info.status, info.progress, info.stage.clone());
+            if w.last.as_ref() == Some(&key) {
+                continue;
+            }
+            w.last = Some(key);
+            w.done = job.status.is_final();
+            let event = Event::default()
+                .event("status")
+                .json_data(&info)
+                .expect("status serialises");
+            return Some((Ok(event), w));
+        }
+    });
+    Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
+}

@@ -1,0 +1,166 @@
+//! The HTTP handlers, one module per resource, and the response documents they share
+//! (links, OGC `statusInfo`). Handlers validate, call the [`Store`](super::store::Store) and the
+//! workers, and answer problems for every error.
+
+pub mod calibrations;
+pub mod captures;
+pub mod jobs;
+pub mod ops;
+pub mod processes;
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::http::{HeaderMap, StatusCode};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::problem::Problem;
+use super::store::{IdempotencyKey, JobRow, JobStatus, StoredResponse};
+
+/// A link (OGC API Common).
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Link {
+    pub href: String,
+    pub rel: String,
+    #[serde(rename = "type", skip_serializing_if = "Option::is_none")]
+    pub media_type: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub title: Option<String>,
+}
+
+impl Link {
+    pub fn new(href: impl Into<String>, rel: &str, media_type: Option<&str>) -> Self {
+        Link {
+            href: href.into(),
+            rel: rel.to_string(),
+            media_type: media_type.map(str::to_string),
+            title: None,
+        }
+    }
+}
+
+/// OGC API - Processes `statusInfo`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct StatusInfo {
+    #[serde(rename = "processID")]
+    pub process_id: String,
+    /// Always "process".
+    #[serde(rename = "type")]
+    pub kind: String,
+    #[serde(rename = "jobID")]
+    pub job_id: String,
+    pub status: JobStatus,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+    /// Percent done, 0-100.
+    pub progress: u8,
+    /// What the job is doing (extension).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stage: Option<String>,
+    pub priority: i64,
+    pub attempts: i64,
+    pub created: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub started: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub finished: Option<String>,
+    pub updated: String,
+    pub links: Vec<Link>,
+}
+
+impl From<&JobRow> for StatusInfo {
+    fn from(j: &JobRow) -> Self {
+        let base = format!("/jobs/{}", j.id);
+        let mut links = vec![
+            Link::new(&base, "self", Some("application/json")),
+            Link::new(
+                format!("{base}/events"),
+                "monitor",
+                Some("text/event-stream"),
+            ),
+        ];
+        if j.status == JobStatus::Successful {
+            links.push(Link::new(
+                format!("{base}/results"),
+                "http://www.opengis.net/def/rel/ogc/1.0/results",
+                Some("application/json"),
+            ));
+        }
+        StatusInfo {
+            process_id: j.process.clone(),
+            kind: "process".into(),
+            job_id: j.id.clone(),
+            status: j.status,
+            message: j.message.clone(),
+            progress: (j.progress.clamp(0.0, 1.0) * 100.0).round() as u8,
+            stage: j.stage.clone(),
+            priority: j.priority,
+            attempts: j.attempts,
+            created: j.created_at.clone(),
+            started: j.started_at.clone(),
+            finished: j.finished_at.clone(),
+            updated: j.updated_at.clone(),
+            links,
+        }
+    }
+}
+
+/// The `Idempotency-Key` header of a request, if any, for `scope`; `fingerprint` identifies
+/// the request it is used with.
+pub fn idempotency_key(
+    headers: &HeaderMap,
+    scope: &'static str,
+    fingerprint: String,
+) -> Result<Option<IdempotencyKey>, Problem> {
+    let Some(v) = headers.get("idempotency-key") else {
+        return Ok(None);
+    };
+    let key = v
+        .to_str()
+        .ok()
+        .map(|s| s.trim().trim_matches('"'))
+        .filter(|s| !s.is_empty() && s.len() <= 255)
+        .ok_or_else(|| {
+            Problem::bad_request(
+                "invalid-idempotency-key",
+                "Idempotency-Key must be 1-255 visible ASCII characters",
+            )
+            .at("Idempotency-Key", "header")
+        })?;
+    Ok(Some(IdempotencyKey {
+        scope,
+        key: key.to_string(),
+        fingerprint,
+    }))
+}
+
+/// The first response given for an idempotency key, again.
+pub fn replay(stored: StoredResponse) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    let status = StatusCode::from_u16(stored.status as u16).unwrap_or(StatusCode::OK);
+    (
+        status,
+        [
+            ("content-type", "application/json".to_string()),
+            ("location", stored.location),
+            ("idempotent-replayed", "true".to_string()),
+        ],
+        stored.body,
+    )
+        .into_response()
+}
+
+/// A body read whole, at most `limit` bytes.
+pub fn body_bytes(body: Result<Bytes, BytesRejection>, limit: u64) -> Result<Bytes, Problem> {
+    let bytes = body.map_err(|r| {
+        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            Problem::too_large("body", limit)
+        } else {
+            Problem::bad_request("invalid-body", r.body_text()).at("body", "bytes")
+        }
+    })?;
+    if bytes.len() as u64 > limit {
+        return Err(Problem::too_large("body", limit));
+    }
+    Ok(bytes)
+}

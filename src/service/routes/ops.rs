@@ -1,0 +1,176 @@
+//! The OGC landing page and conformance classes, and the operational endpoints: `/healthz`
+//! (the process answers), `/readyz` (database writable, disk space above the minimum) and
+//! `/metrics` (Prometheus text: queue depth, jobs by state, job durations by process).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use axum::extract::State;
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::Link;
+use crate::service::app::AppState;
+use crate::service::problem::{Json, Problem};
+use crate::service::store::JobStatus;
+
+/// The OGC API landing page.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct LandingPage {
+    pub title: String,
+    pub description: String,
+    pub links: Vec<Link>,
+}
+
+/// The conformance classes implemented.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Conformance {
+    #[serde(rename = "conformsTo")]
+    pub conforms_to: Vec<String>,
+}
+
+/// Health and readiness.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Health {
+    pub status: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub free_bytes: Option<u64>,
+}
+
+/// Landing page.
+#[utoipa::path(get, path = "/", tag = "ogc", responses((status = 200, body = LandingPage)))]
+pub async fn landing() -> Json<LandingPage> {
+    let rel = |r: &str| format!("http://www.opengis.net/def/rel/ogc/1.0/{r}");
+    Json(LandingPage {
+        title: "svdeblur restoration service".into(),
+        description: "Restoration of images blurred by spatially-variant platform motion, from PSD sensor streams (OGC API - Processes)".into(),
+        links: vec![
+            Link::new("/", "self", Some("application/json")),
+            Link::new("/openapi.json", "service-desc", Some("application/vnd.oai.openapi+json;version=3.1")),
+            Link::new("/swagger-ui/", "service-doc", Some("text/html")),
+            Link::new("/conformance", &rel("conformance"), Some("application/json")),
+            Link::new("/processes", &rel("processes"), Some("application/json")),
+            Link::new("/jobs", &rel("job-list"), Some("application/json")),
+        ],
+    })
+}
+
+/// Conformance classes.
+#[utoipa::path(get, path = "/conformance", tag = "ogc", responses((status = 200, body = Conformance)))]
+pub async fn conformance() -> Json<Conformance> {
+    let base = "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf";
+    Json(Conformance {
+        conforms_to: [
+            "core",
+            "json",
+            "ogc-process-description",
+            "job-list",
+            "dismiss",
+        ]
+        .iter()
+        .map(|c| format!("{base}/{c}"))
+        .collect(),
+    })
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/healthz", tag = "operations", responses((status = 200, body = Health)))]
+pub async fn healthz() -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+        free_bytes: None,
+    })
+}
+
+/// Free bytes on the file system of `dir`.
+fn free_bytes(dir: &Path) -> std::io::Result<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).map_err(std::io::Error::other)?;
+    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: `c` is a valid NUL-terminated path and `s` a writable statvfs.
+    if unsafe { libc::statvfs(c.as_ptr(), &mut s) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(s.f_bavail as u64 * s.f_frsize as u64)
+}
+
+/// Readiness: the database takes a write and the disk has room.
+#[utoipa::path(get, path = "/readyz", tag = "operations",
+    responses((status = 200, body = Health), (status = 503, body = Problem, content_type = "application/problem+json")))]
+pub async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, Problem> {
+    let unavailable =
+        |detail: String| Problem::new(StatusCode::SERVICE_UNAVAILABLE, "not-ready", detail);
+    state
+        .store
+        .check_writable()
+        .await
+        .map_err(|e| unavailable(format!("database not writable: {e}")))?;
+    let free = free_bytes(&state.config.data_dir)
+        .map_err(|e| unavailable(format!("cannot stat the data directory: {e}")))?;
+    if free < state.config.min_free_bytes {
+        return Err(unavailable(format!(
+            "{free} bytes free in the data directory, below the minimum of {}",
+            state.config.min_free_bytes
+        )));
+    }
+    Ok(Json(Health {
+        status: "ready".into(),
+        free_bytes: Some(free),
+    }))
+}
+
+/// Prometheus metrics.
+#[utoipa::path(get, path = "/metrics", tag = "operations",
+    responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
+pub async fn metrics(State(state): State<AppState>) -> Result<Response, Problem> {
+    let counts = state.store.job_counts().await?;
+    let count = |s: JobStatus| {
+        counts
+            .iter()
+            .find(|(k, _)| k == s.as_str())
+            .map_or(0, |(_, n)| *n)
+    };
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "# HELP svdeblur_queue_depth Jobs accepted and waiting for a worker."
+    );
+    let _ = writeln!(out, "# TYPE svdeblur_queue_depth gauge");
+    let _ = writeln!(out, "svdeblur_queue_depth {}", count(JobStatus::Accepted));
+    let _ = writeln!(out, "# HELP svdeblur_jobs Jobs by status.");
+    let _ = writeln!(out, "# TYPE svdeblur_jobs gauge");
+    for s in JobStatus::ALL {
+        let _ = writeln!(
+            out,
+            "svdeblur_jobs{{status=\"{}\"}} {}",
+            s.as_str(),
+            count(s)
+        );
+    }
+    let _ = writeln!(
+        out,
+        "# HELP svdeblur_workers_busy Jobs running on this node."
+    );
+    let _ = writeln!(out, "# TYPE svdeblur_workers_busy gauge");
+    let _ = writeln!(out, "svdeblur_workers_busy {}", state.workers.running());
+    let _ = writeln!(
+        out,
+        "# HELP svdeblur_job_duration_seconds Wall time of jobs finished on this node since start."
+    );
+    let _ = writeln!(out, "# TYPE svdeblur_job_duration_seconds summary");
+    for (process, d) in state.workers.durations() {
+        let _ = writeln!(
+            out,
+            "svdeblur_job_duration_seconds_sum{{process=\"{process}\"}} {}",
+            d.sum_seconds
+        );
+        let _ = writeln!(
+            out,
+            "svdeblur_job_duration_seconds_count{{process=\"{process}\"}} {}",
+            d.count
+        );
+    }
+    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response())
+}

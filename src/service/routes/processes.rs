@@ -1,0 +1,189 @@
+//! OGC processes: `GET /processes`, `GET /processes/{id}` and
+//! `POST /processes/{id}/execution`, which validates the inputs, queues a job and answers 201 with
+//! `Location: /jobs/{jobId}` and its `statusInfo` (execution is always asynchronous).
+
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde::Deserialize;
+use serde_json::{json, Map, Value};
+use sha2::{Digest, Sha256};
+use utoipa::ToSchema;
+
+use super::{idempotency_key, replay, Link, StatusInfo};
+use crate::service::app::AppState;
+use crate::service::auth::Station;
+use crate::service::problem::{Json, Problem};
+use crate::service::processes::{self, ProcessId};
+use crate::service::store::{Inserted, JobStatus, NewJob};
+
+/// An OGC process list or description.
+#[derive(ToSchema)]
+#[schema(value_type = Object)]
+#[allow(dead_code)]
+pub struct ProcessDocument(Value);
+
+/// An execute request.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ExecuteRequest {
+    /// Input name -> value, e.g. `{"capture": "<id>", "grid": 15}`.
+    #[schema(value_type = Object)]
+    pub inputs: Map<String, Value>,
+    /// Ignored: every output is returned by reference.
+    #[serde(default)]
+    #[schema(value_type = Object)]
+    pub outputs: Option<Value>,
+    /// Ignored: results are returned as a document.
+    #[serde(default)]
+    pub response: Option<String>,
+    /// Queue priority (higher first; FIFO within a priority). Extension.
+    #[serde(default)]
+    pub priority: i64,
+}
+
+fn process_or_404(id: &str) -> Result<ProcessId, Problem> {
+    ProcessId::parse(id).ok_or_else(|| Problem::not_found("process", id))
+}
+
+/// The processes offered.
+#[utoipa::path(get, path = "/processes", tag = "processes",
+    responses((status = 200, body = ProcessDocument)))]
+pub async fn list() -> Json<Value> {
+    Json(json!({
+        "processes": ProcessId::ALL.map(processes::summary),
+        "links": [Link::new("/processes", "self", Some("application/json"))],
+    }))
+}
+
+/// One process with its inputs and outputs.
+#[utoipa::path(get, path = "/processes/{id}", tag = "processes",
+    params(("id" = String, Path, description = "psf, restore-tv, restore-lr or restore-lr-pixel")),
+    responses((status = 200, body = ProcessDocument), (status = 404, body = Problem, content_type = "application/problem+json")))]
+pub async fn get(Path(id): Path<String>) -> Result<Json<Value>, Problem> {
+    Ok(Json(processes::description(process_or_404(&id)?)))
+}
+
+/// Execute a process (asynchronously): queues a job.
+#[utoipa::path(post, path = "/processes/{id}/execution", tag = "processes",
+    params(
+        ("id" = String, Path, description = "process id"),
+        ("Prefer" = Option<String>, Header, description = "respond-async (the only mode)"),
+        ("Idempotency-Key" = Option<String>, Header, description = "a retry with the same key and body returns the first response"),
+    ),
+    request_body = ExecuteRequest,
+    responses(
+        (status = 201, description = "job queued; Location: /jobs/{jobId}", body = StatusInfo),
+        (status = 400, description = "unknown or invalid input (names it)", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "no such process", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "unknown capture, or Idempotency-Key reused with another body", body = Problem, content_type = "application/problem+json"),
+        (status = 501, description = "process not available in this build", body = Problem, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = [])))]
+pub async fn execute(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    Json(request): Json<ExecuteRequest>,
+) -> Result<Response, Problem> {
+    let process = process_or_404(&id)?;
+    if !process.is_available() {
+        return Err(Problem::new(
+            StatusCode::NOT_IMPLEMENTED,
+            "not-implemented",
+            format!("process '{id}' is described but not available in this build: the restoration stage is not wired in yet"),
+        ));
+    }
+    let inputs = processes::parse_inputs(process, &request.inputs)?;
+    let stored_inputs = serde_json::to_string(&inputs).expect("inputs serialise");
+    let fingerprint = hex::encode(Sha256::digest(format!(
+        "{id}:{}:{stored_inputs}",
+        request.priority
+    )));
+    let key = idempotency_key(&headers, "execution", fingerprint)?;
+    if let Some(key) = &key {
+        if let Some(first) = state.store.idempotent_response(&station, key).await? {
+            return if first.fingerprint == key.fingerprint {
+                Ok(replay(first))
+            } else {
+                Err(Problem::unprocessable(
+                    "idempotency-key-reused",
+                    "this Idempotency-Key was used with a different request",
+                )
+                .at("Idempotency-Key", "header"))
+            };
+        }
+    }
+    if state
+        .store
+        .capture(&station, &inputs.capture)
+        .await?
+        .is_none()
+    {
+        return Err(Problem::unprocessable(
+            "unknown-capture",
+            format!("no capture '{}'", inputs.capture),
+        )
+        .at("inputs", "capture"));
+    }
+    let job = NewJob {
+        id: uuid::Uuid::new_v4().to_string(),
+        station: station.clone(),
+        process: id.clone(),
+        inputs: stored_inputs,
+        capture_id: inputs.capture.clone(),
+        priority: request.priority,
+    };
+    let now = state.store.now().await?;
+    let status = StatusInfo::from(&crate::service::store::JobRow {
+        id: job.id.clone(),
+        station,
+        process: id,
+        inputs: job.inputs.clone(),
+        capture_id: job.capture_id.clone(),
+        priority: job.priority,
+        status: JobStatus::Accepted,
+        progress: 0.0,
+        stage: None,
+        message: None,
+        attempts: 0,
+        provenance: None,
+        created_at: now.clone(),
+        started_at: None,
+        finished_at: None,
+        updated_at: now,
+    });
+    let location = format!("/jobs/{}", job.id);
+    let body = serde_json::to_string(&status).expect("status serialises");
+    match state
+        .store
+        .insert_job(&job, key.as_ref(), &location, &body)
+        .await?
+    {
+        Inserted::Replay(first) => return Ok(replay(first)),
+        Inserted::New => state.workers.wake(),
+    }
+    tracing::info!(job = %job.id, process = %job.process, "job queued");
+    let mut response = (
+        StatusCode::CREATED,
+        [
+            (header::LOCATION, location),
+            (header::CONTENT_TYPE, "application/json".into()),
+        ],
+        body,
+    )
+        .into_response();
+    let async_asked = headers
+        .get_all("prefer")
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .any(|v| v.contains("respond-async"));
+    if async_asked {
+        response.headers_mut().insert(
+            "preference-applied",
+            HeaderValue::from_static("respond-async"),
+        );
+    }
+    Ok(response)
+}

@@ -1,0 +1,334 @@
+//! Upload -> execute -> poll -> results -> provenance over real HTTP, and the job endpoints
+//! around it: listing, events, dismiss, capture deletion, processes, metrics.
+
+mod api_support;
+
+use std::time::Duration;
+
+use api_support::{assert_problem, small, spawn_app};
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+use sha2::{Digest, Sha256};
+
+const WAIT: Duration = Duration::from_secs(60);
+
+#[tokio::test]
+async fn upload_execute_poll_results_provenance() {
+    let app = spawn_app(&[]);
+    let f = small();
+    let cal = app.post_calibration(&f.calibration).await;
+    assert_eq!(cal.status(), StatusCode::CREATED);
+    let location = cal.headers()["location"].to_str().unwrap().to_string();
+    let cal: Value = cal.json().await.unwrap();
+    let cal_id = cal["id"].as_str().unwrap();
+    assert_eq!(location, format!("/calibrations/{cal_id}"));
+    // Derived values are stored.
+    let stored = app.get_json(&location).await;
+    assert_eq!(stored["calibration"]["psds"][1]["scale_px_per_v"], 5.0);
+    assert_eq!(stored["calibration"]["psds"].as_array().unwrap().len(), 3);
+
+    let meta = json!({"calibration_id": cal_id, "exposure_start_s": 0.0, "exposure_end_s": 0.2,
+                      "tags": {"station": "kiruna", "flight": 7, "frame": 12}});
+    let capture_id = app.capture_id(&f, meta).await;
+    let capture = app.get_json(&format!("/captures/{capture_id}")).await;
+    assert_eq!(capture["image"]["width"], 96);
+    assert_eq!(capture["psd"]["samples"], 200);
+    assert_eq!(capture["tags"]["flight"], 7);
+    let image_sha = hex::encode(Sha256::digest(&f.image_png));
+    assert_eq!(capture["image"]["sha256"], image_sha.as_str());
+
+    let r = app
+        .execute(
+            "psf",
+            json!({"inputs": {"capture": capture_id, "grid": 5, "model": "affine"}}),
+        )
+        .await;
+    assert_eq!(r.status(), StatusCode::CREATED);
+    assert_eq!(r.headers()["preference-applied"], "respond-async");
+    let job_location = r.headers()["location"].to_str().unwrap().to_string();
+    let status: Value = r.json().await.unwrap();
+    let job_id = status["jobID"].as_str().unwrap().to_string();
+    assert_eq!(job_location, format!("/jobs/{job_id}"));
+    assert_eq!(status["status"], "accepted");
+    assert_eq!(status["processID"], "psf");
+
+    // While not final, Retry-After is sent; once final it is not.
+    let first = app.get(&job_location).await;
+    let first_status: Value = {
+        let has_retry = first.headers().contains_key("retry-after");
+        let v: Value = first.json().await.unwrap();
+        let final_ = ["successful", "failed"].contains(&v["status"].as_str().unwrap());
+        assert_eq!(has_retry, !final_, "{v}");
+        v
+    };
+    assert!(first_status["progress"].as_u64().unwrap() <= 100);
+    let done = app.wait_final(&job_id, WAIT).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    assert_eq!(done["progress"], 100);
+    assert!(done["finished"].is_string() && done["started"].is_string());
+    assert!(!app
+        .get(&job_location)
+        .await
+        .headers()
+        .contains_key("retry-after"));
+
+    let results = app.get_json(&format!("/jobs/{job_id}/results")).await;
+    for name in ["psf_grid.npy", "psf_grid.json", "psf_overlay.png"] {
+        let link = &results[name];
+        let file = app.get(link["href"].as_str().unwrap()).await;
+        assert_eq!(file.status(), StatusCode::OK, "{name}");
+        assert_eq!(
+            file.headers()["content-type"],
+            link["type"].as_str().unwrap()
+        );
+        let bytes = file.bytes().await.unwrap();
+        assert_eq!(
+            hex::encode(Sha256::digest(&bytes)),
+            link["sha256"].as_str().unwrap(),
+            "{name}"
+        );
+        assert_eq!(bytes.len() as u64, link["size"].as_u64().unwrap());
+    }
+    let grid: Value = app
+        .get(results["psf_grid.json"]["href"].as_str().unwrap())
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(grid["grid_x"].as_array().unwrap().len(), 5);
+    assert_eq!(grid["width"], 96);
+    let overlay = app
+        .get(results["psf_overlay.png"]["href"].as_str().unwrap())
+        .await
+        .bytes()
+        .await
+        .unwrap();
+    let img = svdeblur::io::image::decode_image(&overlay, "overlay", &Default::default()).unwrap();
+    assert_eq!((img.width, img.height), (96, 64));
+
+    let p = &results["provenance"]["value"];
+    assert_eq!(p["process"], "psf");
+    assert_eq!(p["parameters"]["psf"]["grid"], 5);
+    assert_eq!(p["inputs"]["image"]["sha256"], image_sha.as_str());
+    assert_eq!(
+        p["inputs"]["psd"]["sha256"],
+        hex::encode(Sha256::digest(&f.psd_csv)).as_str()
+    );
+    assert_eq!(p["inputs"]["calibration"]["sha256"], cal["sha256"]);
+    assert_eq!(p["software"]["version"], env!("CARGO_PKG_VERSION"));
+    assert!(!p["software"]["git_commit"].as_str().unwrap().is_empty());
+    for stage in ["load_s", "psf_s", "write_s", "store_s"] {
+        assert!(
+            p["timings_s"][stage].as_f64().unwrap() >= 0.0,
+            "{stage}: {p}"
+        );
+    }
+    assert_eq!(p["psf_grid"]["gx"], 5);
+    assert!(
+        p["psf_grid"]["max_extent_px"].as_f64().unwrap() > 2.0,
+        "{p}"
+    );
+    assert_eq!(p["invalid_samples"], 0);
+    assert!(p["fallbacks"]["fits"].is_object());
+    assert!(p["warnings"].is_array());
+    assert_eq!(
+        p["outputs"]["psf_grid.npy"]["sha256"],
+        results["psf_grid.npy"]["sha256"]
+    );
+    assert_eq!(
+        &app.get_json(&format!("/jobs/{job_id}/provenance")).await,
+        p
+    );
+
+    // The job list, filtered and paginated.
+    let list = app.get_json("/jobs?status=successful").await;
+    assert_eq!(list["jobs"][0]["jobID"], job_id.as_str());
+    assert_eq!(
+        app.get_json("/jobs?status=failed").await["jobs"]
+            .as_array()
+            .unwrap()
+            .len(),
+        0
+    );
+    let page = app.get_json("/jobs?limit=1").await;
+    assert_eq!(page["jobs"].as_array().unwrap().len(), 1);
+    assert!(page["links"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|l| l["rel"] == "next"));
+    assert_problem(app.get("/jobs?status=done").await, StatusCode::BAD_REQUEST).await;
+    assert_problem(app.get("/jobs?limit=0").await, StatusCode::BAD_REQUEST).await;
+
+    // The event stream of a final job sends its state and ends.
+    let events = app.get(&format!("/jobs/{job_id}/events")).await;
+    assert_eq!(events.headers()["content-type"], "text/event-stream");
+    let text = events.text().await.unwrap();
+    assert!(
+        text.contains("event: status") && text.contains("\"successful\""),
+        "{text}"
+    );
+
+    // Metrics count it.
+    let metrics = app.get("/metrics").await.text().await.unwrap();
+    assert!(
+        metrics.contains("svdeblur_jobs{status=\"successful\"} 1"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("svdeblur_job_duration_seconds_count{process=\"psf\"} 1"),
+        "{metrics}"
+    );
+    assert!(metrics.contains("svdeblur_queue_depth 0"), "{metrics}");
+}
+
+#[tokio::test]
+async fn queued_jobs_can_be_dismissed_and_captures_deleted_only_when_unused() {
+    // No worker: jobs stay queued.
+    let app = spawn_app(&["--workers", "0"]);
+    let f = small();
+    let cal_id = app.calibration_id(&f.calibration).await;
+    let capture_id = app.capture_id(&f, json!({"calibration_id": cal_id})).await;
+    let job_id = app.job_id("psf", json!({"capture": capture_id})).await;
+    assert_eq!(
+        app.get_json(&format!("/jobs/{job_id}")).await["status"],
+        "accepted"
+    );
+    let metrics = app.get("/metrics").await.text().await.unwrap();
+    assert!(metrics.contains("svdeblur_queue_depth 1"), "{metrics}");
+    assert_problem(
+        app.get(&format!("/jobs/{job_id}/results")).await,
+        StatusCode::NOT_FOUND,
+    )
+    .await;
+
+    let busy = assert_problem(
+        app.delete(&format!("/captures/{capture_id}")).await,
+        StatusCode::CONFLICT,
+    )
+    .await;
+    assert!(
+        busy["detail"]
+            .as_str()
+            .unwrap()
+            .contains("1 unfinished job"),
+        "{busy}"
+    );
+
+    let r = app.delete(&format!("/jobs/{job_id}")).await;
+    assert_eq!(r.status(), StatusCode::OK);
+    assert_eq!(r.json::<Value>().await.unwrap()["status"], "dismissed");
+    assert_eq!(
+        app.get_json(&format!("/jobs/{job_id}")).await["status"],
+        "dismissed"
+    );
+    assert_problem(
+        app.get(&format!("/jobs/{job_id}/results")).await,
+        StatusCode::GONE,
+    )
+    .await;
+    assert_problem(app.delete("/jobs/nope").await, StatusCode::NOT_FOUND).await;
+
+    assert_eq!(
+        app.delete(&format!("/captures/{capture_id}"))
+            .await
+            .status(),
+        StatusCode::NO_CONTENT
+    );
+    assert_problem(
+        app.get(&format!("/captures/{capture_id}")).await,
+        StatusCode::NOT_FOUND,
+    )
+    .await;
+    assert_problem(
+        app.delete(&format!("/captures/{capture_id}")).await,
+        StatusCode::NOT_FOUND,
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn a_running_job_stops_when_dismissed() {
+    // A big grid on a large frame runs long enough to be caught running.
+    let app = spawn_app(&[]);
+    let f = api_support::fixture(1024, 768, 4000, 40.0);
+    let cal_id = app.calibration_id(&f.calibration).await;
+    let capture_id = app.capture_id(&f, json!({"calibration_id": cal_id})).await;
+    let job_id = app
+        .job_id("psf", json!({"capture": capture_id, "grid": 64}))
+        .await;
+    app.wait_status(&job_id, "running", WAIT).await;
+    let r = app.delete(&format!("/jobs/{job_id}")).await;
+    assert_eq!(r.status(), StatusCode::OK);
+    // It stays dismissed (the worker's late result is dropped) and the worker is free again.
+    let next = app
+        .job_id("psf", json!({"capture": capture_id, "grid": 3}))
+        .await;
+    let done = app.wait_final(&next, WAIT).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    assert_eq!(
+        app.get_json(&format!("/jobs/{job_id}")).await["status"],
+        "dismissed"
+    );
+    // The worker saw the dismissal: it stopped at its next check, or dropped its late result.
+    let log = app.log();
+    assert!(
+        log.contains("job stopped: dismissed") || log.contains("job result dropped"),
+        "{log}"
+    );
+}
+
+#[tokio::test]
+async fn processes_are_described_and_restorations_answer_501_until_wired() {
+    let app = spawn_app(&[]);
+    let landing = app.get_json("/").await;
+    let rels: Vec<&str> = landing["links"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l["rel"].as_str().unwrap())
+        .collect();
+    for rel in [
+        "service-desc",
+        "service-doc",
+        "http://www.opengis.net/def/rel/ogc/1.0/conformance",
+        "http://www.opengis.net/def/rel/ogc/1.0/processes",
+        "http://www.opengis.net/def/rel/ogc/1.0/job-list",
+    ] {
+        assert!(rels.contains(&rel), "{rel}: {landing}");
+    }
+    let conformance = app.get_json("/conformance").await;
+    let classes = conformance["conformsTo"].as_array().unwrap();
+    for c in ["core", "json", "job-list", "dismiss"] {
+        assert!(
+            classes
+                .iter()
+                .any(|u| u.as_str().unwrap().ends_with(&format!("/conf/{c}"))),
+            "{c}"
+        );
+    }
+    let list = app.get_json("/processes").await;
+    let ids: Vec<&str> = list["processes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["id"].as_str().unwrap())
+        .collect();
+    assert_eq!(ids, ["psf", "restore-tv", "restore-lr", "restore-lr-pixel"]);
+    let psf = app.get_json("/processes/psf").await;
+    assert_eq!(psf["jobControlOptions"][0], "async-execute");
+    assert_eq!(psf["inputs"]["grid"]["schema"]["default"], 15);
+    assert_eq!(psf["inputs"]["capture"]["minOccurs"], 1);
+    assert!(psf["outputs"]["psf_overlay.png"].is_object());
+    let tv = app.get_json("/processes/restore-tv").await;
+    assert!(tv["inputs"]["options"].is_object() && tv["outputs"]["restored.tiff"].is_object());
+    assert_problem(app.get("/processes/sharpen").await, StatusCode::NOT_FOUND).await;
+    for p in ["restore-tv", "restore-lr", "restore-lr-pixel"] {
+        let body = assert_problem(
+            app.execute(p, json!({"inputs": {"capture": "x"}})).await,
+            StatusCode::NOT_IMPLEMENTED,
+        )
+        .await;
+        assert!(body["detail"].as_str().unwrap().contains(p), "{body}");
+    }
+}
