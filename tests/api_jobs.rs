@@ -332,3 +332,121 @@ async fn processes_are_described_and_restorations_answer_501_until_wired() {
         assert!(body["detail"].as_str().unwrap().contains(p), "{body}");
     }
 }
+
+#[tokio::test]
+async fn a_failed_job_records_a_clear_message_and_the_server_goes_on() {
+    let app = spawn_app(&[]);
+    let mut f = small();
+    // Every sum reading below the valid 1-6 V: no PSD sample can be trusted.
+    let csv = String::from_utf8(f.psd_csv.clone()).unwrap();
+    let dark: Vec<String> = csv
+        .lines()
+        .enumerate()
+        .map(|(i, line)| {
+            if i == 0 {
+                return line.to_string();
+            }
+            let cells: Vec<&str> = line.split(',').collect();
+            cells
+                .iter()
+                .enumerate()
+                .map(|(c, v)| if c > 0 && c % 3 == 0 { "0.2" } else { v })
+                .collect::<Vec<_>>()
+                .join(",")
+        })
+        .collect();
+    f.psd_csv = (dark.join("\n") + "\n").into_bytes();
+    let cal_id = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal_id})).await;
+    let job = app.job_id("psf", json!({"capture": capture})).await;
+    let done = app.wait_final(&job, WAIT).await;
+    assert_eq!(done["status"], "failed", "{done}");
+    let message = done["message"].as_str().unwrap();
+    assert!(message.starts_with("motion:"), "{message}");
+    let b = assert_problem(
+        app.get(&format!("/jobs/{job}/results")).await,
+        StatusCode::CONFLICT,
+    )
+    .await;
+    assert!(b["detail"].as_str().unwrap().contains(message), "{b}");
+    assert_eq!(app.get("/healthz").await.status(), StatusCode::OK);
+    let metrics = app.get("/metrics").await.text().await.unwrap();
+    assert!(
+        metrics.contains("svdeblur_jobs{status=\"failed\"} 1"),
+        "{metrics}"
+    );
+}
+
+#[tokio::test]
+async fn higher_priority_jobs_run_first_then_fifo() {
+    let app = spawn_app(&["--workers", "1"]);
+    let big = api_support::fixture(1024, 768, 4000, 40.0);
+    let cal = app.calibration_id(&big.calibration).await;
+    let capture = app.capture_id(&big, json!({"calibration_id": cal})).await;
+    let blocker = app
+        .job_id("psf", json!({"capture": capture, "grid": 64}))
+        .await;
+    app.wait_status(&blocker, "running", WAIT).await;
+    let mut queued = Vec::new();
+    for priority in [0, 0, 5] {
+        let r = app
+            .execute(
+                "psf",
+                json!({"inputs": {"capture": capture, "grid": 2}, "priority": priority}),
+            )
+            .await;
+        assert_eq!(r.status(), StatusCode::CREATED);
+        queued.push(
+            r.json::<Value>().await.unwrap()["jobID"]
+                .as_str()
+                .unwrap()
+                .to_string(),
+        );
+    }
+    let mut started = Vec::new();
+    for id in &queued {
+        let done = app.wait_final(id, WAIT).await;
+        assert_eq!(done["status"], "successful", "{done}");
+        started.push(done["started"].as_str().unwrap().to_string());
+    }
+    // RFC 3339 UTC strings of one format compare as times.
+    assert!(
+        started[2] < started[0] && started[0] < started[1],
+        "{started:?}"
+    );
+}
+
+#[tokio::test]
+async fn retention_deletes_finished_jobs_and_their_blobs() {
+    let app = spawn_app(&["--retention-seconds", "1"]);
+    let f = small();
+    let cal = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+    let job = app
+        .job_id("psf", json!({"capture": capture, "grid": 3}))
+        .await;
+    assert_eq!(app.wait_final(&job, WAIT).await["status"], "successful");
+    let results = app.get_json(&format!("/jobs/{job}/results")).await;
+    let blob = |sha: &str| app.data_dir.join("blobs/sha256").join(&sha[..2]).join(sha);
+    let npy = blob(results["psf_grid.npy"]["sha256"].as_str().unwrap());
+    assert!(npy.exists());
+    let start = std::time::Instant::now();
+    while app.get(&format!("/jobs/{job}")).await.status() != StatusCode::NOT_FOUND {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "job never purged"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let start = std::time::Instant::now();
+    while npy.exists() {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "result blob never deleted"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // The capture and its blobs stay.
+    let c = app.get_json(&format!("/captures/{capture}")).await;
+    assert!(blob(c["image"]["sha256"].as_str().unwrap()).exists());
+}

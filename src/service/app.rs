@@ -172,7 +172,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     )?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let grace = Duration::from_secs(args.shutdown_grace_seconds);
-    let retention = Duration::from_secs(args.retention_hours * 3600);
+    let retention = Duration::from_secs(args.retention_seconds);
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
     let addr = listener.local_addr()?;
     let state = AppState {
@@ -187,7 +187,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     };
     if !retention.is_zero() {
         let (state, mut stop) = (state.clone(), stop_rx.clone());
-        let every = (retention / 4).clamp(Duration::from_secs(60), Duration::from_secs(3600));
+        let every = (retention / 4).clamp(Duration::from_secs(1), Duration::from_secs(3600));
         tokio::spawn(async move {
             loop {
                 sweep(&state, retention).await;

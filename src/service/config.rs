@@ -47,10 +47,10 @@ pub struct ServeArgs {
     /// On shutdown, how long running jobs may take to finish before they are re-queued.
     #[arg(long, env = "SVDEBLUR_SHUTDOWN_GRACE_SECONDS", default_value_t = 30)]
     pub shutdown_grace_seconds: u64,
-    /// Delete finished jobs (and blobs nothing else uses) this many hours after they finished;
-    /// 0 keeps everything.
-    #[arg(long, env = "SVDEBLUR_RETENTION_HOURS", default_value_t = 0)]
-    pub retention_hours: u64,
+    /// Delete finished jobs (and blobs nothing else uses) this many seconds after they
+    /// finished; 0 keeps everything.
+    #[arg(long, env = "SVDEBLUR_RETENTION_SECONDS", default_value_t = 0)]
+    pub retention_seconds: u64,
     /// `/readyz` fails when the data directory's file system has less free space than this.
     #[arg(long, env = "SVDEBLUR_MIN_FREE_BYTES", default_value_t = 256 * 1024 * 1024)]
     pub min_free_bytes: u64,

@@ -17,9 +17,10 @@ pub const PROBLEM_JSON: &str = "application/problem+json";
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct Problem {
     /// A URI naming the kind of problem (`urn:svdeblur:problem:<kind>`).
-    #[serde(rename = "type")]
-    pub kind: String,
-    pub title: String,
+    #[serde(rename = "type", serialize_with = "type_uri")]
+    #[schema(value_type = String)]
+    pub kind: &'static str,
+    pub title: &'static str,
     pub status: u16,
     /// What was wrong, for a human.
     pub detail: String,
@@ -31,12 +32,17 @@ pub struct Problem {
     pub location: Option<String>,
 }
 
+/// The problem type URI of a kind.
+fn type_uri<S: serde::Serializer>(kind: &&'static str, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(&format!("urn:svdeblur:problem:{kind}"))
+}
+
 impl Problem {
     /// A problem of `kind` (the last part of its type URI) with HTTP `status`.
-    pub fn new(status: StatusCode, kind: &str, detail: impl Into<String>) -> Self {
+    pub fn new(status: StatusCode, kind: &'static str, detail: impl Into<String>) -> Self {
         Problem {
-            kind: format!("urn:svdeblur:problem:{kind}"),
-            title: status.canonical_reason().unwrap_or("Error").to_string(),
+            kind,
+            title: status.canonical_reason().unwrap_or("Error"),
             status: status.as_u16(),
             detail: detail.into(),
             source: None,
@@ -51,11 +57,11 @@ impl Problem {
         self
     }
 
-    pub fn bad_request(kind: &str, detail: impl Into<String>) -> Self {
+    pub fn bad_request(kind: &'static str, detail: impl Into<String>) -> Self {
         Self::new(StatusCode::BAD_REQUEST, kind, detail)
     }
 
-    pub fn unprocessable(kind: &str, detail: impl Into<String>) -> Self {
+    pub fn unprocessable(kind: &'static str, detail: impl Into<String>) -> Self {
         Self::new(StatusCode::UNPROCESSABLE_ENTITY, kind, detail)
     }
 

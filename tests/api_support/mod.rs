@@ -355,7 +355,7 @@ pub fn fixture(width: usize, height: usize, samples: usize, shift_px: f64) -> Fi
         .map(|i| {
             let (x, y) = ((i % cw) as f32, (i / cw) as f32);
             0.5 + 0.25 * (x * 0.3).sin() * (y * 0.2).cos()
-                + if (x as usize / 7 + y as usize / 5) % 2 == 0 {
+                + if (x as usize / 7 + y as usize / 5).is_multiple_of(2) {
                     0.2
                 } else {
                     0.0

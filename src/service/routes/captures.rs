@@ -243,11 +243,9 @@ pub async fn create(
         Problem::bad_request("invalid-multipart", r.body_text()).at("body", "content-type")
     })?;
     let cfg = &state.config;
-    let (mut image_part, mut psd_part, mut meta): (
-        Option<(BlobWriter, String)>,
-        Option<BlobWriter>,
-        Option<Vec<u8>>,
-    ) = (None, None, None);
+    let mut image_part: Option<(BlobWriter, String)> = None;
+    let mut psd_part: Option<BlobWriter> = None;
+    let mut meta: Option<Vec<u8>> = None;
     while let Some(field) = multipart
         .next_field()
         .await
