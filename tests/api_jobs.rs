@@ -450,3 +450,36 @@ async fn retention_deletes_finished_jobs_and_their_blobs() {
     let c = app.get_json(&format!("/captures/{capture}")).await;
     assert!(blob(c["image"]["sha256"].as_str().unwrap()).exists());
 }
+
+#[tokio::test]
+async fn the_event_stream_follows_a_job_until_it_is_final() {
+    let app = spawn_app(&[]);
+    let big = api_support::fixture(1024, 768, 4000, 40.0);
+    let cal = app.calibration_id(&big.calibration).await;
+    let capture = app.capture_id(&big, json!({"calibration_id": cal})).await;
+    let job = app
+        .job_id("psf", json!({"capture": capture, "grid": 64}))
+        .await;
+    let text = app
+        .get(&format!("/jobs/{job}/events"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    let statuses: Vec<Value> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("data: "))
+        .map(|d| serde_json::from_str::<Value>(d).unwrap())
+        .collect();
+    let names: Vec<&str> = statuses
+        .iter()
+        .map(|s| s["status"].as_str().unwrap())
+        .collect();
+    assert!(names.contains(&"running"), "{names:?}");
+    assert_eq!(names.last(), Some(&"successful"), "{names:?}");
+    let progress: Vec<u64> = statuses
+        .iter()
+        .map(|s| s["progress"].as_u64().unwrap())
+        .collect();
+    assert!(progress.windows(2).all(|w| w[0] <= w[1]), "{progress:?}");
+}

@@ -306,8 +306,11 @@ pub async fn events(
         last: Option<(JobStatus, u8, Option<String>)>,
         next: Option<JobRow>,
         done: bool,
+        stop: tokio::sync::watch::Receiver<bool>,
     }
+    let stop = state.shutdown.clone();
     let start = Watch {
+        stop,
         state,
         station,
         id,
@@ -323,7 +326,14 @@ pub async fn events(
             let job = match w.next.take() {
                 Some(j) => j,
                 None => {
-                    tokio::time::sleep(EVENT_POLL).await;
+                    // Streams end when the server shuts down, so they do not hold it open.
+                    if *w.stop.borrow() {
+                        return None;
+                    }
+                    tokio::select! {
+                        _ = tokio::time::sleep(EVENT_POLL) => {}
+                        _ = w.stop.changed() => return None,
+                    }
                     match w.state.store.job(&w.station, &w.id).await {
                         Ok(Some(j)) => j,
                         Ok(None) | Err(_) => return None,
