@@ -85,3 +85,22 @@ async fn sigterm_requeues_a_job_that_outlives_the_grace_period() {
     assert_eq!(queued["status"], "accepted", "{queued}");
     assert_eq!(queued["stage"], "requeued", "{queued}");
 }
+
+#[tokio::test]
+async fn sigterm_lets_a_running_job_finish_within_the_grace_period() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = fixture(1024, 768, 4000, 40.0);
+    let mut app = spawn_app_in(dir.path(), &["--shutdown-grace-seconds", "60"]);
+    let cal = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+    let job = app
+        .job_id("psf", json!({"capture": capture, "grid": 64}))
+        .await;
+    app.wait_status(&job, "running", WAIT).await;
+    assert!(app.terminate(), "graceful exit: {}", app.log());
+
+    let app = spawn_app_in(dir.path(), &["--workers", "0"]);
+    let done = app.get_json(&format!("/jobs/{job}")).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    assert_eq!(done["attempts"], 1, "{done}");
+}

@@ -47,6 +47,15 @@ async fn a_retried_upload_returns_the_first_result() {
     );
     let again: Value = again.json().await.unwrap();
     assert_eq!(again, first);
+    // The same key with other content is refused, and nothing new is stored.
+    let changed = app
+        .upload(
+            f.parts(json!({"calibration_id": cal_id, "tags": {"frame": 2}})),
+            Some("frame-0042"),
+        )
+        .await;
+    let b = assert_problem(changed, StatusCode::UNPROCESSABLE_ENTITY).await;
+    assert_eq!(b["source"], "Idempotency-Key");
     // Without the key (or with another) it is a new capture.
     let other: Value = app
         .upload(f.parts(meta), Some("frame-0043"))

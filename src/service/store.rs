@@ -454,13 +454,16 @@ impl Store {
         id: &str,
     ) -> Result<CaptureDeletion, sqlx::Error> {
         let mut tx = self.pool.begin().await?;
-        let exists: Option<i64> =
-            sqlx::query_scalar("SELECT 1 FROM captures WHERE id = ? AND station = ?")
+        // A write first: the transaction holds the write lock from its start (a read that
+        // upgrades later could fail with SQLITE_BUSY under concurrent writers).
+        let exists =
+            sqlx::query("UPDATE captures SET station = station WHERE id = ? AND station = ?")
                 .bind(id)
                 .bind(station)
-                .fetch_optional(&mut *tx)
-                .await?;
-        if exists.is_none() {
+                .execute(&mut *tx)
+                .await?
+                .rows_affected();
+        if exists == 0 {
             return Ok(CaptureDeletion::NotFound);
         }
         let busy: i64 = sqlx::query_scalar(

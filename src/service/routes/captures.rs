@@ -13,28 +13,27 @@ use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
-use super::{idempotency_key, replay, Link};
+use super::{idempotency_key, replay_or_conflict, Link};
 use crate::io::formats::{self, Capture};
 use crate::io::image;
 use crate::service::app::AppState;
 use crate::service::auth::Station;
-use crate::service::blobs::{BlobWriter, PendingBlob};
+use crate::service::blobs::BlobWriter;
 use crate::service::problem::{io_problem, Json, Problem};
 use crate::service::store::{BlobRef, CaptureDeletion, CaptureRow, Inserted};
 
 /// The parts of a capture upload (for the API description).
 #[derive(ToSchema)]
-#[allow(dead_code)]
 pub struct CaptureUpload {
     /// The blurred image, PNG or TIFF (8/16-bit integer or 32-bit float).
     #[schema(value_type = String, format = Binary)]
-    image: Vec<u8>,
+    pub image: Vec<u8>,
     /// The PSD stream CSV: `t`, then `<id>.x`, `<id>.y` [, `<id>.sum`] or `<id>.i1`..`<id>.i4`.
     #[schema(value_type = String, format = Binary)]
-    psd: Vec<u8>,
+    pub psd: Vec<u8>,
     /// JSON: `calibration_id`, optional `exposure_start_s`, `exposure_end_s`, `tags` (object).
     #[schema(value_type = Object)]
-    meta: Value,
+    pub meta: Value,
 }
 
 /// A stored capture.
@@ -233,12 +232,6 @@ pub async fn create(
     headers: HeaderMap,
     multipart: Result<Multipart, MultipartRejection>,
 ) -> Result<Response, Problem> {
-    let key = idempotency_key(&headers, "captures", String::new())?;
-    if let Some(key) = &key {
-        if let Some(first) = state.store.idempotent_response(&station, key).await? {
-            return Ok(replay(first));
-        }
-    }
     let mut multipart = multipart.map_err(|r| {
         Problem::bad_request("invalid-multipart", r.body_text()).at("body", "content-type")
     })?;
@@ -307,6 +300,33 @@ pub async fn create(
     let (image_w, image_name) = image_part.ok_or_else(|| missing("image"))?;
     let psd_w = psd_part.ok_or_else(|| missing("psd"))?;
     let meta = meta.ok_or_else(|| missing("meta"))?;
+    let (image_blob, psd_blob) = tokio::task::spawn_blocking(move || {
+        let image = image_w
+            .finish()
+            .map_err(|e| io_problem("storing the image", &e))?;
+        let psd = psd_w
+            .finish()
+            .map_err(|e| io_problem("storing the PSD stream", &e))?;
+        Ok::<_, Problem>((image, psd))
+    })
+    .await
+    .map_err(|e| Problem::internal(format!("storing task: {e}")))??;
+
+    // A retry with the same key gets the first response; the same key with other content is
+    // refused. The request is read whole first, so the client always receives the answer.
+    let fingerprint = hex::encode(Sha256::digest(format!(
+        "{}:{}:{}",
+        image_blob.sha256,
+        psd_blob.sha256,
+        hex::encode(Sha256::digest(&meta))
+    )));
+    let key = idempotency_key(&headers, "captures", fingerprint)?;
+    if let Some(key) = &key {
+        if let Some(first) = state.store.idempotent_response(&station, key).await? {
+            return replay_or_conflict(first, key);
+        }
+    }
+
     let (calibration_id, capture, tags) = parse_meta(&meta)?;
     let calibration = state
         .store
@@ -318,38 +338,24 @@ pub async fn create(
                 format!("no calibration '{calibration_id}'"),
             )
         })?;
-
-    let _validating = state
-        .validation
-        .acquire()
-        .await
-        .expect("semaphore is never closed");
-    let limits = cfg.image_limits();
-    let (image_blob, psd_blob, checked) = {
+    let checked = {
+        let _validating = state
+            .validation
+            .acquire()
+            .await
+            .expect("semaphore is never closed");
+        let limits = cfg.image_limits();
+        let (image_path, psd_path) = (
+            image_blob.path().to_path_buf(),
+            psd_blob.path().to_path_buf(),
+        );
         let (name, doc) = (image_name.clone(), calibration.document.clone());
-        tokio::task::spawn_blocking(
-            move || -> Result<(PendingBlob, PendingBlob, Checked), Problem> {
-                let image_blob = image_w
-                    .finish()
-                    .map_err(|e| io_problem("storing the image", &e))?;
-                let psd_blob = psd_w
-                    .finish()
-                    .map_err(|e| io_problem("storing the PSD stream", &e))?;
-                let checked = check_parts(
-                    image_blob.path(),
-                    &name,
-                    psd_blob.path(),
-                    &doc,
-                    &capture,
-                    &limits,
-                )?;
-                Ok((image_blob, psd_blob, checked))
-            },
-        )
+        tokio::task::spawn_blocking(move || {
+            check_parts(&image_path, &name, &psd_path, &doc, &capture, &limits)
+        })
         .await
         .map_err(|e| Problem::internal(format!("validation task: {e}")))??
     };
-    drop(_validating);
 
     let refs = [
         BlobRef {
@@ -375,11 +381,6 @@ pub async fn create(
             .expect("meta serialises"),
         created_at: state.store.now().await?,
     };
-    let fingerprint = hex::encode(Sha256::digest(format!(
-        "{}:{}:{}",
-        refs[0].sha256, refs[1].sha256, row.meta
-    )));
-    let key = key.map(|k| crate::service::store::IdempotencyKey { fingerprint, ..k });
     let location = format!("/captures/{}", row.id);
     let body = serde_json::to_string(&info(&row)).expect("capture info serialises");
     // Blobs become visible and referenced under the retention sweep's lock, so a sweep cannot
@@ -398,7 +399,9 @@ pub async fn create(
         .insert_capture(&row, &refs, key.as_ref(), &location, &body)
         .await?
     {
-        Inserted::Replay(first) => Ok(replay(first)),
+        Inserted::Replay(first) => {
+            replay_or_conflict(first, key.as_ref().expect("a replay has a key"))
+        }
         Inserted::New => {
             tracing::info!(capture = %row.id, station = %station, "capture stored");
             Ok((

@@ -134,11 +134,22 @@ pub fn idempotency_key(
     }))
 }
 
-/// The first response given for an idempotency key, again.
-pub fn replay(stored: StoredResponse) -> axum::response::Response {
+/// The first response given for an idempotency key, again — if the key is reused with the
+/// same request; a different request under a used key is refused (422).
+pub fn replay_or_conflict(
+    stored: StoredResponse,
+    key: &IdempotencyKey,
+) -> Result<axum::response::Response, Problem> {
     use axum::response::IntoResponse;
+    if stored.fingerprint != key.fingerprint {
+        return Err(Problem::unprocessable(
+            "idempotency-key-reused",
+            "this Idempotency-Key was used with a different request",
+        )
+        .at("Idempotency-Key", "header"));
+    }
     let status = StatusCode::from_u16(stored.status as u16).unwrap_or(StatusCode::OK);
-    (
+    Ok((
         status,
         [
             ("content-type", "application/json".to_string()),
@@ -147,7 +158,7 @@ pub fn replay(stored: StoredResponse) -> axum::response::Response {
         ],
         stored.body,
     )
-        .into_response()
+        .into_response())
 }
 
 /// A body read whole, at most `limit` bytes.

@@ -10,7 +10,7 @@ use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
-use super::{idempotency_key, replay, Link, StatusInfo};
+use super::{idempotency_key, replay_or_conflict, Link, StatusInfo};
 use crate::service::app::AppState;
 use crate::service::auth::Station;
 use crate::service::problem::{Json, Problem};
@@ -20,8 +20,7 @@ use crate::service::store::{Inserted, JobStatus, NewJob};
 /// An OGC process list or description.
 #[derive(ToSchema)]
 #[schema(value_type = Object)]
-#[allow(dead_code)]
-pub struct ProcessDocument(Value);
+pub struct ProcessDocument(pub Value);
 
 /// An execute request.
 #[derive(Debug, Deserialize, ToSchema)]
@@ -104,15 +103,7 @@ pub async fn execute(
     let key = idempotency_key(&headers, "execution", fingerprint)?;
     if let Some(key) = &key {
         if let Some(first) = state.store.idempotent_response(&station, key).await? {
-            return if first.fingerprint == key.fingerprint {
-                Ok(replay(first))
-            } else {
-                Err(Problem::unprocessable(
-                    "idempotency-key-reused",
-                    "this Idempotency-Key was used with a different request",
-                )
-                .at("Idempotency-Key", "header"))
-            };
+            return replay_or_conflict(first, key);
         }
     }
     if state
@@ -161,7 +152,9 @@ pub async fn execute(
         .insert_job(&job, key.as_ref(), &location, &body)
         .await?
     {
-        Inserted::Replay(first) => return Ok(replay(first)),
+        Inserted::Replay(first) => {
+            return replay_or_conflict(first, key.as_ref().expect("a replay has a key"))
+        }
         Inserted::New => state.workers.wake(),
     }
     tracing::info!(job = %job.id, process = %job.process, "job queued");
