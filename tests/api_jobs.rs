@@ -150,6 +150,19 @@ async fn upload_execute_poll_results_provenance() {
             .len(),
         0
     );
+    assert_eq!(
+        app.get_json("/jobs?processID=psf").await["jobs"]
+            .as_array()
+            .unwrap()
+            .len(),
+        1
+    );
+    let none = app.get_json("/jobs?processID=restore%20tv&limit=5").await;
+    assert_eq!(none["jobs"].as_array().unwrap().len(), 0);
+    assert_eq!(
+        none["links"][0]["href"],
+        "/jobs?limit=5&offset=0&processID=restore%20tv"
+    );
     let page = app.get_json("/jobs?limit=1").await;
     assert_eq!(page["jobs"].as_array().unwrap().len(), 1);
     assert!(page["links"]

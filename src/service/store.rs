@@ -537,21 +537,22 @@ impl Store {
         .await
     }
 
-    /// A station's jobs, newest first, optionally of one status.
+    /// A station's jobs, newest first, optionally of one status and one process.
     pub async fn list_jobs(
         &self,
         station: &str,
         status: Option<JobStatus>,
+        process: Option<&str>,
         limit: i64,
         offset: i64,
     ) -> Result<Vec<JobRow>, sqlx::Error> {
         sqlx::query_as(&format!(
-            "SELECT {JOB_COLUMNS} FROM jobs WHERE station = ? AND (? IS NULL OR status = ?) \
-             ORDER BY seq DESC LIMIT ? OFFSET ?"
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE station = ?1 AND (?2 IS NULL OR status = ?2) \
+             AND (?3 IS NULL OR process = ?3) ORDER BY seq DESC LIMIT ?4 OFFSET ?5"
         ))
         .bind(station)
         .bind(status.map(JobStatus::as_str))
-        .bind(status.map(JobStatus::as_str))
+        .bind(process)
         .bind(limit)
         .bind(offset)
         .fetch_all(&self.pool)

@@ -41,10 +41,26 @@ pub struct JobList {
 pub struct JobQuery {
     /// Only jobs in this status.
     pub status: Option<String>,
+    /// Only jobs of this process.
+    #[serde(rename = "processID")]
+    #[param(rename = "processID")]
+    pub process_id: Option<String>,
     /// Page size, 1-1000 (default 100).
     pub limit: Option<i64>,
     /// Jobs to skip (newest first).
     pub offset: Option<i64>,
+}
+
+/// Percent-encodes everything but unreserved characters (RFC 3986) for a query value.
+fn percent_encode(v: &str) -> String {
+    v.bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'.' | b'_' | b'~' => {
+                (b as char).to_string()
+            }
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
 }
 
 async fn job_or_404(state: &AppState, station: &str, id: &str) -> Result<JobRow, Problem> {
@@ -87,9 +103,15 @@ pub async fn list(
     }
     let rows = state
         .store
-        .list_jobs(&station, status, limit, offset)
+        .list_jobs(&station, status, q.process_id.as_deref(), limit, offset)
         .await?;
-    let filter = q.status.map(|s| format!("&status={s}")).unwrap_or_default();
+    let mut filter = String::new();
+    if let Some(s) = status {
+        filter.push_str(&format!("&status={}", s.as_str()));
+    }
+    if let Some(p) = &q.process_id {
+        filter.push_str(&format!("&processID={}", percent_encode(p)));
+    }
     let mut links = vec![Link::new(
         format!("/jobs?limit={limit}&offset={offset}{filter}"),
         "self",
