@@ -242,12 +242,20 @@ async fn queued_jobs_can_be_dismissed_and_captures_deleted_only_when_unused() {
     .await;
     assert_problem(app.delete("/jobs/nope").await, StatusCode::NOT_FOUND).await;
 
+    let sha = app.get_json(&format!("/captures/{capture_id}")).await["image"]["sha256"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let image_blob = app.data_dir.join("blobs/sha256").join(&sha[..2]).join(&sha);
+    assert!(image_blob.exists());
     assert_eq!(
         app.delete(&format!("/captures/{capture_id}"))
             .await
             .status(),
         StatusCode::NO_CONTENT
     );
+    // Its blobs go with it (nothing else refers to them).
+    assert!(!image_blob.exists());
     assert_problem(
         app.get(&format!("/captures/{capture_id}")).await,
         StatusCode::NOT_FOUND,

@@ -117,22 +117,25 @@ async fn sweep(state: &AppState, age: Duration) {
         Ok(_) => {}
         Err(e) => tracing::error!("retention: deleting jobs failed: {e}"),
     }
+    collect_blobs(state).await;
+}
+
+/// Deletes the blobs no capture or job result refers to any more (after a retention sweep, a
+/// capture deletion or a dismissal).
+pub async fn collect_blobs(state: &AppState) {
     let _exclusive = state.blob_lock.write().await;
     match state.store.take_unreferenced_blobs().await {
         Ok(hashes) => {
             for h in &hashes {
                 if let Err(e) = state.blobs.remove(h) {
-                    tracing::error!(blob = %h, "retention: deleting a blob failed: {e}");
+                    tracing::error!(blob = %h, "deleting a blob failed: {e}");
                 }
             }
             if !hashes.is_empty() {
-                tracing::info!(
-                    blobs = hashes.len(),
-                    "retention: unreferenced blobs deleted"
-                );
+                tracing::info!(blobs = hashes.len(), "unreferenced blobs deleted");
             }
         }
-        Err(e) => tracing::error!("retention: finding unreferenced blobs failed: {e}"),
+        Err(e) => tracing::error!("finding unreferenced blobs failed: {e}"),
     }
 }
 

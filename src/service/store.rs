@@ -447,7 +447,8 @@ impl Store {
             .await
     }
 
-    /// Deletes a capture no unfinished job uses (its blobs go at the next retention sweep).
+    /// Deletes a capture no unfinished job uses, with its finished jobs (the caller then collects
+    /// the blobs nothing refers to).
     pub async fn delete_capture(
         &self,
         station: &str,

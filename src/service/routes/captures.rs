@@ -16,7 +16,7 @@ use utoipa::ToSchema;
 use super::{idempotency_key, replay_or_conflict, Link};
 use crate::io::formats::{self, Capture};
 use crate::io::image;
-use crate::service::app::AppState;
+use crate::service::app::{collect_blobs, AppState};
 use crate::service::auth::Station;
 use crate::service::blobs::BlobWriter;
 use crate::service::problem::{io_problem, Json, Problem};
@@ -439,7 +439,7 @@ pub async fn get(
 #[utoipa::path(delete, path = "/captures/{id}", tag = "data",
     params(("id" = String, Path, description = "capture id")),
     responses(
-        (status = 204, description = "deleted, with its finished jobs; blobs go at the next retention sweep"),
+        (status = 204, description = "deleted, with its finished jobs and the blobs nothing else uses"),
         (status = 404, body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "an unfinished job uses it", body = Problem, content_type = "application/problem+json"),
     ),
@@ -450,7 +450,10 @@ pub async fn delete(
     Path(id): Path<String>,
 ) -> Result<StatusCode, Problem> {
     match state.store.delete_capture(&station, &id).await? {
-        CaptureDeletion::Deleted => Ok(StatusCode::NO_CONTENT),
+        CaptureDeletion::Deleted => {
+            collect_blobs(&state).await;
+            Ok(StatusCode::NO_CONTENT)
+        }
         CaptureDeletion::NotFound => Err(Problem::not_found("capture", &id)),
         CaptureDeletion::InUse(n) => Err(Problem::new(
             StatusCode::CONFLICT,

@@ -18,7 +18,7 @@ use tokio::io::AsyncReadExt;
 use utoipa::{IntoParams, ToSchema};
 
 use super::{Link, StatusInfo};
-use crate::service::app::AppState;
+use crate::service::app::{collect_blobs, AppState};
 use crate::service::auth::Station;
 use crate::service::problem::{io_problem, Json, Problem, Query};
 use crate::service::store::{JobRow, JobStatus};
@@ -306,6 +306,7 @@ pub async fn dismiss(
         .await?
         .ok_or_else(|| Problem::not_found("job", &id))?;
     state.workers.cancel(&id);
+    collect_blobs(&state).await;
     tracing::info!(job = %id, "job dismissed");
     Ok(Json(StatusInfo::from(&job)))
 }
