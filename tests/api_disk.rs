@@ -1,0 +1,82 @@
+//! A full disk: the data directory on a 4 MB tmpfs. An upload that does not fit is answered with
+//! a 507 problem, nothing half-written is kept, what was stored before stays intact and usable,
+//! and `/readyz` reports the lack of space. Needs root (it mounts a tmpfs), so it is not run by
+//! default: `cargo test --test api_disk -- --ignored`.
+
+mod api_support;
+
+use std::process::Command;
+
+use api_support::{assert_problem, small, spawn_app_in};
+use reqwest::StatusCode;
+use serde_json::json;
+
+/// A tmpfs mounted for the test's life.
+struct Tmpfs(tempfile::TempDir);
+
+impl Tmpfs {
+    fn mount(size: &str) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let ok = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir.path())
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "mounting a tmpfs needs root");
+        Tmpfs(dir)
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(self.0.path()).status();
+    }
+}
+
+#[tokio::test]
+#[ignore = "needs root: mounts a tmpfs"]
+async fn a_full_disk_is_a_507_and_nothing_stored_is_lost() {
+    let fs = Tmpfs::mount("4m");
+    let app = spawn_app_in(fs.0.path(), &["--min-free-bytes", "1000000"]);
+    let f = small();
+    let cal = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+
+    let mut parts = f.parts(json!({"calibration_id": cal}));
+    parts[1].2 = vec![b'1'; 6_000_000];
+    let b = assert_problem(
+        app.upload(parts, None).await,
+        StatusCode::INSUFFICIENT_STORAGE,
+    )
+    .await;
+    assert!(
+        b["detail"].as_str().unwrap().contains("disk is full"),
+        "{b}"
+    );
+    // The partial upload was removed: the space is back and the earlier capture works.
+    assert!(std::fs::read_dir(fs.0.path().join("tmp"))
+        .unwrap()
+        .next()
+        .is_none());
+    assert_eq!(
+        app.get_json(&format!("/captures/{capture}")).await["psd"]["samples"],
+        200
+    );
+    let job = app
+        .job_id("psf", json!({"capture": capture, "grid": 3}))
+        .await;
+    let done = app
+        .wait_final(&job, std::time::Duration::from_secs(60))
+        .await;
+    assert_eq!(done["status"], "successful", "{done}");
+    assert_eq!(app.get("/readyz").await.status(), StatusCode::OK);
+
+    // Below the free-space minimum, /readyz says so.
+    let filler = fs.0.path().join("filler");
+    std::fs::write(&filler, vec![0u8; 3_000_000]).ok();
+    let r = assert_problem(app.get("/readyz").await, StatusCode::SERVICE_UNAVAILABLE).await;
+    assert!(r["detail"].as_str().unwrap().contains("free"), "{r}");
+    std::fs::remove_file(&filler).unwrap();
+    drop(app);
+}
