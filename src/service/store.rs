@@ -181,9 +181,9 @@ pub struct StoredResponse {
 
 /// What an insert guarded by an idempotency key did.
 #[derive(Debug)]
-pub enum Inserted {
+pub enum Inserted<T = ()> {
     /// Stored now.
-    New,
+    New(T),
     /// The key was already used: the first response, not stored again.
     Replay(StoredResponse),
 }
@@ -432,7 +432,7 @@ impl Store {
         .execute(&mut *tx)
         .await?;
         tx.commit().await?;
-        Ok(Inserted::New)
+        Ok(Inserted::New(()))
     }
 
     pub async fn capture(
@@ -497,24 +497,19 @@ impl Store {
 
     // ---- jobs ----
 
-    /// Queues a job (with its idempotency record).
+    /// Queues a job with its idempotency record; `respond` gives the response to record
+    /// (`location`, `body`) from the stored row, and is what a new job returns.
     pub async fn insert_job(
         &self,
         job: &NewJob,
         key: Option<&IdempotencyKey>,
-        location: &str,
-        body: &str,
-    ) -> Result<Inserted, sqlx::Error> {
+        respond: impl FnOnce(&JobRow) -> (String, String),
+    ) -> Result<Inserted<(String, String)>, sqlx::Error> {
         let mut tx = self.pool.begin().await?;
-        if let Some(first) =
-            Self::claim_key(&mut tx, &job.station, key, 201, location, body).await?
-        {
-            tx.rollback().await?;
-            return Ok(Inserted::Replay(first));
-        }
-        sqlx::query(&format!(
+        let row: JobRow = sqlx::query_as(&format!(
             "INSERT INTO jobs (id, station, process, inputs, capture_id, priority, status, \
-             created_at, updated_at) VALUES (?, ?, ?, ?, ?, ?, 'accepted', {NOW}, {NOW})"
+             created_at, updated_at) VALUES (?, ?, ?, ?, ?, ?, 'accepted', {NOW}, {NOW}) \
+             RETURNING {JOB_COLUMNS}"
         ))
         .bind(&job.id)
         .bind(&job.station)
@@ -522,10 +517,17 @@ impl Store {
         .bind(&job.inputs)
         .bind(&job.capture_id)
         .bind(job.priority)
-        .execute(&mut *tx)
+        .fetch_one(&mut *tx)
         .await?;
+        let (location, body) = respond(&row);
+        if let Some(first) =
+            Self::claim_key(&mut tx, &job.station, key, 201, &location, &body).await?
+        {
+            tx.rollback().await?;
+            return Ok(Inserted::Replay(first));
+        }
         tx.commit().await?;
-        Ok(Inserted::New)
+        Ok(Inserted::New((location, body)))
     }
 
     pub async fn job(&self, station: &str, id: &str) -> Result<Option<JobRow>, sqlx::Error> {

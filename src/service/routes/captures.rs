@@ -402,7 +402,7 @@ pub async fn create(
         Inserted::Replay(first) => {
             replay_or_conflict(first, key.as_ref().expect("a replay has a key"))
         }
-        Inserted::New => {
+        Inserted::New(()) => {
             tracing::info!(capture = %row.id, station = %station, "capture stored");
             Ok((
                 StatusCode::CREATED,

@@ -15,7 +15,7 @@ use crate::service::app::AppState;
 use crate::service::auth::Station;
 use crate::service::problem::{Json, Problem};
 use crate::service::processes::{self, ProcessId};
-use crate::service::store::{Inserted, JobStatus, NewJob};
+use crate::service::store::{Inserted, JobRow, NewJob};
 
 /// An OGC process list or description.
 #[derive(ToSchema)]
@@ -120,43 +120,23 @@ pub async fn execute(
     }
     let job = NewJob {
         id: uuid::Uuid::new_v4().to_string(),
-        station: station.clone(),
+        station,
         process: id.clone(),
         inputs: stored_inputs,
         capture_id: inputs.capture.clone(),
         priority: request.priority,
     };
-    let now = state.store.now().await?;
-    let status = StatusInfo::from(&crate::service::store::JobRow {
-        id: job.id.clone(),
-        station,
-        process: id,
-        inputs: job.inputs.clone(),
-        capture_id: job.capture_id.clone(),
-        priority: job.priority,
-        status: JobStatus::Accepted,
-        progress: 0.0,
-        stage: None,
-        message: None,
-        attempts: 0,
-        provenance: None,
-        created_at: now.clone(),
-        started_at: None,
-        finished_at: None,
-        updated_at: now,
-    });
-    let location = format!("/jobs/{}", job.id);
-    let body = serde_json::to_string(&status).expect("status serialises");
-    match state
-        .store
-        .insert_job(&job, key.as_ref(), &location, &body)
-        .await?
-    {
+    let respond = |row: &JobRow| {
+        let body = serde_json::to_string(&StatusInfo::from(row)).expect("status serialises");
+        (format!("/jobs/{}", row.id), body)
+    };
+    let (location, body) = match state.store.insert_job(&job, key.as_ref(), respond).await? {
         Inserted::Replay(first) => {
             return replay_or_conflict(first, key.as_ref().expect("a replay has a key"))
         }
-        Inserted::New => state.workers.wake(),
-    }
+        Inserted::New(response) => response,
+    };
+    state.workers.wake();
     tracing::info!(job = %job.id, process = %job.process, "job queued");
     let mut response = (
         StatusCode::CREATED,
