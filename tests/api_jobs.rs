@@ -400,14 +400,12 @@ async fn a_failed_job_records_a_clear_message_and_the_server_goes_on() {
 
 #[tokio::test]
 async fn higher_priority_jobs_run_first_then_fifo() {
-    let app = spawn_app(&["--workers", "1"]);
-    let big = api_support::fixture(1024, 768, 4000, 40.0);
-    let cal = app.calibration_id(&big.calibration).await;
-    let capture = app.capture_id(&big, json!({"calibration_id": cal})).await;
-    let blocker = app
-        .job_id("psf", json!({"capture": capture, "grid": 64}))
-        .await;
-    app.wait_status(&blocker, "running", WAIT).await;
+    // Queue with no worker, then restart with one: the claim order is the queue's order.
+    let dir = tempfile::tempdir().unwrap();
+    let app = api_support::spawn_app_in(dir.path(), &["--workers", "0"]);
+    let f = small();
+    let cal = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
     let mut queued = Vec::new();
     for priority in [0, 0, 5] {
         let r = app
@@ -424,10 +422,13 @@ async fn higher_priority_jobs_run_first_then_fifo() {
                 .to_string(),
         );
     }
+    drop(app);
+    let app = api_support::spawn_app_in(dir.path(), &["--workers", "1"]);
     let mut started = Vec::new();
     for id in &queued {
         let done = app.wait_final(id, WAIT).await;
         assert_eq!(done["status"], "successful", "{done}");
+        assert_eq!(done["attempts"], 1, "{done}");
         started.push(done["started"].as_str().unwrap().to_string());
     }
     // RFC 3339 UTC strings of one format compare as times.
