@@ -15,7 +15,9 @@ async fn stations_cannot_see_each_others_data() {
     let app = spawn_app_in(dir.path(), &[]);
 
     // No token, a malformed header, an unknown token: 401 problems.
-    let b = assert_problem(app.get("/jobs").await, StatusCode::UNAUTHORIZED).await;
+    let r = app.get("/jobs").await;
+    assert_eq!(r.headers()["www-authenticate"], "Bearer");
+    let b = assert_problem(r, StatusCode::UNAUTHORIZED).await;
     assert_eq!(b["source"], "Authorization");
     let r = app
         .client

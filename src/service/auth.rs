@@ -28,7 +28,11 @@ pub fn new_token() -> String {
 }
 
 fn unauthorized(detail: &str) -> Problem {
-    Problem::new(StatusCode::UNAUTHORIZED, "unauthorized", detail).at("Authorization", "header")
+    Problem {
+        bearer_challenge: true,
+        ..Problem::new(StatusCode::UNAUTHORIZED, "unauthorized", detail)
+            .at("Authorization", "header")
+    }
 }
 
 impl FromRequestParts<AppState> for Station {

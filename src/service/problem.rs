@@ -30,6 +30,9 @@ pub struct Problem {
     /// Line, column, field or sample within `source`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub location: Option<String>,
+    /// Send `WWW-Authenticate: Bearer` (a 401).
+    #[serde(skip)]
+    pub bearer_challenge: bool,
 }
 
 /// The problem type URI of a kind.
@@ -47,6 +50,7 @@ impl Problem {
             detail: detail.into(),
             source: None,
             location: None,
+            bearer_challenge: false,
         }
     }
 
@@ -98,12 +102,18 @@ impl IntoResponse for Problem {
     fn into_response(self) -> Response {
         let status = self.status_code();
         let body = serde_json::to_vec(&self).expect("problem serialises");
-        (
+        let mut response = (
             status,
             [(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON))],
             body,
         )
-            .into_response()
+            .into_response();
+        if self.bearer_challenge {
+            response
+                .headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
+        response
     }
 }
 
