@@ -18,6 +18,46 @@ pub struct Canvas {
 }
 
 impl Canvas {
+    /// A dark canvas for a `frame_width` x `frame_height` frame with `margin` pixels around it.
+    pub fn dark(frame_width: usize, frame_height: usize, margin: usize) -> Self {
+        let (width, height) = (frame_width + 2 * margin, frame_height + 2 * margin);
+        Canvas {
+            width,
+            height,
+            margin,
+            data: vec![0.0; width * height],
+        }
+    }
+
+    /// Adds a Gaussian spot of peak `peak` and width `sigma` centred at frame coordinates
+    /// `center`, integrated over each pixel (so small spots keep their flux), out to 5 sigma.
+    pub fn add_gaussian_spot(&mut self, center: [f64; 2], peak: f64, sigma: f64) {
+        let flux = peak * std::f64::consts::TAU * sigma * sigma;
+        let reach = 5.0 * sigma + 1.0;
+        let m = self.margin as f64;
+        let (cx, cy) = (center[0] + m, center[1] + m);
+        let span = |c: f64, len: usize| {
+            let lo = (c - reach).floor().max(0.0);
+            let hi = (c + reach).ceil().min(len as f64 - 1.0);
+            (lo as usize, hi as usize, lo <= hi)
+        };
+        let ((x0, x1, okx), (y0, y1, oky)) = (span(cx, self.width), span(cy, self.height));
+        if !(okx && oky) {
+            return;
+        }
+        let share = |c: f64, i: usize| {
+            normal_cdf((i as f64 + 0.5 - c) / sigma) - normal_cdf((i as f64 - 0.5 - c) / sigma)
+        };
+        let wx: Vec<f64> = (x0..=x1).map(|i| share(cx, i)).collect();
+        for y in y0..=y1 {
+            let wy = flux * share(cy, y);
+            let row = &mut self.data[y * self.width..][x0..=x1];
+            for (v, w) in row.iter_mut().zip(&wx) {
+                *v += (wy * w) as f32;
+            }
+        }
+    }
+
     /// Bilinear sample at frame coordinates `(x, y)`; zero outside the canvas.
     #[inline]
     pub fn sample(&self, x: f64, y: f64) -> f32 {
@@ -44,6 +84,27 @@ impl Canvas {
             .flat_map(|y| (0..width).map(move |x| (x, y)))
             .map(|(x, y)| self.data[(y + m) * self.width + x + m])
             .collect()
+    }
+}
+
+/// Standard normal cumulative distribution, from the complementary error function of
+/// Numerical Recipes (`erfcc`, fractional error below 1.2e-7).
+pub fn normal_cdf(x: f64) -> f64 {
+    let z = x.abs() / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = -1.26551223
+        + t * (1.00002368
+            + t * (0.37409196
+                + t * (0.09678418
+                    + t * (-0.18628806
+                        + t * (0.27886807
+                            + t * (-1.13520398
+                                + t * (1.48851587 + t * (-0.82215223 + t * 0.17087277))))))));
+    let erfc = t * (-z * z + poly).exp();
+    if x >= 0.0 {
+        1.0 - 0.5 * erfc
+    } else {
+        0.5 * erfc
     }
 }
 

@@ -1,0 +1,620 @@
+//! The scene file (TOML): source, rig, motion and the effects to simulate. Every effect is an
+//! optional table, absent unless named; `docs/scene-format.md` is the reference for every field.
+//!
+//! [`Scene::load`] parses and validates a file; errors name the file and the field (or line and
+//! column for syntax errors). Relative paths in the file are resolved against its folder.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::motion::Term;
+use crate::sensor::calibration::{DEFAULT_L_MM, DEFAULT_RANGE_V, DEFAULT_SUM_VALID_V};
+use crate::{Error, Result};
+
+/// A parsed and validated scene, with the folder its relative paths are resolved against.
+#[derive(Debug, Clone)]
+pub struct LoadedScene {
+    pub scene: Scene,
+    /// Name of the scene file, for error messages and the manifest.
+    pub name: String,
+    pub base_dir: PathBuf,
+}
+
+/// The scene file's top level.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scene {
+    /// Seed of every random draw (starfield, noise); a run is reproducible from the file.
+    #[serde(default)]
+    pub seed: u64,
+    /// Instants the blurred image integrates over (mid-points of equal steps of the exposure).
+    #[serde(default = "default_time_steps")]
+    pub time_steps: usize,
+    /// Canvas margin around the frame in pixels; default: the largest motion of any frame point
+    /// plus the spot widths, so all light that reaches the frame is on the canvas.
+    #[serde(default)]
+    pub margin_px: Option<usize>,
+    pub source: Source,
+    pub rig: Rig,
+    pub motion: MotionSpec,
+    #[serde(default)]
+    pub effects: Effects,
+}
+
+fn default_time_steps() -> usize {
+    500
+}
+
+/// The sharp scene.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Source {
+    /// An image file (PNG or TIFF, gray or RGB, 8/16-bit), centred on the frame and mirrored
+    /// where it does not cover the canvas.
+    Image { path: PathBuf },
+    /// Gaussian stars at uniformly random positions over the canvas, on a dark background.
+    Starfield {
+        count: usize,
+        flux: FluxDistribution,
+        /// Standard deviation of the optical spot in pixels.
+        spot_sigma_px: f64,
+    },
+}
+
+/// Distribution of star fluxes (integrated intensity, full-scale units times pixels).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "distribution", rename_all = "snake_case", deny_unknown_fields)]
+pub enum FluxDistribution {
+    Uniform {
+        min: f64,
+        max: f64,
+    },
+    LogUniform {
+        min: f64,
+        max: f64,
+    },
+    /// `N(> F) ∝ F^-index` between `min` and `max`.
+    PowerLaw {
+        min: f64,
+        max: f64,
+        index: f64,
+    },
+}
+
+/// Camera and PSD plate.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Rig {
+    pub width: usize,
+    pub height: usize,
+    #[serde(default = "default_exposure")]
+    pub exposure_s: f64,
+    #[serde(default = "default_rate")]
+    pub sample_rate_hz: f64,
+    /// Camera bit depth: 8 writes 8-bit PNGs, more writes 16-bit PNGs.
+    #[serde(default = "default_bit_depth")]
+    pub bit_depth: u8,
+    #[serde(rename = "psd")]
+    pub psds: Vec<PsdSpec>,
+}
+
+fn default_exposure() -> f64 {
+    2.0
+}
+fn default_rate() -> f64 {
+    15_000.0
+}
+fn default_bit_depth() -> u8 {
+    8
+}
+
+/// One PSD and the tracking feature (a bright Gaussian spot) imaged onto its centre.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PsdSpec {
+    pub id: String,
+    /// Frame pixel of the sensor centre; the tracking feature starts there.
+    pub position_px: [f64; 2],
+    /// Side of the square active area in image pixels. With `scale_px_per_v` one determines the
+    /// other (`active_area_px = 2 * range_v * scale_px_per_v`: the position range spans the area).
+    #[serde(default)]
+    pub active_area_px: Option<f64>,
+    /// True calibration scale (Eq. A1), pixels per volt.
+    #[serde(default)]
+    pub scale_px_per_v: Option<f64>,
+    /// Mounting misalignment: angle from the sensor's axes to the image axes, degrees.
+    #[serde(default)]
+    pub mounting_angle_deg: f64,
+    #[serde(rename = "L_mm", default = "default_l_mm")]
+    pub l_mm: f64,
+    #[serde(default = "default_range")]
+    pub range_v: f64,
+    #[serde(default = "default_sum_valid")]
+    pub sum_valid_v: [f64; 2],
+    /// Sum output with the whole tracking feature on the sensor and no background.
+    #[serde(default = "default_sum")]
+    pub sum_v: f64,
+    /// Peak intensity of the tracking feature (full scale 1).
+    #[serde(default = "default_feature_peak")]
+    pub feature_peak: f64,
+    #[serde(default = "default_feature_sigma")]
+    pub feature_sigma_px: f64,
+}
+
+fn default_l_mm() -> f64 {
+    DEFAULT_L_MM
+}
+fn default_range() -> f64 {
+    DEFAULT_RANGE_V
+}
+fn default_sum_valid() -> [f64; 2] {
+    DEFAULT_SUM_VALID_V
+}
+fn default_sum() -> f64 {
+    4.0
+}
+fn default_feature_peak() -> f64 {
+    1.0
+}
+fn default_feature_sigma() -> f64 {
+    1.5
+}
+
+/// Active-area side used when neither it nor the scale is given.
+pub const DEFAULT_ACTIVE_AREA_PX: f64 = 64.0;
+
+impl PsdSpec {
+    /// Side of the active area and calibration scale, each derived from the other when missing.
+    pub fn area_and_scale(&self) -> (f64, f64) {
+        match (self.active_area_px, self.scale_px_per_v) {
+            (Some(a), Some(s)) => (a, s),
+            (Some(a), None) => (a, a / (2.0 * self.range_v)),
+            (None, Some(s)) => (2.0 * self.range_v * s, s),
+            (None, None) => (
+                DEFAULT_ACTIVE_AREA_PX,
+                DEFAULT_ACTIVE_AREA_PX / (2.0 * self.range_v),
+            ),
+        }
+    }
+
+    /// Integrated intensity of the tracking feature.
+    pub fn feature_flux(&self) -> f64 {
+        gaussian_flux(self.feature_peak, self.feature_sigma_px)
+    }
+}
+
+/// Integrated intensity of a Gaussian spot of peak `peak` and width `sigma`.
+pub fn gaussian_flux(peak: f64, sigma: f64) -> f64 {
+    peak * std::f64::consts::TAU * sigma * sigma
+}
+
+/// Image motion over the exposure: profiles summed per component, or a trajectory file.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionSpec {
+    /// Centre of rotation and scaling; default the frame centre.
+    #[serde(default)]
+    pub center_px: Option<[f64; 2]>,
+    #[serde(default)]
+    pub translation: Vec<Term<[f64; 2]>>,
+    #[serde(default)]
+    pub rotation_deg: Vec<Term<f64>>,
+    /// Relative scale change: the scale is `1 + sum of terms`.
+    #[serde(default)]
+    pub scale: Vec<Term<f64>>,
+    /// CSV `t,a,b,c,d,e,f` of Eq. (6) maps; excludes the profiles.
+    #[serde(default)]
+    pub trajectory: Option<PathBuf>,
+}
+
+/// The effects, each absent unless named.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Effects {
+    #[serde(default)]
+    pub background: Option<Background>,
+    #[serde(default)]
+    pub read_noise: Option<ReadNoise>,
+    #[serde(default)]
+    pub photon_noise: Option<PhotonNoise>,
+    #[serde(default)]
+    pub psd_noise: Option<PsdNoise>,
+    #[serde(default)]
+    pub spot_leaves_area: Option<SpotLeavesArea>,
+    #[serde(default)]
+    pub crossing: Vec<Crossing>,
+    #[serde(default)]
+    pub saturation: Option<Saturation>,
+    #[serde(default)]
+    pub quantisation: Option<Quantisation>,
+}
+
+/// Uniform background light over image and PSD plate.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Background {
+    /// Intensity per pixel, full scale 1.
+    pub level: f64,
+}
+
+/// Gaussian read noise of the camera.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReadNoise {
+    /// Standard deviation, full scale 1.
+    pub sigma: f64,
+}
+
+/// Poisson photon noise; full scale corresponds to `full_well_e` electrons.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PhotonNoise {
+    pub full_well_e: f64,
+}
+
+/// Gaussian electronic noise on the PSD outputs.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PsdNoise {
+    /// On each position output, volts.
+    pub sigma_v: f64,
+    /// On the sum output, volts; default `sigma_v`.
+    #[serde(default)]
+    pub sum_sigma_v: Option<f64>,
+}
+
+/// The finite active area: light off the sensor is lost (the sum drops) and the reading is the
+/// centroid of what remains (the position runs to the edge, and clamps at the output range).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SpotLeavesArea {
+    /// PSDs affected; default all.
+    #[serde(default)]
+    pub psds: Option<Vec<String>>,
+}
+
+/// A second bright feature in the scene, `offset_px` from a PSD's tracking feature at exposure
+/// start. It moves with the scene; its light counts on the PSD only while it is on the active
+/// area, so the motion can carry it on while the tracked feature moves off (the pathological
+/// case of section 2).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Crossing {
+    pub psd: String,
+    pub offset_px: [f64; 2],
+    /// Peak intensity; default the PSD's `feature_peak`.
+    #[serde(default)]
+    pub peak: Option<f64>,
+    /// Spot width; default the PSD's `feature_sigma_px`.
+    #[serde(default)]
+    pub sigma_px: Option<f64>,
+}
+
+/// The camera saturates at `level` (full scale 1).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Saturation {
+    #[serde(default = "default_saturation")]
+    pub level: f64,
+}
+
+fn default_saturation() -> f64 {
+    1.0
+}
+
+/// Analogue-to-digital quantisation of the camera (`image_bits`, default the rig's bit depth)
+/// and of the PSD outputs (`psd_bits` over the position range; none unless given).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Quantisation {
+    #[serde(default)]
+    pub image_bits: Option<u8>,
+    #[serde(default)]
+    pub psd_bits: Option<u8>,
+}
+
+impl Crossing {
+    /// Peak and width of the crossing feature, with the PSD's feature as default.
+    pub fn spot(&self, psd: &PsdSpec) -> (f64, f64) {
+        (
+            self.peak.unwrap_or(psd.feature_peak),
+            self.sigma_px.unwrap_or(psd.feature_sigma_px),
+        )
+    }
+}
+
+impl LoadedScene {
+    /// Reads, parses and validates a scene file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let name = path.display().to_string();
+        let text =
+            std::fs::read_to_string(path).map_err(|e| Error::io(format!("reading {name}"), e))?;
+        let base_dir = path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from("."));
+        Self::parse(&text, &name, base_dir)
+    }
+
+    /// Parses and validates scene text; `name` labels errors, `base_dir` resolves paths.
+    pub fn parse(text: &str, name: &str, base_dir: PathBuf) -> Result<Self> {
+        let scene: Scene = toml::from_str(text).map_err(|e| {
+            let location = match e.span() {
+                Some(span) => {
+                    let before = &text[..span.start.min(text.len())];
+                    let line = before.matches('\n').count() + 1;
+                    let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+                    format!("line {line}, column {column}")
+                }
+                None => "document".to_string(),
+            };
+            Error::input(name, location, e.message().to_string())
+        })?;
+        scene.validate(name)?;
+        Ok(LoadedScene {
+            scene,
+            name: name.to_string(),
+            base_dir,
+        })
+    }
+
+    /// A path from the scene file, resolved against its folder.
+    pub fn resolve(&self, path: &Path) -> PathBuf {
+        if path.is_absolute() {
+            path.to_path_buf()
+        } else {
+            self.base_dir.join(path)
+        }
+    }
+}
+
+/// Largest frame side the simulator accepts (as the image reader's limit).
+const MAX_SIDE: usize = 32_768;
+/// Largest number of PSD samples in one stream.
+const MAX_SAMPLES: f64 = 50_000_000.0;
+
+impl Scene {
+    /// Checks every value a simulation relies on; the error names the field.
+    pub fn validate(&self, name: &str) -> Result<()> {
+        let bad = |field: String, msg: String| Err(Error::input(name, field, msg));
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        let non_negative = |v: f64| v.is_finite() && v >= 0.0;
+        if self.time_steps == 0 || self.time_steps > 1_000_000 {
+            return bad("time_steps".into(), "must be between 1 and 1,000,000".into());
+        }
+        let rig = &self.rig;
+        if rig.width < 2 || rig.height < 2 || rig.width > MAX_SIDE || rig.height > MAX_SIDE {
+            return bad(
+                "rig.width/rig.height".into(),
+                format!("frame sides must be between 2 and {MAX_SIDE} pixels"),
+            );
+        }
+        if !positive(rig.exposure_s) {
+            return bad("rig.exposure_s".into(), "must be positive".into());
+        }
+        if !positive(rig.sample_rate_hz) {
+            return bad("rig.sample_rate_hz".into(), "must be positive".into());
+        }
+        if rig.exposure_s * rig.sample_rate_hz < 1.0 {
+            return bad(
+                "rig.sample_rate_hz".into(),
+                "the exposure must span at least one sample interval".into(),
+            );
+        }
+        if rig.exposure_s * rig.sample_rate_hz > MAX_SAMPLES {
+            return bad(
+                "rig.sample_rate_hz".into(),
+                format!("exposure x rate exceeds {MAX_SAMPLES} samples"),
+            );
+        }
+        if !(1..=16).contains(&rig.bit_depth) {
+            return bad("rig.bit_depth".into(), "must be between 1 and 16".into());
+        }
+        if rig.psds.is_empty() {
+            return bad("rig.psd".into(), "at least one [[rig.psd]] is needed".into());
+        }
+        for (i, p) in rig.psds.iter().enumerate() {
+            let f = |field: &str| format!("rig.psd[{i}].{field}");
+            if p.id.is_empty() || p.id.contains([',', '.']) {
+                return bad(f("id"), "must be non-empty, without ',' or '.'".into());
+            }
+            if rig.psds[..i].iter().any(|q| q.id == p.id) {
+                return bad(f("id"), format!("'{}' is listed twice", p.id));
+            }
+            if !p.position_px.iter().all(|v| v.is_finite()) {
+                return bad(f("position_px"), "must be finite".into());
+            }
+            for (field, v) in [
+                ("active_area_px", p.active_area_px),
+                ("scale_px_per_v", p.scale_px_per_v),
+            ] {
+                if v.is_some_and(|v| !positive(v)) {
+                    return bad(f(field), "must be positive".into());
+                }
+            }
+            if let (Some(a), Some(s)) = (p.active_area_px, p.scale_px_per_v) {
+                let implied = 2.0 * p.range_v * s;
+                if (a - implied).abs() > 1e-9 * a {
+                    return bad(
+                        f("scale_px_per_v"),
+                        format!("{s} px/V spans {implied} px over the ±{} V range, but active_area_px is {a}; give one of them", p.range_v),
+                    );
+                }
+            }
+            if !p.mounting_angle_deg.is_finite() {
+                return bad(f("mounting_angle_deg"), "must be finite".into());
+            }
+            for (field, v) in [
+                ("L_mm", p.l_mm),
+                ("range_v", p.range_v),
+                ("sum_v", p.sum_v),
+                ("feature_peak", p.feature_peak),
+                ("feature_sigma_px", p.feature_sigma_px),
+            ] {
+                if !positive(v) {
+                    return bad(f(field), "must be positive".into());
+                }
+            }
+            if !(p.sum_valid_v.iter().all(|v| v.is_finite()) && p.sum_valid_v[0] < p.sum_valid_v[1])
+            {
+                return bad(f("sum_valid_v"), "must be an increasing interval".into());
+            }
+        }
+        match &self.source {
+            Source::Image { path } if path.as_os_str().is_empty() => {
+                return bad("source.path".into(), "is empty".into())
+            }
+            Source::Image { .. } => {}
+            Source::Starfield {
+                count,
+                flux,
+                spot_sigma_px,
+            } => {
+                if *count > 10_000_000 {
+                    return bad("source.count".into(), "at most 10,000,000 stars".into());
+                }
+                if !positive(*spot_sigma_px) {
+                    return bad("source.spot_sigma_px".into(), "must be positive".into());
+                }
+                let (min, max, index) = match flux {
+                    FluxDistribution::Uniform { min, max } => (*min, *max, None),
+                    FluxDistribution::LogUniform { min, max } => (*min, *max, None),
+                    FluxDistribution::PowerLaw { min, max, index } => (*min, *max, Some(*index)),
+                };
+                if !(positive(min) && max.is_finite() && min <= max) {
+                    return bad(
+                        "source.flux".into(),
+                        "needs 0 < min <= max, finite".into(),
+                    );
+                }
+                if index.is_some_and(|a| !positive(a)) {
+                    return bad("source.flux.index".into(), "must be positive".into());
+                }
+            }
+        }
+        self.motion.validate(name)?;
+        let e = &self.effects;
+        if let Some(b) = &e.background {
+            if !non_negative(b.level) {
+                return bad("effects.background.level".into(), "must be >= 0".into());
+            }
+        }
+        if let Some(r) = &e.read_noise {
+            if !non_negative(r.sigma) {
+                return bad("effects.read_noise.sigma".into(), "must be >= 0".into());
+            }
+        }
+        if let Some(p) = &e.photon_noise {
+            if !positive(p.full_well_e) || p.full_well_e > 1e12 {
+                return bad(
+                    "effects.photon_noise.full_well_e".into(),
+                    "must be positive and at most 1e12".into(),
+                );
+            }
+        }
+        if let Some(p) = &e.psd_noise {
+            if !non_negative(p.sigma_v) || p.sum_sigma_v.is_some_and(|v| !non_negative(v)) {
+                return bad(
+                    "effects.psd_noise".into(),
+                    "sigma_v and sum_sigma_v must be >= 0".into(),
+                );
+            }
+        }
+        let known = |id: &str| rig.psds.iter().any(|p| p.id == id);
+        if let Some(s) = &e.spot_leaves_area {
+            for (i, id) in s.psds.iter().flatten().enumerate() {
+                if !known(id) {
+                    return bad(
+                        format!("effects.spot_leaves_area.psds[{i}]"),
+                        format!("no PSD '{id}' in [[rig.psd]]"),
+                    );
+                }
+            }
+        }
+        for (i, c) in e.crossing.iter().enumerate() {
+            let f = |field: &str| format!("effects.crossing[{i}].{field}");
+            if !known(&c.psd) {
+                return bad(f("psd"), format!("no PSD '{}' in [[rig.psd]]", c.psd));
+            }
+            if !c.offset_px.iter().all(|v| v.is_finite()) {
+                return bad(f("offset_px"), "must be finite".into());
+            }
+            if c.peak.is_some_and(|v| !positive(v)) || c.sigma_px.is_some_and(|v| !positive(v)) {
+                return bad(f("peak/sigma_px"), "must be positive".into());
+            }
+        }
+        if let Some(s) = &e.saturation {
+            if !positive(s.level) {
+                return bad("effects.saturation.level".into(), "must be positive".into());
+            }
+        }
+        if let Some(q) = &e.quantisation {
+            for (field, v) in [("image_bits", q.image_bits), ("psd_bits", q.psd_bits)] {
+                if v.is_some_and(|b| !(1..=24).contains(&b)) {
+                    return bad(
+                        format!("effects.quantisation.{field}"),
+                        "must be between 1 and 24".into(),
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"
+        [source]
+        kind = "starfield"
+        count = 10
+        spot_sigma_px = 1.0
+        flux = { distribution = "uniform", min = 1.0, max = 2.0 }
+        [rig]
+        width = 32
+        height = 32
+        [[rig.psd]]
+        id = "a"
+        position_px = [8, 8]
+        [motion]
+        translation = [{ kind = "constant_velocity", velocity = [1.0, 0.0] }]
+    "#;
+
+    fn parse(text: &str) -> Result<LoadedScene> {
+        LoadedScene::parse(text, "scene.toml", PathBuf::from("."))
+    }
+
+    #[test]
+    fn minimal_scene_takes_the_documented_defaults() {
+        let s = parse(MINIMAL).unwrap().scene;
+        assert_eq!(s.rig.exposure_s, 2.0);
+        assert_eq!(s.rig.sample_rate_hz, 15_000.0);
+        assert_eq!(s.rig.bit_depth, 8);
+        let p = &s.rig.psds[0];
+        assert_eq!(p.area_and_scale(), (64.0, 3.2));
+        assert!(s.effects.background.is_none() && s.effects.crossing.is_empty());
+    }
+
+    #[test]
+    fn errors_name_the_field_or_line() {
+        let msg = parse(&MINIMAL.replace("count = 10", "count = 10\nbogus = 1"))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("scene.toml") && msg.contains("bogus"), "{msg}");
+        assert!(msg.contains("line 2"), "{msg}");
+        let msg = parse(&MINIMAL.replace("width = 32", "width = 0"))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("rig.width"), "{msg}");
+        let with_effect = format!("{MINIMAL}\n[[effects.crossing]]\npsd = \"zz\"\noffset_px = [1, 1]");
+        let msg = parse(&with_effect).unwrap_err().to_string();
+        assert!(msg.contains("effects.crossing[0].psd") && msg.contains("zz"), "{msg}");
+        let msg = parse(&MINIMAL.replace("[8, 8]", "[8, 8]\nactive_area_px = 10\nscale_px_per_v = 1"))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("rig.psd[0].scale_px_per_v"), "{msg}");
+    }
+}
