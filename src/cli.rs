@@ -29,6 +29,32 @@ pub struct Cli {
 enum Command {
     /// Compute the spatially-variant PSF grid from a PSD stream and calibration.
     Psf(PsfArgs),
+    /// Simulate a scene file (blurred.png, truth.png, psd.csv, calibration.json, capture.json,
+    /// manifest.json), or run a study (`simulate tracking-study --out DIR`).
+    Simulate(SimulateArgs),
+}
+
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+struct SimulateArgs {
+    #[command(subcommand)]
+    study: Option<SimulateStudy>,
+    /// Scene file (TOML; see docs/scene-format.md).
+    #[arg(required = true)]
+    scene: Option<PathBuf>,
+    /// Output directory.
+    #[arg(long, required = true)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Subcommand)]
+enum SimulateStudy {
+    /// PSD tracking error against background level and the skew toward the sensor centre
+    /// (paper Fig. 4 and 5): tracking_study.csv, tracking_paths.csv, tracking_study.png.
+    TrackingStudy {
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 /// The inputs every PSF-based command reads.
@@ -187,11 +213,59 @@ fn run_psf(args: &PsfArgs) -> Result<()> {
     Ok(())
 }
 
+fn run_simulate(args: &SimulateArgs) -> Result<()> {
+    if let Some(SimulateStudy::TrackingStudy { out }) = &args.study {
+        let study = crate::simulate::study::tracking_study();
+        study.write(out)?;
+        for r in &study.levels {
+            eprintln!(
+                "background {:>4.1} %: rms error {:7.2} um, max {:7.2} um, scale {:.4} (formula {:.4})",
+                r.background_pct, r.rms_error_um, r.max_error_um, r.mean_scale, r.predicted_scale
+            );
+        }
+        return Ok(());
+    }
+    let (Some(scene), Some(out)) = (&args.scene, &args.out) else {
+        return Err(Error::input(
+            "command line",
+            "simulate",
+            "give SCENE.toml and --out DIR, or a study",
+        ));
+    };
+    let loaded = crate::simulate::LoadedScene::load(scene)?;
+    let sim = crate::simulate::simulate(&loaded)?;
+    let manifest = crate::simulate::write_outputs(&sim, out)?;
+    eprintln!(
+        "{} x {} frame, {} time steps, {} PSD samples x {} PSDs, blur extent {:.1}-{:.1} px, effects: [{}]",
+        manifest.frame[0],
+        manifest.frame[1],
+        manifest.time_steps,
+        manifest.samples,
+        manifest.psds.len(),
+        manifest.blur_extent.min_px,
+        manifest.blur_extent.max_px,
+        manifest
+            .effects
+            .iter()
+            .map(|e| e.name)
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    eprintln!(
+        "{} of {} PSD samples invalid; wrote {}",
+        manifest.validity.total_invalid(),
+        manifest.samples * manifest.psds.len(),
+        out.display()
+    );
+    Ok(())
+}
+
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Psf(a) => run_psf(a),
+        Command::Simulate(a) => run_simulate(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,10 +6,12 @@
 
 pub mod effects;
 pub mod motion;
+pub mod plot;
 pub mod render;
 pub mod run;
 pub mod scene;
 pub mod starfield;
+pub mod study;
 
 pub use run::{simulate, write_outputs, Simulation};
 pub use scene::LoadedScene;
