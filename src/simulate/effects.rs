@@ -147,7 +147,10 @@ mod tests {
             ..inside
         };
         let (m, c) = sensor_centroid(&[gone], 10.0, 0.0);
-        assert!(m < 1e-12 && c[0] <= 10.0, "the sum drops, the position stays at the edge");
+        assert!(
+            m < 1e-12 && c[0] <= 10.0,
+            "the sum drops, the position stays at the edge"
+        );
         assert_eq!(sensor_centroid(&[], 10.0, 0.0), (0.0, [0.0, 0.0]));
     }
 

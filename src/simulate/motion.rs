@@ -134,18 +134,22 @@ impl<V: TermValue> Term<V> {
 }
 
 fn sum_at<V: TermValue>(terms: &[Term<V>], t: f64) -> V {
-    terms.iter().fold(V::ZERO, |acc, term| acc.plus(&term.at(t)))
+    terms
+        .iter()
+        .fold(V::ZERO, |acc, term| acc.plus(&term.at(t)))
 }
 
 impl MotionSpec {
     /// Checks the terms and that profiles and a trajectory file are not mixed.
     pub fn validate(&self, name: &str) -> Result<()> {
-        if self.center_px.is_some_and(|c| !c.iter().all(|v| v.is_finite())) {
+        if self
+            .center_px
+            .is_some_and(|c| !c.iter().all(|v| v.is_finite()))
+        {
             return Err(Error::input(name, "motion.center_px", "must be finite"));
         }
-        let profiles = !(self.translation.is_empty()
-            && self.rotation_deg.is_empty()
-            && self.scale.is_empty());
+        let profiles =
+            !(self.translation.is_empty() && self.rotation_deg.is_empty() && self.scale.is_empty());
         if profiles && self.trajectory.is_some() {
             return Err(Error::input(
                 name,
@@ -175,7 +179,10 @@ pub enum Motion {
     },
     /// Maps at increasing times, linearly interpolated; the first is at or before 0 and the
     /// table is renormalised so that `M(0) = I`.
-    Table { t: Vec<f64>, maps: Vec<Affine> },
+    Table {
+        t: Vec<f64>,
+        maps: Vec<Affine>,
+    },
 }
 
 impl Motion {
@@ -286,7 +293,9 @@ fn read_trajectory(path: &Path, exposure_s: f64) -> Result<Motion> {
         return Err(Error::input(
             &name,
             "rows",
-            format!("the trajectory must cover the exposure [0, {exposure_s}] s with at least two rows"),
+            format!(
+                "the trajectory must cover the exposure [0, {exposure_s}] s with at least two rows"
+            ),
         ));
     }
     let start_inv = table_at(&t, &maps, 0.0)

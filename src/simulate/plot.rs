@@ -226,7 +226,13 @@ impl Panel {
         chart.text(l as i64, t as i64 - 40, title, 2, BLACK);
         chart.text(l as i64, t as i64 - 16, y_label, 1, BLACK);
         let xw = Chart::text_width(x_label, 1);
-        chart.text(((l + r) / 2.0) as i64 - xw / 2, b as i64 + 24, x_label, 1, BLACK);
+        chart.text(
+            ((l + r) / 2.0) as i64 - xw / 2,
+            b as i64 + 24,
+            x_label,
+            1,
+            BLACK,
+        );
     }
 
     /// A polyline through data points (callers choose ranges that hold the data).

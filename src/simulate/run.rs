@@ -193,7 +193,12 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
             spot_sigma_px,
         } => {
             let mut canvas = Canvas::dark(w, h, margin);
-            let drawn = draw_stars(&canvas, *count, flux, &mut rng(scene.seed, STREAM_STARFIELD));
+            let drawn = draw_stars(
+                &canvas,
+                *count,
+                flux,
+                &mut rng(scene.seed, STREAM_STARFIELD),
+            );
             render_stars(&mut canvas, &drawn, *spot_sigma_px);
             stars = Some(drawn.len());
             vec![canvas]
@@ -377,8 +382,7 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
                     theta_rad: cal.theta_rad,
                     active_area_px: area,
                     feature_flux: spec.feature_flux(),
-                    background_fraction: background
-                        .map(|b| b * area * area / spec.feature_flux()),
+                    background_fraction: background.map(|b| b * area * area / spec.feature_flux()),
                 }
             })
             .collect(),

@@ -381,7 +381,10 @@ impl Scene {
         let positive = |v: f64| v.is_finite() && v > 0.0;
         let non_negative = |v: f64| v.is_finite() && v >= 0.0;
         if self.time_steps == 0 || self.time_steps > 1_000_000 {
-            return bad("time_steps".into(), "must be between 1 and 1,000,000".into());
+            return bad(
+                "time_steps".into(),
+                "must be between 1 and 1,000,000".into(),
+            );
         }
         let rig = &self.rig;
         if rig.width < 2 || rig.height < 2 || rig.width > MAX_SIDE || rig.height > MAX_SIDE {
@@ -412,7 +415,10 @@ impl Scene {
             return bad("rig.bit_depth".into(), "must be between 1 and 16".into());
         }
         if rig.psds.is_empty() {
-            return bad("rig.psd".into(), "at least one [[rig.psd]] is needed".into());
+            return bad(
+                "rig.psd".into(),
+                "at least one [[rig.psd]] is needed".into(),
+            );
         }
         for (i, p) in rig.psds.iter().enumerate() {
             let f = |field: &str| format!("rig.psd[{i}].{field}");
@@ -483,10 +489,7 @@ impl Scene {
                     FluxDistribution::PowerLaw { min, max, index } => (*min, *max, Some(*index)),
                 };
                 if !(positive(min) && max.is_finite() && min <= max) {
-                    return bad(
-                        "source.flux".into(),
-                        "needs 0 < min <= max, finite".into(),
-                    );
+                    return bad("source.flux".into(), "needs 0 < min <= max, finite".into());
                 }
                 if index.is_some_and(|a| !positive(a)) {
                     return bad("source.flux.index".into(), "must be positive".into());
@@ -609,12 +612,17 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(msg.contains("rig.width"), "{msg}");
-        let with_effect = format!("{MINIMAL}\n[[effects.crossing]]\npsd = \"zz\"\noffset_px = [1, 1]");
+        let with_effect =
+            format!("{MINIMAL}\n[[effects.crossing]]\npsd = \"zz\"\noffset_px = [1, 1]");
         let msg = parse(&with_effect).unwrap_err().to_string();
-        assert!(msg.contains("effects.crossing[0].psd") && msg.contains("zz"), "{msg}");
-        let msg = parse(&MINIMAL.replace("[8, 8]", "[8, 8]\nactive_area_px = 10\nscale_px_per_v = 1"))
-            .unwrap_err()
-            .to_string();
+        assert!(
+            msg.contains("effects.crossing[0].psd") && msg.contains("zz"),
+            "{msg}"
+        );
+        let msg =
+            parse(&MINIMAL.replace("[8, 8]", "[8, 8]\nactive_area_px = 10\nscale_px_per_v = 1"))
+                .unwrap_err()
+                .to_string();
         assert!(msg.contains("rig.psd[0].scale_px_per_v"), "{msg}");
     }
 }

@@ -224,11 +224,7 @@ impl TrackingStudy {
                 format!("{pct} %")
             });
         }
-        let entries: Vec<(&str, _)> = names
-            .iter()
-            .map(String::as_str)
-            .zip(colours)
-            .collect();
+        let entries: Vec<(&str, _)> = names.iter().map(String::as_str).zip(colours).collect();
         fig5.legend(&mut chart, &entries);
         chart
     }
