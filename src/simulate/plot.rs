@@ -6,7 +6,6 @@ use crate::io::image::{Image, SampleDepth};
 
 pub type Rgb = [u8; 3];
 pub const BLACK: Rgb = [0, 0, 0];
-pub const GREY: Rgb = [160, 160, 160];
 pub const BLUE: Rgb = [31, 119, 180];
 pub const ORANGE: Rgb = [255, 127, 14];
 pub const RED: Rgb = [214, 39, 40];

@@ -116,6 +116,14 @@ pub struct PsdTruth {
     pub background_fraction: Option<f64>,
 }
 
+/// A crossing feature resolved against its PSD (index into `rig.psds`).
+struct CrossingFeature {
+    psd: usize,
+    pos: [f64; 2],
+    peak: f64,
+    sigma: f64,
+}
+
 /// Runs a scene.
 pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
     let scene = &loaded.scene;
@@ -143,24 +151,122 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
     }
 
     // The sharp scene on a canvas with a margin for light entering the frame.
-    let crossings: Vec<(&PsdSpec, [f64; 2], f64, f64)> = fx
+    let crossings: Vec<CrossingFeature> = fx
         .crossing
         .iter()
         .map(|c| {
-            let psd = rig.psds.iter().find(|p| p.id == c.psd).expect("validated");
-            let (peak, sigma) = c.spot(psd);
-            let pos = [
-                psd.position_px[0] + c.offset_px[0],
-                psd.position_px[1] + c.offset_px[1],
-            ];
-            (psd, pos, peak, sigma)
+            let psd = rig
+                .psds
+                .iter()
+                .position(|p| p.id == c.psd)
+                .expect("validated");
+            let spec = &rig.psds[psd];
+            let (peak, sigma) = c.spot(spec);
+            CrossingFeature {
+                psd,
+                pos: [
+                    spec.position_px[0] + c.offset_px[0],
+                    spec.position_px[1] + c.offset_px[1],
+                ],
+                peak,
+                sigma,
+            }
         })
         .collect();
+    let margin = canvas_margin(loaded, &crossings, &step_maps)?;
+    let (canvases, stars) = scene_canvases(loaded, &crossings, margin)?;
+    let (truth, blurred) = camera(loaded, &canvases, &step_maps);
+    let background = fx.background.as_ref().map(|b| b.level);
+    let depth = if rig.bit_depth > 8 {
+        SampleDepth::U16
+    } else {
+        SampleDepth::U8
+    };
+    let as_image = |channels: Vec<Vec<f32>>| Image {
+        width: w,
+        height: h,
+        channels,
+        depth,
+    };
+
+    // PSDs: the same motion at the full sampling rate.
+    let n = (exposure * rig.sample_rate_hz).round().max(1.0) as usize;
+    let t: Vec<f64> = (0..=n).map(|j| j as f64 * exposure / n as f64).collect();
+    let maps: Vec<Affine> = t.iter().map(|&s| motion.at(s)).collect();
+    let true_cals: Vec<PsdCalibration> = rig.psds.iter().map(true_calibration).collect();
+    let channels = psd_channels(loaded, &crossings, &true_cals, &maps);
+    let stream = PsdStream { t, channels };
+
+    let calibration = measured_calibration(rig.psds.as_slice(), &true_cals, w, h)?;
+    let validity = stream.validity(&calibration).report;
+    let manifest = Manifest {
+        scene: loaded.name.clone(),
+        seed: scene.seed,
+        frame: [w, h],
+        exposure_s: exposure,
+        samples: stream.len(),
+        sample_interval_s: exposure / n as f64,
+        time_steps: steps,
+        margin_px: margin,
+        bit_depth: rig.bit_depth,
+        output_depth: depth,
+        source: serde_json::to_value(&scene.source).expect("source serialises"),
+        stars,
+        motion: if scene.motion.trajectory.is_some() {
+            "trajectory"
+        } else {
+            "profiles"
+        },
+        effects: applied_effects(loaded),
+        blur_extent: blur_extent(&step_maps, motion.at(exposure), w, h),
+        psds: rig
+            .psds
+            .iter()
+            .zip(&true_cals)
+            .map(|(spec, cal)| {
+                let area = spec.area_and_scale().0;
+                PsdTruth {
+                    id: spec.id.clone(),
+                    center_px: cal.center_px,
+                    scale_px_per_v: cal.scale_px_per_v,
+                    theta_rad: cal.theta_rad,
+                    active_area_px: area,
+                    feature_flux: spec.feature_flux(),
+                    background_fraction: background.map(|b| b * area * area / spec.feature_flux()),
+                }
+            })
+            .collect(),
+        validity,
+        clipped_samples: BTreeMap::new(),
+    };
+    Ok(Simulation {
+        blurred: as_image(blurred),
+        truth: as_image(truth),
+        stream,
+        calibration,
+        capture: Capture {
+            exposure_start_s: Some(0.0),
+            exposure_end_s: Some(exposure),
+        },
+        manifest,
+    })
+}
+
+/// The canvas margin: as declared, or the largest motion of any frame point over the time
+/// steps plus five widths of the widest spot; errors when the canvas would be too large.
+fn canvas_margin(
+    loaded: &LoadedScene,
+    crossings: &[CrossingFeature],
+    step_maps: &[Affine],
+) -> Result<usize> {
+    let scene = &loaded.scene;
+    let rig = &scene.rig;
+    let (w, h) = (rig.width, rig.height);
     let widest = rig
         .psds
         .iter()
         .map(|p| p.feature_sigma_px)
-        .chain(crossings.iter().map(|c| c.3))
+        .chain(crossings.iter().map(|c| c.sigma))
         .chain(match &scene.source {
             Source::Starfield { spot_sigma_px, .. } => Some(*spot_sigma_px),
             Source::Image { .. } => None,
@@ -177,13 +283,27 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
             (reach + 5.0 * widest + 2.0).ceil() as usize
         }
     };
-    if (w + 2 * margin).saturating_mul(h + 2 * margin) > MAX_CANVAS_PIXELS {
+    let side = |len: usize| len.saturating_add(margin.saturating_mul(2));
+    if side(w).saturating_mul(side(h)) > MAX_CANVAS_PIXELS {
         return Err(Error::input(
             &loaded.name,
             "margin_px",
             format!("a canvas of {w} x {h} plus a margin of {margin} px exceeds {MAX_CANVAS_PIXELS} pixels: the motion is too large"),
         ));
     }
+    Ok(margin)
+}
+
+/// The sharp scene, one canvas per channel: the source, the tracking features and the crossing
+/// features; also the number of stars drawn for a starfield.
+fn scene_canvases(
+    loaded: &LoadedScene,
+    crossings: &[CrossingFeature],
+    margin: usize,
+) -> Result<(Vec<Canvas>, Option<usize>)> {
+    let scene = &loaded.scene;
+    let rig = &scene.rig;
+    let (w, h) = (rig.width, rig.height);
     let mut stars = None;
     let mut canvases = match &scene.source {
         Source::Image { path } => image_canvases(&loaded.resolve(path), w, h, margin)?,
@@ -208,19 +328,30 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
         for p in &rig.psds {
             canvas.add_gaussian_spot(p.position_px, p.feature_peak, p.feature_sigma_px);
         }
-        for &(_, pos, peak, sigma) in &crossings {
-            canvas.add_gaussian_spot(pos, peak, sigma);
+        for c in crossings {
+            canvas.add_gaussian_spot(c.pos, c.peak, c.sigma);
         }
     }
 
-    // Camera: truth and blurred frame, then the camera effects in the order light meets them.
-    let background = fx.background.as_ref().map(|b| b.level);
+    Ok((canvases, stars))
+}
+
+/// The camera: truth (the scene at exposure start) and blurred frame per channel, then the
+/// camera effects in the order light meets them.
+fn camera(
+    loaded: &LoadedScene,
+    canvases: &[Canvas],
+    step_maps: &[Affine],
+) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+    let scene = &loaded.scene;
+    let (rig, fx) = (&scene.rig, &scene.effects);
+    let (w, h) = (rig.width, rig.height);
     let mut truth: Vec<Vec<f32>> = canvases.iter().map(|c| c.frame(w, h)).collect();
     let mut blurred: Vec<Vec<f32>> = canvases
         .iter()
-        .map(|c| warp_integrate(c, &step_maps, w, h))
+        .map(|c| warp_integrate(c, step_maps, w, h))
         .collect();
-    if let Some(level) = background {
+    if let Some(level) = fx.background.as_ref().map(|b| b.level) {
         for plane in truth.iter_mut().chain(blurred.iter_mut()) {
             plane.iter_mut().for_each(|v| *v += level as f32);
         }
@@ -248,23 +379,20 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
             .iter_mut()
             .for_each(|plane| effects::quantise_image(plane, bits));
     }
-    let depth = if rig.bit_depth > 8 {
-        SampleDepth::U16
-    } else {
-        SampleDepth::U8
-    };
-    let as_image = |channels: Vec<Vec<f32>>| Image {
-        width: w,
-        height: h,
-        channels,
-        depth,
-    };
+    (truth, blurred)
+}
 
-    // PSDs: the same motion at the full sampling rate.
-    let n = (exposure * rig.sample_rate_hz).round().max(1.0) as usize;
-    let t: Vec<f64> = (0..=n).map(|j| j as f64 * exposure / n as f64).collect();
-    let maps: Vec<Affine> = t.iter().map(|&s| motion.at(s)).collect();
-    let true_cals: Vec<PsdCalibration> = rig.psds.iter().map(true_calibration).collect();
+/// The PSD outputs at each sample map: the centroid of the light on each sensor (its feature,
+/// crossing features, background), then PSD noise, quantisation and the output range clamp.
+fn psd_channels(
+    loaded: &LoadedScene,
+    crossings: &[CrossingFeature],
+    true_cals: &[PsdCalibration],
+    maps: &[Affine],
+) -> Vec<PsdChannel> {
+    let scene = &loaded.scene;
+    let (rig, fx) = (&scene.rig, &scene.effects);
+    let background = fx.background.as_ref().map_or(0.0, |b| b.level);
     let leaves = |id: &str| {
         fx.spot_leaves_area
             .as_ref()
@@ -273,8 +401,9 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
     let mut channels: Vec<PsdChannel> = rig
         .psds
         .iter()
-        .zip(&true_cals)
-        .map(|(spec, cal)| {
+        .zip(true_cals)
+        .enumerate()
+        .map(|(k, (spec, cal))| {
             let (area, scale) = spec.area_and_scale();
             let flux = spec.feature_flux();
             let clip = leaves(&spec.id);
@@ -284,16 +413,16 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
             };
             let mine: Vec<_> = crossings
                 .iter()
-                .filter(|c| c.0.id == spec.id)
-                .map(|&(_, pos, peak, sigma)| (pos, gaussian_flux(peak, sigma), sigma))
+                .filter(|c| c.psd == k)
+                .map(|c| (c.pos, gaussian_flux(c.peak, c.sigma), c.sigma))
                 .collect();
             let mut spots = Vec::with_capacity(1 + mine.len());
             let (mut x, mut y, mut sum) = (
-                Vec::with_capacity(t.len()),
-                Vec::with_capacity(t.len()),
-                Vec::with_capacity(t.len()),
+                Vec::with_capacity(maps.len()),
+                Vec::with_capacity(maps.len()),
+                Vec::with_capacity(maps.len()),
             );
-            for m in &maps {
+            for m in maps {
                 spots.clear();
                 spots.push(SensorSpot {
                     pos: to_sensor(m.apply(spec.position_px)),
@@ -307,8 +436,7 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
                     sigma,
                     clipped: true,
                 }));
-                let (mass, c) =
-                    effects::sensor_centroid(&spots, area / 2.0, background.unwrap_or(0.0));
+                let (mass, c) = effects::sensor_centroid(&spots, area / 2.0, background);
                 x.push(c[0] / scale);
                 y.push(c[1] / scale);
                 sum.push(spec.sum_v * mass / flux);
@@ -345,61 +473,7 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
             .chain(ch.y.iter_mut())
             .for_each(|v| *v = v.clamp(-r, r));
     }
-    let stream = PsdStream { t, channels };
-
-    let calibration = measured_calibration(rig.psds.as_slice(), &true_cals, w, h)?;
-    let validity = stream.validity(&calibration).report;
-    let manifest = Manifest {
-        scene: loaded.name.clone(),
-        seed: scene.seed,
-        frame: [w, h],
-        exposure_s: exposure,
-        samples: stream.len(),
-        sample_interval_s: exposure / n as f64,
-        time_steps: steps,
-        margin_px: margin,
-        bit_depth: rig.bit_depth,
-        output_depth: depth,
-        source: serde_json::to_value(&scene.source).expect("source serialises"),
-        stars,
-        motion: if scene.motion.trajectory.is_some() {
-            "trajectory"
-        } else {
-            "profiles"
-        },
-        effects: applied_effects(loaded),
-        blur_extent: blur_extent(&step_maps, w, h),
-        psds: rig
-            .psds
-            .iter()
-            .zip(&true_cals)
-            .map(|(spec, cal)| {
-                let area = spec.area_and_scale().0;
-                PsdTruth {
-                    id: spec.id.clone(),
-                    center_px: cal.center_px,
-                    scale_px_per_v: cal.scale_px_per_v,
-                    theta_rad: cal.theta_rad,
-                    active_area_px: area,
-                    feature_flux: spec.feature_flux(),
-                    background_fraction: background.map(|b| b * area * area / spec.feature_flux()),
-                }
-            })
-            .collect(),
-        validity,
-        clipped_samples: BTreeMap::new(),
-    };
-    Ok(Simulation {
-        blurred: as_image(blurred),
-        truth: as_image(truth),
-        stream,
-        calibration,
-        capture: Capture {
-            exposure_start_s: Some(0.0),
-            exposure_end_s: Some(exposure),
-        },
-        manifest,
-    })
+    channels
 }
 
 /// The image source on one canvas per channel: centred on the frame, mirrored past its edges.
@@ -541,8 +615,9 @@ fn applied_effects(loaded: &LoadedScene) -> Vec<AppliedEffect> {
     out
 }
 
-/// Blur extent over a grid of frame points: the bounding-box diagonal of each point's path.
-fn blur_extent(maps: &[Affine], w: usize, h: usize) -> BlurExtent {
+/// Blur extent over a grid of frame points: the bounding-box diagonal of each point's path
+/// through the time-step maps and the exposure's end (`M(0) = I` is its start).
+fn blur_extent(maps: &[Affine], end: Affine, w: usize, h: usize) -> BlurExtent {
     let axis = |len: usize| -> Vec<f64> {
         (0..EXTENT_GRID)
             .map(|i| i as f64 * (len - 1) as f64 / (EXTENT_GRID - 1) as f64)
@@ -555,7 +630,7 @@ fn blur_extent(maps: &[Affine], w: usize, h: usize) -> BlurExtent {
             gx.iter()
                 .map(|&x| {
                     let (mut lo, mut hi) = ([x, y], [x, y]);
-                    for m in maps {
+                    for m in maps.iter().chain([&end]) {
                         let q = m.apply([x, y]);
                         lo = [lo[0].min(q[0]), lo[1].min(q[1])];
                         hi = [hi[0].max(q[0]), hi[1].max(q[1])];

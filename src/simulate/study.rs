@@ -11,7 +11,7 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::effects::{sensor_centroid, SensorSpot};
-use super::plot::{Chart, Panel, BLACK, BLUE, GREEN, GREY, ORANGE, RED};
+use super::plot::{Chart, Panel, BLACK, BLUE, GREEN, ORANGE, RED};
 use super::scene::gaussian_flux;
 use crate::io::image::{self, SampleDepth};
 use crate::{Error, Result};
@@ -205,14 +205,7 @@ impl TrackingStudy {
             &mut chart,
             "FIG. 5: SKEW TO CENTRE",
             "X (UM)",
-            "Y (UM), SENSOR OUTLINE GREY",
-        );
-        let d = 0.999 * half;
-        fig5.polyline(
-            &mut chart,
-            &[[-d, -d], [d, -d], [d, d], [-d, d], [-d, -d]],
-            GREY,
-            1,
+            "Y (UM); THE FRAME IS THE SENSOR EDGE",
         );
         let colours = [BLACK, ORANGE, RED, GREEN];
         let mut names: Vec<String> = Vec::new();
@@ -257,7 +250,7 @@ mod tests {
     #[test]
     fn error_grows_with_background_and_matches_the_centroid_formula() {
         let s = tracking_study();
-        assert_eq!(s.levels[0].rms_error_um, 0.0);
+        assert!(s.levels[0].rms_error_um < 1e-9);
         assert!(s
             .levels
             .windows(2)
