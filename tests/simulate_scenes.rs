@@ -71,8 +71,26 @@ fn run(extra: &str) -> Simulation {
     simulate(&loaded).expect("scene simulates")
 }
 
-/// Which outputs differ from the base run: (blurred, truth, PSD positions, PSD sums).
-fn differs(base: &Simulation, other: &Simulation) -> (bool, bool, bool, bool) {
+/// Which outputs differ from the base run.
+#[derive(Debug, PartialEq)]
+struct Touched {
+    blurred: bool,
+    truth: bool,
+    positions: bool,
+    sums: bool,
+}
+
+/// `Touched` from flags in the order blurred, truth, PSD positions, PSD sums.
+const fn touched(f: [bool; 4]) -> Touched {
+    Touched {
+        blurred: f[0],
+        truth: f[1],
+        positions: f[2],
+        sums: f[3],
+    }
+}
+
+fn differs(base: &Simulation, other: &Simulation) -> Touched {
     let pos = base
         .stream
         .channels
@@ -90,12 +108,12 @@ fn differs(base: &Simulation, other: &Simulation) -> (bool, bool, bool, bool) {
         base.calibration, other.calibration,
         "no effect touches the calibration"
     );
-    (
-        base.blurred != other.blurred,
-        base.truth != other.truth,
-        pos,
-        sum,
-    )
+    Touched {
+        blurred: base.blurred != other.blurred,
+        truth: base.truth != other.truth,
+        positions: pos,
+        sums: sum,
+    }
 }
 
 #[test]
@@ -128,53 +146,53 @@ fn no_effect_scene_is_noise_free_and_bit_for_bit_deterministic() {
 #[test]
 fn each_effect_changes_only_what_it_touches() {
     let base = run("");
-    // (effect table, name in the manifest, expected (blurred, truth, positions, sums) change)
-    let cases: [(&str, &str, (bool, bool, bool, bool)); 9] = [
+    // (effect table, name in the manifest, outputs it changes)
+    let cases: [(&str, &str, Touched); 9] = [
         (
             "[effects.background]\nlevel = 0.002",
             "background",
-            (true, true, true, true),
+            touched([true, true, true, true]),
         ),
         (
             "[effects.read_noise]\nsigma = 0.01",
             "read_noise",
-            (true, false, false, false),
+            touched([true, false, false, false]),
         ),
         (
             "[effects.photon_noise]\nfull_well_e = 5000",
             "photon_noise",
-            (true, false, false, false),
+            touched([true, false, false, false]),
         ),
         (
             "[effects.psd_noise]\nsigma_v = 0.01",
             "psd_noise",
-            (false, false, true, true),
+            touched([false, false, true, true]),
         ),
         (
             "[effects.spot_leaves_area]",
             "spot_leaves_area",
-            (false, false, true, true),
+            touched([false, false, true, true]),
         ),
         (
             "[[effects.crossing]]\npsd = \"a\"\noffset_px = [20, 4]",
             "crossing",
-            (true, true, true, true),
+            touched([true, true, true, true]),
         ),
         (
             "[effects.saturation]\nlevel = 0.3",
             "saturation",
-            (true, false, false, false),
+            touched([true, false, false, false]),
         ),
         (
             "[effects.quantisation]\nimage_bits = 6",
             "quantisation",
-            (true, false, false, false),
+            touched([true, false, false, false]),
         ),
         // The camera is quantised at its bit depth whenever quantisation is named.
         (
             "[effects.quantisation]\npsd_bits = 12",
             "quantisation",
-            (true, false, true, true),
+            touched([true, false, true, true]),
         ),
     ];
     for (table, name, expect) in cases {
@@ -253,7 +271,7 @@ translation = [
     assert!(invalid_a > 50, "a dropout burst: {invalid_a}");
     // PSD b is not named: ideal tracking, its output clamps at the range but its sum holds.
     assert!(b.sum.as_ref().unwrap().iter().all(|&s| s == 4.0));
-    assert!(b.x.iter().any(|&v| v == 10.0));
+    assert!(b.x.contains(&10.0));
 }
 
 #[test]

@@ -122,8 +122,10 @@ impl<V: TermValue> Term<V> {
                 start_s,
                 duration_s,
             } => {
-                if !(amplitude.finite() && start_s.is_finite())
-                    || !(duration_s.is_finite() && *duration_s > 0.0)
+                if !(amplitude.finite()
+                    && start_s.is_finite()
+                    && duration_s.is_finite()
+                    && *duration_s > 0.0)
                 {
                     return bad("amplitude and start_s must be finite, duration_s positive");
                 }
