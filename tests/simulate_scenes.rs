@@ -485,3 +485,33 @@ fn example_scenes_parse_and_show_their_hard_case() {
     }
     assert!(seen >= 6, "{seen} example scenes");
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+
+    /// Any number in any of these fields gives a simulation or an error, never a panic.
+    #[test]
+    fn odd_numbers_fail_cleanly_or_simulate(
+        field in 0usize..8,
+        value in proptest::sample::select(vec![
+            "0", "-1", "1e308", "-1e308", "nan", "inf", "1e-300", "3", "1e12",
+        ]),
+    ) {
+        let targets = [
+            ("velocity = [6.0, -2.0]", format!("velocity = [{value}, -2.0]")),
+            ("frequency_hz = 4.0", format!("frequency_hz = {value}")),
+            ("active_area_px = 24\nfeature", format!("active_area_px = {value}\nfeature")),
+            ("feature_sigma_px = 1.2", format!("feature_sigma_px = {value}")),
+            ("mounting_angle_deg = 3.0", format!("mounting_angle_deg = {value}")),
+            ("spot_sigma_px = 0.8", format!("spot_sigma_px = {value}")),
+            ("velocity = 1.0", format!("velocity = {value}")),
+            ("exposure_s = 0.5", format!("exposure_s = {value}")),
+        ];
+        let (from, to) = &targets[field];
+        let text = scene_text("[effects.photon_noise]\nfull_well_e = 1000\n[effects.spot_leaves_area]")
+            .replacen(from, to, 1);
+        if let Ok(loaded) = LoadedScene::parse(&text, "p.toml", PathBuf::from(".")) {
+            let _ = simulate(&loaded);
+        }
+    }
+}

@@ -58,10 +58,10 @@ pub fn sensor_centroid(spots: &[SensorSpot], half: f64, background: f64) -> (f64
 pub fn photon_noise(plane: &mut [f32], full_well_e: f64, rng: &mut ChaCha8Rng) {
     for v in plane.iter_mut() {
         let lambda = f64::from(*v).max(0.0) * full_well_e;
-        if lambda > 0.0 {
-            let electrons: f64 = Poisson::new(lambda)
-                .expect("lambda is positive and bounded by validation")
-                .sample(rng);
+        // Beyond the sampler's range (about 1.8e19 electrons) the relative noise is below 1e-9
+        // and the mean is kept.
+        if let Ok(poisson) = Poisson::new(lambda) {
+            let electrons: f64 = poisson.sample(rng);
             *v = (electrons / full_well_e) as f32;
         }
     }

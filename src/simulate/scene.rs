@@ -371,6 +371,16 @@ impl LoadedScene {
 
 /// Largest frame side the simulator accepts (as the image reader's limit).
 const MAX_SIDE: usize = 32_768;
+/// Narrowest spot width in pixels (narrower spots carry no representable flux).
+const MIN_SPOT_SIGMA_PX: f64 = 0.01;
+const SPOT_WIDTH_RULE: &str = "must be a width of at least 0.01 px";
+
+fn spot_width(sigma: f64) -> bool {
+    sigma.is_finite() && sigma >= MIN_SPOT_SIGMA_PX
+}
+
+/// Largest noise standard deviation (full scale, or volts).
+const MAX_NOISE: f64 = 1e6;
 /// Largest number of PSD samples in one stream.
 const MAX_SAMPLES: f64 = 50_000_000.0;
 
@@ -456,11 +466,13 @@ impl Scene {
                 ("range_v", p.range_v),
                 ("sum_v", p.sum_v),
                 ("feature_peak", p.feature_peak),
-                ("feature_sigma_px", p.feature_sigma_px),
             ] {
                 if !positive(v) {
                     return bad(f(field), "must be positive".into());
                 }
+            }
+            if !spot_width(p.feature_sigma_px) {
+                return bad(f("feature_sigma_px"), SPOT_WIDTH_RULE.into());
             }
             if !(p.sum_valid_v.iter().all(|v| v.is_finite()) && p.sum_valid_v[0] < p.sum_valid_v[1])
             {
@@ -480,8 +492,8 @@ impl Scene {
                 if *count > 10_000_000 {
                     return bad("source.count".into(), "at most 10,000,000 stars".into());
                 }
-                if !positive(*spot_sigma_px) {
-                    return bad("source.spot_sigma_px".into(), "must be positive".into());
+                if !spot_width(*spot_sigma_px) {
+                    return bad("source.spot_sigma_px".into(), SPOT_WIDTH_RULE.into());
                 }
                 let (min, max, index) = match flux {
                     FluxDistribution::Uniform { min, max } => (*min, *max, None),
@@ -503,9 +515,13 @@ impl Scene {
                 return bad("effects.background.level".into(), "must be >= 0".into());
             }
         }
+        let noise_level = |v: f64| non_negative(v) && v <= MAX_NOISE;
         if let Some(r) = &e.read_noise {
-            if !non_negative(r.sigma) {
-                return bad("effects.read_noise.sigma".into(), "must be >= 0".into());
+            if !noise_level(r.sigma) {
+                return bad(
+                    "effects.read_noise.sigma".into(),
+                    format!("must be between 0 and {MAX_NOISE}"),
+                );
             }
         }
         if let Some(p) = &e.photon_noise {
@@ -517,10 +533,10 @@ impl Scene {
             }
         }
         if let Some(p) = &e.psd_noise {
-            if !non_negative(p.sigma_v) || p.sum_sigma_v.is_some_and(|v| !non_negative(v)) {
+            if !noise_level(p.sigma_v) || p.sum_sigma_v.is_some_and(|v| !noise_level(v)) {
                 return bad(
                     "effects.psd_noise".into(),
-                    "sigma_v and sum_sigma_v must be >= 0".into(),
+                    format!("sigma_v and sum_sigma_v must be between 0 and {MAX_NOISE}"),
                 );
             }
         }
@@ -543,8 +559,11 @@ impl Scene {
             if !c.offset_px.iter().all(|v| v.is_finite()) {
                 return bad(f("offset_px"), "must be finite".into());
             }
-            if c.peak.is_some_and(|v| !positive(v)) || c.sigma_px.is_some_and(|v| !positive(v)) {
-                return bad(f("peak/sigma_px"), "must be positive".into());
+            if c.peak.is_some_and(|v| !positive(v)) {
+                return bad(f("peak"), "must be positive".into());
+            }
+            if c.sigma_px.is_some_and(|v| !spot_width(v)) {
+                return bad(f("sigma_px"), SPOT_WIDTH_RULE.into());
             }
         }
         if let Some(s) = &e.saturation {
