@@ -44,6 +44,9 @@ pub struct MotionReport {
     pub ill_conditioned: usize,
     /// Instants with no usable PSD, filled by interpolation of their neighbours.
     pub interpolated: usize,
+    /// PSD id -> samples rejected because the position disagreed with the other PSDs by more
+    /// than [`OUTLIER_RESIDUAL_PX`] (a feature crossing the sensor, section 2).
+    pub outliers: BTreeMap<String, usize>,
     pub warnings: Vec<String>,
 }
 
@@ -155,7 +158,7 @@ impl Trajectory {
         }
         let window = [window[0].max(first), window[1].min(last)];
         let validity = stream.validity(calibration);
-        let inst = window_instants(stream, calibration, window, &validity.valid);
+        let mut inst = window_instants(stream, calibration, window, &validity.valid);
         let n = inst.t.len();
         let mut report = MotionReport {
             model: Some(model),
@@ -165,10 +168,25 @@ impl Trajectory {
             validity: validity.report,
             ..Default::default()
         };
+        let ids: Vec<&str> = stream.channels.iter().map(|c| c.id.as_str()).collect();
+        let frame = (
+            calibration.image.width as f64,
+            calibration.image.height as f64,
+        );
+        let (start, reference) =
+            references_and_outliers(&mut inst, model, frame, &ids, &mut report)?;
         let fitted = match composition {
-            Composition::Direct => fit_direct(&inst, model, &mut report)?,
-            Composition::Recursive => fit_recursive(&inst, model, &mut report),
+            Composition::Direct => fit_direct(&inst, start, &reference, model, &mut report),
+            Composition::Recursive => fit_recursive(&inst, start, model, &mut report),
         };
+        if report.ill_conditioned > 0 {
+            report.warnings.push(format!(
+                "{} instants: the valid PSDs are nearly collinear (condition number over {:.0e}); fell back to the {} model",
+                report.ill_conditioned,
+                super::fit::MAX_AFFINE_CONDITION,
+                if model == MotionModel::Rigid { "rigid" } else { "similarity" }
+            ));
+        }
         let transforms = fill_gaps(fitted, &inst.t, &mut report)?;
         Ok(Trajectory {
             t: inst.t,
@@ -273,19 +291,41 @@ fn check_distinct(refs: &[(usize, [f64; 2])]) -> Result<()> {
     Ok(())
 }
 
-/// Direct composition: `M(t_j)` fitted from reference positions to positions at `t_j`. A PSD not
-/// valid at exposure start gets its reference by mapping its first valid position back through
-/// the transform fitted from the others at that instant.
-fn fit_direct(
-    inst: &Instants,
+/// Residual (pixels) above which a PSD's position is taken to disagree with the others at an
+/// instant: far above PSD noise (0.02 px) and the non-rigid part of platform motion, far below
+/// the jump of a feature crossing the sensor (up to twice the sensor size).
+pub const OUTLIER_RESIDUAL_PX: f64 = 3.0;
+
+/// The model with spare degrees of freedom for a consistency test on `n` points: affine from
+/// four, the two-point model (similarity, or rigid when selected) from three.
+fn redundant_fit(model: MotionModel, src: &[[f64; 2]], dst: &[[f64; 2]]) -> Option<Affine> {
+    use crate::geometry::pointfit::{fit_affine, fit_rigid, fit_similarity};
+    match model {
+        MotionModel::Affine if src.len() >= 4 => {
+            fit_affine(src, dst).or_else(|| fit_similarity(src, dst))
+        }
+        MotionModel::Rigid => fit_rigid(src, dst),
+        _ => fit_similarity(src, dst),
+    }
+}
+
+/// Exposure-start reference positions of every PSD, and robust rejection of inconsistent
+/// samples (section 2's pathological crossing feature). Walking the instants, the PSDs with a
+/// reference are fitted with a model that has spare degrees of freedom; while the worst residual
+/// exceeds [`OUTLIER_RESIDUAL_PX`] that sample is rejected and the rest refitted (three or more
+/// PSDs needed). A PSD first valid after exposure start gets its reference by mapping its
+/// position back through the fit of the others. Returns the first instant with a valid PSD
+/// (where `M = I`) and the references.
+fn references_and_outliers(
+    inst: &mut Instants,
     model: MotionModel,
+    frame: (f64, f64),
+    ids: &[&str],
     report: &mut MotionReport,
-) -> Result<Vec<Option<Affine>>> {
+) -> Result<(usize, Vec<Option<[f64; 2]>>)> {
     let channels = inst.pos.len();
     let n = inst.t.len();
-    let mut reference: Vec<Option<[f64; 2]>> = (0..channels).map(|c| inst.pos[c][0]).collect();
-    let start = (0..n).find(|&j| (0..channels).any(|c| inst.pos[c][j].is_some()));
-    let Some(start) = start else {
+    let Some(start) = (0..n).find(|&j| (0..channels).any(|c| inst.pos[c][j].is_some())) else {
         return Err(Error::Motion(
             "no valid PSD sample in the exposure window".into(),
         ));
@@ -295,19 +335,132 @@ fn fit_direct(
             "no PSD is valid at exposure start; the image is registered to t = {:.6} s instead",
             inst.t[start]
         ));
-        for c in 0..channels {
-            reference[c] = inst.pos[c][start];
-        }
     }
+    let mut reference: Vec<Option<[f64; 2]>> = (0..channels).map(|c| inst.pos[c][start]).collect();
     let refs: Vec<(usize, [f64; 2])> = reference
         .iter()
         .enumerate()
         .filter_map(|(c, r)| r.map(|r| (c, r)))
         .collect();
     check_distinct(&refs)?;
-    let mut out = vec![None; n];
-    let (mut src, mut dst) = (Vec::with_capacity(channels), Vec::with_capacity(channels));
+    let (w, h) = frame;
+    // Fit of `members` (all but index `skip`) at instant `j`; `None` if any is invalid there.
+    let fit_members = |members: &[usize],
+                       skip: Option<usize>,
+                       j: usize,
+                       inst: &Instants,
+                       reference: &[Option<[f64; 2]>]| {
+        let mut src = Vec::with_capacity(members.len());
+        let mut dst = Vec::with_capacity(members.len());
+        for (i, &c) in members.iter().enumerate() {
+            if Some(i) != skip {
+                src.push(reference[c]?);
+                dst.push(inst.pos[c][j]?);
+            }
+        }
+        let fit = if src.len() >= 2 {
+            redundant_fit(model, &src, &dst)
+        } else {
+            None
+        };
+        fit.map(|m| (m, src, dst))
+    };
+    let mut members: Vec<usize> = Vec::with_capacity(channels);
+    // PSDs rejected at the previous instant: while the set stays inconsistent they are dropped
+    // first, so a feature that has settled after crossing stays rejected.
+    let mut suspects: Vec<usize> = Vec::new();
     for j in start..n {
+        members.clear();
+        members
+            .extend((0..channels).filter(|&c| reference[c].is_some() && inst.pos[c][j].is_some()));
+        let mut rejected = Vec::new();
+        let fit = loop {
+            let Some((m, src, dst)) = fit_members(&members, None, j, inst, &reference) else {
+                break None;
+            };
+            let consistent = src.iter().zip(&dst).all(|(s, d)| {
+                let p = m.apply(*s);
+                (p[0] - d[0]).hypot(p[1] - d[1]) <= OUTLIER_RESIDUAL_PX
+            });
+            if members.len() < 3 || consistent {
+                break Some(m);
+            }
+            // Which PSD to drop. One bad point bends the fit of every subset that holds it, and
+            // with three PSDs its residual alone cannot tell which it is; but the bad point is
+            // moving fast (a centroid sliding between features) while the platform moves
+            // slowly, so drop the PSD whose exclusion leaves the slowest-changing fit.
+            let drop = members
+                .iter()
+                .position(|c| suspects.contains(c))
+                .unwrap_or_else(|| {
+                    (0..members.len())
+                        .filter_map(|i| {
+                            let now = fit_members(&members, Some(i), j, inst, &reference)?.0;
+                            let before = fit_members(
+                                &members,
+                                Some(i),
+                                j.checked_sub(1)?,
+                                inst,
+                                &reference,
+                            )?
+                            .0;
+                            Some((i, now.max_distance_on_rect(&before, w, h)))
+                        })
+                        .min_by(|a, b| a.1.total_cmp(&b.1))
+                        .map_or(0, |(i, _)| i)
+                });
+            let c = members.remove(drop);
+            inst.pos[c][j] = None;
+            rejected.push(c);
+            let mut count = 1;
+            if !suspects.contains(&c) {
+                // A new outlier: its slide began below the threshold, so reject the samples
+                // before it while they still disagree with the others by more than noise.
+                let others: Vec<usize> = members.clone();
+                for k in (start..j).rev() {
+                    let Some(p) = inst.pos[c][k] else { break };
+                    let Some((m, _, _)) = fit_members(&others, None, k, inst, &reference) else {
+                        break;
+                    };
+                    let q = m.apply(reference[c].expect("member"));
+                    if (q[0] - p[0]).hypot(q[1] - p[1]) <= OUTLIER_RESIDUAL_PX / 30.0 {
+                        break;
+                    }
+                    inst.pos[c][k] = None;
+                    count += 1;
+                }
+            }
+            *report.outliers.entry(ids[c].to_string()).or_default() += count;
+        };
+        suspects = rejected;
+        if let Some(inv) = fit.and_then(|m| m.inverse()) {
+            for c in 0..channels {
+                if let (None, Some(p)) = (reference[c], inst.pos[c][j]) {
+                    reference[c] = Some(inv.apply(p));
+                }
+            }
+        }
+    }
+    for (id, count) in &report.outliers {
+        report.warnings.push(format!(
+            "PSD '{id}': {count} samples disagreed with the other PSDs by more than {OUTLIER_RESIDUAL_PX} px and were rejected (a feature crossing the sensor?)"
+        ));
+    }
+    Ok((start, reference))
+}
+
+/// Direct composition: `M(t_j)` fitted from the reference positions to the positions at `t_j`.
+fn fit_direct(
+    inst: &Instants,
+    start: usize,
+    reference: &[Option<[f64; 2]>],
+    model: MotionModel,
+    report: &mut MotionReport,
+) -> Vec<Option<Affine>> {
+    let channels = inst.pos.len();
+    let mut out = vec![None; inst.t.len()];
+    let (mut src, mut dst) = (Vec::with_capacity(channels), Vec::with_capacity(channels));
+    for j in start..inst.t.len() {
         src.clear();
         dst.clear();
         for c in 0..channels {
@@ -316,20 +469,12 @@ fn fit_direct(
                 dst.push(p);
             }
         }
-        let Some(fit) = fit_instant(model, &src, &dst) else {
-            continue;
-        };
-        record(report, &fit);
-        out[j] = Some(fit.transform);
-        for c in 0..channels {
-            if let (None, Some(p)) = (reference[c], inst.pos[c][j]) {
-                if let Some(inv) = fit.transform.inverse() {
-                    reference[c] = Some(inv.apply(p));
-                }
-            }
+        if let Some(fit) = fit_instant(model, &src, &dst) {
+            record(report, &fit);
+            out[j] = Some(fit.transform);
         }
     }
-    Ok(out)
+    out
 }
 
 /// Recursive composition (the paper): step transforms between consecutive usable instants,
@@ -337,15 +482,13 @@ fn fit_direct(
 /// fitted instant that shares a valid PSD.
 fn fit_recursive(
     inst: &Instants,
+    start: usize,
     model: MotionModel,
     report: &mut MotionReport,
 ) -> Vec<Option<Affine>> {
     let channels = inst.pos.len();
     let n = inst.t.len();
     let mut out = vec![None; n];
-    let Some(start) = (0..n).find(|&j| (0..channels).any(|c| inst.pos[c][j].is_some())) else {
-        return out;
-    };
     out[start] = Some(Affine::IDENTITY);
     let mut prev = start;
     let (mut src, mut dst) = (Vec::with_capacity(channels), Vec::with_capacity(channels));

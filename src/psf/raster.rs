@@ -14,7 +14,8 @@ pub fn kernel_radius(dwell: &[DwellPoint], width: f64, height: f64) -> usize {
         .flat_map(|d| corners.iter().map(move |&p| d.transform.displacement(p)))
         .map(|v| v[0].abs().max(v[1].abs()))
         .fold(0.0, f64::max);
-    max.ceil() as usize + 1
+    // Round-off in the fitted maps must not grow a static PSF.
+    (max - 1e-6).max(0.0).ceil() as usize + 1
 }
 
 /// Writes the PSF of source pixel `p` into `out` (`k * k`, k odd), normalised to sum 1.
