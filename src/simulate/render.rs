@@ -65,7 +65,9 @@ impl Canvas {
         if !(cx >= 0.0 && cy >= 0.0) {
             return 0.0;
         }
-        let (x0, y0) = (cx.floor() as usize, cy.floor() as usize);
+        // Truncation is the floor here (both are non-negative) and, unlike `floor`, needs no
+        // library call on baseline x86-64: this is the simulator's innermost loop.
+        let (x0, y0) = (cx as usize, cy as usize);
         if x0 + 1 >= self.width || y0 + 1 >= self.height {
             return 0.0;
         }
