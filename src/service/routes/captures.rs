@@ -1,6 +1,7 @@
 //! `POST /captures` (multipart `image`, `psd`, `meta`), `GET /captures/{id}` and
 //! `DELETE /captures/{id}`. Parts stream to temporary files (hashed as they arrive, never held in
-//! memory), are validated with the shared readers (`io::formats`, `io::image`), then fsynced into
+//! memory), are validated with the shared readers (`io::formats`, `io::image`; the image is
+//! decoded once, one upload at a time, after its header passed the limits), then fsynced into
 //! the blob store and committed with the capture row before the 201 is sent. A retried upload
 //! with the same `Idempotency-Key` gets the first response back.
 
