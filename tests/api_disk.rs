@@ -1,7 +1,6 @@
 //! A full disk: the data directory on a 4 MB tmpfs. An upload that does not fit is answered with
 //! a 507 problem, nothing half-written is kept, what was stored before stays intact and usable,
-//! and `/readyz` reports the lack of space. Needs root (it mounts a tmpfs), so it is not run by
-//! default: `cargo test --test api_disk -- --ignored`.
+//! and `/readyz` reports the lack of space. Needs root (it mounts a tmpfs): CI runs as root.
 
 mod api_support;
 
@@ -35,7 +34,6 @@ impl Drop for Tmpfs {
 }
 
 #[tokio::test]
-#[ignore = "needs root: mounts a tmpfs"]
 async fn a_full_disk_is_a_507_and_nothing_stored_is_lost() {
     let fs = Tmpfs::mount("4m");
     let app = spawn_app_in(fs.0.path(), &["--min-free-bytes", "1000000"]);

@@ -1,11 +1,12 @@
-//! Service benchmarks (not run by default; they measure, then check the targets):
+//! Service benchmarks: they measure, print, then check the targets.
 //!
-//! `cargo test --release --test api_bench -- --ignored --nocapture --test-threads 1`
+//! `cargo bench --bench service`
 //!
 //! - polling: `GET /jobs/{id}` at 200 requests/s while every worker computes; target p99 < 20 ms.
 //! - upload memory: a 20 MP 16-bit TIFF with a 3 x 30,000-sample stream; target: the server's
 //!   peak resident memory grows by less than 100 MB.
 
+#[path = "../tests/api_support/mod.rs"]
 mod api_support;
 
 use std::time::{Duration, Instant};
@@ -25,8 +26,6 @@ fn status_kb(pid: u32, field: &str) -> u64 {
         .unwrap()
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "benchmark"]
 async fn polling_latency_while_every_worker_is_busy() {
     let app = spawn_app(&["--workers", "2"]);
     let f = fixture(1024, 768, 4000, 40.0);
@@ -74,8 +73,6 @@ async fn polling_latency_while_every_worker_is_busy() {
     assert!(p(0.99) < Duration::from_millis(20), "p99 {:?}", p(0.99));
 }
 
-#[tokio::test]
-#[ignore = "benchmark"]
 async fn upload_memory_of_a_20_mp_16_bit_tiff() {
     let (w, h) = (5472usize, 3648usize);
     let small = fixture(w, h, 2, 0.0);
@@ -139,4 +136,14 @@ async fn upload_memory_of_a_20_mp_16_bit_tiff() {
         peak / 1024
     );
     assert!(grew_mb < 100.0, "memory grew by {grew_mb:.0} MB");
+}
+
+fn main() {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    runtime.block_on(polling_latency_while_every_worker_is_busy());
+    runtime.block_on(upload_memory_of_a_20_mp_16_bit_tiff());
 }
