@@ -227,6 +227,132 @@ fn first_non_finite(image: &Image) -> Option<(usize, usize)> {
         .find_map(|(c, p)| p.iter().position(|v| !v.is_finite()).map(|i| (c, i)))
 }
 
+/// What a file holds, found by decoding it piece by piece.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ImageInfo {
+    pub width: usize,
+    pub height: usize,
+    /// Colour channels kept (1 gray, 3 RGB; alpha is dropped).
+    pub channels: usize,
+    pub depth: SampleDepth,
+}
+
+/// Checks a PNG or TIFF completely (header limits, every row or strip decodes, float samples
+/// finite) while holding only one row or strip in memory, so a large upload can be validated
+/// without the memory of its decoded pixels. Errors are those [`decode_image`] would give.
+pub fn inspect_image<R: std::io::Read + std::io::Seek>(
+    mut reader: R,
+    name: &str,
+    limits: &ImageLimits,
+) -> Result<ImageInfo> {
+    use std::io::SeekFrom;
+    let mut magic = [0u8; 4];
+    let read_err = |e: std::io::Error| Error::io(format!("reading {name}"), e);
+    let got = reader.read(&mut magic).map_err(read_err)?;
+    reader.seek(SeekFrom::Start(0)).map_err(read_err)?;
+    let magic = &magic[..got];
+    if magic.starts_with(b"\x89PNG") {
+        inspect_png(std::io::BufReader::new(reader), name, limits)
+    } else if magic.starts_with(b"II*\0") || magic.starts_with(b"MM\0*") {
+        inspect_tiff(reader, name, limits)
+    } else {
+        Err(img_err(name, "not a PNG or TIFF file"))
+    }
+}
+
+fn inspect_png<R: std::io::BufRead + std::io::Seek>(
+    reader: R,
+    name: &str,
+    limits: &ImageLimits,
+) -> Result<ImageInfo> {
+    let bad = |e: png::DecodingError| img_err(name, format!("corrupt PNG: {e}"));
+    let mut decoder = png::Decoder::new(reader);
+    decoder.set_transformations(png::Transformations::EXPAND);
+    let mut reader = decoder.read_info().map_err(bad)?;
+    let info = reader.info();
+    check_size(name, info.width, info.height, limits)?;
+    let (width, height) = (info.width as usize, info.height as usize);
+    let depth = match info.bit_depth {
+        png::BitDepth::Sixteen => SampleDepth::U16,
+        _ => SampleDepth::U8,
+    };
+    let channels = match info.color_type {
+        png::ColorType::Grayscale | png::ColorType::GrayscaleAlpha => 1,
+        _ => 3,
+    };
+    let mut rows = 0;
+    while reader.next_row().map_err(bad)?.is_some() {
+        rows += 1;
+    }
+    if rows < height {
+        return Err(img_err(
+            name,
+            format!("corrupt PNG: {rows} of {height} rows"),
+        ));
+    }
+    Ok(ImageInfo {
+        width,
+        height,
+        channels,
+        depth,
+    })
+}
+
+fn inspect_tiff<R: std::io::Read + std::io::Seek>(
+    reader: R,
+    name: &str,
+    limits: &ImageLimits,
+) -> Result<ImageInfo> {
+    use tiff::decoder::{ChunkType, Decoder, DecodingResult};
+    use tiff::ColorType;
+    let bad = |e: tiff::TiffError| img_err(name, format!("corrupt or unsupported TIFF: {e}"));
+    let mut decoder = Decoder::new(reader).map_err(bad)?;
+    let (w, h) = decoder.dimensions().map_err(bad)?;
+    check_size(name, w, h, limits)?;
+    let channels = match decoder.colortype().map_err(bad)? {
+        ColorType::Gray(_) | ColorType::GrayA(_) => 1,
+        ColorType::RGB(_) | ColorType::RGBA(_) => 3,
+        other => {
+            return Err(img_err(
+                name,
+                format!("unsupported TIFF colour type {other:?} (gray or RGB only)"),
+            ))
+        }
+    };
+    let chunks = match decoder.get_chunk_type() {
+        ChunkType::Strip => decoder.strip_count(),
+        ChunkType::Tile => decoder.tile_count(),
+    }
+    .map_err(bad)?;
+    let mut depth = SampleDepth::U8;
+    for i in 0..chunks {
+        depth = match decoder.read_chunk(i).map_err(bad)? {
+            DecodingResult::U8(_) => SampleDepth::U8,
+            DecodingResult::U16(_) => SampleDepth::U16,
+            DecodingResult::F32(d) if d.iter().all(|v| v.is_finite()) => SampleDepth::F32,
+            DecodingResult::F64(d) if d.iter().all(|v| v.is_finite()) => SampleDepth::F32,
+            DecodingResult::F32(_) | DecodingResult::F64(_) => {
+                return Err(img_err(
+                    name,
+                    format!("non-finite value in strip or tile {i}"),
+                ))
+            }
+            _ => {
+                return Err(img_err(
+                    name,
+                    "unsupported TIFF sample type (8/16-bit unsigned or 32/64-bit float only)",
+                ))
+            }
+        };
+    }
+    Ok(ImageInfo {
+        width: w as usize,
+        height: h as usize,
+        channels,
+        depth,
+    })
+}
+
 /// Whether a path names a TIFF file (by extension); anything else is written as PNG.
 fn is_tiff(path: &std::path::Path) -> bool {
     matches!(
@@ -406,6 +532,52 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn inspection_agrees_with_decoding_and_finds_the_same_faults() {
+        let limits = ImageLimits::default();
+        for (nch, tiff, depth) in [
+            (1, false, SampleDepth::U16),
+            (3, false, SampleDepth::U8),
+            (1, true, SampleDepth::F32),
+            (3, true, SampleDepth::U16),
+        ] {
+            let (_, bytes) = encode_image(&ramp(nch, depth), tiff, depth, "t").unwrap();
+            let info = inspect_image(Cursor::new(&bytes), "t", &limits).unwrap();
+            let full = decode_image(&bytes, "t", &limits).unwrap();
+            assert_eq!(
+                info,
+                ImageInfo {
+                    width: full.width,
+                    height: full.height,
+                    channels: full.channels.len(),
+                    depth: full.depth
+                }
+            );
+            let truncated = &bytes[..bytes.len() * 2 / 3];
+            assert!(
+                inspect_image(Cursor::new(truncated), "t", &limits).is_err(),
+                "{tiff} {depth:?}"
+            );
+        }
+        let mut nan = ramp(1, SampleDepth::F32);
+        nan.channels[0][3] = f32::INFINITY;
+        let (_, bytes) = encode_image(&nan, true, SampleDepth::F32, "t").unwrap();
+        let msg = inspect_image(Cursor::new(&bytes), "n.tif", &limits)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("n.tif") && msg.contains("non-finite"), "{msg}");
+        let (_, bytes) =
+            encode_image(&ramp(1, SampleDepth::U8), false, SampleDepth::U8, "t").unwrap();
+        let tiny = ImageLimits {
+            max_pixels: 10,
+            max_side: 100,
+        };
+        assert!(inspect_image(Cursor::new(&bytes), "t", &tiny)
+            .unwrap_err()
+            .to_string()
+            .contains("exceeds"));
     }
 
     #[test]

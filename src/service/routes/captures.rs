@@ -1,7 +1,7 @@
 //! `POST /captures` (multipart `image`, `psd`, `meta`), `GET /captures/{id}` and
 //! `DELETE /captures/{id}`. Parts stream to temporary files (hashed as they arrive, never held in
 //! memory), are validated with the shared readers (`io::formats`, `io::image`; the image is
-//! decoded once, one upload at a time, after its header passed the limits), then fsynced into
+//! decoded strip by strip, one upload at a time, after its header passed the limits), then fsynced into
 //! the blob store and committed with the capture row before the 201 is sent. A retried upload
 //! with the same `Idempotency-Key` gets the first response back.
 
@@ -160,8 +160,10 @@ fn check_parts(
             ));
         }
     }
-    let bytes = std::fs::read(image_path).map_err(|e| io_problem("reopening the upload", &e))?;
-    let img = image::decode_image(&bytes, image_name, limits)?;
+    // Decoded strip by strip: an upload's pixels are never all in memory at once.
+    let file =
+        std::fs::File::open(image_path).map_err(|e| io_problem("reopening the upload", &e))?;
+    let img = image::inspect_image(file, image_name, limits)?;
     let want = calibration.image;
     if (img.width, img.height) != (want.width as usize, want.height as usize) {
         return Err(Problem::unprocessable(
