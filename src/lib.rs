@@ -11,9 +11,11 @@ pub mod error;
 pub mod geometry;
 pub mod io;
 pub mod motion;
+pub mod operator;
 pub mod pipeline;
 pub mod progress;
 pub mod psf;
+pub mod restore;
 pub mod sensor;
 pub mod simulate;
 

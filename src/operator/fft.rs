@@ -1,0 +1,197 @@
+//! Planned 2-D real FFTs on small windows, shared by the SV convolution (one window per grid
+//! point, Eq. 15/19) and the circulant preconditioner. Rows are transformed with `realfft`
+//! (real to half spectrum), then columns with `rustfft`; the spectrum is stored transposed,
+//! `[kx][y]`, so the column transforms run on contiguous memory. Rows known to be zero are not
+//! transformed, and the inverse transforms only the rows the caller reads.
+
+use std::sync::Arc;
+
+use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
+use rustfft::num_complex::Complex32;
+use rustfft::{Fft, FftPlanner};
+
+/// Smallest even size `>= n` whose prime factors are 2, 3, 5 and 7 (fast in rustfft).
+pub fn fast_len(n: usize) -> usize {
+    let mut m = n.max(2);
+    loop {
+        if m % 2 == 0 {
+            let mut r = m;
+            for p in [2, 3, 5, 7] {
+                while r % p == 0 {
+                    r /= p;
+                }
+            }
+            if r == 1 {
+                return m;
+            }
+        }
+        m += 1;
+    }
+}
+
+/// A planned `nx` x `ny` real 2-D transform (unnormalised in both directions).
+pub struct Fft2 {
+    pub nx: usize,
+    pub ny: usize,
+    r2c: Arc<dyn RealToComplex<f32>>,
+    c2r: Arc<dyn ComplexToReal<f32>>,
+    fwd: Arc<dyn Fft<f32>>,
+    inv: Arc<dyn Fft<f32>>,
+}
+
+/// Per-thread buffers for [`Fft2`]; grown on demand so one set serves windows of any size.
+#[derive(Default)]
+pub struct Work {
+    pub spec: Vec<Complex32>,
+    row: Vec<f32>,
+    rowc: Vec<Complex32>,
+    real_scratch: Vec<Complex32>,
+    col_scratch: Vec<Complex32>,
+}
+
+/// Plans shared across windows of equal size.
+pub struct Planner {
+    real: RealFftPlanner<f32>,
+    complex: FftPlanner<f32>,
+    cache: Vec<Arc<Fft2>>,
+}
+
+impl Default for Planner {
+    fn default() -> Self {
+        Planner {
+            real: RealFftPlanner::new(),
+            complex: FftPlanner::new(),
+            cache: Vec::new(),
+        }
+    }
+}
+
+impl Planner {
+    pub fn plan(&mut self, nx: usize, ny: usize) -> Arc<Fft2> {
+        if let Some(p) = self.cache.iter().find(|p| p.nx == nx && p.ny == ny) {
+            return p.clone();
+        }
+        let p = Arc::new(Fft2 {
+            nx,
+            ny,
+            r2c: self.real.plan_fft_forward(nx),
+            c2r: self.real.plan_fft_inverse(nx),
+            fwd: self.complex.plan_fft_forward(ny),
+            inv: self.complex.plan_fft_inverse(ny),
+        });
+        self.cache.push(p.clone());
+        p
+    }
+}
+
+impl Fft2 {
+    /// Columns of the half spectrum.
+    pub fn ncx(&self) -> usize {
+        self.nx / 2 + 1
+    }
+
+    /// Complex values of one spectrum.
+    pub fn spectrum_len(&self) -> usize {
+        self.ncx() * self.ny
+    }
+
+    fn prepare(&self, work: &mut Work) {
+        work.spec.resize(self.spectrum_len(), Complex32::new(0.0, 0.0));
+        work.row.resize(self.nx, 0.0);
+        work.rowc.resize(self.ncx(), Complex32::new(0.0, 0.0));
+        let real = self
+            .r2c
+            .get_scratch_len()
+            .max(self.c2r.get_scratch_len());
+        work.real_scratch.resize(real, Complex32::new(0.0, 0.0));
+        let col = self
+            .fwd
+            .get_inplace_scratch_len()
+            .max(self.inv.get_inplace_scratch_len());
+        work.col_scratch.resize(col, Complex32::new(0.0, 0.0));
+    }
+
+    /// Forward transform into `work.spec` (`[kx][y]`). `fill(y, row)` writes row `y` (length
+    /// `nx`, zeroed beforehand) and returns false if the row is all zero.
+    pub fn forward(&self, work: &mut Work, mut fill: impl FnMut(usize, &mut [f32]) -> bool) {
+        self.prepare(work);
+        let (ny, ncx) = (self.ny, self.ncx());
+        for y in 0..ny {
+            work.row.iter_mut().for_each(|v| *v = 0.0);
+            if fill(y, &mut work.row) {
+                self.r2c
+                    .process_with_scratch(&mut work.row, &mut work.rowc, &mut work.real_scratch)
+                    .expect("buffer lengths come from the plan");
+                for kx in 0..ncx {
+                    work.spec[kx * ny + y] = work.rowc[kx];
+                }
+            } else {
+                for kx in 0..ncx {
+                    work.spec[kx * ny + y] = Complex32::new(0.0, 0.0);
+                }
+            }
+        }
+        self.fwd
+            .process_with_scratch(&mut work.spec, &mut work.col_scratch);
+    }
+
+    /// Inverse transform of `work.spec` (destroyed); `read(y, row)` receives each requested row
+    /// `y` of `rows` (real, length `nx`).
+    pub fn inverse(
+        &self,
+        work: &mut Work,
+        rows: impl Iterator<Item = usize>,
+        mut read: impl FnMut(usize, &[f32]),
+    ) {
+        let (ny, ncx) = (self.ny, self.ncx());
+        self.inv
+            .process_with_scratch(&mut work.spec, &mut work.col_scratch);
+        for y in rows {
+            for kx in 0..ncx {
+                work.rowc[kx] = work.spec[kx * ny + y];
+            }
+            // The DC (and Nyquist) column of a real signal's row transform is real; rounding
+            // leaves a tiny imaginary part that realfft would reject.
+            work.rowc[0].im = 0.0;
+            if self.nx % 2 == 0 {
+                work.rowc[ncx - 1].im = 0.0;
+            }
+            self.c2r
+                .process_with_scratch(&mut work.rowc, &mut work.row, &mut work.real_scratch)
+                .expect("buffer lengths come from the plan");
+            read(y, &work.row);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_len_is_even_and_smooth() {
+        assert_eq!(fast_len(1), 2);
+        assert_eq!(fast_len(97), 98);
+        assert_eq!(fast_len(101), 108);
+        assert_eq!(fast_len(128), 128);
+    }
+
+    #[test]
+    fn forward_then_inverse_is_identity_times_size() {
+        let mut planner = Planner::default();
+        let f = planner.plan(10, 6);
+        let data: Vec<f32> = (0..60).map(|i| ((i * 37) % 11) as f32 - 5.0).collect();
+        let mut work = Work::default();
+        f.forward(&mut work, |y, row| {
+            row.copy_from_slice(&data[y * 10..(y + 1) * 10]);
+            true
+        });
+        let mut back = vec![0.0f32; 60];
+        f.inverse(&mut work, 0..6, |y, row| {
+            back[y * 10..(y + 1) * 10].copy_from_slice(row)
+        });
+        for (a, b) in data.iter().zip(&back) {
+            assert!((a * 60.0 - b).abs() < 1e-3, "{a} {b}");
+        }
+    }
+}

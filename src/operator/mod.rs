@@ -1,0 +1,47 @@
+//! Linear operators the solvers work with: the one [`LinearOperator`] trait (apply and adjoint),
+//! the spatially-variant blur `H` of Eq. (15) with its adjoint Eq. (19) (`sv_conv`), the image
+//! gradient of the TV term (`gradient`), and the [`dot_test`] every operator is checked with.
+
+mod fft;
+pub mod gradient;
+pub mod sv_conv;
+
+pub use fft::fast_len;
+pub(crate) use fft::{Fft2, Planner, Work};
+pub use gradient::Gradient;
+pub use sv_conv::{Boundary, SvConv};
+
+use rand::{Rng, SeedableRng};
+
+/// A linear map from `domain_len()` to `range_len()` values (f32, row-major images).
+pub trait LinearOperator: Sync {
+    fn domain_len(&self) -> usize;
+    fn range_len(&self) -> usize;
+    /// `y = A x` (`y` is overwritten).
+    fn apply(&self, x: &[f32], y: &mut [f32]);
+    /// `x = A* y` (`x` is overwritten).
+    fn adjoint(&self, y: &[f32], x: &mut [f32]);
+}
+
+/// Dot product accumulated in f64.
+pub fn dot(a: &[f32], b: &[f32]) -> f64 {
+    a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum()
+}
+
+/// The adjoint test `<A x, y> = <x, A* y>` on uniform random `x`, `y` in [-1, 1] from `seed`;
+/// returns the relative mismatch `|<Ax,y> - <x,A*y>| / max(|<Ax,y>|, |<x,A*y>|)`.
+pub fn dot_test(op: &dyn LinearOperator, seed: u64) -> f64 {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let x: Vec<f32> = (0..op.domain_len())
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let y: Vec<f32> = (0..op.range_len())
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let mut ax = vec![0.0; op.range_len()];
+    let mut aty = vec![0.0; op.domain_len()];
+    op.apply(&x, &mut ax);
+    op.adjoint(&y, &mut aty);
+    let (l, r) = (dot(&ax, &y), dot(&x, &aty));
+    (l - r).abs() / l.abs().max(r.abs()).max(f64::MIN_POSITIVE)
+}

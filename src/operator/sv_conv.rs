@@ -1,0 +1,520 @@
+//! The spatially-variant blur over the bilinear PSF grid: `H u = sum_i h_i * (alpha_i u)`,
+//! Eq. (15), and its adjoint `H* z = sum_i alpha_i (z correlated with h_i)`, Eq. (19).
+//!
+//! Each grid point is handled on its own window: the support of its alpha_i (the four grid
+//! cells around it) for the source side, that window grown by the PSF radius for the observed
+//! side. The window is transformed with a 2-D FFT sized to hold the full linear convolution (no
+//! wrap-around reaches the pixels read), multiplied by the grid PSF's spectrum, which is
+//! computed once when the operator is built, and transformed back. Windows run in parallel
+//! (rayon); a second parallel pass sums the overlapping window results row by row, so results
+//! are deterministic. The weights alpha_i are separable (Eq. 11: products of 1-D hat
+//! functions), so each window keeps two short weight vectors rather than an image.
+//!
+//! Boundaries ([`Boundary`]): the observed frame holds light from scene points outside it. With
+//! [`Boundary::Enlarged`] (the restoration default) the unknown image `u` lives on the frame
+//! grown by the PSF radius on every side, `H` maps it onto the frame, and the solvers crop the
+//! estimate afterwards; light entering from outside is then explained by the margin instead of
+//! ringing at the frame edge. Outside the grid the PSFs of the nearest grid points are used
+//! (the weights are clamped). [`Boundary::Frame`] keeps `u` on the frame itself with zero
+//! outside: the forward model of a sharp frame (the `blur` command).
+
+use std::sync::Mutex;
+
+use rayon::prelude::*;
+use rustfft::num_complex::Complex32;
+use serde::{Deserialize, Serialize};
+
+use super::{Fft2, LinearOperator, Planner, Work};
+use crate::psf::PsfGrid;
+
+/// Where the unknown image lives relative to the observed frame.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Boundary {
+    /// `u` on the frame enlarged by the PSF radius (no ringing at the frame edge).
+    #[default]
+    Enlarged,
+    /// `u` on the frame, zero outside.
+    Frame,
+}
+
+/// One grid point's window.
+struct Window {
+    /// Source window in domain pixels: `[sx0, sx0 + sw) x [sy0, sy0 + sh)`.
+    sx0: usize,
+    sy0: usize,
+    sw: usize,
+    sh: usize,
+    /// 1-D weights over the source window (alpha_i = wx[x] * wy[y]).
+    wx: Vec<f32>,
+    wy: Vec<f32>,
+    /// Observed window in frame pixels (clipped to the frame).
+    ox0: usize,
+    oy0: usize,
+    ow: usize,
+    oh: usize,
+    fft: std::sync::Arc<Fft2>,
+    /// Spectrum of the grid PSF, `[kx][y]`, divided by `nx * ny`.
+    spectrum: Vec<Complex32>,
+}
+
+/// `H` of Eq. (15) from a PSF grid, for a given [`Boundary`].
+pub struct SvConv {
+    width: usize,
+    height: usize,
+    pad: usize,
+    dw: usize,
+    dh: usize,
+    windows: Vec<Window>,
+    /// One result buffer per window, reused by every application.
+    buffers: Mutex<Vec<Vec<f32>>>,
+}
+
+/// The 1-D bilinear hat weight of node `j` of `nodes` at `v`, constant beyond the end nodes
+/// (Eq. 10-11 factorised; the same clamping as [`PsfGrid::weights_at`]).
+fn hat(nodes: &[f64], j: usize, v: f64) -> f64 {
+    let n = nodes.len();
+    if n == 1 {
+        return 1.0;
+    }
+    if v <= nodes[0] {
+        return f64::from(j == 0);
+    }
+    if v >= nodes[n - 1] {
+        return f64::from(j == n - 1);
+    }
+    let cell = nodes.partition_point(|&g| g <= v).clamp(1, n - 1) - 1;
+    let t = (v - nodes[cell]) / (nodes[cell + 1] - nodes[cell]);
+    if j == cell {
+        1.0 - t
+    } else if j == cell + 1 {
+        t
+    } else {
+        0.0
+    }
+}
+
+/// Source interval `[lo, hi)` (domain pixels, domain length `len`) where node `j`'s hat weight
+/// can be non-zero, and the weights over it.
+fn support(nodes: &[f64], j: usize, pad: usize, len: usize) -> (usize, Vec<f32>) {
+    let n = nodes.len();
+    let lo = if j == 0 {
+        0
+    } else {
+        ((nodes[j - 1].floor() + pad as f64).max(0.0) as usize).min(len)
+    };
+    let hi = if j + 1 >= n {
+        len
+    } else {
+        ((nodes[j + 1].ceil() + pad as f64 + 1.0).max(0.0) as usize).min(len)
+    };
+    let w = (lo..hi)
+        .map(|d| hat(nodes, j, d as f64 - pad as f64) as f32)
+        .collect();
+    (lo, w)
+}
+
+/// Clips the interval `[a, b)` (signed) to `[0, len)`; returns (start, length).
+fn clip(a: isize, b: isize, len: usize) -> (usize, usize) {
+    let lo = a.max(0) as usize;
+    let hi = (b.max(0) as usize).min(len);
+    (lo.min(hi), hi.saturating_sub(lo))
+}
+
+impl SvConv {
+    /// Builds the operator: plans every window's FFT and computes the grid PSFs' spectra.
+    pub fn new(grid: &PsfGrid, boundary: Boundary) -> Self {
+        let r = grid.radius();
+        let pad = match boundary {
+            Boundary::Enlarged => r,
+            Boundary::Frame => 0,
+        };
+        let (width, height) = (grid.width, grid.height);
+        let (dw, dh) = (width + 2 * pad, height + 2 * pad);
+        let k = grid.k;
+        let mut planner = Planner::default();
+        let mut windows = Vec::with_capacity(grid.gx() * grid.gy());
+        for iy in 0..grid.gy() {
+            let (sy0, wy) = support(&grid.grid_y, iy, pad, dh);
+            for ix in 0..grid.gx() {
+                let (sx0, wx) = support(&grid.grid_x, ix, pad, dw);
+                let (sw, sh) = (wx.len(), wy.len());
+                let (ox0, ow) = clip(
+                    sx0 as isize - (r + pad) as isize,
+                    (sx0 + sw + r) as isize - pad as isize,
+                    width,
+                );
+                let (oy0, oh) = clip(
+                    sy0 as isize - (r + pad) as isize,
+                    (sy0 + sh + r) as isize - pad as isize,
+                    height,
+                );
+                let fft = planner.plan(super::fast_len(sw + k - 1), super::fast_len(sh + k - 1));
+                let (nx, ny) = (fft.nx, fft.ny);
+                let kernel = grid.kernel(iy, ix);
+                let scale = 1.0 / (nx * ny) as f32;
+                let mut work = Work::default();
+                // Kernel offset (dx, dy) at index (dx mod nx, dy mod ny).
+                fft.forward(&mut work, |y, row| {
+                    let dy = if y <= r { y as isize } else { y as isize - ny as isize };
+                    if dy.unsigned_abs() > r {
+                        return false;
+                    }
+                    let krow = &kernel[(dy + r as isize) as usize * k..][..k];
+                    for (kx, &v) in krow.iter().enumerate() {
+                        let dx = kx as isize - r as isize;
+                        row[dx.rem_euclid(nx as isize) as usize] = v * scale;
+                    }
+                    true
+                });
+                windows.push(Window {
+                    sx0,
+                    sy0,
+                    sw,
+                    sh,
+                    wx,
+                    wy: wy.clone(),
+                    ox0,
+                    oy0,
+                    ow,
+                    oh,
+                    fft,
+                    spectrum: work.spec,
+                });
+            }
+        }
+        let buffers = windows
+            .iter()
+            .map(|w| vec![0.0f32; (w.ow * w.oh).max(w.sw * w.sh)])
+            .collect();
+        SvConv {
+            width,
+            height,
+            pad,
+            dw,
+            dh,
+            windows,
+            buffers: Mutex::new(buffers),
+        }
+    }
+
+    /// Size of the domain (the estimate `u`): the frame grown by the boundary margin.
+    pub fn domain_size(&self) -> (usize, usize) {
+        (self.dw, self.dh)
+    }
+
+    /// Margin between the domain and the frame on each side.
+    pub fn pad(&self) -> usize {
+        self.pad
+    }
+
+    /// Frame size (the range).
+    pub fn frame_size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    /// Bytes held by the precomputed spectra and window buffers.
+    pub fn memory_bytes(&self) -> usize {
+        let spectra: usize = self.windows.iter().map(|w| w.spectrum.len() * 8).sum();
+        let buffers: usize = self
+            .buffers
+            .lock()
+            .map(|b| b.iter().map(|v| v.len() * 4).sum())
+            .unwrap_or(0);
+        spectra + buffers
+    }
+
+    /// Crops a domain image to the frame.
+    pub fn crop(&self, u: &[f32]) -> Vec<f32> {
+        let p = self.pad;
+        (0..self.height)
+            .flat_map(|y| u[(y + p) * self.dw + p..][..self.width].iter().copied())
+            .collect()
+    }
+
+    /// Extends a frame image onto the domain by repeating its edge pixels.
+    pub fn extend(&self, z: &[f32]) -> Vec<f32> {
+        let p = self.pad as isize;
+        let (w, h) = (self.width as isize, self.height as isize);
+        let mut u = Vec::with_capacity(self.dw * self.dh);
+        for y in 0..self.dh as isize {
+            let sy = (y - p).clamp(0, h - 1);
+            for x in 0..self.dw as isize {
+                let sx = (x - p).clamp(0, w - 1);
+                u.push(z[(sy * w + sx) as usize]);
+            }
+        }
+        u
+    }
+
+    /// One window of Eq. (15): `h_i * (alpha_i u)` on the observed window, into `out`.
+    fn apply_window(&self, win: &Window, u: &[f32], out: &mut [f32], work: &mut Work) {
+        let (nx, ny) = (win.fft.nx, win.fft.ny);
+        win.fft.forward(work, |y, row| {
+            if y >= win.sh {
+                return false;
+            }
+            let wy = win.wy[y];
+            if wy == 0.0 {
+                return false;
+            }
+            let src = &u[(win.sy0 + y) * self.dw + win.sx0..][..win.sw];
+            for ((o, &s), &wx) in row.iter_mut().zip(src).zip(&win.wx) {
+                *o = s * wx * wy;
+            }
+            true
+        });
+        work.spec
+            .iter_mut()
+            .zip(&win.spectrum)
+            .for_each(|(a, b)| *a *= b);
+        let base_y = win.oy0 as isize + self.pad as isize - win.sy0 as isize;
+        let base_x = win.ox0 as isize + self.pad as isize - win.sx0 as isize;
+        let rows = (0..win.oh).map(|j| (base_y + j as isize).rem_euclid(ny as isize) as usize);
+        let mut j = 0;
+        win.fft.inverse(work, rows, |_, row| {
+            let dst = &mut out[j * win.ow..(j + 1) * win.ow];
+            for (i, d) in dst.iter_mut().enumerate() {
+                *d = row[(base_x + i as isize).rem_euclid(nx as isize) as usize];
+            }
+            j += 1;
+        });
+    }
+
+    /// One window of Eq. (19): `alpha_i (z correlated with h_i)` on the source window.
+    fn adjoint_window(&self, win: &Window, z: &[f32], out: &mut [f32], work: &mut Work) {
+        let (nx, ny) = (win.fft.nx, win.fft.ny);
+        let base_y = win.oy0 as isize + self.pad as isize - win.sy0 as isize;
+        let base_x = win.ox0 as isize + self.pad as isize - win.sx0 as isize;
+        win.fft.forward(work, |y, row| {
+            // Local row y holds observed row j with (base_y + j) mod ny == y.
+            let j = (y as isize - base_y).rem_euclid(ny as isize) as usize;
+            if j >= win.oh {
+                return false;
+            }
+            let src = &z[(win.oy0 + j) * self.width + win.ox0..][..win.ow];
+            for (i, &v) in src.iter().enumerate() {
+                row[(base_x + i as isize).rem_euclid(nx as isize) as usize] = v;
+            }
+            true
+        });
+        work.spec
+            .iter_mut()
+            .zip(&win.spectrum)
+            .for_each(|(a, b)| *a *= b.conj());
+        win.fft.inverse(work, 0..win.sh, |y, row| {
+            let wy = win.wy[y];
+            let dst = &mut out[y * win.sw..(y + 1) * win.sw];
+            for ((d, &v), &wx) in dst.iter_mut().zip(row).zip(&win.wx) {
+                *d = v * wx * wy;
+            }
+        });
+    }
+}
+
+impl LinearOperator for SvConv {
+    fn domain_len(&self) -> usize {
+        self.dw * self.dh
+    }
+
+    fn range_len(&self) -> usize {
+        self.width * self.height
+    }
+
+    fn apply(&self, u: &[f32], z: &mut [f32]) {
+        assert_eq!(u.len(), self.domain_len(), "H: domain length");
+        assert_eq!(z.len(), self.range_len(), "H: range length");
+        let mut buffers = self.buffers.lock().unwrap_or_else(|e| e.into_inner());
+        self.windows
+            .par_iter()
+            .zip(buffers.par_iter_mut())
+            .for_each_init(Work::default, |work, (win, buf)| {
+                self.apply_window(win, u, buf, work)
+            });
+        let buffers = &*buffers;
+        z.par_chunks_mut(self.width).enumerate().for_each(|(y, row)| {
+            row.iter_mut().for_each(|v| *v = 0.0);
+            for (win, buf) in self.windows.iter().zip(buffers) {
+                if y >= win.oy0 && y < win.oy0 + win.oh {
+                    let src = &buf[(y - win.oy0) * win.ow..][..win.ow];
+                    for (d, &s) in row[win.ox0..win.ox0 + win.ow].iter_mut().zip(src) {
+                        *d += s;
+                    }
+                }
+            }
+        });
+    }
+
+    fn adjoint(&self, z: &[f32], u: &mut [f32]) {
+        assert_eq!(z.len(), self.range_len(), "H*: range length");
+        assert_eq!(u.len(), self.domain_len(), "H*: domain length");
+        let mut buffers = self.buffers.lock().unwrap_or_else(|e| e.into_inner());
+        self.windows
+            .par_iter()
+            .zip(buffers.par_iter_mut())
+            .for_each_init(Work::default, |work, (win, buf)| {
+                self.adjoint_window(win, z, buf, work)
+            });
+        let buffers = &*buffers;
+        u.par_chunks_mut(self.dw).enumerate().for_each(|(y, row)| {
+            row.iter_mut().for_each(|v| *v = 0.0);
+            for (win, buf) in self.windows.iter().zip(buffers) {
+                if y >= win.sy0 && y < win.sy0 + win.sh {
+                    let src = &buf[(y - win.sy0) * win.sw..][..win.sw];
+                    for (d, &s) in row[win.sx0..win.sx0 + win.sw].iter_mut().zip(src) {
+                        *d += s;
+                    }
+                }
+            }
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::operator::dot_test;
+    use rand::{Rng, SeedableRng};
+
+    /// A grid of random non-negative kernels, each summing to 1.
+    fn random_grid(w: usize, h: usize, gx: usize, gy: usize, k: usize, seed: u64) -> PsfGrid {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut kernels = Vec::new();
+        for _ in 0..gx * gy {
+            let kern: Vec<f32> = (0..k * k).map(|_| rng.random_range(0.0..1.0)).collect();
+            let s: f32 = kern.iter().sum();
+            kernels.extend(kern.iter().map(|v| v / s));
+        }
+        PsfGrid {
+            width: w,
+            height: h,
+            grid_x: crate::psf::grid::grid_positions(gx, w),
+            grid_y: crate::psf::grid::grid_positions(gy, h),
+            k,
+            kernels,
+        }
+    }
+
+    fn random_image(n: usize, seed: u64) -> Vec<f32> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
+    }
+
+    /// Eq. (5) summed directly: every source pixel spreads its value with its own interpolated
+    /// PSF (Eq. 9).
+    fn brute_force(grid: &PsfGrid, pad: usize, u: &[f32]) -> Vec<f32> {
+        let (w, h, k, r) = (grid.width, grid.height, grid.k, grid.radius() as isize);
+        let (dw, dh) = (w + 2 * pad, h + 2 * pad);
+        let mut z = vec![0.0f64; w * h];
+        let mut psf = vec![0.0f32; k * k];
+        for sy in 0..dh {
+            for sx in 0..dw {
+                let (fx, fy) = (sx as f64 - pad as f64, sy as f64 - pad as f64);
+                grid.interpolated(fx, fy, &mut psf);
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let x = sx as isize - pad as isize + kx as isize - r;
+                        let y = sy as isize - pad as isize + ky as isize - r;
+                        if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
+                            z[y as usize * w + x as usize] +=
+                                u[sy * dw + sx] as f64 * psf[ky * k + kx] as f64;
+                        }
+                    }
+                }
+            }
+        }
+        z.into_iter().map(|v| v as f32).collect()
+    }
+
+    fn max_rel_err(a: &[f32], b: &[f32]) -> f32 {
+        let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+            / scale
+    }
+
+    #[test]
+    fn dot_test_holds_for_both_boundaries() {
+        for (i, &(w, h, gx, gy, k)) in [(40, 30, 3, 4, 7), (64, 64, 5, 5, 15), (17, 9, 1, 2, 5)]
+            .iter()
+            .enumerate()
+        {
+            let grid = random_grid(w, h, gx, gy, k, i as u64);
+            for b in [Boundary::Enlarged, Boundary::Frame] {
+                let op = SvConv::new(&grid, b);
+                let err = dot_test(&op, 7 + i as u64);
+                assert!(err < 1e-5, "{w}x{h} {b:?}: {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn equals_the_brute_force_sv_sum() {
+        for (w, h, gx, gy, k) in [(40, 30, 3, 4, 7), (23, 31, 4, 2, 9), (12, 12, 1, 1, 5)] {
+            let grid = random_grid(w, h, gx, gy, k, 11);
+            for b in [Boundary::Enlarged, Boundary::Frame] {
+                let op = SvConv::new(&grid, b);
+                let u = random_image(op.domain_len(), 5);
+                let mut z = vec![0.0; op.range_len()];
+                op.apply(&u, &mut z);
+                let expect = brute_force(&grid, op.pad(), &u);
+                let err = max_rel_err(&z, &expect);
+                assert!(err < 1e-5, "{w}x{h} {b:?}: {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn one_grid_psf_is_an_ordinary_convolution() {
+        let (w, h, k) = (33, 21, 9);
+        let grid = random_grid(w, h, 1, 1, k, 2);
+        let op = SvConv::new(&grid, Boundary::Frame);
+        let u = random_image(w * h, 9);
+        let mut z = vec![0.0; w * h];
+        op.apply(&u, &mut z);
+        let r = (k / 2) as isize;
+        let kern = grid.kernel(0, 0);
+        let mut expect = vec![0.0f32; w * h];
+        for y in 0..h as isize {
+            for x in 0..w as isize {
+                let mut acc = 0.0f64;
+                for ky in 0..k as isize {
+                    for kx in 0..k as isize {
+                        let (sx, sy) = (x - (kx - r), y - (ky - r));
+                        if sx >= 0 && sy >= 0 && sx < w as isize && sy < h as isize {
+                            acc += u[(sy * w as isize + sx) as usize] as f64
+                                * kern[(ky * k as isize + kx) as usize] as f64;
+                        }
+                    }
+                }
+                expect[(y * w as isize + x) as usize] = acc as f32;
+            }
+        }
+        assert!(max_rel_err(&z, &expect) < 1e-5);
+    }
+
+    #[test]
+    fn psfs_sum_to_one_so_interior_light_is_conserved() {
+        let grid = random_grid(48, 40, 4, 3, 7, 4);
+        let op = SvConv::new(&grid, Boundary::Enlarged);
+        // H* 1 is the light each source pixel puts into the frame: all of it for sources whose
+        // PSF lies inside the frame.
+        let mut back = vec![0.0; op.domain_len()];
+        op.adjoint(&vec![1.0; op.range_len()], &mut back);
+        let (dw, p, r) = (op.domain_size().0, op.pad(), grid.radius());
+        for y in p + r..p + 40 - r {
+            for x in p + r..p + 48 - r {
+                assert!((back[y * dw + x] - 1.0).abs() < 1e-5);
+            }
+        }
+        // Constant scene: every frame pixel receives exactly 1 with the enlarged domain.
+        let mut z = vec![0.0; op.range_len()];
+        op.apply(&vec![1.0; op.domain_len()], &mut z);
+        let worst = z.iter().map(|v| (v - 1.0).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 0.35, "{worst}");
+    }
+}
