@@ -1,1 +1,82 @@
-//! Restorations.
+//! The restorations of section 7: total variation by reweighted conjugate gradients (`tv`,
+//! Eq. 7-8, with `cg`) and Richardson-Lucy (`lucy`, Eq. 20) over the bilinear grid and pixel by
+//! pixel, plus the noise-level estimate that sets the TV weight when none is given.
+
+pub mod cg;
+pub mod lucy;
+pub mod tv;
+
+use crate::{Error, Result};
+
+/// A solver's estimate and what it took.
+#[derive(Debug, Clone, Default)]
+pub struct Solution {
+    /// The estimate on the operator's domain.
+    pub u: Vec<f32>,
+    /// Outer iterations (TV reweighting steps, RL iterations).
+    pub iterations: usize,
+    /// CG iterations summed over the TV steps (0 for RL).
+    pub inner_iterations: usize,
+    /// Applications of `H` together with `H*`.
+    pub operator_pairs: usize,
+    /// Relative change of the estimate over the last iteration.
+    pub rel_change: f64,
+}
+
+/// `Err(Error::Numerics)` naming `stage` if any value is NaN or infinite.
+pub fn check_finite(v: &[f32], stage: &str) -> Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Error::Numerics(format!(
+            "{stage}: non-finite value at element {i}"
+        ))),
+    }
+}
+
+/// Noise standard deviation of a `width` x `height` image from the median absolute finest
+/// diagonal Haar coefficient (Donoho's estimator, `median |d| / 0.6745`); blur leaves that
+/// band to the noise.
+pub fn noise_sigma(z: &[f32], width: usize, height: usize) -> f64 {
+    let mut d: Vec<f64> = Vec::with_capacity(width * height / 4);
+    for y in (0..height.saturating_sub(1)).step_by(2) {
+        for x in (0..width.saturating_sub(1)).step_by(2) {
+            let i = y * width + x;
+            let v = (z[i] - z[i + 1] - z[i + width] + z[i + width + 1]) as f64 / 2.0;
+            if v.is_finite() {
+                d.push(v.abs());
+            }
+        }
+    }
+    if d.is_empty() {
+        return 0.0;
+    }
+    let mid = d.len() / 2;
+    let (_, m, _) = d.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    *m / 0.6745
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    #[test]
+    fn noise_estimate_recovers_sigma_on_a_smooth_image() {
+        let (w, h) = (200, 150);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let noise = Normal::new(0.0, 0.01).unwrap();
+        let z: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                0.5 + 0.3 * (x / 40.0).sin() * (y / 30.0).cos() + noise.sample(&mut rng) as f32
+            })
+            .collect();
+        let s = noise_sigma(&z, w, h);
+        assert!((s - 0.01).abs() < 0.001, "{s}");
+        assert!(check_finite(&z, "x").is_ok());
+        let mut bad = z;
+        bad[5] = f32::INFINITY;
+        assert!(check_finite(&bad, "stage").unwrap_err().to_string().contains("stage"));
+    }
+}

@@ -1,0 +1,202 @@
+//! Preconditioned conjugate gradients for the symmetric positive definite systems of the TV
+//! scheme, Eq. (8). Vectors are f32; inner products accumulate in f64. A breakdown or a
+//! non-finite value is an [`Error::Numerics`] naming the caller's stage and the iteration.
+
+use rayon::prelude::*;
+
+use crate::operator::{dot, LinearOperator};
+use crate::progress::CancelFlag;
+use crate::{Error, Result};
+
+/// When CG stops: `||b - A x|| <= rel_tol ||b||` or after `max_iter` iterations.
+#[derive(Debug, Clone, Copy)]
+pub struct CgOptions {
+    pub max_iter: usize,
+    pub rel_tol: f64,
+}
+
+/// What one CG run did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CgReport {
+    pub iterations: usize,
+    /// `||b - A x|| / ||b||` at exit.
+    pub rel_residual: f64,
+}
+
+fn axpy(y: &mut [f32], a: f64, x: &[f32]) {
+    let a = a as f32;
+    y.par_iter_mut().zip(x).for_each(|(y, &x)| *y += a * x);
+}
+
+/// Solves `A x = b` from the initial `x` (warm start), with preconditioner `M ~ A^-1` if
+/// given. `A` (and `M`) must be symmetric positive definite; only `apply` is used. `stage`
+/// names the caller in errors.
+pub fn pcg(
+    a: &dyn LinearOperator,
+    m: Option<&dyn LinearOperator>,
+    b: &[f32],
+    x: &mut [f32],
+    options: &CgOptions,
+    stage: &str,
+    cancel: &CancelFlag,
+) -> Result<CgReport> {
+    let n = b.len();
+    let b_norm = dot(b, b).sqrt();
+    if b_norm == 0.0 {
+        x.iter_mut().for_each(|v| *v = 0.0);
+        return Ok(CgReport {
+            iterations: 0,
+            rel_residual: 0.0,
+        });
+    }
+    let mut r = vec![0.0f32; n];
+    a.apply(x, &mut r);
+    r.par_iter_mut().zip(b).for_each(|(r, &b)| *r = b - *r);
+    let precondition = |r: &[f32], z: &mut Vec<f32>| match m {
+        Some(m) => m.apply(r, z),
+        None => z.copy_from_slice(r),
+    };
+    let mut z = vec![0.0f32; n];
+    precondition(&r, &mut z);
+    let mut p = z.clone();
+    let mut rz = dot(&r, &z);
+    let mut q = vec![0.0f32; n];
+    let mut rel = dot(&r, &r).sqrt() / b_norm;
+    if !rel.is_finite() {
+        return Err(Error::Numerics(format!(
+            "{stage}: conjugate gradients started from a non-finite right-hand side or estimate"
+        )));
+    }
+    let mut it = 0;
+    while it < options.max_iter && rel > options.rel_tol {
+        cancel.check()?;
+        a.apply(&p, &mut q);
+        let pq = dot(&p, &q);
+        if !(pq.is_finite() && rz.is_finite()) {
+            return Err(Error::Numerics(format!(
+                "{stage}: conjugate gradients produced a non-finite value at iteration {}",
+                it + 1
+            )));
+        }
+        if pq <= 0.0 {
+            // Only rounding can make an SPD system's curvature vanish: x is as good as it gets.
+            break;
+        }
+        let alpha = rz / pq;
+        axpy(x, alpha, &p);
+        axpy(&mut r, -alpha, &q);
+        it += 1;
+        rel = dot(&r, &r).sqrt() / b_norm;
+        if !rel.is_finite() {
+            return Err(Error::Numerics(format!(
+                "{stage}: conjugate gradients residual is non-finite at iteration {it}"
+            )));
+        }
+        precondition(&r, &mut z);
+        let rz_new = dot(&r, &z);
+        let beta = (rz_new / rz) as f32;
+        rz = rz_new;
+        p.par_iter_mut().zip(&z).for_each(|(p, &z)| *p = z + beta * *p);
+    }
+    Ok(CgReport {
+        iterations: it,
+        rel_residual: rel,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `A = I + c L` with L the 1-D second-difference matrix (SPD).
+    struct Tridiag {
+        n: usize,
+        c: f32,
+    }
+
+    impl LinearOperator for Tridiag {
+        fn domain_len(&self) -> usize {
+            self.n
+        }
+        fn range_len(&self) -> usize {
+            self.n
+        }
+        fn apply(&self, x: &[f32], y: &mut [f32]) {
+            for i in 0..self.n {
+                let l = if i > 0 { x[i - 1] } else { 0.0 };
+                let r = if i + 1 < self.n { x[i + 1] } else { 0.0 };
+                y[i] = x[i] + self.c * (2.0 * x[i] - l - r);
+            }
+        }
+        fn adjoint(&self, y: &[f32], x: &mut [f32]) {
+            self.apply(y, x)
+        }
+    }
+
+    /// Jacobi preconditioner of `Tridiag`.
+    struct Diag(f32, usize);
+
+    impl LinearOperator for Diag {
+        fn domain_len(&self) -> usize {
+            self.1
+        }
+        fn range_len(&self) -> usize {
+            self.1
+        }
+        fn apply(&self, x: &[f32], y: &mut [f32]) {
+            y.iter_mut().zip(x).for_each(|(y, &x)| *y = x / self.0);
+        }
+        fn adjoint(&self, y: &[f32], x: &mut [f32]) {
+            self.apply(y, x)
+        }
+    }
+
+    #[test]
+    fn cg_recovers_a_known_solution() {
+        let a = Tridiag { n: 200, c: 30.0 };
+        let truth: Vec<f32> = (0..200).map(|i| ((i as f32) * 0.1).sin()).collect();
+        let mut b = vec![0.0; 200];
+        a.apply(&truth, &mut b);
+        let opts = CgOptions {
+            max_iter: 500,
+            rel_tol: 1e-6,
+        };
+        for m in [None, Some(&Diag(61.0, 200) as &dyn LinearOperator)] {
+            let mut x = vec![0.0; 200];
+            let rep = pcg(&a, m, &b, &mut x, &opts, "test", &CancelFlag::new()).unwrap();
+            assert!(rep.rel_residual <= 1e-6, "{rep:?}");
+            let err = x
+                .iter()
+                .zip(&truth)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(err < 1e-3, "{err}");
+        }
+        // A warm start at the answer needs no iteration.
+        let mut x = truth.clone();
+        let rep = pcg(&a, None, &b, &mut x, &opts, "test", &CancelFlag::new()).unwrap();
+        assert!(rep.iterations <= 1, "{rep:?}");
+    }
+
+    #[test]
+    fn cancellation_and_non_finite_input_are_errors() {
+        let a = Tridiag { n: 10, c: 1.0 };
+        let b = vec![1.0; 10];
+        let opts = CgOptions {
+            max_iter: 50,
+            rel_tol: 1e-9,
+        };
+        let cancel = CancelFlag::new();
+        cancel.cancel();
+        let mut x = vec![0.0; 10];
+        assert!(matches!(
+            pcg(&a, None, &b, &mut x, &opts, "t", &cancel),
+            Err(Error::Cancelled)
+        ));
+        let mut bad = b.clone();
+        bad[3] = f32::NAN;
+        let mut x = vec![0.0; 10];
+        let err = pcg(&a, None, &bad, &mut x, &opts, "tv", &CancelFlag::new()).unwrap_err();
+        assert!(matches!(err, Error::Numerics(_)), "{err}");
+    }
+}

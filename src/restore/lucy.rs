@@ -1,0 +1,226 @@
+//! Richardson-Lucy, Eq. (20): `u_{i+1} = u_i H*(z / H u_i) / H* 1`. The division by `H* 1`
+//! (1 wherever a source pixel's PSF lies inside the frame, since PSFs sum to 1) keeps the
+//! margin of the enlarged domain consistent. Two ways, as in section 7:
+//! - [`lucy`] over any operator, in practice the bilinear grid (Eq. 15, 19);
+//! - [`lucy_pixelwise`], Fig. 11: a pixel's own PSF rasterised from the motion, a neighbourhood
+//!   deconvolved space-invariantly with it, the centre kept. `tile` pixels share one
+//!   neighbourhood and the PSF of their centre (`tile = 1` is Fig. 11 exactly; larger tiles
+//!   trade PSF resolution for time).
+//!
+//! Safe everywhere: the data are clamped to be non-negative, a ratio whose denominator is not
+//! positive leaves the pixel unchanged, and any non-finite value is an [`Error::Numerics`].
+
+use rayon::prelude::*;
+
+use crate::motion::DwellPoint;
+use crate::operator::{Boundary, LinearOperator, SvConv};
+use crate::progress::{CancelFlag, Progress};
+use crate::psf::raster::{kernel_radius, rasterize};
+use crate::psf::PsfGrid;
+use crate::{Error, Result};
+
+use super::Solution;
+
+/// Denominators below this leave the estimate unchanged.
+const TINY: f32 = 1e-12;
+
+/// Richardson-Lucy over `h` for `iterations` steps from the positive start `u0` (domain).
+pub fn lucy(
+    h: &dyn LinearOperator,
+    z: &[f32],
+    u0: Vec<f32>,
+    iterations: usize,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<Solution> {
+    let z: Vec<f32> = z.iter().map(|&v| v.max(0.0)).collect();
+    let mut u: Vec<f32> = u0.into_iter().map(|v| v.max(0.0)).collect();
+    let mut norm = vec![0.0f32; h.domain_len()];
+    h.adjoint(&vec![1.0; h.range_len()], &mut norm);
+    let mut hu = vec![0.0f32; h.range_len()];
+    let mut back = vec![0.0f32; h.domain_len()];
+    let mut solution = Solution::default();
+    for it in 0..iterations {
+        cancel.check()?;
+        progress.update(it as f64 / iterations.max(1) as f64, "lucy");
+        h.apply(&u, &mut hu);
+        hu.par_iter_mut().zip(&z).for_each(|(d, &z)| {
+            *d = if *d > TINY { z / *d } else { 1.0 };
+        });
+        h.adjoint(&hu, &mut back);
+        let (change, total) = u
+            .par_iter_mut()
+            .zip(&back)
+            .zip(&norm)
+            .map(|((u, &b), &n)| {
+                let old = *u;
+                if n > TINY {
+                    // Rounding can make the correlation of a non-negative ratio dip below 0.
+                    *u = (old * b / n).max(0.0);
+                }
+                (((*u - old) as f64).powi(2), (*u as f64).powi(2))
+            })
+            .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1));
+        if !(change.is_finite() && total.is_finite()) {
+            return Err(Error::Numerics(format!(
+                "lucy: non-finite estimate at iteration {}",
+                it + 1
+            )));
+        }
+        solution.iterations = it + 1;
+        solution.operator_pairs = it + 1;
+        solution.rel_change = (change / total.max(f64::MIN_POSITIVE)).sqrt();
+    }
+    progress.update(1.0, "lucy");
+    solution.u = u;
+    Ok(solution)
+}
+
+/// Pixel-by-pixel Richardson-Lucy (Fig. 11) of the `width` x `height` frame `z`: for each
+/// `tile` x `tile` block, the PSF of its centre pixel is rasterised from `dwell`, the block's
+/// neighbourhood (the block grown by the PSF radius) is deconvolved with it on an enlarged
+/// domain, and the block is kept. Returns the frame (not an enlarged domain).
+pub fn lucy_pixelwise(
+    dwell: &[DwellPoint],
+    z: &[f32],
+    width: usize,
+    height: usize,
+    tile: usize,
+    iterations: usize,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<Solution> {
+    let tile = tile.max(1);
+    let r = kernel_radius(dwell, width as f64, height as f64);
+    let k = 2 * r + 1;
+    let (tx, ty) = (width.div_ceil(tile), height.div_ceil(tile));
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let tiles: Vec<(usize, usize)> = (0..ty).flat_map(|j| (0..tx).map(move |i| (i, j))).collect();
+    let blocks = tiles
+        .par_iter()
+        .map(|&(i, j)| -> Result<Vec<f32>> {
+            cancel.check()?;
+            let (x0, y0) = (i * tile, j * tile);
+            let (bw, bh) = (tile.min(width - x0), tile.min(height - y0));
+            // Neighbourhood: the block grown by the PSF radius, clipped to the frame.
+            let (nx0, ny0) = (x0.saturating_sub(r), y0.saturating_sub(r));
+            let (nx1, ny1) = ((x0 + bw + r).min(width), (y0 + bh + r).min(height));
+            let (nw, nh) = (nx1 - nx0, ny1 - ny0);
+            let mut kernel = vec![0.0f32; k * k];
+            let centre = [x0 as f64 + (bw - 1) as f64 / 2.0, y0 as f64 + (bh - 1) as f64 / 2.0];
+            rasterize(dwell, centre, k, &mut kernel);
+            let grid = PsfGrid {
+                width: nw,
+                height: nh,
+                grid_x: vec![(nw - 1) as f64 / 2.0],
+                grid_y: vec![(nh - 1) as f64 / 2.0],
+                k,
+                kernels: kernel,
+            };
+            let h = SvConv::new(&grid, Boundary::Enlarged);
+            let local: Vec<f32> = (ny0..ny1)
+                .flat_map(|y| z[y * width + nx0..y * width + nx1].iter().copied())
+                .collect();
+            let sol = lucy(
+                &h,
+                &local,
+                h.extend(&local),
+                iterations,
+                &crate::progress::NoProgress,
+                cancel,
+            )?;
+            let u = h.crop(&sol.u);
+            let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            progress.update(n as f64 / tiles.len() as f64, "lucy-pixel");
+            Ok((0..bh)
+                .flat_map(|y| u[(y0 - ny0 + y) * nw + x0 - nx0..][..bw].iter().copied())
+                .collect())
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut out = vec![0.0f32; width * height];
+    for (&(i, j), block) in tiles.iter().zip(&blocks) {
+        let (x0, y0) = (i * tile, j * tile);
+        let bw = tile.min(width - x0);
+        for (y, row) in block.chunks(bw).enumerate() {
+            out[(y0 + y) * width + x0..][..bw].copy_from_slice(row);
+        }
+    }
+    Ok(Solution {
+        u: out,
+        iterations,
+        inner_iterations: 0,
+        operator_pairs: iterations * tiles.len(),
+        rel_change: f64::NAN,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Affine;
+    use crate::operator::SvConv;
+    use crate::progress::NoProgress;
+
+    fn star_field(w: usize, h: usize) -> Vec<f32> {
+        let mut u = vec![0.01f32; w * h];
+        for (x, y) in [(10, 12), (30, 8), (22, 25), (40, 30), (5, 33)] {
+            u[y * w + x] = 1.0;
+        }
+        u
+    }
+
+    #[test]
+    fn grid_lucy_sharpens_stars_and_never_produces_nan() {
+        let (w, h) = (48, 40);
+        let k = 5;
+        let mut kern = vec![0.0f32; k * k];
+        for x in 0..k {
+            kern[2 * k + x] = 1.0 / k as f32;
+        }
+        let grid = PsfGrid {
+            width: w,
+            height: h,
+            grid_x: vec![(w - 1) as f64 / 2.0],
+            grid_y: vec![(h - 1) as f64 / 2.0],
+            k,
+            kernels: kern,
+        };
+        let op = SvConv::new(&grid, Boundary::Frame);
+        let truth = star_field(w, h);
+        let mut z = vec![0.0; w * h];
+        op.apply(&truth, &mut z);
+        let sol = lucy(&op, &z, z.clone(), 200, &NoProgress, &CancelFlag::new()).unwrap();
+        // The star at (22, 25) gets most of its light back (blurred peak: 0.2).
+        assert!(sol.u[25 * w + 22] > 0.6, "{}", sol.u[25 * w + 22]);
+        assert!(sol.u.iter().all(|v| v.is_finite() && *v >= 0.0));
+        // All-zero data and a zero start: every ratio is 0/0-guarded.
+        let zero = lucy(&op, &vec![0.0; w * h], vec![0.0; w * h], 3, &NoProgress, &CancelFlag::new())
+            .unwrap();
+        assert!(zero.u.iter().all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn pixelwise_lucy_matches_grid_lucy_for_a_translation() {
+        // Uniform motion: every pixel's PSF is the same, so each neighbourhood's deconvolution
+        // agrees with the whole-frame one away from the neighbourhood edges.
+        let (w, h) = (40, 36);
+        let dwell: Vec<DwellPoint> = (0..5)
+            .map(|i| DwellPoint {
+                weight: 0.2,
+                transform: Affine::translation(i as f64, 0.0),
+            })
+            .collect();
+        let grid = PsfGrid::from_dwell(&dwell, w, h, 1, 1);
+        let op = SvConv::new(&grid, Boundary::Enlarged);
+        let truth = op.extend(&star_field(w, h));
+        let mut z = vec![0.0; w * h];
+        op.apply(&truth, &mut z);
+        let whole = lucy(&op, &z, op.extend(&z), 20, &NoProgress, &CancelFlag::new()).unwrap();
+        let whole = op.crop(&whole.u);
+        let pix = lucy_pixelwise(&dwell, &z, w, h, 8, 20, &NoProgress, &CancelFlag::new()).unwrap();
+        assert_eq!(pix.u.len(), w * h);
+        let centre = 18 * w + 20;
+        assert!((pix.u[centre] - whole[centre]).abs() < 0.05 * whole[centre].abs().max(0.05));
+        assert!(pix.u.iter().all(|v| v.is_finite()));
+    }
+}
