@@ -10,8 +10,9 @@ use clap::{Args, Parser, Subcommand};
 use crate::io::formats::{self, Capture};
 use crate::io::image::{self, ImageLimits, SampleDepth};
 use crate::motion::{Composition, MotionModel};
+use crate::operator::Boundary;
 use crate::pipeline::{self, Measurements, PsfOptions};
-use crate::progress::{CancelFlag, Progress};
+use crate::progress::{CancelFlag, Progress, SubProgress};
 use crate::{Error, Result};
 
 #[derive(Parser)]
@@ -29,6 +30,10 @@ pub struct Cli {
 enum Command {
     /// Compute the spatially-variant PSF grid from a PSD stream and calibration.
     Psf(PsfArgs),
+    /// Restore a blurred image from its PSD stream and calibration (TV or Richardson-Lucy).
+    Restore(RestoreArgs),
+    /// Apply the blur of a PSF grid to a sharp image (the forward model H, Eq. 15).
+    Blur(BlurArgs),
 }
 
 /// The inputs every PSF-based command reads.
@@ -95,6 +100,54 @@ struct PsfArgs {
     /// Output directory (psf_grid.npy, psf_grid.json, psf_overlay.png with --image).
     #[arg(long)]
     out: PathBuf,
+}
+
+#[derive(Args)]
+struct RestoreArgs {
+    #[command(flatten)]
+    measurements: MeasurementArgs,
+    #[command(flatten)]
+    psf: PsfOptionArgs,
+    /// Blurred image (PNG or TIFF, gray or RGB, 8/16-bit or float TIFF).
+    #[arg(long)]
+    image: PathBuf,
+    #[arg(long, value_enum, default_value_t = pipeline::Method::Tv)]
+    method: pipeline::Method,
+    /// TV: cap on reweighting steps; RL: iterations (default per method).
+    #[arg(long)]
+    iterations: Option<usize>,
+    /// TV weight (default: from the estimated noise level).
+    #[arg(long)]
+    lambda: Option<f64>,
+    /// Domain of the estimate: the frame enlarged by the PSF radius, or the frame itself.
+    #[arg(long, value_enum, default_value_t = Boundary::Enlarged)]
+    boundary: Boundary,
+    /// lr-pixel: pixels sharing one neighbourhood and PSF (1 = every pixel its own).
+    #[arg(long, default_value_t = pipeline::DEFAULT_LR_PIXEL_TILE)]
+    tile: usize,
+    /// Restored image; the input's depth unless --depth (f32 needs a .tif path).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, value_enum)]
+    depth: Option<SampleDepth>,
+    /// Report (JSON): stage timings, PSF memory, iterations, residual, clipping, warnings.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct BlurArgs {
+    /// Sharp image (its size must match the PSF grid's frame).
+    #[arg(long)]
+    image: PathBuf,
+    /// Directory with psf_grid.npy and psf_grid.json (as written by `psf`).
+    #[arg(long)]
+    psf_grid: PathBuf,
+    /// Blurred image; the input's depth unless --depth (f32 needs a .tif path).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, value_enum)]
+    depth: Option<SampleDepth>,
 }
 
 /// A progress bar on stderr when it is a terminal, nothing otherwise.
@@ -187,11 +240,118 @@ fn run_psf(args: &PsfArgs) -> Result<()> {
     Ok(())
 }
 
+fn run_restore(args: &RestoreArgs) -> Result<()> {
+    let inputs = args.measurements.load()?;
+    let img = image::read_image(&args.image, &ImageLimits::default())?;
+    let bar = BarProgress::new();
+    let cancel = CancelFlag::new();
+    let stage = pipeline::compute_psf(
+        &inputs,
+        img.width,
+        img.height,
+        &args.psf.options(),
+        &SubProgress {
+            parent: &bar,
+            start: 0.0,
+            span: 0.05,
+        },
+        &cancel,
+    )?;
+    let options = pipeline::RestoreOptions {
+        method: args.method,
+        iterations: args.iterations,
+        lambda: args.lambda,
+        boundary: args.boundary,
+        tile: args.tile,
+    };
+    let sub = SubProgress {
+        parent: &bar,
+        start: 0.05,
+        span: 0.95,
+    };
+    let mut restored = pipeline::restore(&img, &stage, &options, &sub, &cancel)?;
+    bar.finish();
+    let depth = args.depth.unwrap_or(img.depth);
+    let started = std::time::Instant::now();
+    let report = &mut restored.report;
+    report.clipped_samples = image::write_image(&restored.image, &args.out, depth)?;
+    report.timings.push(pipeline::StageTiming {
+        stage: "write".into(),
+        seconds: started.elapsed().as_secs_f64(),
+    });
+    if let Some(path) = &args.report {
+        let mut json = serde_json::to_value(&*report).expect("report serialises");
+        json["psf"] = serde_json::to_value(stage.summary()).expect("summary serialises");
+        json["motion"] =
+            serde_json::to_value(&stage.trajectory.report).expect("motion report serialises");
+        std::fs::write(
+            path,
+            serde_json::to_string_pretty(&json).expect("report serialises"),
+        )
+        .map_err(|e| Error::io(format!("writing {}", path.display()), e))?;
+    }
+    let total: f64 = report.timings.iter().map(|t| t.seconds).sum();
+    eprintln!(
+        "{:?}: {} iterations, {} operator pairs, residual {:.4}, {} samples clipped, {total:.2} s",
+        report.method,
+        report.iterations,
+        report.operator_pairs,
+        report.final_residual,
+        report.clipped_samples
+    );
+    for w in &report.warnings {
+        eprintln!("warning: {w}");
+    }
+    Ok(())
+}
+
+fn run_blur(args: &BlurArgs) -> Result<()> {
+    use crate::operator::{LinearOperator, SvConv};
+    let img = image::read_image(&args.image, &ImageLimits::default())?;
+    let (grid, _) = formats::read_psf_grid(&args.psf_grid)?;
+    if (grid.width, grid.height) != (img.width, img.height) {
+        return Err(Error::input(
+            args.image.display().to_string(),
+            "size",
+            format!(
+                "the image is {} x {} but the PSF grid is for {} x {}",
+                img.width, img.height, grid.width, grid.height
+            ),
+        ));
+    }
+    let op = SvConv::new(&grid, Boundary::Frame);
+    let channels = img
+        .channels
+        .iter()
+        .map(|c| {
+            let mut z = vec![0.0; op.range_len()];
+            op.apply(c, &mut z);
+            z
+        })
+        .collect();
+    let out = image::Image {
+        channels,
+        ..img.clone()
+    };
+    let clipped = image::write_image(&out, &args.out, args.depth.unwrap_or(img.depth))?;
+    eprintln!(
+        "blurred {} x {} with a {} x {} grid of {k} x {k} PSFs; {clipped} samples clipped",
+        img.width,
+        img.height,
+        grid.gx(),
+        grid.gy(),
+        k = grid.k
+    );
+    Ok(())
+}
+
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Psf(a) => run_psf(a),
+        Command::Restore(a) => run_restore(a),
+        Command::Blur(a) => run_blur(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

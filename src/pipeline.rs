@@ -135,3 +135,286 @@ pub fn compute_psf(
         seconds: started.elapsed().as_secs_f64(),
     })
 }
+
+// ---------------------------------------------------------------------------------------------
+// Restoration stage (section 7): the SV operator over the PSF grid, then TV or Richardson-Lucy.
+
+/// Restoration algorithm (section 7).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Total variation, Eq. (7)-(8).
+    #[default]
+    Tv,
+    /// Richardson-Lucy over the bilinear grid, Eq. (20) with (15), (19).
+    Lr,
+    /// Richardson-Lucy pixel by pixel (Fig. 11).
+    LrPixel,
+}
+
+/// Default Richardson-Lucy iterations (both variants).
+pub const DEFAULT_LR_ITERATIONS: usize = 30;
+/// Default pixel-wise RL block: pixels sharing one neighbourhood and PSF (1 = Fig. 11 exactly).
+pub const DEFAULT_LR_PIXEL_TILE: usize = 16;
+
+/// How to restore.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RestoreOptions {
+    pub method: Method,
+    /// TV: cap on reweighting steps; RL: iterations. Default per method.
+    pub iterations: Option<usize>,
+    /// TV weight; default from the estimated noise level ([`lambda_from_noise`]).
+    pub lambda: Option<f64>,
+    pub boundary: crate::operator::Boundary,
+    /// Block size of pixel-wise RL.
+    pub tile: usize,
+}
+
+impl Default for RestoreOptions {
+    fn default() -> Self {
+        RestoreOptions {
+            method: Method::Tv,
+            iterations: None,
+            lambda: None,
+            boundary: crate::operator::Boundary::Enlarged,
+            tile: DEFAULT_LR_PIXEL_TILE,
+        }
+    }
+}
+
+/// The TV weight for a noise level `sigma` (images in [0, 1]), with a floor that still
+/// regularises noise-free data against PSF error.
+pub fn lambda_from_noise(sigma: f64) -> f64 {
+    (0.1 * sigma).max(2e-4)
+}
+
+/// Wall time of one stage.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StageTiming {
+    pub stage: String,
+    pub seconds: f64,
+}
+
+/// What a restoration did, for `report.json` and the service.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RestoreReport {
+    pub method: Method,
+    pub boundary: crate::operator::Boundary,
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    /// TV weight used (None for RL).
+    pub lambda: Option<f64>,
+    /// Estimated noise standard deviation per channel.
+    pub noise_sigma: Vec<f64>,
+    /// Outer iterations of the last channel (TV reweighting steps, RL iterations).
+    pub iterations: usize,
+    /// CG iterations summed over channels (TV).
+    pub cg_iterations: usize,
+    /// Applications of H with H*, summed over channels.
+    pub operator_pairs: usize,
+    /// Relative change of the estimate in the last iteration (largest over channels).
+    pub final_change: f64,
+    /// `||z - H u|| / ||z||` over all channels.
+    pub final_residual: f64,
+    pub psf_memory_bytes: usize,
+    /// Precomputed spectra and buffers of the operator.
+    pub operator_memory_bytes: usize,
+    /// Restored samples outside [0, 1] (clipped when written at an integer depth).
+    pub out_of_range_samples: usize,
+    /// Samples the writer clipped (filled by whoever writes the image).
+    pub clipped_samples: usize,
+    pub timings: Vec<StageTiming>,
+    pub warnings: Vec<String>,
+}
+
+/// A restored frame (same size, channels and depth as the input) and its report.
+#[derive(Debug, Clone)]
+pub struct Restoration {
+    pub image: crate::io::image::Image,
+    pub report: RestoreReport,
+}
+
+/// Restores `image` (gray or RGB; the channels share the PSFs) with the PSF stage of the same
+/// capture.
+pub fn restore(
+    image: &crate::io::image::Image,
+    stage: &PsfStage,
+    options: &RestoreOptions,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<Restoration> {
+    use crate::operator::{LinearOperator, SvConv};
+    use crate::progress::SubProgress;
+    use crate::restore::{self, lucy, tv};
+
+    let grid = &stage.grid;
+    let (w, h) = (image.width, image.height);
+    if (grid.width, grid.height) != (w, h) {
+        return Err(Error::input(
+            "image",
+            "size",
+            format!(
+                "the image is {w} x {h} but the PSFs are for {} x {}",
+                grid.width, grid.height
+            ),
+        ));
+    }
+    if image.channels.is_empty() || image.channels.iter().any(|c| c.len() != w * h) {
+        return Err(Error::input(
+            "image",
+            "channels",
+            "every channel needs width x height samples",
+        ));
+    }
+    for (c, plane) in image.channels.iter().enumerate() {
+        if let Some(i) = plane.iter().position(|v| !v.is_finite()) {
+            return Err(Error::input(
+                "image",
+                format!("channel {c}, pixel ({}, {})", i % w, i / w),
+                "non-finite sample",
+            ));
+        }
+    }
+    let mut timings = vec![StageTiming {
+        stage: "psf".into(),
+        seconds: stage.seconds,
+    }];
+    let mut warnings = stage.trajectory.report.warnings.clone();
+    progress.update(0.0, "operator");
+    let started = Instant::now();
+    let op = SvConv::new(grid, options.boundary);
+    timings.push(StageTiming {
+        stage: "operator".into(),
+        seconds: started.elapsed().as_secs_f64(),
+    });
+    cancel.check()?;
+
+    let started = Instant::now();
+    let nch = image.channels.len();
+    let noise_sigma: Vec<f64> = image
+        .channels
+        .iter()
+        .map(|c| restore::noise_sigma(c, w, h))
+        .collect();
+    let mut report_lambda = None;
+    let mut planes = Vec::with_capacity(nch);
+    let mut domains = Vec::with_capacity(nch);
+    let (mut iterations, mut cg_iterations, mut pairs, mut change) = (0, 0, 0, 0.0f64);
+    for (c, z) in image.channels.iter().enumerate() {
+        let sub = SubProgress {
+            parent: progress,
+            start: c as f64 / nch as f64,
+            span: 1.0 / nch as f64,
+        };
+        let sol = match options.method {
+            Method::Tv => {
+                let lambda = options
+                    .lambda
+                    .unwrap_or_else(|| lambda_from_noise(noise_sigma[c]));
+                if !(lambda.is_finite() && lambda >= 0.0) {
+                    return Err(Error::input("options", "lambda", "must be finite and >= 0"));
+                }
+                report_lambda = Some(lambda);
+                let tv_options = tv::TvOptions {
+                    lambda,
+                    max_outer: options
+                        .iterations
+                        .unwrap_or(tv::TvOptions::default().max_outer),
+                    ..tv::TvOptions::default()
+                };
+                tv::restore_tv(&op, grid, z, op.extend(z), &tv_options, &sub, cancel)?
+            }
+            Method::Lr => lucy::lucy(
+                &op,
+                z,
+                op.extend(z),
+                options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS),
+                &sub,
+                cancel,
+            )?,
+            Method::LrPixel => {
+                let mut sol = lucy::lucy_pixelwise(
+                    &stage.dwell,
+                    z,
+                    w,
+                    h,
+                    options.tile,
+                    options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS),
+                    &sub,
+                    cancel,
+                )?;
+                // Onto the operator's domain, for the residual below.
+                sol.u = op.extend(&sol.u);
+                sol
+            }
+        };
+        restore::check_finite(&sol.u, "restoration")?;
+        iterations = sol.iterations;
+        cg_iterations += sol.inner_iterations;
+        pairs += sol.operator_pairs;
+        if sol.rel_change.is_finite() {
+            change = change.max(sol.rel_change);
+        }
+        planes.push(op.crop(&sol.u));
+        domains.push(sol.u);
+    }
+    timings.push(StageTiming {
+        stage: format!("{:?}", options.method).to_lowercase(),
+        seconds: started.elapsed().as_secs_f64(),
+    });
+
+    let (mut res2, mut z2) = (0.0f64, 0.0f64);
+    let mut hu = vec![0.0f32; op.range_len()];
+    for (u, z) in domains.iter().zip(&image.channels) {
+        op.apply(u, &mut hu);
+        res2 += hu
+            .iter()
+            .zip(z)
+            .map(|(a, b)| ((a - b) as f64).powi(2))
+            .sum::<f64>();
+        z2 += crate::operator::dot(z, z);
+    }
+    let out_of_range = planes
+        .iter()
+        .flatten()
+        .filter(|v| !(0.0..=1.0).contains(*v))
+        .count();
+    if out_of_range * 1000 > nch * w * h {
+        warnings.push(format!(
+            "{out_of_range} restored samples fall outside [0, 1] and are clipped at integer depths"
+        ));
+    }
+    progress.update(1.0, "done");
+    let report = RestoreReport {
+        method: options.method,
+        boundary: options.boundary,
+        width: w,
+        height: h,
+        channels: nch,
+        lambda: report_lambda,
+        noise_sigma,
+        iterations,
+        cg_iterations,
+        operator_pairs: pairs,
+        final_change: change,
+        final_residual: (res2 / z2.max(f64::MIN_POSITIVE)).sqrt(),
+        psf_memory_bytes: grid.memory_bytes(),
+        operator_memory_bytes: op.memory_bytes(),
+        out_of_range_samples: out_of_range,
+        clipped_samples: 0,
+        timings,
+        warnings,
+    };
+    Ok(Restoration {
+        image: crate::io::image::Image {
+            width: w,
+            height: h,
+            channels: planes,
+            depth: image.depth,
+        },
+        report,
+    })
+}

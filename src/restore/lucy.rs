@@ -8,7 +8,8 @@
 //!   trade PSF resolution for time).
 //!
 //! Safe everywhere: the data are clamped to be non-negative, a ratio whose denominator is not
-//! positive leaves the pixel unchanged, and any non-finite value is an [`Error::Numerics`].
+//! positive leaves the pixel unchanged, as do margin pixels that hardly reach the frame, and
+//! any non-finite value is an [`Error::Numerics`].
 
 use rayon::prelude::*;
 
@@ -23,6 +24,11 @@ use super::Solution;
 
 /// Denominators below this leave the estimate unchanged.
 const TINY: f32 = 1e-12;
+
+/// Domain pixels that put less than this share of their light into the frame (the far margin
+/// of the enlarged domain) are not updated: their `H* 1` is at the level of FFT rounding, so
+/// the ratio in Eq. (20) would be noise.
+const MIN_VISIBLE: f32 = 1e-2;
 
 /// Richardson-Lucy over `h` for `iterations` steps from the positive start `u0` (domain).
 pub fn lucy(
@@ -54,7 +60,7 @@ pub fn lucy(
             .zip(&norm)
             .map(|((u, &b), &n)| {
                 let old = *u;
-                if n > TINY {
+                if n > MIN_VISIBLE {
                     // Rounding can make the correlation of a non-negative ratio dip below 0.
                     *u = (old * b / n).max(0.0);
                 }

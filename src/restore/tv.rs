@@ -38,11 +38,14 @@ impl Default for TvOptions {
         TvOptions {
             lambda: 1e-3,
             epsilon: 2e-3,
-            max_outer: 12,
-            cg_iterations: 6,
+            max_outer: 6,
+            cg_iterations: 4,
             cg_tol: 1e-3,
             tol: 2e-3,
-            precondition: true,
+            // Measured on the quality scenes: at equal operator counts the mean-PSF circulant
+            // preconditioner did not lower the error (heavy blur 0.272 with, 0.249 without),
+            // so it is opt-in.
+            precondition: false,
         }
     }
 }
@@ -185,15 +188,20 @@ impl LinearOperator for Circulant {
     }
 }
 
-/// Eq. (8) weights `1 / sqrt(|grad u|^2 + eps^2)`; returns their mean too.
+/// Eq. (8) weights `1 / sqrt(|grad u|^2 + eps^2)`; returns the weight of the RMS gradient,
+/// the typical weight the circulant preconditioner uses (the mean weight is dominated by flat
+/// regions and over-smooths the approximation).
 fn irls_weights(grad: &Gradient, u: &[f32], eps: f64, g: &mut [f32], w: &mut [f32]) -> f64 {
     grad.apply(u, g);
     let n = w.len();
     let eps2 = (eps * eps) as f32;
+    let mut sum2 = 0.0f64;
     for i in 0..n {
-        w[i] = 1.0 / (g[i] * g[i] + g[i + n] * g[i + n] + eps2).sqrt();
+        let m2 = g[i] * g[i] + g[i + n] * g[i + n];
+        sum2 += m2 as f64;
+        w[i] = 1.0 / (m2 + eps2).sqrt();
     }
-    w.iter().map(|&v| v as f64).sum::<f64>() / n as f64
+    1.0 / (sum2 / n as f64 + eps * eps).sqrt()
 }
 
 /// Restores one channel `z` (frame) with operator `h`, from the start `u0` (domain).
@@ -230,9 +238,9 @@ pub fn restore_tv(
     for outer in 0..options.max_outer {
         cancel.check()?;
         progress.update(outer as f64 / options.max_outer as f64, "tv");
-        let mean_w = irls_weights(&grad, &u, options.epsilon, &mut g, &mut system.weights);
+        let typical_w = irls_weights(&grad, &u, options.epsilon, &mut g, &mut system.weights);
         if let Some(p) = pre.as_mut() {
-            p.set_weight(options.lambda * mean_w);
+            p.set_weight(options.lambda * typical_w);
         }
         let cg = super::cg::pcg(
             &system,

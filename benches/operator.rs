@@ -1,0 +1,44 @@
+//! Criterion benchmarks of the SV blur operator H (Eq. 15) and its adjoint (Eq. 19) on a
+//! 512 x 512 frame with a 15 x 15 PSF grid, for 31 x 31 and 101 x 101 PSFs (issue 4 targets:
+//! 15 ms and 60 ms for H). Run: `cargo bench --bench operator`.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use svdeblur::operator::{Boundary, LinearOperator, SvConv};
+use svdeblur::psf::grid::grid_positions;
+use svdeblur::psf::PsfGrid;
+
+fn grid(size: usize, g: usize, k: usize) -> PsfGrid {
+    let v = 1.0 / (k * k) as f32;
+    PsfGrid {
+        width: size,
+        height: size,
+        grid_x: grid_positions(g, size),
+        grid_y: grid_positions(g, size),
+        k,
+        kernels: vec![v; g * g * k * k],
+    }
+}
+
+fn bench_operator(c: &mut Criterion) {
+    let mut group = c.benchmark_group("sv_conv_512_grid15");
+    group.sample_size(20);
+    for k in [31, 101] {
+        let psfs = grid(512, 15, k);
+        for boundary in [Boundary::Frame, Boundary::Enlarged] {
+            let op = SvConv::new(&psfs, boundary);
+            let u: Vec<f32> = (0..op.domain_len()).map(|i| (i % 97) as f32 / 97.0).collect();
+            let mut z = vec![0.0; op.range_len()];
+            group.bench_function(format!("H_k{k}_{boundary:?}"), |b| {
+                b.iter(|| op.apply(&u, &mut z))
+            });
+            let mut back = vec![0.0; op.domain_len()];
+            group.bench_function(format!("Hadj_k{k}_{boundary:?}"), |b| {
+                b.iter(|| op.adjoint(&z, &mut back))
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_operator);
+criterion_main!(benches);

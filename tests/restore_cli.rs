@@ -1,0 +1,118 @@
+//! Black-box tests of `svdeblur restore` and `svdeblur blur` on a small simulated capture.
+
+mod restore_scene;
+
+use std::process::Command;
+
+use restore_scene::{calibration, interior_rmse, scene, MODERATE};
+use svdeblur::io::formats;
+use svdeblur::io::image::{read_image, write_image, ImageLimits, SampleDepth};
+
+fn svdeblur() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_svdeblur"))
+}
+
+#[test]
+fn restore_and_blur_commands_run_end_to_end() {
+    let s = scene(128, MODERATE, 0.005, 3);
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name);
+    write_image(&s.blurred, &p("blurred.png"), SampleDepth::U16).unwrap();
+    std::fs::write(
+        p("cal.json"),
+        formats::calibration_to_json(&calibration(128, 128)),
+    )
+    .unwrap();
+    formats::write_psd_csv(
+        &s.stream,
+        std::fs::File::create(p("psd.csv")).unwrap(),
+    )
+    .unwrap();
+
+    for method in ["tv", "lr"] {
+        let out = svdeblur()
+            .args(["restore", "--image"])
+            .arg(p("blurred.png"))
+            .arg("--psd")
+            .arg(p("psd.csv"))
+            .arg("--calibration")
+            .arg(p("cal.json"))
+            .args(["--method", method, "--grid", "7", "--out"])
+            .arg(p("restored.png"))
+            .arg("--report")
+            .arg(p("report.json"))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let restored = read_image(&p("restored.png"), &ImageLimits::default()).unwrap();
+        assert_eq!(restored.depth, SampleDepth::U16);
+        let ratio = interior_rmse(&s, &restored.channels[0]) / interior_rmse(&s, &s.blurred.channels[0]);
+        assert!(ratio < 0.8, "{method}: {ratio}");
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(p("report.json")).unwrap()).unwrap();
+        for field in [
+            "timings",
+            "psf_memory_bytes",
+            "iterations",
+            "final_residual",
+            "clipped_samples",
+            "warnings",
+        ] {
+            assert!(report.get(field).is_some(), "{method}: {field} missing");
+        }
+        assert_eq!(report["method"], method);
+        assert!(report["final_residual"].as_f64().unwrap() < 0.05);
+    }
+
+    // The forward model alone, from the grid the `psf` command writes.
+    formats::write_psf_grid(&s.measured.grid, &p("grid"), Default::default()).unwrap();
+    let sharp = svdeblur::io::image::Image::gray(128, 128, s.truth.clone(), SampleDepth::U16);
+    write_image(&sharp, &p("sharp.png"), SampleDepth::U16).unwrap();
+    let out = svdeblur()
+        .args(["blur", "--image"])
+        .arg(p("sharp.png"))
+        .arg("--psf-grid")
+        .arg(p("grid"))
+        .arg("--out")
+        .arg(p("reblurred.tif"))
+        .args(["--depth", "f32"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let reblurred = read_image(&p("reblurred.tif"), &ImageLimits::default()).unwrap();
+    assert_eq!(reblurred.depth, SampleDepth::F32);
+    // The model reproduces the exact blur in the interior up to noise and edge effects.
+    let model_vs_exact = {
+        let (w, m) = (128, 13);
+        let mut acc = 0.0f64;
+        let mut n = 0;
+        for y in m..w - m {
+            for x in m..w - m {
+                let d = (reblurred.channels[0][y * w + x] - s.blurred.channels[0][y * w + x]) as f64;
+                acc += d * d;
+                n += 1;
+            }
+        }
+        (acc / n as f64).sqrt()
+    };
+    assert!(model_vs_exact < 0.01, "{model_vs_exact}");
+
+    // A size mismatch is an error naming the image, not a panic.
+    let small = svdeblur::io::image::Image::gray(64, 64, vec![0.5; 4096], SampleDepth::U8);
+    write_image(&small, &p("small.png"), SampleDepth::U8).unwrap();
+    let out = svdeblur()
+        .args(["blur", "--image"])
+        .arg(p("small.png"))
+        .arg("--psf-grid")
+        .arg(p("grid"))
+        .arg("--out")
+        .arg(p("x.png"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("small.png"));
+}
