@@ -26,7 +26,9 @@ fn bench_operator(c: &mut Criterion) {
         let psfs = grid(512, 15, k);
         for boundary in [Boundary::Frame, Boundary::Enlarged] {
             let op = SvConv::new(&psfs, boundary);
-            let u: Vec<f32> = (0..op.domain_len()).map(|i| (i % 97) as f32 / 97.0).collect();
+            let u: Vec<f32> = (0..op.domain_len())
+                .map(|i| (i % 97) as f32 / 97.0)
+                .collect();
             let mut z = vec![0.0; op.range_len()];
             group.bench_function(format!("H_k{k}_{boundary:?}"), |b| {
                 b.iter(|| op.apply(&u, &mut z))

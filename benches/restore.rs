@@ -61,8 +61,14 @@ fn main() {
         let mut last = None;
         for _ in 0..runs {
             let t = Instant::now();
-            let r = restore(&s.blurred, &s.measured, &options, &NoProgress, &CancelFlag::new())
-                .expect("restoration");
+            let r = restore(
+                &s.blurred,
+                &s.measured,
+                &options,
+                &NoProgress,
+                &CancelFlag::new(),
+            )
+            .expect("restoration");
             times.push(t.elapsed().as_secs_f64());
             last = Some(r);
         }

@@ -140,9 +140,7 @@ pub fn compute_psf(
 // Restoration stage (section 7): the SV operator over the PSF grid, then TV or Richardson-Lucy.
 
 /// Restoration algorithm (section 7).
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
     /// Total variation, Eq. (7)-(8).

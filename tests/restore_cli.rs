@@ -23,11 +23,7 @@ fn restore_and_blur_commands_run_end_to_end() {
         formats::calibration_to_json(&calibration(128, 128)),
     )
     .unwrap();
-    formats::write_psd_csv(
-        &s.stream,
-        std::fs::File::create(p("psd.csv")).unwrap(),
-    )
-    .unwrap();
+    formats::write_psd_csv(&s.stream, std::fs::File::create(p("psd.csv")).unwrap()).unwrap();
 
     for method in ["tv", "lr"] {
         let out = svdeblur()
@@ -50,7 +46,8 @@ fn restore_and_blur_commands_run_end_to_end() {
         );
         let restored = read_image(&p("restored.png"), &ImageLimits::default()).unwrap();
         assert_eq!(restored.depth, SampleDepth::U16);
-        let ratio = interior_rmse(&s, &restored.channels[0]) / interior_rmse(&s, &s.blurred.channels[0]);
+        let ratio =
+            interior_rmse(&s, &restored.channels[0]) / interior_rmse(&s, &s.blurred.channels[0]);
         assert!(ratio < 0.8, "{method}: {ratio}");
         let report: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(p("report.json")).unwrap()).unwrap();
@@ -82,24 +79,31 @@ fn restore_and_blur_commands_run_end_to_end() {
         .args(["--depth", "f32"])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let reblurred = read_image(&p("reblurred.tif"), &ImageLimits::default()).unwrap();
     assert_eq!(reblurred.depth, SampleDepth::F32);
     // The model reproduces the exact blur in the interior up to noise and edge effects.
     let model_vs_exact = {
-        let (w, m) = (128, 13);
+        // Away from the edges, where the zero outside the sharp frame does not matter.
+        let (w, m) = (128, s.measured.grid.radius() + 1);
         let mut acc = 0.0f64;
         let mut n = 0;
         for y in m..w - m {
             for x in m..w - m {
-                let d = (reblurred.channels[0][y * w + x] - s.blurred.channels[0][y * w + x]) as f64;
+                let d =
+                    (reblurred.channels[0][y * w + x] - s.blurred.channels[0][y * w + x]) as f64;
                 acc += d * d;
                 n += 1;
             }
         }
         (acc / n as f64).sqrt()
     };
-    assert!(model_vs_exact < 0.01, "{model_vs_exact}");
+    // The noise (0.005) dominates: the model and the exact blur agree far more closely.
+    assert!(model_vs_exact < 0.006, "{model_vs_exact}");
 
     // A size mismatch is an error naming the image, not a panic.
     let small = svdeblur::io::image::Image::gray(64, 64, vec![0.5; 4096], SampleDepth::U8);

@@ -14,10 +14,10 @@ use rustfft::{Fft, FftPlanner};
 pub fn fast_len(n: usize) -> usize {
     let mut m = n.max(2);
     loop {
-        if m % 2 == 0 {
+        if m.is_multiple_of(2) {
             let mut r = m;
             for p in [2, 3, 5, 7] {
-                while r % p == 0 {
+                while r.is_multiple_of(p) {
                     r /= p;
                 }
             }
@@ -96,13 +96,11 @@ impl Fft2 {
     }
 
     fn prepare(&self, work: &mut Work) {
-        work.spec.resize(self.spectrum_len(), Complex32::new(0.0, 0.0));
+        work.spec
+            .resize(self.spectrum_len(), Complex32::new(0.0, 0.0));
         work.row.resize(self.nx, 0.0);
         work.rowc.resize(self.ncx(), Complex32::new(0.0, 0.0));
-        let real = self
-            .r2c
-            .get_scratch_len()
-            .max(self.c2r.get_scratch_len());
+        let real = self.r2c.get_scratch_len().max(self.c2r.get_scratch_len());
         work.real_scratch.resize(real, Complex32::new(0.0, 0.0));
         let col = self
             .fwd
@@ -153,7 +151,7 @@ impl Fft2 {
             // The DC (and Nyquist) column of a real signal's row transform is real; rounding
             // leaves a tiny imaginary part that realfft would reject.
             work.rowc[0].im = 0.0;
-            if self.nx % 2 == 0 {
+            if self.nx.is_multiple_of(2) {
                 work.rowc[ncx - 1].im = 0.0;
             }
             self.c2r

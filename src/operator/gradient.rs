@@ -89,7 +89,9 @@ mod tests {
             width: 4,
             height: 3,
         };
-        let u: Vec<f32> = (0..12).map(|i| (i % 4) as f32 * 2.0 + (i / 4) as f32).collect();
+        let u: Vec<f32> = (0..12)
+            .map(|i| (i % 4) as f32 * 2.0 + (i / 4) as f32)
+            .collect();
         let mut out = vec![0.0; 24];
         g.apply(&u, &mut out);
         assert_eq!(&out[0..4], &[2.0, 2.0, 2.0, 0.0]);

@@ -28,9 +28,7 @@ use super::{Fft2, LinearOperator, Planner, Work};
 use crate::psf::PsfGrid;
 
 /// Where the unknown image lives relative to the observed frame.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Boundary {
     /// `u` on the frame enlarged by the PSF radius (no ringing at the frame edge).
@@ -116,6 +114,16 @@ fn support(nodes: &[f64], j: usize, pad: usize, len: usize) -> (usize, Vec<f32>)
     (lo, w)
 }
 
+/// Copies `dst.len()` values of the cyclic `row` starting at `start` (the window's pixels
+/// wrap around the FFT length at most once).
+#[inline]
+fn copy_wrapped(row: &[f32], start: usize, dst: &mut [f32]) {
+    let first = (row.len() - start).min(dst.len());
+    let (a, b) = dst.split_at_mut(first);
+    a.copy_from_slice(&row[start..start + first]);
+    b.copy_from_slice(&row[..b.len()]);
+}
+
 /// Clips the interval `[a, b)` (signed) to `[0, len)`; returns (start, length).
 fn clip(a: isize, b: isize, len: usize) -> (usize, usize) {
     let lo = a.max(0) as usize;
@@ -158,7 +166,11 @@ impl SvConv {
                 let mut work = Work::default();
                 // Kernel offset (dx, dy) at index (dx mod nx, dy mod ny).
                 fft.forward(&mut work, |y, row| {
-                    let dy = if y <= r { y as isize } else { y as isize - ny as isize };
+                    let dy = if y <= r {
+                        y as isize
+                    } else {
+                        y as isize - ny as isize
+                    };
                     if dy.unsigned_abs() > r {
                         return false;
                     }
@@ -273,12 +285,11 @@ impl SvConv {
         let base_y = win.oy0 as isize + self.pad as isize - win.sy0 as isize;
         let base_x = win.ox0 as isize + self.pad as isize - win.sx0 as isize;
         let rows = (0..win.oh).map(|j| (base_y + j as isize).rem_euclid(ny as isize) as usize);
+        let start = base_x.rem_euclid(nx as isize) as usize;
         let mut j = 0;
         win.fft.inverse(work, rows, |_, row| {
             let dst = &mut out[j * win.ow..(j + 1) * win.ow];
-            for (i, d) in dst.iter_mut().enumerate() {
-                *d = row[(base_x + i as isize).rem_euclid(nx as isize) as usize];
-            }
+            copy_wrapped(row, start, dst);
             j += 1;
         });
     }
@@ -295,9 +306,10 @@ impl SvConv {
                 return false;
             }
             let src = &z[(win.oy0 + j) * self.width + win.ox0..][..win.ow];
-            for (i, &v) in src.iter().enumerate() {
-                row[(base_x + i as isize).rem_euclid(nx as isize) as usize] = v;
-            }
+            let start = base_x.rem_euclid(nx as isize) as usize;
+            let first = (nx - start).min(src.len());
+            row[start..start + first].copy_from_slice(&src[..first]);
+            row[..src.len() - first].copy_from_slice(&src[first..]);
             true
         });
         work.spec
@@ -334,17 +346,19 @@ impl LinearOperator for SvConv {
                 self.apply_window(win, u, buf, work)
             });
         let buffers = &*buffers;
-        z.par_chunks_mut(self.width).enumerate().for_each(|(y, row)| {
-            row.iter_mut().for_each(|v| *v = 0.0);
-            for (win, buf) in self.windows.iter().zip(buffers) {
-                if y >= win.oy0 && y < win.oy0 + win.oh {
-                    let src = &buf[(y - win.oy0) * win.ow..][..win.ow];
-                    for (d, &s) in row[win.ox0..win.ox0 + win.ow].iter_mut().zip(src) {
-                        *d += s;
+        z.par_chunks_mut(self.width)
+            .enumerate()
+            .for_each(|(y, row)| {
+                row.iter_mut().for_each(|v| *v = 0.0);
+                for (win, buf) in self.windows.iter().zip(buffers) {
+                    if y >= win.oy0 && y < win.oy0 + win.oh {
+                        let src = &buf[(y - win.oy0) * win.ow..][..win.ow];
+                        for (d, &s) in row[win.ox0..win.ox0 + win.ow].iter_mut().zip(src) {
+                            *d += s;
+                        }
                     }
                 }
-            }
-        });
+            });
     }
 
     fn adjoint(&self, z: &[f32], u: &mut [f32]) {

@@ -96,7 +96,9 @@ pub fn pcg(
         let rz_new = dot(&r, &z);
         let beta = (rz_new / rz) as f32;
         rz = rz_new;
-        p.par_iter_mut().zip(&z).for_each(|(p, &z)| *p = z + beta * *p);
+        p.par_iter_mut()
+            .zip(&z)
+            .for_each(|(p, &z)| *p = z + beta * *p);
     }
     Ok(CgReport {
         iterations: it,

@@ -113,7 +113,10 @@ pub fn lucy_pixelwise(
             let (nx1, ny1) = ((x0 + bw + r).min(width), (y0 + bh + r).min(height));
             let (nw, nh) = (nx1 - nx0, ny1 - ny0);
             let mut kernel = vec![0.0f32; k * k];
-            let centre = [x0 as f64 + (bw - 1) as f64 / 2.0, y0 as f64 + (bh - 1) as f64 / 2.0];
+            let centre = [
+                x0 as f64 + (bw - 1) as f64 / 2.0,
+                y0 as f64 + (bh - 1) as f64 / 2.0,
+            ];
             rasterize(dwell, centre, k, &mut kernel);
             let grid = PsfGrid {
                 width: nw,
@@ -200,8 +203,15 @@ mod tests {
         assert!(sol.u[25 * w + 22] > 0.6, "{}", sol.u[25 * w + 22]);
         assert!(sol.u.iter().all(|v| v.is_finite() && *v >= 0.0));
         // All-zero data and a zero start: every ratio is 0/0-guarded.
-        let zero = lucy(&op, &vec![0.0; w * h], vec![0.0; w * h], 3, &NoProgress, &CancelFlag::new())
-            .unwrap();
+        let zero = lucy(
+            &op,
+            &vec![0.0; w * h],
+            vec![0.0; w * h],
+            3,
+            &NoProgress,
+            &CancelFlag::new(),
+        )
+        .unwrap();
         assert!(zero.u.iter().all(|v| *v == 0.0));
     }
 

@@ -77,6 +77,9 @@ mod tests {
         assert!(check_finite(&z, "x").is_ok());
         let mut bad = z;
         bad[5] = f32::INFINITY;
-        assert!(check_finite(&bad, "stage").unwrap_err().to_string().contains("stage"));
+        assert!(check_finite(&bad, "stage")
+            .unwrap_err()
+            .to_string()
+            .contains("stage"));
     }
 }

@@ -74,9 +74,10 @@ impl LinearOperator for System<'_> {
         self.h.apply(x, hx);
         self.h.adjoint(hx, y);
         self.grad.apply(x, g);
-        let n = self.weights.len();
-        for (i, v) in g.iter_mut().enumerate() {
-            *v *= self.weights[i % n];
+        let (gx, gy) = g.split_at_mut(self.weights.len());
+        for ((x, y), &w) in gx.iter_mut().zip(gy.iter_mut()).zip(&self.weights) {
+            *x *= w;
+            *y *= w;
         }
         self.grad.adjoint(g, dtg);
         for (y, &d) in y.iter_mut().zip(dtg.iter()) {
@@ -108,13 +109,19 @@ impl Circulant {
         let n = grid.gx() * grid.gy();
         let mut mean = vec![0.0f32; k * k];
         for kern in grid.kernels.chunks(k * k) {
-            mean.iter_mut().zip(kern).for_each(|(m, &v)| *m += v / n as f32);
+            mean.iter_mut()
+                .zip(kern)
+                .for_each(|(m, &v)| *m += v / n as f32);
         }
         let fft = Planner::default().plan(fast_len(width), fast_len(height));
         let (nx, ny) = (fft.nx, fft.ny);
         let mut work = Work::default();
         fft.forward(&mut work, |y, row| {
-            let dy = if y <= r { y as isize } else { y as isize - ny as isize };
+            let dy = if y <= r {
+                y as isize
+            } else {
+                y as isize - ny as isize
+            };
             if dy.unsigned_abs() > r {
                 return false;
             }

@@ -3,11 +3,14 @@
 //! noise, the noise-free PSD stream of the same motion, and the PSF stages computed from that
 //! stream (as a user would) and from the true motion (the reference).
 
+// Each test crate and the benchmark use a different part of this module.
+#![allow(dead_code)]
+
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use svdeblur::geometry::Affine;
-use svdeblur::io::image::{read_image, Image, ImageLimits, SampleDepth};
 use svdeblur::io::formats::Capture;
+use svdeblur::io::image::{read_image, Image, ImageLimits, SampleDepth};
 use svdeblur::motion::Trajectory;
 use svdeblur::pipeline::{self, Measurements, PsfOptions, PsfStage, DWELL_TOLERANCE_PX};
 use svdeblur::progress::{CancelFlag, NoProgress};
@@ -51,13 +54,22 @@ pub struct Scene {
 
 /// The 512 x 512 astronaut, mirrored by 128 px on each side (768 x 768).
 fn canvas_data() -> (usize, Vec<f32>) {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/images/astronaut_gray.png");
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/examples/images/astronaut_gray.png"
+    );
     let img = read_image(std::path::Path::new(path), &ImageLimits::default()).unwrap();
     let (n, p) = (img.width, 128isize);
     let size = n + 2 * p as usize;
     let mirror = |v: isize| -> usize {
         let n = n as isize;
-        (if v < 0 { -v - 1 } else if v >= n { 2 * n - v - 1 } else { v }) as usize
+        (if v < 0 {
+            -v - 1
+        } else if v >= n {
+            2 * n - v - 1
+        } else {
+            v
+        }) as usize
     };
     let mut data = Vec::with_capacity(size * size);
     for y in 0..size as isize {
@@ -76,7 +88,12 @@ fn motion_at(m: Motion, s: f64, centre: [f64; 2]) -> Affine {
         m.shift * (s + 0.15 * (tau * 1.5 * s).sin()),
         m.shift * (0.6 * s * s - 0.25 * (tau * s).sin()),
     ];
-    Affine::similarity_about(centre, m.angle * (s + 0.1 * (tau * 2.0 * s).sin()), 1.0, shift)
+    Affine::similarity_about(
+        centre,
+        m.angle * (s + 0.1 * (tau * 2.0 * s).sin()),
+        1.0,
+        shift,
+    )
 }
 
 pub fn calibration(width: usize, height: usize) -> Calibration {
