@@ -13,6 +13,9 @@ const SIGMA: f64 = 0.005;
 fn ratio(s: &Scene, stage: &PsfStage, method: Method) -> f64 {
     let options = RestoreOptions {
         method,
+        // Pixel-wise RL with 16 x 16 blocks keeps the test short; the benchmark runs the
+        // default blocks.
+        tile: 16,
         ..RestoreOptions::default()
     };
     let r = restore(&s.blurred, stage, &options, &NoProgress, &CancelFlag::new()).unwrap();
@@ -63,4 +66,53 @@ fn pixelwise_lucy_meets_bound() {
     let s = checked_scene(HEAVY, 40.0..=55.0);
     let q = ratio(&s, &s.measured, Method::LrPixel);
     assert!(q <= 0.50, "{q}");
+}
+
+#[test]
+fn rgb_progress_and_cancellation() {
+    use std::sync::Mutex;
+    use svdeblur::io::image::Image;
+    use svdeblur::progress::Progress;
+
+    struct Record(Mutex<Vec<(f64, String)>>);
+    impl Progress for Record {
+        fn update(&self, fraction: f64, stage: &str) {
+            self.0.lock().unwrap().push((fraction, stage.to_string()));
+        }
+    }
+
+    let s = scene(64, MODERATE, SIGMA, 2);
+    let z = &s.blurred.channels[0];
+    let rgb = Image {
+        channels: vec![z.clone(), z.iter().map(|v| 0.5 * v).collect(), z.clone()],
+        ..s.blurred.clone()
+    };
+    for method in [Method::Tv, Method::Lr, Method::LrPixel] {
+        let options = RestoreOptions {
+            method,
+            tile: 16,
+            ..RestoreOptions::default()
+        };
+        let progress = Record(Mutex::new(Vec::new()));
+        let r = restore(&rgb, &s.measured, &options, &progress, &CancelFlag::new()).unwrap();
+        assert_eq!(r.image.channels.len(), 3);
+        assert_eq!(r.image.depth, rgb.depth);
+        // The channels share the PSFs: the half-bright channel restores to about half.
+        let (a, b) = (&r.image.channels[0], &r.image.channels[1]);
+        let mid = 32 * 64 + 32;
+        assert!((b[mid] - 0.5 * a[mid]).abs() < 0.05, "{method:?}");
+        let updates = progress.0.lock().unwrap();
+        assert!(
+            updates.iter().all(|u| (0.0..=1.0).contains(&u.0)),
+            "{method:?}"
+        );
+        assert_eq!(updates.last().unwrap().0, 1.0);
+        let cancel = CancelFlag::new();
+        cancel.cancel();
+        let err = restore(&rgb, &s.measured, &options, &NoProgress, &cancel).unwrap_err();
+        assert!(
+            matches!(err, svdeblur::Error::Cancelled),
+            "{method:?}: {err}"
+        );
+    }
 }

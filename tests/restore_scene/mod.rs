@@ -200,6 +200,6 @@ pub fn interior_rmse(scene: &Scene, img: &[f32]) -> f64 {
 
 /// Blur extents up to about 55 px on a 512 x 512 frame (the rotation reaches farther out).
 pub const HEAVY_512: Motion = Motion {
-    shift: 34.0,
-    angle: 0.055,
+    shift: 36.0,
+    angle: 0.07,
 };
