@@ -155,7 +155,7 @@ pub enum Method {
 /// Default Richardson-Lucy iterations (both variants).
 pub const DEFAULT_LR_ITERATIONS: usize = 30;
 /// Default pixel-wise RL block: pixels sharing one neighbourhood and PSF (1 = Fig. 11 exactly).
-pub const DEFAULT_LR_PIXEL_TILE: usize = 4;
+pub const DEFAULT_LR_PIXEL_TILE: usize = 8;
 
 /// How to restore.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
