@@ -1,0 +1,118 @@
+//! Restoration quality on simulated captures of a natural image (256 x 256 astronaut crop,
+//! exact warp-and-integrate blur, noise sigma 0.005, PSFs from the simulated PSD stream):
+//! interior RMSE (10 % margin) relative to the blurred frame's, against the bounds of issue 4.
+
+mod restore_scene;
+
+use restore_scene::{interior_rmse, scene, Motion, Scene, HEAVY, MODERATE};
+use svdeblur::pipeline::{restore, Method, PsfStage, RestoreOptions};
+use svdeblur::progress::{CancelFlag, NoProgress};
+
+const SIGMA: f64 = 0.005;
+
+fn ratio(s: &Scene, stage: &PsfStage, method: Method) -> f64 {
+    let options = RestoreOptions {
+        method,
+        // Pixel-wise RL with 16 x 16 blocks keeps the test short; the benchmark runs the
+        // default blocks.
+        tile: 16,
+        ..RestoreOptions::default()
+    };
+    let r = restore(&s.blurred, stage, &options, &NoProgress, &CancelFlag::new()).unwrap();
+    assert!(r.image.channels[0].iter().all(|v| v.is_finite()));
+    let q = interior_rmse(s, &r.image.channels[0]) / interior_rmse(s, &s.blurred.channels[0]);
+    eprintln!(
+        "{method:?}: ratio {q:.4}, max extent {:.1} px, {} iterations, {} operator pairs",
+        stage.summary().max_extent_px,
+        r.report.iterations,
+        r.report.operator_pairs
+    );
+    q
+}
+
+/// The scene, checked to have the blur extent the bound is stated for.
+fn checked_scene(m: Motion, extent: std::ops::RangeInclusive<f64>) -> Scene {
+    let s = scene(256, m, SIGMA, 1);
+    let ext = s.measured.summary().max_extent_px;
+    assert!(extent.contains(&ext), "extent {ext}");
+    s
+}
+
+#[test]
+fn tv_heavy_blur_meets_bound_and_matches_true_psfs() {
+    let s = checked_scene(HEAVY, 40.0..=55.0);
+    let measured = ratio(&s, &s.measured, Method::Tv);
+    let reference = ratio(&s, &s.reference, Method::Tv);
+    assert!(measured <= 0.42, "{measured}");
+    assert!(measured <= 1.03 * reference, "{measured} vs {reference}");
+}
+
+#[test]
+fn tv_moderate_blur_meets_bound() {
+    let s = checked_scene(MODERATE, 20.0..=30.0);
+    let q = ratio(&s, &s.measured, Method::Tv);
+    assert!(q <= 0.33, "{q}");
+}
+
+#[test]
+fn grid_lucy_meets_bound() {
+    let s = checked_scene(HEAVY, 40.0..=55.0);
+    let q = ratio(&s, &s.measured, Method::Lr);
+    assert!(q <= 0.60, "{q}");
+}
+
+#[test]
+fn pixelwise_lucy_meets_bound() {
+    let s = checked_scene(HEAVY, 40.0..=55.0);
+    let q = ratio(&s, &s.measured, Method::LrPixel);
+    assert!(q <= 0.50, "{q}");
+}
+
+#[test]
+fn rgb_progress_and_cancellation() {
+    use std::sync::Mutex;
+    use svdeblur::io::image::Image;
+    use svdeblur::progress::Progress;
+
+    struct Record(Mutex<Vec<(f64, String)>>);
+    impl Progress for Record {
+        fn update(&self, fraction: f64, stage: &str) {
+            self.0.lock().unwrap().push((fraction, stage.to_string()));
+        }
+    }
+
+    let s = scene(64, MODERATE, SIGMA, 2);
+    let z = &s.blurred.channels[0];
+    let rgb = Image {
+        channels: vec![z.clone(), z.iter().map(|v| 0.5 * v).collect(), z.clone()],
+        ..s.blurred.clone()
+    };
+    for method in [Method::Tv, Method::Lr, Method::LrPixel] {
+        let options = RestoreOptions {
+            method,
+            tile: 16,
+            ..RestoreOptions::default()
+        };
+        let progress = Record(Mutex::new(Vec::new()));
+        let r = restore(&rgb, &s.measured, &options, &progress, &CancelFlag::new()).unwrap();
+        assert_eq!(r.image.channels.len(), 3);
+        assert_eq!(r.image.depth, rgb.depth);
+        // The channels share the PSFs: the half-bright channel restores to about half.
+        let (a, b) = (&r.image.channels[0], &r.image.channels[1]);
+        let mid = 32 * 64 + 32;
+        assert!((b[mid] - 0.5 * a[mid]).abs() < 0.05, "{method:?}");
+        let updates = progress.0.lock().unwrap();
+        assert!(
+            updates.iter().all(|u| (0.0..=1.0).contains(&u.0)),
+            "{method:?}"
+        );
+        assert_eq!(updates.last().unwrap().0, 1.0);
+        let cancel = CancelFlag::new();
+        cancel.cancel();
+        let err = restore(&rgb, &s.measured, &options, &NoProgress, &cancel).unwrap_err();
+        assert!(
+            matches!(err, svdeblur::Error::Cancelled),
+            "{method:?}: {err}"
+        );
+    }
+}
