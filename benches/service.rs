@@ -28,14 +28,17 @@ fn status_kb(pid: u32, field: &str) -> u64 {
 
 async fn polling_latency_while_every_worker_is_busy() {
     let app = spawn_app(&["--workers", "2"]);
-    let f = fixture(1024, 768, 4000, 40.0);
+    let f = fixture(512, 512, 4000, 40.0);
     let cal = app.calibration_id(&f.calibration).await;
     let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
     let mut jobs = Vec::new();
     for _ in 0..8 {
         jobs.push(
-            app.job_id("psf", json!({"capture": capture, "grid": 64}))
-                .await,
+            app.job_id(
+                "restore-tv",
+                json!({"capture": capture, "options": {"iterations": 12}}),
+            )
+            .await,
         );
     }
     app.wait_status(&jobs[1], "running", Duration::from_secs(60))

@@ -300,7 +300,7 @@ async fn a_running_job_stops_when_dismissed() {
 }
 
 #[tokio::test]
-async fn processes_are_described_and_restorations_answer_501_until_wired() {
+async fn processes_are_described_and_every_restoration_runs_end_to_end() {
     let app = spawn_app(&[]);
     let landing = app.get_json("/").await;
     let rels: Vec<&str> = landing["links"]
@@ -344,13 +344,64 @@ async fn processes_are_described_and_restorations_answer_501_until_wired() {
     let tv = app.get_json("/processes/restore-tv").await;
     assert!(tv["inputs"]["options"].is_object() && tv["outputs"]["restored.tiff"].is_object());
     assert_problem(app.get("/processes/sharpen").await, StatusCode::NOT_FOUND).await;
-    for p in ["restore-tv", "restore-lr", "restore-lr-pixel"] {
+    let f = small();
+    let cal = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+    // Bad solver options are refused at submission, naming the option.
+    for (options, names) in [
+        (json!({"iterations": 0}), "options.iterations"),
+        (json!({"lambda": -1.0}), "options.lambda"),
+        (json!({"sharpness": 3}), "options"),
+    ] {
         let body = assert_problem(
-            app.execute(p, json!({"inputs": {"capture": "x"}})).await,
-            StatusCode::NOT_IMPLEMENTED,
+            app.execute(
+                "restore-tv",
+                json!({"inputs": {"capture": capture, "options": options}}),
+            )
+            .await,
+            StatusCode::BAD_REQUEST,
         )
         .await;
-        assert!(body["detail"].as_str().unwrap().contains(p), "{body}");
+        assert_eq!(body["location"], names, "{body}");
+    }
+    for (p, options) in [
+        ("restore-tv", json!({"iterations": 3})),
+        ("restore-lr", json!({"iterations": 5})),
+        ("restore-lr-pixel", json!({"iterations": 3, "tile": 16})),
+    ] {
+        let job = app
+            .job_id(
+                p,
+                json!({"capture": capture, "grid": 3, "options": options}),
+            )
+            .await;
+        let done = app.wait_final(&job, WAIT).await;
+        assert_eq!(done["status"], "successful", "{p}: {done}");
+        let results = app.get_json(&format!("/jobs/{job}/results")).await;
+        let tiff = app
+            .get(results["restored.tiff"]["href"].as_str().unwrap())
+            .await
+            .bytes()
+            .await
+            .unwrap();
+        let restored =
+            svdeblur::io::image::decode_image(&tiff, "restored.tiff", &Default::default()).unwrap();
+        assert_eq!((restored.width, restored.height), (96, 64));
+        assert!(restored.channels[0].iter().all(|v| v.is_finite()));
+        let report = app
+            .get(results["report.json"]["href"].as_str().unwrap())
+            .await
+            .json::<Value>()
+            .await
+            .unwrap();
+        let method = p.trim_start_matches("restore-");
+        assert_eq!(report["method"], method, "{report}");
+        let provenance = app.get_json(&format!("/jobs/{job}/provenance")).await;
+        assert_eq!(provenance["solver"]["method"], method);
+        assert!(
+            provenance["solver"]["operator_pairs"].as_u64().unwrap() > 0,
+            "{provenance}"
+        );
     }
 }
 

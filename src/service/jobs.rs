@@ -460,12 +460,9 @@ pub struct ProcessReport {
 }
 
 /// THE DISPATCH: runs `process` on loaded inputs and writes every file named in
-/// `process.outputs()` into `dir`.
-///
-/// Restorations: once `pipeline::restore` exists, replace the marked arm with
-/// `pipeline::restore(&image, &stage, &options, progress, cancel)` (options deserialised from
-/// `inputs.restore`), write `restored.tiff` and `report.json` into `dir`, put the serialised
-/// report into `report.solver`, and make `ProcessId::is_available` return true for them.
+/// `process.outputs()` into `dir`: the PSF stage for every process, then, for the
+/// restorations, `pipeline::restore` (the same call the CLI makes), `restored.tiff` at the
+/// input's depth and `report.json`.
 pub fn run_process(
     process: ProcessId,
     measurements: &Measurements,
@@ -511,15 +508,37 @@ pub fn run_process(
     };
     out.timings.insert("psf_s".into(), psf_s.into());
     out.timings.insert("write_s".into(), secs(t_write).into());
-    match process {
-        ProcessId::Psf => Ok(out),
-        // MERGE: call pipeline::restore here (see the doc comment above).
-        ProcessId::RestoreTv | ProcessId::RestoreLr | ProcessId::RestoreLrPixel => {
-            Err(Error::input(
-                "process",
-                process.id(),
-                "restoration is not available in this build",
-            ))
-        }
+    if !process.is_restoration() {
+        return Ok(out);
     }
+    let no_options = Map::new();
+    let options =
+        super::processes::restore_options(process, inputs.restore.as_ref().unwrap_or(&no_options))
+            .map_err(|p| Error::input("inputs", "options", p.detail))?;
+    let mut restoration = pipeline::restore(
+        image,
+        &stage,
+        &options,
+        &crate::progress::SubProgress {
+            parent: progress,
+            start: psf_share,
+            span: 1.0 - psf_share,
+        },
+        cancel,
+    )?;
+    let t_write = Instant::now();
+    restoration.report.clipped_samples =
+        image::write_image(&restoration.image, &dir.join("restored.tiff"), image.depth)?;
+    let solver = serde_json::to_value(&restoration.report).expect("restore report serialises");
+    std::fs::write(
+        dir.join("report.json"),
+        serde_json::to_string_pretty(&solver).expect("json"),
+    )
+    .map_err(|e| Error::io("writing report.json", e))?;
+    out.warnings
+        .extend(restoration.report.warnings.iter().cloned());
+    out.solver = solver;
+    out.timings
+        .insert("restore_write_s".into(), secs(t_write).into());
+    Ok(out)
 }

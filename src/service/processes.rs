@@ -8,7 +8,8 @@ use serde_json::{json, Map, Value};
 
 use super::problem::Problem;
 use crate::motion::{Composition, MotionModel};
-use crate::pipeline::{PsfOptions, DEFAULT_GRID};
+use crate::operator::Boundary;
+use crate::pipeline::{Method, PsfOptions, RestoreOptions, DEFAULT_GRID};
 
 /// Largest PSF grid per side a job may ask for.
 pub const MAX_GRID: usize = 64;
@@ -73,10 +74,14 @@ impl ProcessId {
         self != ProcessId::Psf
     }
 
-    /// Whether this build can run the process (the restoration stage lands with
-    /// `pipeline::restore`; until then those processes answer 501 on execution).
-    pub fn is_available(self) -> bool {
-        !self.is_restoration()
+    /// The restoration method, for the restoration processes.
+    pub fn method(self) -> Option<Method> {
+        match self {
+            ProcessId::Psf => None,
+            ProcessId::RestoreTv => Some(Method::Tv),
+            ProcessId::RestoreLr => Some(Method::Lr),
+            ProcessId::RestoreLrPixel => Some(Method::LrPixel),
+        }
     }
 
     /// The outputs: name, media type, title.
@@ -244,10 +249,64 @@ pub fn parse_inputs(process: ProcessId, inputs: &Map<String, Value>) -> Result<J
             ))
         }
     };
+    if let Some(options) = &restore {
+        restore_options(process, options)?;
+    }
     Ok(JobInputs {
         capture,
         psf,
         restore,
+    })
+}
+
+/// The `options` input of a restoration process.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RestoreInputs {
+    iterations: Option<usize>,
+    lambda: Option<f64>,
+    boundary: Option<Boundary>,
+    tile: Option<usize>,
+}
+
+/// The solver options of restoration `process` from its `options` input, validated.
+pub fn restore_options(
+    process: ProcessId,
+    options: &Map<String, Value>,
+) -> Result<RestoreOptions, Problem> {
+    let given: RestoreInputs = serde_json::from_value(Value::Object(options.clone())).map_err(|e| {
+        input_problem(
+            "options",
+            format!("inputs.options: {e} (known: iterations, lambda, boundary enlarged|frame, tile)"),
+        )
+    })?;
+    if given.iterations == Some(0) {
+        return Err(input_problem(
+            "options.iterations",
+            "inputs.options.iterations must be at least 1",
+        ));
+    }
+    if given.tile == Some(0) {
+        return Err(input_problem(
+            "options.tile",
+            "inputs.options.tile must be at least 1",
+        ));
+    }
+    if let Some(l) = given.lambda {
+        if !(l.is_finite() && l >= 0.0) {
+            return Err(input_problem(
+                "options.lambda",
+                format!("inputs.options.lambda must be finite and non-negative, not {l}"),
+            ));
+        }
+    }
+    let defaults = RestoreOptions::default();
+    Ok(RestoreOptions {
+        method: process.method().unwrap_or_default(),
+        iterations: given.iterations,
+        lambda: given.lambda,
+        boundary: given.boundary.unwrap_or(defaults.boundary),
+        tile: given.tile.unwrap_or(defaults.tile),
     })
 }
 
@@ -293,8 +352,5 @@ pub fn description(process: ProcessId) -> Value {
     obj.insert("description".into(), process.description().into());
     obj.insert("inputs".into(), inputs.into());
     obj.insert("outputs".into(), outputs.into());
-    if !process.is_available() {
-        obj.insert("available".into(), false.into());
-    }
     d
 }

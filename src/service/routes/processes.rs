@@ -76,7 +76,6 @@ pub async fn get(Path(id): Path<String>) -> Result<Json<Value>, Problem> {
         (status = 400, description = "unknown or invalid input (names it)", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "no such process", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "unknown capture, or Idempotency-Key reused with another body", body = Problem, content_type = "application/problem+json"),
-        (status = 501, description = "process not available in this build", body = Problem, content_type = "application/problem+json"),
     ),
     security(("bearer" = [])))]
 pub async fn execute(
@@ -87,13 +86,6 @@ pub async fn execute(
     Json(request): Json<ExecuteRequest>,
 ) -> Result<Response, Problem> {
     let process = process_or_404(&id)?;
-    if !process.is_available() {
-        return Err(Problem::new(
-            StatusCode::NOT_IMPLEMENTED,
-            "not-implemented",
-            format!("process '{id}' is described but not available in this build: the restoration stage is not wired in yet"),
-        ));
-    }
     let inputs = processes::parse_inputs(process, &request.inputs)?;
     let stored_inputs = serde_json::to_string(&inputs).expect("inputs serialise");
     let fingerprint = hex::encode(Sha256::digest(format!(
