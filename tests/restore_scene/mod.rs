@@ -1,7 +1,8 @@
 //! Simulated captures for the restoration tests and benchmarks: the astronaut image blurred by
 //! exact warp-and-integrate motion (`simulate::render`, independent of the PSF grid), Gaussian
-//! noise, the noise-free PSD stream of the same motion, and the PSF stages computed from that
-//! stream (as a user would) and from the true motion (the reference).
+//! noise, the PSD stream a rig would record of the same motion (30,000 samples with 0.001 V
+//! electronic noise), and the PSF stages computed from that stream (as a user would) and from
+//! the true motion (the reference).
 
 // Each test crate and the benchmark use a different part of this module.
 #![allow(dead_code)]
@@ -45,7 +46,7 @@ pub struct Scene {
     /// Sharp frame at exposure start.
     pub truth: Vec<f32>,
     pub blurred: Image,
-    /// The simulated PSD stream (noise-free) and the PSFs computed from it.
+    /// The simulated PSD stream (with electronic noise) and the PSFs computed from it.
     pub stream: PsdStream,
     pub measured: PsfStage,
     /// PSFs from the true motion.
@@ -146,7 +147,15 @@ pub fn scene(size: usize, m: Motion, sigma: f64, seed: u64) -> Scene {
         .iter_mut()
         .for_each(|v| *v += noise.sample(&mut rng) as f32);
     let cal = calibration(size, size);
-    let stream = psd_stream(&cal, &features(size, size), &t, &transforms, 3.0);
+    let ts: Vec<f64> = (0..=30_000).map(|j| j as f64 / 30_000.0).collect();
+    let stream_maps: Vec<Affine> = ts.iter().map(|&s| motion_at(m, s, centre)).collect();
+    let mut stream = psd_stream(&cal, &features(size, size), &ts, &stream_maps, 3.0);
+    let psd_noise = Normal::new(0.0, 0.001).unwrap();
+    for ch in &mut stream.channels {
+        ch.x.iter_mut()
+            .chain(ch.y.iter_mut())
+            .for_each(|v| *v += psd_noise.sample(&mut rng));
+    }
     let measurements = Measurements {
         stream: stream.clone(),
         calibration: cal,
