@@ -182,10 +182,12 @@ impl Default for RestoreOptions {
     }
 }
 
-/// The TV weight for a noise level `sigma` (images in [0, 1]), with a floor that still
-/// regularises noise-free data against PSF error.
-pub fn lambda_from_noise(sigma: f64) -> f64 {
-    (0.1 * sigma).max(2e-4)
+/// The TV weight for a noise level `sigma` of an image of full scale `scale` (1 for images in
+/// [0, 1], see [`restore::full_scale`](crate::restore::full_scale)), with a floor that still
+/// regularises noise-free data against PSF error. Both terms scale with the data, as the TV
+/// objective's minimiser does only if the weight does.
+pub fn lambda_from_noise(sigma: f64, scale: f64) -> f64 {
+    (0.1 * sigma).max(2e-4 * scale)
 }
 
 /// Wall time of one stage.
@@ -217,6 +219,9 @@ pub struct RestoreReport {
     pub final_change: f64,
     /// `||z - H u|| / ||z||` over all channels.
     pub final_residual: f64,
+    /// TV: relative residual `||b - A x|| / ||b||` of the last CG solve (largest over
+    /// channels); above the CG tolerance when CG stopped at its iteration cap.
+    pub cg_residual: Option<f64>,
     pub psf_memory_bytes: usize,
     /// Precomputed spectra and buffers of the operator.
     pub operator_memory_bytes: usize,
@@ -301,6 +306,7 @@ pub fn restore(
     let mut planes = Vec::with_capacity(nch);
     let mut domains = Vec::with_capacity(nch);
     let (mut iterations, mut cg_iterations, mut pairs, mut change) = (0, 0, 0, 0.0f64);
+    let mut cg_residual: Option<f64> = None;
     for (c, z) in image.channels.iter().enumerate() {
         let sub = SubProgress {
             parent: progress,
@@ -309,19 +315,21 @@ pub fn restore(
         };
         let sol = match options.method {
             Method::Tv => {
+                let scale = restore::full_scale(z);
                 let lambda = options
                     .lambda
-                    .unwrap_or_else(|| lambda_from_noise(noise_sigma[c]));
+                    .unwrap_or_else(|| lambda_from_noise(noise_sigma[c], scale));
                 if !(lambda.is_finite() && lambda >= 0.0) {
                     return Err(Error::input("options", "lambda", "must be finite and >= 0"));
                 }
                 report_lambda = Some(lambda);
+                let defaults = tv::TvOptions::default();
                 let tv_options = tv::TvOptions {
                     lambda,
-                    max_outer: options
-                        .iterations
-                        .unwrap_or(tv::TvOptions::default().max_outer),
-                    ..tv::TvOptions::default()
+                    // The smoothing of |grad u| is in image units: a multiple of full scale.
+                    epsilon: defaults.epsilon * scale,
+                    max_outer: options.iterations.unwrap_or(defaults.max_outer),
+                    ..defaults
                 };
                 tv::restore_tv(&op, grid, z, op.extend(z), &tv_options, &sub, cancel)?
             }
@@ -353,6 +361,9 @@ pub fn restore(
         iterations = sol.iterations;
         cg_iterations += sol.inner_iterations;
         pairs += sol.operator_pairs;
+        if let Some(r) = sol.cg_residual {
+            cg_residual = Some(cg_residual.map_or(r, |m| m.max(r)));
+        }
         if sol.rel_change.is_finite() {
             change = change.max(sol.rel_change);
         }
@@ -399,6 +410,7 @@ pub fn restore(
         operator_pairs: pairs,
         final_change: change,
         final_residual: (res2 / z2.max(f64::MIN_POSITIVE)).sqrt(),
+        cg_residual,
         psf_memory_bytes: grid.memory_bytes(),
         operator_memory_bytes: op.memory_bytes(),
         out_of_range_samples: out_of_range,

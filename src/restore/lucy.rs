@@ -160,6 +160,7 @@ pub fn lucy_pixelwise(
         inner_iterations: 0,
         operator_pairs: iterations * tiles.len(),
         rel_change: f64::NAN,
+        cg_residual: None,
     })
 }
 

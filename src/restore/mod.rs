@@ -21,6 +21,10 @@ pub struct Solution {
     pub operator_pairs: usize,
     /// Relative change of the estimate over the last iteration.
     pub rel_change: f64,
+    /// `||b - A x|| / ||b||` of the last CG solve (TV; None for RL). A system CG cannot
+    /// solve to its tolerance within the cap (a PSF with spectral zeros and a tiny weight) stops
+    /// at the cap: this says how far it got.
+    pub cg_residual: Option<f64>,
 }
 
 /// `Err(Error::Numerics)` naming `stage` if any value is NaN or infinite.
@@ -31,6 +35,16 @@ pub fn check_finite(v: &[f32], stage: &str) -> Result<()> {
             "{stage}: non-finite value at element {i}"
         ))),
     }
+}
+
+/// Full scale of a channel: 1 for data within the unit range (every integer depth decodes
+/// there), the largest magnitude for float data beyond it. Parameters stated in absolute units
+/// for [0, 1] images (the TV smoothing and the floor of its weight) are taken as multiples of
+/// it, so that scaling a float image scales its restoration by the same factor.
+pub fn full_scale(z: &[f32]) -> f64 {
+    z.iter()
+        .filter(|v| v.is_finite())
+        .fold(1.0f64, |m, &v| m.max(v.abs() as f64))
 }
 
 /// Noise standard deviation of a `width` x `height` image from the median absolute finest

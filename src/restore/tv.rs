@@ -264,6 +264,7 @@ pub fn restore_tv(
         check_finite(&u, &format!("tv step {}", outer + 1))?;
         solution.iterations = outer + 1;
         solution.inner_iterations += cg.iterations;
+        solution.cg_residual = Some(cg.rel_residual);
         solution.operator_pairs += cg.iterations + 1;
         let diff: f64 = u
             .iter()
