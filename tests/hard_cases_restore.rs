@@ -330,21 +330,34 @@ fn case_08_a_box_blur_with_spectral_zeros_stops_cleanly_and_reports_the_residual
         noisy(&blur(&stage, &clean), 0.002, 4),
         SampleDepth::F32,
     );
-    let options = RestoreOptions {
-        lambda: Some(1e-9),
-        iterations: Some(4),
-        ..with(Method::Tv)
-    };
-    let r = run(&z, &stage, options);
-    eprintln!("{:?}", r.report);
-    assert!(r.report.cg_iterations <= 4 * 4);
-    assert!(
-        r.report.final_residual < 0.05,
-        "{}",
-        r.report.final_residual
-    );
-    let cg = r.report.cg_residual.expect("TV reports its CG residual");
-    assert!(cg.is_finite() && cg < 1.0, "{cg}");
+    // lambda 0 leaves H* H, singular at the box's spectral zeros; 1e-9 barely lifts them.
+    for lambda in [0.0, 1e-9] {
+        let options = RestoreOptions {
+            lambda: Some(lambda),
+            iterations: Some(4),
+            ..with(Method::Tv)
+        };
+        let r = run(&z, &stage, options);
+        let (cg, its) = (
+            r.report.cg_residual.expect("TV reports its CG residual"),
+            r.report.cg_iterations,
+        );
+        eprintln!(
+            "lambda {lambda}: {its} CG iterations, CG residual {cg:.2e}, data residual {:.2e}",
+            r.report.final_residual
+        );
+        // 4 reweighting steps of at most 4 CG iterations (the defaults' cap): CG stops at the
+        // cap short of its 1e-3 target, and the report says how far it got.
+        assert!(its <= 4 * 4, "{its}");
+        assert!(cg.is_finite() && cg < 0.1, "{cg}");
+        assert!(cg <= 1e-3 || its == 16, "{its} iterations, residual {cg}");
+        // z - H u is down to the noise (0.002 on a mean of 0.5).
+        assert!(
+            r.report.final_residual < 0.02,
+            "{}",
+            r.report.final_residual
+        );
+    }
 }
 
 /// Largest deviation of `u` from the constant `c`.
