@@ -373,3 +373,102 @@ fn case_12_gaps_and_other_sample_rates_give_the_same_psfs() {
     let l1 = max_l1(&stage, &reference);
     assert!(l1 < 0.1, "gap: L1 difference {l1}");
 }
+
+/// Simulates an example scene and computes its PSF grid through the binary; returns the
+/// simulator's manifest and `psf_grid.json`.
+fn simulate_and_psf(scene: &str) -> (serde_json::Value, serde_json::Value, svdeblur::psf::PsfGrid) {
+    let dir = tempfile::tempdir().unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_svdeblur"))
+            .args(args)
+            .current_dir(dir.path())
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let scene = root.join("examples/scenes").join(scene);
+    run(&["simulate", scene.to_str().unwrap(), "--out", "sim"]);
+    run(&[
+        "psf",
+        "--psd",
+        "sim/psd.csv",
+        "--calibration",
+        "sim/calibration.json",
+        "--capture",
+        "sim/capture.json",
+        "--out",
+        "psf",
+    ]);
+    let json = |p: &str| {
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join(p)).unwrap()).unwrap()
+    };
+    let (grid, _) = svdeblur::io::formats::read_psf_grid(&dir.path().join("psf")).unwrap();
+    (json("sim/manifest.json"), json("psf/psf_grid.json"), grid)
+}
+
+fn max_extent(manifest: &serde_json::Value) -> f64 {
+    manifest["blur_extent"]["extent_px"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap())
+        .map(|v| v.as_f64().unwrap())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn case_03_cli_a_psd_dropout_burst_scene_is_interpolated_into_normalised_psfs() {
+    let (manifest, meta, grid) = simulate_and_psf("dropout_burst.toml");
+    let invalid: u64 = meta["motion"]["validity"]["invalid"]
+        .as_object()
+        .unwrap()
+        .values()
+        .flat_map(|m| m.as_object().unwrap().values())
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert!(invalid > 1000, "{}", meta["motion"]);
+    for kernel in grid.kernels.chunks(grid.k * grid.k) {
+        let s: f64 = kernel.iter().map(|&v| v as f64).sum();
+        assert!(kernel.iter().all(|v| v.is_finite()) && (s - 1.0).abs() < 1e-5);
+    }
+    // The jolt happens while the spots are off the sensors: the motion there is unknown and
+    // interpolated, so the PSFs are normalised and no wider than the true blur, never torn.
+    assert!(
+        meta["motion"]["interpolated"].as_u64().unwrap() > 0,
+        "{}",
+        meta["motion"]
+    );
+    let (truth, measured) = (
+        max_extent(&manifest),
+        meta["summary"]["max_extent_px"].as_f64().unwrap(),
+    );
+    assert!(
+        measured > 1.0 && measured <= truth + 2.0,
+        "extent {measured} vs true {truth}"
+    );
+}
+
+#[test]
+fn case_04_cli_the_crossing_feature_scene_is_detected_and_keeps_the_true_extent() {
+    let (manifest, meta, _) = simulate_and_psf("crossing_feature.toml");
+    let rejected = meta["motion"]["outliers"]["p1"].as_u64().unwrap_or(0);
+    assert!(rejected > 1000, "{}", meta["motion"]);
+    assert!(meta["motion"]["warnings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|w| w.as_str().unwrap().contains("crossing")));
+    let (truth, measured) = (
+        max_extent(&manifest),
+        meta["summary"]["max_extent_px"].as_f64().unwrap(),
+    );
+    assert!(
+        (measured - truth).abs() < 0.1 * truth + 2.0,
+        "extent {measured} vs true {truth}"
+    );
+}
