@@ -133,6 +133,28 @@ impl Fft2 {
             .process_with_scratch(&mut work.spec, &mut work.col_scratch);
     }
 
+    /// Forward transform of a centred `k x k` kernel (zero displacement at index `k/2`) times
+    /// `scale`, placed circularly: offset `(dx, dy)` at index `(dx mod nx, dy mod ny)`.
+    pub fn forward_kernel(&self, work: &mut Work, kernel: &[f32], k: usize, scale: f32) {
+        let r = k / 2;
+        let (nx, ny) = (self.nx, self.ny);
+        self.forward(work, |y, row| {
+            let dy = if y <= r {
+                y as isize
+            } else {
+                y as isize - ny as isize
+            };
+            if dy.unsigned_abs() > r {
+                return false;
+            }
+            let krow = &kernel[(dy + r as isize) as usize * k..][..k];
+            for (kx, &v) in krow.iter().enumerate() {
+                row[(kx as isize - r as isize).rem_euclid(nx as isize) as usize] = v * scale;
+            }
+            true
+        });
+    }
+
     /// Inverse transform of `work.spec` (destroyed); `read(y, row)` receives each requested row
     /// `y` of `rows` (real, length `nx`).
     pub fn inverse(

@@ -164,23 +164,7 @@ impl SvConv {
                 let kernel = grid.kernel(iy, ix);
                 let scale = 1.0 / (nx * ny) as f32;
                 let mut work = Work::default();
-                // Kernel offset (dx, dy) at index (dx mod nx, dy mod ny).
-                fft.forward(&mut work, |y, row| {
-                    let dy = if y <= r {
-                        y as isize
-                    } else {
-                        y as isize - ny as isize
-                    };
-                    if dy.unsigned_abs() > r {
-                        return false;
-                    }
-                    let krow = &kernel[(dy + r as isize) as usize * k..][..k];
-                    for (kx, &v) in krow.iter().enumerate() {
-                        let dx = kx as isize - r as isize;
-                        row[dx.rem_euclid(nx as isize) as usize] = v * scale;
-                    }
-                    true
-                });
+                fft.forward_kernel(&mut work, kernel, k, scale);
                 windows.push(Window {
                     sx0,
                     sy0,

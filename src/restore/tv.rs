@@ -105,7 +105,7 @@ struct Circulant {
 
 impl Circulant {
     fn new(grid: &PsfGrid, width: usize, height: usize) -> Self {
-        let (k, r) = (grid.k, grid.radius());
+        let k = grid.k;
         let n = grid.gx() * grid.gy();
         let mut mean = vec![0.0f32; k * k];
         for kern in grid.kernels.chunks(k * k) {
@@ -116,21 +116,7 @@ impl Circulant {
         let fft = Planner::default().plan(fast_len(width), fast_len(height));
         let (nx, ny) = (fft.nx, fft.ny);
         let mut work = Work::default();
-        fft.forward(&mut work, |y, row| {
-            let dy = if y <= r {
-                y as isize
-            } else {
-                y as isize - ny as isize
-            };
-            if dy.unsigned_abs() > r {
-                return false;
-            }
-            let krow = &mean[(dy + r as isize) as usize * k..][..k];
-            for (kx, &v) in krow.iter().enumerate() {
-                row[(kx as isize - r as isize).rem_euclid(nx as isize) as usize] = v;
-            }
-            true
-        });
+        fft.forward_kernel(&mut work, &mean, k, 1.0);
         let h2: Vec<f32> = work.spec.iter().map(|c| c.norm_sqr()).collect();
         let mut d2 = vec![0.0f32; h2.len()];
         for kx in 0..fft.ncx() {
