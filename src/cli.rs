@@ -44,6 +44,101 @@ enum Command {
     /// Simulate a scene file (blurred.png, truth.png, psd.csv, calibration.json, capture.json,
     /// manifest.json), or run a study (`simulate tracking-study --out DIR`).
     Simulate(SimulateArgs),
+    /// Talk to a running service as a ground station: upload, run, wait, download.
+    Client {
+        #[command(subcommand)]
+        action: ClientCommand,
+    },
+    /// Simulate the example natural-image scene and restore it through an in-process service,
+    /// exactly as a client would; writes blurred | restored | truth side by side.
+    Demo {
+        /// Output directory (the simulation, the results, demo.png, the service's data).
+        #[arg(long, default_value = "demo")]
+        out: PathBuf,
+    },
+}
+
+/// Where the service is and how to reach it.
+#[derive(Args)]
+struct ServerArgs {
+    /// The service's base URL.
+    #[arg(long, env = "SVDEBLUR_SERVER", default_value = "http://127.0.0.1:8080")]
+    server: String,
+    /// Station bearer token (from `svdeblur token create`); none for an open loopback service.
+    #[arg(long, env = "SVDEBLUR_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Attempts per request on connection errors and 502/503/504 (exponential backoff).
+    #[arg(long, default_value_t = crate::client::Backoff::default().attempts)]
+    attempts: u32,
+}
+
+impl ServerArgs {
+    fn client(&self) -> Result<crate::client::Client> {
+        crate::client::Client::new(
+            &self.server,
+            self.token.clone(),
+            crate::client::Backoff {
+                attempts: self.attempts,
+                ..Default::default()
+            },
+        )
+    }
+}
+
+#[derive(Subcommand)]
+enum ClientCommand {
+    /// Exit 0 when the service answers `GET /healthz` (the Docker HEALTHCHECK).
+    Health {
+        #[command(flatten)]
+        server: ServerArgs,
+    },
+    /// Store (or reuse) the calibration, upload the capture, start a job; with --wait or --out,
+    /// wait for it with a progress bar and download its results and provenance.
+    Submit(SubmitArgs),
+    /// Print a job's status (JSON).
+    Status {
+        job: String,
+        #[command(flatten)]
+        server: ServerArgs,
+    },
+    /// Download a successful job's results and provenance.
+    Fetch {
+        job: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        server: ServerArgs,
+    },
+}
+
+#[derive(Args)]
+struct SubmitArgs {
+    #[command(flatten)]
+    server: ServerArgs,
+    /// Blurred image (PNG or TIFF).
+    #[arg(long)]
+    image: PathBuf,
+    /// PSD stream (CSV).
+    #[arg(long)]
+    psd: PathBuf,
+    /// Calibration JSON file (stored first), or the id of a stored calibration (reused).
+    #[arg(long)]
+    calibration: String,
+    /// Capture metadata with the exposure window (JSON); default: the whole stream.
+    #[arg(long)]
+    capture: Option<PathBuf>,
+    /// Process to run (`GET /processes` lists them).
+    #[arg(long, default_value = "restore-tv")]
+    process: String,
+    /// Extra process inputs as a JSON object, e.g. '{"grid": 5}'.
+    #[arg(long)]
+    inputs: Option<String>,
+    /// Wait until the job is final.
+    #[arg(long)]
+    wait: bool,
+    /// Wait, then download the results and provenance into this directory.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -438,6 +533,68 @@ fn run_blur(args: &BlurArgs) -> Result<()> {
     Ok(())
 }
 
+fn client_runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Error::io("starting the async runtime", e))
+}
+
+fn run_client(action: &ClientCommand) -> Result<()> {
+    let rt = client_runtime()?;
+    match action {
+        ClientCommand::Health { server } => rt.block_on(server.client()?.health()),
+        ClientCommand::Status { job, server } => {
+            let status = rt.block_on(server.client()?.status(job))?;
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&status).expect("JSON serialises")
+            );
+            Ok(())
+        }
+        ClientCommand::Fetch { job, out, server } => {
+            for f in rt.block_on(server.client()?.fetch(job, out))? {
+                eprintln!("wrote {}", f.display());
+            }
+            Ok(())
+        }
+        ClientCommand::Submit(a) => {
+            let inputs = match &a.inputs {
+                None => serde_json::Map::new(),
+                Some(text) => match serde_json::from_str(text) {
+                    Ok(serde_json::Value::Object(m)) => m,
+                    Ok(other) => {
+                        return Err(Error::input(
+                            "--inputs",
+                            "value",
+                            format!("must be a JSON object, not {other}"),
+                        ))
+                    }
+                    Err(e) => return Err(Error::input("--inputs", "value", e.to_string())),
+                },
+            };
+            let files = crate::client::CaptureFiles {
+                image: a.image.clone(),
+                psd: a.psd.clone(),
+                capture: a.capture.clone(),
+            };
+            let submission = crate::client::Submission {
+                calibration: &a.calibration,
+                files: &files,
+                process: &a.process,
+                inputs,
+                wait: a.wait,
+                out: a.out.as_deref(),
+            };
+            let bar = BarProgress::new();
+            let job = rt.block_on(a.server.client()?.submit(&submission, &bar));
+            bar.finish();
+            println!("{}", job?);
+            Ok(())
+        }
+    }
+}
+
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -450,6 +607,8 @@ pub fn main() -> ExitCode {
         Command::Simulate(a) => run_simulate(a),
         Command::Restore(a) => run_restore(a),
         Command::Blur(a) => run_blur(a),
+        Command::Client { action } => run_client(action),
+        Command::Demo { out } => crate::demo::run(out),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -7,6 +7,8 @@
 //! `io` holds the interchange formats shared by the CLI, the simulator and the service.
 
 pub mod cli;
+pub mod client;
+pub mod demo;
 pub mod error;
 pub mod geometry;
 pub mod io;

@@ -160,13 +160,24 @@ pub async fn collect_blobs(state: &AppState) {
 
 /// Runs the service until SIGINT/SIGTERM.
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let listener = tokio::net::TcpListener::bind(args.bind).await?;
+    run(args, listener, shutdown_signal()).await
+}
+
+/// Runs the service on `listener` until `stop` resolves (`svdeblur demo` stops its in-process
+/// service itself).
+pub async fn run(
+    args: ServeArgs,
+    listener: tokio::net::TcpListener,
+    stop: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.data_dir)?;
     let store = Store::open(&args.database_path()).await?;
     let blobs = BlobStore::open(&args.data_dir)?;
     let open = store.token_count().await? == 0;
     if open {
         anyhow::ensure!(
-            args.bind.ip().is_loopback(),
+            listener.local_addr()?.ip().is_loopback(),
             "no station token exists, and the service runs open only on a loopback address: \
              create one with `svdeblur token create --station NAME --data-dir {}` or bind to 127.0.0.1",
             args.data_dir.display()
@@ -195,7 +206,6 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let (stop_tx, stop_rx) = watch::channel(false);
     let grace = Duration::from_secs(args.shutdown_grace_seconds);
     let retention = Duration::from_secs(args.retention_seconds);
-    let listener = tokio::net::TcpListener::bind(args.bind).await?;
     let addr = listener.local_addr()?;
     let state = AppState {
         store: store.clone(),
@@ -230,7 +240,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     };
     axum::serve(listener, router(state))
         .with_graceful_shutdown(async move {
-            shutdown_signal().await;
+            stop.await;
             tracing::info!("shutting down: no new requests; running jobs get {grace:?}");
             stop_tx.send_replace(true);
         })

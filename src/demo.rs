@@ -1,0 +1,175 @@
+//! `svdeblur demo`: the whole system on one machine, with nothing to prepare. It simulates the
+//! example natural-image scene, starts the service in-process on a loopback port, and restores the
+//! capture through it exactly as a ground station would (`client`: calibration, upload, job,
+//! polling, download); then writes blurred (with the PSF overlay) | restored | truth side by side
+//! as `demo.png` and prints the RMSE and the timings.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use clap::Parser;
+
+use crate::cli::BarProgress;
+use crate::client::{Backoff, CaptureFiles, Client, Submission};
+use crate::io::formats;
+use crate::io::image::{self, Image, ImageLimits, SampleDepth};
+use crate::service::config::ServeArgs;
+use crate::{Error, Result};
+
+/// The scene the demo simulates, relative to the working directory (the repository's root).
+pub const SCENE: &str = "examples/scenes/natural_image.toml";
+/// The process it runs.
+pub const PROCESS: &str = "restore-tv";
+
+/// The service's settings: the defaults (and `SVDEBLUR_*` variables) with the demo's data dir.
+#[derive(Parser)]
+struct DemoServe {
+    #[command(flatten)]
+    args: ServeArgs,
+}
+
+fn failed(context: &str, e: impl std::fmt::Display) -> Error {
+    Error::io(context, std::io::Error::other(e.to_string()))
+}
+
+/// Root-mean-square difference of two same-sized planes.
+pub fn rmse(a: &[f32], b: &[f32]) -> f64 {
+    let sum: f64 = a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum();
+    (sum / a.len().max(1) as f64).sqrt()
+}
+
+/// Panels side by side, as one 8-bit RGB image (gray panels are repeated in each channel).
+fn side_by_side(panels: &[&Image]) -> Image {
+    let height = panels.iter().map(|p| p.height).max().unwrap_or(0);
+    let width: usize = panels.iter().map(|p| p.width).sum();
+    let mut channels = vec![vec![0.0f32; width * height]; 3];
+    let mut x0 = 0;
+    for p in panels {
+        for (c, plane) in channels.iter_mut().enumerate() {
+            let src = &p.channels[c.min(p.channels.len() - 1)];
+            for y in 0..p.height {
+                plane[y * width + x0..y * width + x0 + p.width]
+                    .copy_from_slice(&src[y * p.width..(y + 1) * p.width]);
+            }
+        }
+        x0 += p.width;
+    }
+    Image {
+        width,
+        height,
+        channels,
+        depth: SampleDepth::U8,
+    }
+}
+
+/// Runs the demo into `out`: `scene/` (the simulation), `data/` (the service's), `results/`
+/// (the job's outputs and provenance) and `demo.png`.
+pub fn run(out: &Path) -> Result<()> {
+    let started = Instant::now();
+    let scene_dir = out.join("scene");
+    let loaded = crate::simulate::LoadedScene::load(Path::new(SCENE))?;
+    let sim = crate::simulate::simulate(&loaded)?;
+    crate::simulate::write_outputs(&sim, &scene_dir)?;
+    let simulated = started.elapsed().as_secs_f64();
+    eprintln!(
+        "simulated {SCENE}: {} x {} frame, {} PSD samples ({simulated:.1} s)",
+        sim.blurred.width,
+        sim.blurred.height,
+        sim.stream.len()
+    );
+
+    let data_dir = out.join("data");
+    let serve = DemoServe::try_parse_from([
+        "serve".as_ref(),
+        "--bind".as_ref(),
+        "127.0.0.1:0".as_ref(),
+        "--data-dir".as_ref(),
+        data_dir.as_os_str(),
+    ])
+    .map_err(|e| failed("the demo's service settings", e))?
+    .args;
+    let results = out.join("results");
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Error::io("starting the async runtime", e))?;
+    let restore_started = Instant::now();
+    let job = rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind(serve.bind)
+            .await
+            .map_err(|e| Error::io("binding a loopback port", e))?;
+        let addr = listener
+            .local_addr()
+            .map_err(|e| Error::io("reading the bound address", e))?;
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(crate::service::app::run(serve, listener, async move {
+            let _ = stop_rx.await;
+        }));
+        let client = Client::new(&format!("http://{addr}"), None, Backoff::default())?;
+        let files = CaptureFiles {
+            image: scene_dir.join("blurred.png"),
+            psd: scene_dir.join("psd.csv"),
+            capture: Some(scene_dir.join("capture.json")),
+        };
+        let calibration = scene_dir.join("calibration.json").display().to_string();
+        let submission = Submission {
+            calibration: &calibration,
+            files: &files,
+            process: PROCESS,
+            inputs: serde_json::Map::new(),
+            wait: true,
+            out: Some(&results),
+        };
+        let bar = BarProgress::new();
+        let job = client.submit(&submission, &bar).await;
+        bar.finish();
+        let _ = stop_tx.send(());
+        let stopped = server
+            .await
+            .map_err(|e| failed("the in-process service", e))?;
+        let job = job?;
+        stopped.map_err(|e| failed("the in-process service", format!("{e:#}")))?;
+        Ok::<_, Error>(job)
+    })?;
+    let restored_s = restore_started.elapsed().as_secs_f64();
+
+    let limits = ImageLimits::default();
+    let restored = image::read_image(&results.join("restored.tiff"), &limits)?;
+    let (grid, _) = formats::read_psf_grid(&results)?;
+    let blurred_lum = sim.blurred.luminance();
+    let truth_lum = sim.truth.luminance();
+    let restored_lum = restored.luminance();
+    if restored_lum.len() != truth_lum.len() {
+        return Err(failed(
+            "the restored image",
+            format!(
+                "it is {} x {}, the truth {} x {}",
+                restored.width, restored.height, sim.truth.width, sim.truth.height
+            ),
+        ));
+    }
+    let overlay = crate::psf::overlay::render(Some(&blurred_lum), &grid);
+    let gray =
+        |plane: Vec<f32>| Image::gray(sim.truth.width, sim.truth.height, plane, SampleDepth::U8);
+    let picture = side_by_side(&[
+        &overlay,
+        &gray(restored_lum.iter().map(|v| v.clamp(0.0, 1.0)).collect()),
+        &gray(truth_lum.clone()),
+    ]);
+    let png: PathBuf = out.join("demo.png");
+    image::write_image(&picture, &png, SampleDepth::U8)?;
+    println!(
+        "RMSE against the truth: blurred {:.4}, restored {:.4}",
+        rmse(&blurred_lum, &truth_lum),
+        rmse(&restored_lum, &truth_lum)
+    );
+    println!(
+        "timings: simulate {simulated:.1} s, service round trip (upload, {PROCESS} job {job}, download) {restored_s:.1} s, total {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+    println!(
+        "wrote {} (blurred with PSFs | restored | truth)",
+        png.display()
+    );
+    Ok(())
+}
