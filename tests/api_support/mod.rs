@@ -393,3 +393,41 @@ pub fn fixture(width: usize, height: usize, samples: usize, shift_px: f64) -> Fi
 pub fn small() -> Fixture {
     fixture(96, 64, 200, 4.0)
 }
+
+/// The fixture's files as a ground station has them.
+pub struct FixtureFiles {
+    pub calibration: PathBuf,
+    pub image: PathBuf,
+    pub psd: PathBuf,
+}
+
+impl Fixture {
+    /// Writes calibration.json, blurred.png and stream.csv into `dir`.
+    pub fn write_files(&self, dir: &Path) -> FixtureFiles {
+        let files = FixtureFiles {
+            calibration: dir.join("calibration.json"),
+            image: dir.join("blurred.png"),
+            psd: dir.join("stream.csv"),
+        };
+        std::fs::write(&files.calibration, &self.calibration).unwrap();
+        std::fs::write(&files.image, &self.image_png).unwrap();
+        std::fs::write(&files.psd, &self.psd_csv).unwrap();
+        files
+    }
+}
+
+/// Rows in the `captures` table of the server's database.
+pub async fn capture_count(data_dir: &Path) -> i64 {
+    use sqlx::Connection;
+    let url = format!(
+        "sqlite://{}?mode=ro",
+        svdeblur::service::config::database_file(data_dir).display()
+    );
+    let mut db = sqlx::SqliteConnection::connect(&url)
+        .await
+        .expect("database");
+    sqlx::query_scalar("SELECT COUNT(*) FROM captures")
+        .fetch_one(&mut db)
+        .await
+        .expect("count")
+}

@@ -1,0 +1,161 @@
+//! `svdeblur client` against a real server on loopback: health, submit (calibration, upload,
+//! job, wait, download), status and fetch, reuse of a stored calibration, and the errors.
+
+mod api_support;
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use api_support::{binary, small, spawn_app};
+use serde_json::Value;
+
+fn client(args: &[&str]) -> Output {
+    Command::new(binary())
+        .arg("client")
+        .args(args)
+        .output()
+        .expect("client runs")
+}
+
+fn ok(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "client failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout.clone()).unwrap()
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+const PSF_OUTPUTS: [&str; 4] = [
+    "psf_grid.npy",
+    "psf_grid.json",
+    "psf_overlay.png",
+    "provenance.json",
+];
+
+#[test]
+fn health_answers_and_fails_clearly_without_a_server() {
+    let app = spawn_app(&[]);
+    ok(&client(&["health", "--server", &app.address]));
+    let out = client(&[
+        "health",
+        "--server",
+        "http://127.0.0.1:9",
+        "--attempts",
+        "2",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("GET /healthz") && err.contains("gave up after 2 attempts"),
+        "{err}"
+    );
+}
+
+#[test]
+fn submit_waits_downloads_and_status_and_fetch_agree() {
+    let app = spawn_app(&[]);
+    let dir = tempfile::tempdir().unwrap();
+    let files = small().write_files(dir.path());
+    let out = dir.path().join("out");
+    let stdout = ok(&client(&[
+        "submit",
+        "--server",
+        &app.address,
+        "--image",
+        p(&files.image),
+        "--psd",
+        p(&files.psd),
+        "--calibration",
+        p(&files.calibration),
+        "--process",
+        "psf",
+        "--inputs",
+        r#"{"grid": 3}"#,
+        "--out",
+        p(&out),
+    ]));
+    let job = stdout.trim();
+    for name in PSF_OUTPUTS {
+        assert!(out.join(name).is_file(), "{name} missing");
+    }
+    let provenance: Value =
+        serde_json::from_slice(&std::fs::read(out.join("provenance.json")).unwrap()).unwrap();
+    assert_eq!(provenance["process"], "psf", "{provenance}");
+    assert_eq!(provenance["job"], job, "{provenance}");
+
+    let status: Value =
+        serde_json::from_str(&ok(&client(&["status", job, "--server", &app.address]))).unwrap();
+    assert_eq!(status["status"], "successful");
+    assert_eq!(status["jobID"], job);
+
+    let again = dir.path().join("again");
+    ok(&client(&[
+        "fetch",
+        job,
+        "--server",
+        &app.address,
+        "--out",
+        p(&again),
+    ]));
+    for name in PSF_OUTPUTS {
+        assert_eq!(
+            std::fs::read(out.join(name)).unwrap(),
+            std::fs::read(again.join(name)).unwrap(),
+            "{name}"
+        );
+    }
+}
+
+#[tokio::test]
+async fn submit_reuses_a_stored_calibration_and_names_a_missing_one() {
+    let app = spawn_app(&[]);
+    let f = small();
+    let calibration = app.calibration_id(&f.calibration).await;
+    let dir = tempfile::tempdir().unwrap();
+    let files = f.write_files(dir.path());
+    let submit = |calibration: &str| {
+        client(&[
+            "submit",
+            "--server",
+            &app.address,
+            "--image",
+            p(&files.image),
+            "--psd",
+            p(&files.psd),
+            "--calibration",
+            calibration,
+            "--process",
+            "psf",
+        ])
+    };
+    let job = ok(&submit(&calibration)).trim().to_string();
+    let done = app
+        .wait_final(&job, std::time::Duration::from_secs(60))
+        .await;
+    assert_eq!(done["status"], "successful", "{done}");
+
+    let out = submit("no-such-calibration");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("GET /calibrations/no-such-calibration") && err.contains("404"),
+        "{err}"
+    );
+}
+
+#[test]
+fn status_of_an_unknown_job_is_an_error_naming_it() {
+    let app = spawn_app(&[]);
+    let out = client(&["status", "nope", "--server", &app.address]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("GET /jobs/nope") && err.contains("404"),
+        "{err}"
+    );
+}
