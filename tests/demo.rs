@@ -1,0 +1,48 @@
+//! `svdeblur demo`: the example scene restored through the in-process service, as the README's
+//! Quick start runs it.
+
+use std::process::Command;
+
+/// The number after `label` in `text`.
+fn number_after(text: &str, label: &str) -> f64 {
+    let rest = &text[text.find(label).unwrap_or_else(|| panic!("no '{label}' in {text}")) + label.len()..];
+    rest.split(|c: char| c == ',' || c.is_whitespace())
+        .find(|s| !s.is_empty())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no number after '{label}' in {text}"))
+}
+
+#[test]
+fn demo_restores_the_example_scene_through_the_service() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_svdeblur"))
+        .args(["demo", "--out"])
+        .arg(dir.path())
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("demo runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let blurred = number_after(&stdout, "RMSE against the truth: blurred ");
+    let restored = number_after(&stdout, "restored ");
+    assert!(
+        restored < 0.8 * blurred,
+        "restored RMSE {restored} vs blurred {blurred}"
+    );
+    assert!(stdout.contains("timings: simulate "), "{stdout}");
+
+    let picture = image::open(dir.path().join("demo.png")).unwrap();
+    assert_eq!((picture.width(), picture.height()), (3 * 512, 512));
+    for name in ["restored.tiff", "psf_grid.npy", "report.json", "provenance.json"] {
+        assert!(dir.path().join("results").join(name).is_file(), "{name}");
+    }
+    let provenance: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.path().join("results/provenance.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(provenance["process"], "restore-tv");
+}
