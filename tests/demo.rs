@@ -5,7 +5,10 @@ use std::process::Command;
 
 /// The number after `label` in `text`.
 fn number_after(text: &str, label: &str) -> f64 {
-    let rest = &text[text.find(label).unwrap_or_else(|| panic!("no '{label}' in {text}")) + label.len()..];
+    let rest = &text[text
+        .find(label)
+        .unwrap_or_else(|| panic!("no '{label}' in {text}"))
+        + label.len()..];
     rest.split(|c: char| c == ',' || c.is_whitespace())
         .find(|s| !s.is_empty())
         .and_then(|s| s.parse().ok())
@@ -37,12 +40,16 @@ fn demo_restores_the_example_scene_through_the_service() {
 
     let picture = image::open(dir.path().join("demo.png")).unwrap();
     assert_eq!((picture.width(), picture.height()), (3 * 512, 512));
-    for name in ["restored.tiff", "psf_grid.npy", "report.json", "provenance.json"] {
+    for name in [
+        "restored.tiff",
+        "psf_grid.npy",
+        "report.json",
+        "provenance.json",
+    ] {
         assert!(dir.path().join("results").join(name).is_file(), "{name}");
     }
-    let provenance: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(dir.path().join("results/provenance.json")).unwrap(),
-    )
-    .unwrap();
+    let provenance: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("results/provenance.json")).unwrap())
+            .unwrap();
     assert_eq!(provenance["process"], "restore-tv");
 }

@@ -99,7 +99,10 @@ fn quick_start_test_command_is_the_one_ci_runs() {
         .filter_map(|l| l.split('#').next().map(str::trim))
         .filter(|l| !l.is_empty())
         .collect();
-    assert_eq!(commands, ["cargo run --release -- demo", "cargo test --locked"]);
+    assert_eq!(
+        commands,
+        ["cargo run --release -- demo", "cargo test --locked"]
+    );
     let ci = include_str!("../.ci/run");
     assert!(ci.lines().any(|l| l == "cargo test --locked"), "{ci}");
 }
