@@ -61,6 +61,12 @@ fn submit_waits_downloads_and_status_and_fetch_agree() {
     let app = spawn_app(&[]);
     let dir = tempfile::tempdir().unwrap();
     let files = small().write_files(dir.path());
+    let capture = dir.path().join("capture.json");
+    std::fs::write(
+        &capture,
+        r#"{"exposure_start_s": 0.02, "exposure_end_s": 0.18}"#,
+    )
+    .unwrap();
     let out = dir.path().join("out");
     let stdout = ok(&client(&[
         "submit",
@@ -72,6 +78,8 @@ fn submit_waits_downloads_and_status_and_fetch_agree() {
         p(&files.psd),
         "--calibration",
         p(&files.calibration),
+        "--capture",
+        p(&capture),
         "--process",
         "psf",
         "--inputs",
@@ -87,6 +95,11 @@ fn submit_waits_downloads_and_status_and_fetch_agree() {
         serde_json::from_slice(&std::fs::read(out.join("provenance.json")).unwrap()).unwrap();
     assert_eq!(provenance["process"], "psf", "{provenance}");
     assert_eq!(provenance["job"], job, "{provenance}");
+    assert_eq!(provenance["parameters"]["psf"]["grid"], 3, "{provenance}");
+    assert_eq!(
+        provenance["motion"]["window_s"],
+        serde_json::json!([0.02, 0.18])
+    );
 
     let status: Value =
         serde_json::from_str(&ok(&client(&["status", job, "--server", &app.address]))).unwrap();
