@@ -1,17 +1,33 @@
 # The svdeblur service with its data volume. From the repository root:
-#   docker compose -f docker/compose.yaml build
-#   docker compose -f docker/compose.yaml run --rm svdeblur token create --station ground-1
-#   docker compose -f docker/compose.yaml up -d
-# Settings come from the environment (or an .env file next to this one); see README "Configuration".
+#   export SVDEBLUR_STATION_TOKEN=$(openssl rand -hex 32)   # the ground station's bearer token
+#   docker compose -f docker/compose.yaml up -d --build
+# Settings come from the environment (or a docker/.env file); see the README's "Docker" section.
+
+x-image: &image
+  image: svdeblur:latest
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+    args:
+      SVDEBLUR_GIT_COMMIT: ${SVDEBLUR_GIT_COMMIT:-unknown}
+
 services:
+  # Stores the station token from the environment before the service starts (idempotent).
+  tokens:
+    <<: *image
+    command: ["token", "add", "--station", "${SVDEBLUR_STATION:-ground-1}"]
+    environment:
+      SVDEBLUR_STATION_TOKEN: ${SVDEBLUR_STATION_TOKEN:?set SVDEBLUR_STATION_TOKEN, e.g. to the output of openssl rand -hex 32}
+    volumes:
+      - svdeblur-data:/data
+    restart: "no"
+
   svdeblur:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-      args:
-        SVDEBLUR_GIT_COMMIT: ${SVDEBLUR_GIT_COMMIT:-unknown}
-    image: svdeblur:latest
+    <<: *image
     command: ["serve"]
+    depends_on:
+      tokens:
+        condition: service_completed_successfully
     ports:
       - "${SVDEBLUR_PORT:-8080}:8080"
     volumes:

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The Docker image's run-time steps without a Docker engine, on a release binary: the image's
 # environment (SVDEBLUR_BIND=0.0.0.0, an empty data dir), the refusal to serve open on a
-# non-loopback address, `token create`, `serve`, and the HEALTHCHECK command.
+# non-loopback address, `token add` from the environment (what docker/compose.yaml runs, twice:
+# it runs at every start), `token create`, `serve`, and the HEALTHCHECK command.
 # Usage: docker/smoke-test.sh target/release/svdeblur
 set -euo pipefail
 bin=${1:?usage: docker/smoke-test.sh path/to/svdeblur}
@@ -20,7 +21,10 @@ if timeout 20 "$bin" serve >/dev/null 2>"$work/refused.log"; then
 fi
 grep -q "token create" "$work/refused.log"
 
-token=$("$bin" token create --station smoke)
+token=0123456789abcdef0123456789abcdef
+SVDEBLUR_STATION_TOKEN="$token" "$bin" token add --station smoke
+SVDEBLUR_STATION_TOKEN="$token" "$bin" token add --station smoke
+"$bin" token create --station other >/dev/null
 "$bin" serve >"$work/stdout" 2>"$work/server.log" &
 pid=$!
 for _ in $(seq 200); do

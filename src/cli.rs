@@ -143,6 +143,19 @@ struct SubmitArgs {
 
 #[derive(Subcommand)]
 enum TokenCommand {
+    /// Store a token chosen by the operator (e.g. from a deployment's environment) for a
+    /// station; adding it again changes nothing.
+    Add {
+        /// Station name.
+        #[arg(long)]
+        station: String,
+        /// The token (at least 32 characters, e.g. `openssl rand -hex 32`).
+        #[arg(long, env = "SVDEBLUR_STATION_TOKEN", hide_env_values = true)]
+        token: String,
+        /// The service's data directory.
+        #[arg(long, env = "SVDEBLUR_DATA_DIR", default_value = "./data")]
+        data_dir: PathBuf,
+    },
     /// Create a bearer token for a ground station: printed once, only its hash is stored.
     Create {
         /// Station name (its captures and jobs are visible to its tokens only).
@@ -604,6 +617,14 @@ pub fn main() -> ExitCode {
         Command::Token {
             action: TokenCommand::Create { station, data_dir },
         } => crate::service::create_token(data_dir, station).map(|token| println!("{token}")),
+        Command::Token {
+            action:
+                TokenCommand::Add {
+                    station,
+                    token,
+                    data_dir,
+                },
+        } => crate::service::add_token(data_dir, station, token),
         Command::Simulate(a) => run_simulate(a),
         Command::Restore(a) => run_restore(a),
         Command::Blur(a) => run_blur(a),

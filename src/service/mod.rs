@@ -48,13 +48,34 @@ pub fn serve_command(args: config::ServeArgs) -> Result<()> {
         .map_err(|e| failed("serve", format!("{e:#}")))
 }
 
+/// Shortest token `svdeblur token add` accepts (a hex-encoded 128-bit secret).
+pub const MIN_TOKEN_LEN: usize = 32;
+
 /// `svdeblur token create`: stores the hash of a new token for `station` and returns the token.
 pub fn create_token(data_dir: &Path, station: &str) -> Result<String> {
+    let token = auth::new_token();
+    add_token(data_dir, station, &token)?;
+    Ok(token)
+}
+
+/// `svdeblur token add`: stores the hash of a token chosen by the operator (a deployment's
+/// environment) for `station`. Adding a token the station already has changes nothing, so a
+/// deployment can run it at every start; a token of another station is refused.
+pub fn add_token(data_dir: &Path, station: &str, token: &str) -> Result<()> {
     if station.trim().is_empty() {
         return Err(Error::input(
             "--station",
             "value",
             "the station name must not be empty",
+        ));
+    }
+    if token.len() < MIN_TOKEN_LEN || !token.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(Error::input(
+            "--token",
+            "value",
+            format!(
+                "a token must be at least {MIN_TOKEN_LEN} visible ASCII characters (e.g. `openssl rand -hex 32`)"
+            ),
         ));
     }
     std::fs::create_dir_all(data_dir)
@@ -64,12 +85,24 @@ pub fn create_token(data_dir: &Path, station: &str) -> Result<String> {
         let store = store::Store::open(&db)
             .await
             .map_err(|e| failed("opening the database", e))?;
-        let token = auth::new_token();
-        store
-            .insert_token(&auth::token_hash(&token), station)
+        let hash = auth::token_hash(token);
+        let existing = store
+            .station_for_token(&hash)
             .await
-            .map_err(|e| failed("storing the token", e))?;
+            .map_err(|e| failed("reading the tokens", e))?;
+        let result = match existing {
+            Some(s) if s == station => Ok(()),
+            Some(_) => Err(Error::input(
+                "--token",
+                "value",
+                "this token already belongs to another station",
+            )),
+            None => store
+                .insert_token(&hash, station)
+                .await
+                .map_err(|e| failed("storing the token", e)),
+        };
         store.close().await;
-        Ok(token)
+        result
     })
 }
