@@ -27,15 +27,6 @@ fn psf(r: &rig::Rig, stream: PsdStream, options: PsfOptions) -> svdeblur::Result
     )
 }
 
-fn assert_normalised(stage: &PsfStage) {
-    let kk = stage.grid.k * stage.grid.k;
-    for kernel in stage.grid.kernels.chunks(kk) {
-        assert!(kernel.iter().all(|v| v.is_finite() && *v >= 0.0));
-        let s: f64 = kernel.iter().map(|&v| v as f64).sum();
-        assert!((s - 1.0).abs() < 1e-5, "PSF sums to {s}");
-    }
-}
-
 /// Largest L1 difference between two grids' kernels of the same geometry.
 fn max_l1(a: &PsfStage, b: &PsfStage) -> f64 {
     assert_eq!(
@@ -104,7 +95,7 @@ fn case_02_nearly_collinear_psds_fall_back_and_warn() {
         .unwrap()
         .max_distance_on_rect(truth.last().unwrap(), 256.0, 192.0);
     assert!(err < 1e-3, "{err}");
-    assert_normalised(&stage);
+    rig::assert_normalised(&stage.grid);
 }
 
 #[test]
@@ -140,7 +131,7 @@ fn case_03_all_psds_invalid_for_a_burst_and_one_for_most_of_the_exposure() {
     };
     let stage = psf(&r, stream, options).unwrap();
     let reference = psf(&r, clean, options).unwrap();
-    assert_normalised(&stage);
+    rig::assert_normalised(&stage.grid);
     let report = &stage.trajectory.report;
     assert_eq!(report.interpolated, 300);
     assert!(report.fits[&FitKind::Similarity] > n / 2);
@@ -172,7 +163,7 @@ fn case_04_a_feature_crossing_a_psd_is_rejected_and_does_not_tear_the_psf() {
             };
             let stage = psf(&r, stream.clone(), options).unwrap();
             let reference = psf(&r, clean.clone(), options).unwrap();
-            assert_normalised(&stage);
+            rig::assert_normalised(&stage.grid);
             let report = &stage.trajectory.report;
             let rejected = report.outliers.get("p1").copied().unwrap_or(0);
             let others: usize = report
@@ -337,7 +328,7 @@ fn case_11_tiny_odd_and_one_pixel_wide_frames_get_normalised_psfs() {
         assert_eq!(stage.grid.gx(), w.min(15));
         assert_eq!(stage.grid.gy(), h.min(15));
         assert!(stage.grid.k > w.max(h), "the PSF is larger than the frame");
-        assert_normalised(&stage);
+        rig::assert_normalised(&stage.grid);
     }
 }
 
@@ -369,7 +360,7 @@ fn case_12_gaps_and_other_sample_rates_give_the_same_psfs() {
             .map(|s| keep.iter().map(|&j| s[j]).collect());
     }
     let stage = psf(&r, stream, options).unwrap();
-    assert_normalised(&stage);
+    rig::assert_normalised(&stage.grid);
     let l1 = max_l1(&stage, &reference);
     assert!(l1 < 0.1, "gap: L1 difference {l1}");
 }

@@ -35,17 +35,6 @@ fn grid_for(
     (stage.grid, stage.trajectory.report)
 }
 
-fn assert_normalised(grid: &PsfGrid) {
-    for iy in 0..grid.gy() {
-        for ix in 0..grid.gx() {
-            let k = grid.kernel(iy, ix);
-            assert!(k.iter().all(|v| v.is_finite() && *v >= 0.0));
-            let s: f64 = k.iter().map(|&v| v as f64).sum();
-            assert!((s - 1.0).abs() < 1e-5, "PSF ({iy}, {ix}) sums to {s}");
-        }
-    }
-}
-
 #[test]
 fn pure_translation_gives_a_straight_line_of_the_right_length_and_direction() {
     let r = rig::rig(256, 192);
@@ -59,7 +48,7 @@ fn pure_translation_gives_a_straight_line_of_the_right_length_and_direction() {
             ..Default::default()
         },
     );
-    assert_normalised(&grid);
+    rig::assert_normalised(&grid);
     assert_eq!(
         report.fits.get(&svdeblur::motion::FitKind::Affine),
         Some(&report.instants)
@@ -102,7 +91,7 @@ fn rotation_about_the_centre_gives_arcs_growing_with_the_radius() {
             ..Default::default()
         },
     );
-    assert_normalised(&grid);
+    rig::assert_normalised(&grid);
     let mut by_radius = Vec::new();
     for iy in 0..grid.gy() {
         for ix in 0..grid.gx() {
@@ -165,7 +154,7 @@ fn psfs_stay_normalised_and_finite_through_invalid_bursts() {
             ..Default::default()
         },
     );
-    assert_normalised(&grid);
+    rig::assert_normalised(&grid);
     let invalid = report.validity.total_invalid();
     assert_eq!(
         report.validity.invalid["p2"][&svdeblur::sensor::InvalidReason::SumOutOfRange],

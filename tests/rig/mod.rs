@@ -122,3 +122,15 @@ pub fn moments(kernel: &[f32], k: usize) -> ([f64; 2], [[f64; 2]; 2]) {
     cov[1][0] = cov[0][1];
     ([cx, cy], cov)
 }
+
+/// Every kernel of `grid` is finite, non-negative and sums to 1.
+pub fn assert_normalised(grid: &svdeblur::psf::PsfGrid) {
+    for iy in 0..grid.gy() {
+        for ix in 0..grid.gx() {
+            let k = grid.kernel(iy, ix);
+            assert!(k.iter().all(|v| v.is_finite() && *v >= 0.0));
+            let s: f64 = k.iter().map(|&v| v as f64).sum();
+            assert!((s - 1.0).abs() < 1e-5, "PSF ({iy}, {ix}) sums to {s}");
+        }
+    }
+}
