@@ -56,6 +56,29 @@ enum Command {
         #[arg(long, default_value = "demo")]
         out: PathBuf,
     },
+    /// Benchmarks of the engine as a whole.
+    Bench {
+        #[command(subcommand)]
+        action: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// What accuracy costs in time: simulates the reference scenes, restores them under the
+    /// paper's Table 2 configurations and sweeps of grid size, iterations, lambda, composition
+    /// and model; writes accuracy.md, accuracy.csv, psf_cost.csv, accuracy.json and pareto.png.
+    Accuracy {
+        /// The reduced sweep (under 2 minutes on 2 cores) instead of the full one.
+        #[arg(long)]
+        quick: bool,
+        /// Scene files to run instead of examples/scenes/accuracy/{natural,starfield}.toml.
+        #[arg(long = "scene")]
+        scenes: Vec<PathBuf>,
+        /// Output directory.
+        #[arg(long, default_value = "accuracy")]
+        out: PathBuf,
+    },
 }
 
 /// Where the service is and how to reach it.
@@ -267,6 +290,10 @@ struct RestoreArgs {
     image: PathBuf,
     #[arg(long, value_enum, default_value_t = pipeline::Method::Tv)]
     method: pipeline::Method,
+    /// A measured point of the accuracy-vs-time front (docs/accuracy-vs-time.md): sets the
+    /// method, grid and iterations.
+    #[arg(long, value_enum, conflicts_with_all = ["method", "grid", "iterations"])]
+    quality: Option<crate::presets::Quality>,
     /// TV: cap on reweighting steps; RL: iterations (default per method).
     #[arg(long)]
     iterations: Option<usize>,
@@ -444,13 +471,38 @@ fn run_simulate(args: &SimulateArgs) -> Result<()> {
 fn run_restore(args: &RestoreArgs) -> Result<()> {
     let inputs = args.measurements.load()?;
     let img = image::read_image(&args.image, &ImageLimits::default())?;
+    let preset = args.quality.map(crate::presets::Quality::preset);
+    let mut psf_options = args.psf.options();
+    let mut options = pipeline::RestoreOptions {
+        method: args.method,
+        iterations: args.iterations,
+        lambda: args.lambda,
+        boundary: args.boundary,
+        tile: args.tile,
+    };
+    if let Some(p) = &preset {
+        psf_options.grid = p.grid;
+        options.method = p.method;
+        options.iterations = Some(p.iterations);
+        eprintln!(
+            "quality {}: {:?} on a {g} x {g} grid, {} iterations; expected about {:.0} s for {} x {} x {} on the reference machine",
+            p.quality.as_str(),
+            p.method,
+            p.iterations,
+            p.expected_seconds(img.width, img.height, img.channels.len()),
+            img.width,
+            img.height,
+            img.channels.len(),
+            g = p.grid,
+        );
+    }
     let bar = BarProgress::new();
     let cancel = CancelFlag::new();
     let stage = pipeline::compute_psf(
         &inputs,
         img.width,
         img.height,
-        &args.psf.options(),
+        &psf_options,
         &SubProgress {
             parent: &bar,
             start: 0.0,
@@ -458,13 +510,6 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
         },
         &cancel,
     )?;
-    let options = pipeline::RestoreOptions {
-        method: args.method,
-        iterations: args.iterations,
-        lambda: args.lambda,
-        boundary: args.boundary,
-        tile: args.tile,
-    };
     let sub = SubProgress {
         parent: &bar,
         start: 0.05,
@@ -630,6 +675,9 @@ pub fn main() -> ExitCode {
         Command::Blur(a) => run_blur(a),
         Command::Client { action } => run_client(action),
         Command::Demo { out } => crate::demo::run(out),
+        Command::Bench {
+            action: BenchCommand::Accuracy { quick, scenes, out },
+        } => crate::accuracy::run(scenes, *quick, out).map(|_| ()),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

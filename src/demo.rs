@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use clap::Parser;
 
+use crate::accuracy::metrics::rmse;
 use crate::cli::BarProgress;
 use crate::client::{Backoff, CaptureFiles, Client, Submission};
 use crate::io::formats;
@@ -30,12 +31,6 @@ struct DemoServe {
 
 fn failed(context: &str, e: impl std::fmt::Display) -> Error {
     Error::io(context, std::io::Error::other(e.to_string()))
-}
-
-/// Root-mean-square difference of two same-sized planes.
-pub fn rmse(a: &[f32], b: &[f32]) -> f64 {
-    let sum: f64 = a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum();
-    (sum / a.len().max(1) as f64).sqrt()
 }
 
 /// Panels side by side, as one 8-bit RGB image (gray panels are repeated in each channel).

@@ -6,6 +6,7 @@
 //! -> `psf` (rasterise, grid, interpolation) -> `operator` -> `restore` -> `service`.
 //! `io` holds the interchange formats shared by the CLI, the simulator and the service.
 
+pub mod accuracy;
 pub mod cli;
 pub mod client;
 pub mod demo;
@@ -15,6 +16,7 @@ pub mod io;
 pub mod motion;
 pub mod operator;
 pub mod pipeline;
+pub mod presets;
 pub mod progress;
 pub mod psf;
 pub mod restore;

@@ -1,0 +1,360 @@
+//! The accuracy benchmark's outputs: `accuracy.csv` (one row per scene and configuration),
+//! `psf_cost.csv`, `accuracy.md` (the tables of `docs/accuracy-vs-time.md`) and `pareto.png`
+//! (interior RMSE against wall time, log scale, with each scene's Pareto front).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use serde::Serialize;
+
+use super::study::{Group, Row, SceneResult};
+use crate::io::image::{write_image, SampleDepth};
+use crate::simulate::plot::{Chart, Panel, Rgb, BLACK, BLUE, GREEN, ORANGE, RED};
+use crate::{Error, Result};
+
+/// The machine a run was measured on.
+#[derive(Debug, Clone, Serialize)]
+pub struct Machine {
+    pub cpu: String,
+    pub cores: usize,
+    pub memory_gib: f64,
+    /// One-minute load average when the run started (other work skews the times).
+    pub load_average: Option<f64>,
+    pub crate_version: String,
+    pub git_commit: String,
+}
+
+impl Machine {
+    pub fn detect() -> Self {
+        let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let cpu = cpuinfo
+            .lines()
+            .find(|l| l.starts_with("model name"))
+            .and_then(|l| l.split(':').nth(1))
+            .map(|s| s.trim().to_string())
+            .unwrap_or_else(|| "unknown".into());
+        let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
+        let memory_kib: f64 = meminfo
+            .lines()
+            .find(|l| l.starts_with("MemTotal:"))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.0);
+        let load_average = std::fs::read_to_string("/proc/loadavg")
+            .ok()
+            .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()));
+        Machine {
+            cpu,
+            cores: rayon::current_num_threads(),
+            memory_gib: memory_kib / (1024.0 * 1024.0),
+            load_average,
+            crate_version: env!("CARGO_PKG_VERSION").into(),
+            git_commit: env!("SVDEBLUR_GIT_COMMIT").into(),
+        }
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "{} ({} threads), {:.0} GiB RAM, load average {} at the start; svdeblur {} ({})",
+            self.cpu,
+            self.cores,
+            self.memory_gib,
+            self.load_average
+                .map_or("unknown".into(), |l| format!("{l:.2}")),
+            self.crate_version,
+            self.git_commit
+        )
+    }
+}
+
+fn io_error(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::io(
+        format!("writing {}", path.display()),
+        std::io::Error::other(e.to_string()),
+    )
+}
+
+fn write_csv<T: Serialize>(path: &Path, rows: impl IntoIterator<Item = T>) -> Result<()> {
+    let mut writer = csv::Writer::from_path(path).map_err(|e| io_error(path, e))?;
+    for row in rows {
+        writer.serialize(row).map_err(|e| io_error(path, e))?;
+    }
+    writer.flush().map_err(|e| io_error(path, e))
+}
+
+fn megabytes(bytes: f64) -> String {
+    if bytes >= 1e9 {
+        format!("{:.1} GB", bytes / 1e9)
+    } else if bytes >= 1e6 {
+        format!("{:.1} MB", bytes / 1e6)
+    } else {
+        format!("{:.0} kB", bytes / 1e3)
+    }
+}
+
+fn seconds(s: f64) -> String {
+    if s >= 3600.0 {
+        format!("{:.1} h", s / 3600.0)
+    } else if s >= 100.0 {
+        format!("{:.0} s", s)
+    } else {
+        format!("{s:.2} s")
+    }
+}
+
+/// The paper's Table 2 (0.25 MP, 2 s exposure, MATLAB on a 2012 PC): time, PSF memory, RMSE.
+const PAPER_TABLE_2: [(&str, &str, &str, &str); 4] = [
+    ("blurred image", "", "", "0.109"),
+    ("every pixel + RL", "12 h", "625 MB", "0.055"),
+    ("bilinear grid + RL", "15 s", "560 kB", "0.082"),
+    ("bilinear grid + TV", "140 s", "560 kB", "0.044"),
+];
+
+fn table_header(out: &mut String, first: &str) {
+    let _ = writeln!(
+        out,
+        "| {first} | PSF | restoration | total | peak memory | PSF memory | RMSE interior | RMSE full | ratio to blurred | PSNR (dB) | SSIM | Pareto |"
+    );
+    let _ = writeln!(
+        out,
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:-:|"
+    );
+}
+
+fn table_row(out: &mut String, first: &str, r: &Row) {
+    let _ = writeln!(
+        out,
+        "| {first} | {} | {} | {} | {} | {} | {:.4} | {:.4} | {:.3} | {:.2} | {:.4} | {} |",
+        seconds(r.psf_seconds),
+        seconds(r.restore_seconds),
+        seconds(r.total_seconds),
+        r.peak_memory_bytes
+            .map_or("n/a".into(), |b| megabytes(b as f64)),
+        if r.method == "none" {
+            String::new()
+        } else {
+            megabytes(r.psf_memory_bytes as f64)
+        },
+        r.rmse_interior,
+        r.rmse_full,
+        r.rmse_ratio,
+        r.psnr_db,
+        r.ssim,
+        if r.pareto { "*" } else { "" }
+    );
+}
+
+/// The markdown tables: machine, Table 2 beside the paper's, each sweep, the PSF cost.
+pub fn markdown(results: &[SceneResult], machine: &Machine, quick: bool) -> String {
+    let mut out = String::new();
+    let _ = writeln!(out, "Machine: {}.", machine.describe());
+    let _ = writeln!(
+        out,
+        "Run: `svdeblur bench accuracy{}`. Times are wall-clock seconds of one run; RMSE, PSNR and SSIM against the motionless truth (interior: 10 % margin cut on each side), restored values clamped to [0, 1] as an 8/16-bit output holds them. `*`: on the scene's Pareto front (no faster configuration is as accurate).\n",
+        if quick { " --quick" } else { "" }
+    );
+    for result in results {
+        let _ = writeln!(
+            out,
+            "### Scene `{}`: {} x {}, blur extents up to {:.0} px\n",
+            result.scene, result.frame[0], result.frame[1], result.max_blur_extent_px
+        );
+        let _ = writeln!(out, "#### Table 2\n");
+        let _ = writeln!(
+            out,
+            "| configuration | time | PSF memory | RMSE interior | RMSE full | PSNR (dB) | SSIM | paper: time | paper: PSF memory | paper: RMSE |"
+        );
+        let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+        for r in result.rows.iter().filter(|r| r.group == Group::Table2) {
+            let paper = PAPER_TABLE_2
+                .iter()
+                .find(|p| p.0 == r.label)
+                .copied()
+                .unwrap_or(("", "", "", ""));
+            let _ = writeln!(
+                out,
+                "| {} | {} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {} | {} | {} |",
+                r.label,
+                if r.method == "none" {
+                    String::new()
+                } else {
+                    seconds(r.total_seconds)
+                },
+                if r.method == "none" {
+                    String::new()
+                } else {
+                    megabytes(r.psf_memory_bytes as f64)
+                },
+                r.rmse_interior,
+                r.rmse_full,
+                r.psnr_db,
+                r.ssim,
+                paper.1,
+                paper.2,
+                paper.3
+            );
+        }
+        let _ = writeln!(out);
+        for group in [
+            Group::Grid,
+            Group::Iterations,
+            Group::Lambda,
+            Group::Composition,
+            Group::Model,
+            Group::Presets,
+        ] {
+            if !result.rows.iter().any(|r| r.group == group) {
+                continue;
+            }
+            let _ = writeln!(out, "#### {}\n", group.title());
+            table_header(&mut out, "configuration");
+            for r in result.rows.iter().filter(|r| r.group == group) {
+                table_row(&mut out, &r.label, r);
+            }
+            let _ = writeln!(out);
+        }
+    }
+    let _ = writeln!(out, "### PSF for every pixel against the grid\n");
+    let _ = writeln!(
+        out,
+        "| scene | kernel | dwell points | every pixel: time | every pixel: dense memory | 15 x 15 grid: time | grid memory |"
+    );
+    let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|");
+    for result in results {
+        let c = &result.psf_cost;
+        let _ = writeln!(
+            out,
+            "| {} | {} x {} | {} | {}{} | {} | {} | {} |",
+            c.scene,
+            c.kernel,
+            c.kernel,
+            c.dwell_points,
+            seconds(c.every_pixel_seconds),
+            if c.sampled_pixels < c.pixels {
+                format!(" (from {} of {} pixels)", c.sampled_pixels, c.pixels)
+            } else {
+                String::new()
+            },
+            megabytes(c.every_pixel_bytes as f64),
+            seconds(c.grid_seconds),
+            megabytes(c.grid_bytes as f64)
+        );
+    }
+    out
+}
+
+/// Colour of a configuration group in the plot.
+fn colour(group: Group) -> Rgb {
+    match group {
+        Group::Table2 => RED,
+        Group::Grid => BLUE,
+        Group::Iterations => ORANGE,
+        Group::Lambda => GREEN,
+        Group::Composition | Group::Model => [148, 103, 189],
+        Group::Presets => [140, 86, 75],
+    }
+}
+
+/// One panel per scene: interior RMSE against log10 of the total time, one cross per
+/// configuration coloured by group, the blurred image's RMSE as a gray line and the Pareto
+/// front joined in black.
+pub fn plot(results: &[SceneResult]) -> Chart {
+    let panel_w = 520.0;
+    let mut chart = Chart::new(80 + results.len().max(1) * 600, 600);
+    for (i, result) in results.iter().enumerate() {
+        let restored: Vec<&Row> = result.rows.iter().filter(|r| r.method != "none").collect();
+        let blurred = result.rows.iter().find(|r| r.method == "none");
+        let times: Vec<f64> = restored
+            .iter()
+            .map(|r| r.total_seconds.max(1e-3).log10())
+            .collect();
+        let (t0, t1) = times
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| {
+                (a.min(t), b.max(t))
+            });
+        let top = restored
+            .iter()
+            .map(|r| r.rmse_interior)
+            .chain(blurred.map(|b| b.rmse_interior))
+            .fold(0.0, f64::max);
+        let left = 90.0 + i as f64 * 600.0;
+        let panel = Panel {
+            left,
+            top: 90.0,
+            right: left + panel_w - 40.0,
+            bottom: 520.0,
+            x: [(t0 - 0.2).floor(), (t1 + 0.2).ceil()],
+            y: [0.0, top * 1.1 + 1e-6],
+        };
+        panel.axes(
+            &mut chart,
+            &format!("{}: RMSE AGAINST TIME", result.scene.to_uppercase()),
+            "LOG10 OF TOTAL TIME (S)",
+            "RMSE (INTERIOR)",
+        );
+        if let Some(b) = blurred {
+            panel.polyline(
+                &mut chart,
+                &[[panel.x[0], b.rmse_interior], [panel.x[1], b.rmse_interior]],
+                [150, 150, 150],
+                1,
+            );
+        }
+        let mut front: Vec<[f64; 2]> = Vec::new();
+        for (r, &t) in restored.iter().zip(&times) {
+            let p = panel.map([t, r.rmse_interior]);
+            let c = colour(r.group);
+            chart.line([p[0] - 4.0, p[1] - 4.0], [p[0] + 4.0, p[1] + 4.0], c, 2);
+            chart.line([p[0] - 4.0, p[1] + 4.0], [p[0] + 4.0, p[1] - 4.0], c, 2);
+            if r.pareto {
+                front.push([t, r.rmse_interior]);
+            }
+        }
+        front.sort_by(|a, b| a[0].total_cmp(&b[0]));
+        panel.polyline(&mut chart, &front, BLACK, 2);
+        panel.legend(
+            &mut chart,
+            &[
+                ("TABLE 2", colour(Group::Table2)),
+                ("GRID", colour(Group::Grid)),
+                ("ITERATIONS", colour(Group::Iterations)),
+                ("LAMBDA", colour(Group::Lambda)),
+                ("COMPOSITION, MODEL", colour(Group::Model)),
+                ("PRESETS", colour(Group::Presets)),
+                ("PARETO FRONT", BLACK),
+                ("BLURRED", [150, 150, 150]),
+            ],
+        );
+    }
+    chart
+}
+
+/// Writes `accuracy.csv`, `psf_cost.csv`, `accuracy.md`, `accuracy.json` and `pareto.png`.
+pub fn write(dir: &Path, results: &[SceneResult], machine: &Machine, quick: bool) -> Result<()> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| Error::io(format!("creating {}", dir.display()), e))?;
+    write_csv(
+        &dir.join("accuracy.csv"),
+        results.iter().flat_map(|r| &r.rows),
+    )?;
+    write_csv(
+        &dir.join("psf_cost.csv"),
+        results.iter().map(|r| &r.psf_cost),
+    )?;
+    let md = dir.join("accuracy.md");
+    std::fs::write(&md, markdown(results, machine, quick)).map_err(|e| io_error(&md, e))?;
+    let json = dir.join("accuracy.json");
+    let doc = serde_json::json!({ "machine": machine, "quick": quick, "scenes": results });
+    std::fs::write(
+        &json,
+        serde_json::to_string_pretty(&doc).expect("results serialise"),
+    )
+    .map_err(|e| io_error(&json, e))?;
+    write_image(
+        &plot(results).into_image(),
+        &dir.join("pareto.png"),
+        SampleDepth::U8,
+    )?;
+    Ok(())
+}

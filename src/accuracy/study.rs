@@ -1,0 +1,554 @@
+//! The configurations of the accuracy benchmark and their runner: each reference scene is
+//! simulated once (exact warp-and-integrate blur, read noise, PSD noise), then every
+//! configuration computes its PSFs from the simulated PSD stream and restores, timed by stage,
+//! with its peak memory, and is scored against the truth.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::metrics::{interior_rmse, psnr, rmse, ssim, PeakMemory};
+use crate::io::image::Image;
+use crate::motion::{Composition, MotionModel};
+use crate::pipeline::{
+    self, Measurements, Method, PsfOptions, PsfStage, RestoreOptions, DEFAULT_GRID,
+    DEFAULT_LR_ITERATIONS,
+};
+use crate::presets::Quality;
+use crate::progress::{CancelFlag, NoProgress};
+use crate::psf::raster::{kernel_radius, rasterize};
+use crate::restore::tv::TvOptions;
+use crate::simulate::{LoadedScene, Simulation};
+use crate::{restore, Result};
+
+/// What a configuration belongs to in the report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Group {
+    /// The rows of the paper's Table 2.
+    Table2,
+    Grid,
+    Iterations,
+    Lambda,
+    Composition,
+    Model,
+    /// The quality presets of [`crate::presets`].
+    Presets,
+}
+
+impl Group {
+    pub fn title(self) -> &'static str {
+        match self {
+            Group::Table2 => "Table 2",
+            Group::Grid => "Grid size G",
+            Group::Iterations => "Iterations",
+            Group::Lambda => "TV weight lambda",
+            Group::Composition => "PSF composition",
+            Group::Model => "Motion model",
+            Group::Presets => "Quality presets",
+        }
+    }
+}
+
+/// One way to restore a scene; `restore: None` is the blurred image itself.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    pub group: Group,
+    pub label: String,
+    pub psf: PsfOptions,
+    pub restore: Option<RestoreOptions>,
+    /// TV: the weight as a multiple of the automatic one ([`pipeline::lambda_from_noise`]).
+    pub lambda_factor: f64,
+}
+
+impl Config {
+    fn new(group: Group, label: impl Into<String>, method: Method, grid: usize) -> Self {
+        Config {
+            group,
+            label: label.into(),
+            psf: PsfOptions {
+                grid,
+                ..PsfOptions::default()
+            },
+            restore: Some(RestoreOptions {
+                method,
+                ..RestoreOptions::default()
+            }),
+            lambda_factor: 1.0,
+        }
+    }
+
+    fn iterations(mut self, n: usize) -> Self {
+        if let Some(r) = self.restore.as_mut() {
+            r.iterations = Some(n);
+        }
+        self
+    }
+
+    /// What is computed, without the group and label: configurations listed in two groups run once.
+    fn key(&self) -> String {
+        format!("{:?} {:?} {}", self.psf, self.restore, self.lambda_factor)
+    }
+}
+
+/// The configurations of a run: the Table 2 rows, then the sweeps. `quick` keeps the Table 2
+/// rows and the end points of each sweep.
+pub fn configurations(quick: bool) -> Vec<Config> {
+    use Method::{Lr, LrPixel, Tv};
+    let g = DEFAULT_GRID;
+    let mut list = vec![
+        Config {
+            group: Group::Table2,
+            label: "blurred image".into(),
+            psf: PsfOptions::default(),
+            restore: None,
+            lambda_factor: 1.0,
+        },
+        Config::new(Group::Table2, "every pixel + RL", LrPixel, g),
+        Config::new(Group::Table2, "bilinear grid + RL", Lr, g),
+        Config::new(Group::Table2, "bilinear grid + TV", Tv, g),
+    ];
+    let grids: &[usize] = if quick {
+        &[1, 5, 15]
+    } else {
+        &[1, 3, 5, 9, 15, 25]
+    };
+    for &n in grids {
+        list.push(Config::new(Group::Grid, format!("TV, G = {n}"), Tv, n));
+    }
+    for &n in if quick {
+        &[1, 15][..]
+    } else {
+        &[1, 5, 15, 25][..]
+    } {
+        list.push(Config::new(Group::Grid, format!("RL, G = {n}"), Lr, n));
+    }
+    let tv_max = TvOptions::default().max_outer;
+    let tv_steps: &[usize] = if quick { &[2] } else { &[1, 2, 4, 10, 15] };
+    for &n in tv_steps.iter().chain([tv_max].iter()) {
+        list.push(
+            Config::new(
+                Group::Iterations,
+                format!("TV, {n} reweighting steps"),
+                Tv,
+                g,
+            )
+            .iterations(n),
+        );
+    }
+    let lr_steps: &[usize] = if quick { &[10] } else { &[10, 60, 100] };
+    for &n in lr_steps.iter().chain([DEFAULT_LR_ITERATIONS].iter()) {
+        list.push(
+            Config::new(Group::Iterations, format!("RL, {n} iterations"), Lr, g).iterations(n),
+        );
+    }
+    let factors: &[f64] = if quick {
+        &[1.0, 4.0]
+    } else {
+        &[0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 10.0]
+    };
+    for &f in factors {
+        let mut c = Config::new(Group::Lambda, format!("TV, lambda x {f}"), Tv, g);
+        c.lambda_factor = f;
+        list.push(c);
+    }
+    if !quick {
+        for composition in [Composition::Direct, Composition::Recursive] {
+            let mut c = Config::new(Group::Composition, format!("TV, {composition:?}"), Tv, g);
+            c.psf.composition = composition;
+            list.push(c);
+        }
+        for model in [MotionModel::Affine, MotionModel::Rigid] {
+            let mut c = Config::new(Group::Model, format!("TV, {model:?}"), Tv, g);
+            c.psf.model = model;
+            list.push(c);
+        }
+    }
+    for quality in Quality::ALL {
+        let preset = quality.preset();
+        list.push(Config {
+            group: Group::Presets,
+            label: format!("preset {}", quality.as_str()),
+            psf: preset.psf_options(),
+            restore: Some(preset.restore_options()),
+            lambda_factor: 1.0,
+        });
+    }
+    list
+}
+
+/// One configuration's result on one scene.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    pub scene: String,
+    pub group: Group,
+    pub label: String,
+    /// `none` (the blurred image), `tv`, `lr` or `lr-pixel`.
+    pub method: String,
+    pub grid: usize,
+    pub iterations: Option<usize>,
+    pub lambda: Option<f64>,
+    pub composition: Composition,
+    pub model: MotionModel,
+    pub psf_seconds: f64,
+    pub restore_seconds: f64,
+    pub total_seconds: f64,
+    /// Peak resident memory of the process while this configuration ran.
+    pub peak_memory_bytes: Option<u64>,
+    pub psf_memory_bytes: usize,
+    pub rmse_interior: f64,
+    pub rmse_full: f64,
+    /// Interior RMSE over the blurred image's.
+    pub rmse_ratio: f64,
+    pub psnr_db: f64,
+    pub ssim: f64,
+    /// On the scene's Pareto front of RMSE (interior) against total time.
+    pub pareto: bool,
+}
+
+/// Computing a PSF for every pixel against the grid (the paper's 12 h against 2 min).
+#[derive(Debug, Clone, Serialize)]
+pub struct PsfCost {
+    pub scene: String,
+    /// Side of the kernels that hold every pixel's path.
+    pub kernel: usize,
+    pub pixels: usize,
+    pub dwell_points: usize,
+    /// Wall time to rasterise every pixel's PSF (measured on `sampled_pixels`, scaled).
+    pub every_pixel_seconds: f64,
+    pub sampled_pixels: usize,
+    /// Dense storage of every pixel's PSF (4-byte samples).
+    pub every_pixel_bytes: u64,
+    pub grid: usize,
+    pub grid_seconds: f64,
+    pub grid_bytes: usize,
+}
+
+/// One scene's results.
+#[derive(Debug, Clone, Serialize)]
+pub struct SceneResult {
+    pub scene: String,
+    pub frame: [usize; 2],
+    pub max_blur_extent_px: f64,
+    pub simulate_seconds: f64,
+    pub rows: Vec<Row>,
+    pub psf_cost: PsfCost,
+}
+
+/// Restored planes clamped to [0, 1], as an integer-depth output file holds them.
+fn clamped(image: &Image) -> Vec<Vec<f32>> {
+    image
+        .channels
+        .iter()
+        .map(|c| c.iter().map(|v| v.clamp(0.0, 1.0)).collect())
+        .collect()
+}
+
+/// Scores of `planes` against `truth`, averaged over channels.
+fn scores(planes: &[Vec<f32>], truth: &Image) -> (f64, f64, f64) {
+    let (w, h) = (truth.width, truth.height);
+    let n = planes.len() as f64;
+    let (mut interior, mut full, mut s) = (0.0, 0.0, 0.0);
+    for (p, t) in planes.iter().zip(&truth.channels) {
+        interior += interior_rmse(p, t, w, h) / n;
+        full += rmse(p, t) / n;
+        s += ssim(p, t, w, h) / n;
+    }
+    (interior, full, s)
+}
+
+/// Time to rasterise every pixel's PSF of `stage` on a `width` x `height` frame; with
+/// `stride > 1` only every `stride`-th pixel of every `stride`-th row is rasterised and the time
+/// is scaled to the whole frame. Returns (seconds, pixels rasterised, kernel side).
+fn every_pixel_psf_seconds(
+    stage: &PsfStage,
+    width: usize,
+    height: usize,
+    stride: usize,
+) -> (f64, usize, usize) {
+    let k = 2 * kernel_radius(&stage.dwell, width as f64, height as f64) + 1;
+    let rows: Vec<usize> = (0..height).step_by(stride).collect();
+    let started = Instant::now();
+    let (total, count) = rows
+        .par_iter()
+        .map_init(
+            || vec![0.0f32; k * k],
+            |kernel, &y| {
+                let mut sum = 0.0f64;
+                let mut n = 0;
+                for x in (0..width).step_by(stride) {
+                    rasterize(&stage.dwell, [x as f64, y as f64], k, kernel);
+                    sum += kernel.iter().map(|&v| f64::from(v)).sum::<f64>();
+                    n += 1;
+                }
+                (sum, n)
+            },
+        )
+        .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+    let seconds = started.elapsed().as_secs_f64();
+    // Every PSF sums to 1: anything else means the work was not done.
+    debug_assert!((total - count as f64).abs() < 1e-3 * count as f64);
+    let scale = (width * height) as f64 / count.max(1) as f64;
+    (seconds * scale, count, k)
+}
+
+/// Runs every configuration on one simulated scene; `on_row` sees each result as it comes.
+pub fn run_scene(
+    loaded: &LoadedScene,
+    configs: &[Config],
+    quick: bool,
+    on_row: &mut dyn FnMut(&Row),
+) -> Result<SceneResult> {
+    let started = Instant::now();
+    let sim: Simulation = crate::simulate::simulate(loaded)?;
+    let simulate_seconds = started.elapsed().as_secs_f64();
+    let scene = std::path::Path::new(&loaded.name)
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| loaded.name.clone());
+    let (w, h) = (sim.blurred.width, sim.blurred.height);
+    let inputs = Measurements {
+        stream: sim.stream.clone(),
+        calibration: sim.calibration.clone(),
+        capture: sim.capture.clone(),
+    };
+    let cancel = CancelFlag::new();
+    let blurred_planes = clamped(&sim.blurred);
+    let (blurred_interior, ..) = scores(&blurred_planes, &sim.truth);
+    let auto_lambda = {
+        let z = &sim.blurred.channels[0];
+        pipeline::lambda_from_noise(restore::noise_sigma(z, w, h), restore::full_scale(z))
+    };
+
+    let mut rows: Vec<Row> = Vec::new();
+    let mut done: HashMap<String, Row> = HashMap::new();
+    for config in configs {
+        if let Some(previous) = done.get(&config.key()) {
+            let row = Row {
+                group: config.group,
+                label: config.label.clone(),
+                ..previous.clone()
+            };
+            on_row(&row);
+            rows.push(row);
+            continue;
+        }
+        PeakMemory::reset();
+        let (planes, psf_seconds, restore_seconds, psf_memory, iterations, lambda) =
+            match &config.restore {
+                None => (blurred_planes.clone(), 0.0, 0.0, 0, None, None),
+                Some(options) => {
+                    let stage =
+                        pipeline::compute_psf(&inputs, w, h, &config.psf, &NoProgress, &cancel)?;
+                    let mut options = *options;
+                    if options.method == Method::Tv {
+                        options.lambda = Some(auto_lambda * config.lambda_factor);
+                    }
+                    let restored =
+                        pipeline::restore(&sim.blurred, &stage, &options, &NoProgress, &cancel)?;
+                    let report = &restored.report;
+                    let restore_seconds: f64 = report
+                        .timings
+                        .iter()
+                        .filter(|t| t.stage != "psf")
+                        .map(|t| t.seconds)
+                        .sum();
+                    (
+                        clamped(&restored.image),
+                        stage.seconds,
+                        restore_seconds,
+                        report.psf_memory_bytes,
+                        Some(report.iterations),
+                        report.lambda,
+                    )
+                }
+            };
+        let peak = PeakMemory::peak_bytes();
+        let (interior, full, s) = scores(&planes, &sim.truth);
+        let row = Row {
+            scene: scene.clone(),
+            group: config.group,
+            label: config.label.clone(),
+            method: config.restore.map_or("none".into(), |r| {
+                serde_json::to_value(r.method)
+                    .ok()
+                    .and_then(|v| v.as_str().map(String::from))
+                    .unwrap_or_default()
+            }),
+            grid: config.psf.grid,
+            iterations,
+            lambda,
+            composition: config.psf.composition,
+            model: config.psf.model,
+            psf_seconds,
+            restore_seconds,
+            total_seconds: psf_seconds + restore_seconds,
+            peak_memory_bytes: peak,
+            psf_memory_bytes: psf_memory,
+            rmse_interior: interior,
+            rmse_full: full,
+            rmse_ratio: interior / blurred_interior,
+            psnr_db: psnr(interior),
+            ssim: s,
+            pareto: false,
+        };
+        on_row(&row);
+        done.insert(config.key(), row.clone());
+        rows.push(row);
+    }
+    mark_pareto(&mut rows);
+
+    let grid_options = PsfOptions::default();
+    let stage = pipeline::compute_psf(&inputs, w, h, &grid_options, &NoProgress, &cancel)?;
+    let (every_pixel_seconds, sampled_pixels, kernel) =
+        every_pixel_psf_seconds(&stage, w, h, if quick { 8 } else { 1 });
+    let psf_cost = PsfCost {
+        scene: scene.clone(),
+        kernel,
+        pixels: w * h,
+        dwell_points: stage.dwell.len(),
+        every_pixel_seconds,
+        sampled_pixels,
+        every_pixel_bytes: (w * h * kernel * kernel * 4) as u64,
+        grid: grid_options.grid,
+        grid_seconds: stage.seconds,
+        grid_bytes: stage.grid.memory_bytes(),
+    };
+    Ok(SceneResult {
+        scene,
+        frame: [w, h],
+        max_blur_extent_px: sim.manifest.blur_extent.max_px,
+        simulate_seconds,
+        rows,
+        psf_cost,
+    })
+}
+
+/// Marks, per scene, the restorations no other restoration beats in both time and interior
+/// RMSE (the blurred image is the reference, not a choice).
+pub fn mark_pareto(rows: &mut [Row]) {
+    let mut order: Vec<usize> = (0..rows.len())
+        .filter(|&i| rows[i].method != "none")
+        .collect();
+    order.sort_by(|&a, &b| {
+        rows[a]
+            .total_seconds
+            .total_cmp(&rows[b].total_seconds)
+            .then(rows[a].rmse_interior.total_cmp(&rows[b].rmse_interior))
+    });
+    let mut best = f64::INFINITY;
+    let mut front = Vec::new();
+    for i in order {
+        if rows[i].rmse_interior < best {
+            best = rows[i].rmse_interior;
+            front.push((rows[i].total_seconds, rows[i].rmse_interior));
+        }
+    }
+    // A configuration listed in two groups ran once: both rows share its place.
+    for r in rows.iter_mut() {
+        r.pareto = r.method != "none" && front.contains(&(r.total_seconds, r.rmse_interior));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(label: &str, seconds: f64, rmse: f64) -> Row {
+        Row {
+            scene: "s".into(),
+            group: Group::Grid,
+            label: label.into(),
+            method: "tv".into(),
+            grid: 15,
+            iterations: None,
+            lambda: None,
+            composition: Composition::Direct,
+            model: MotionModel::Affine,
+            psf_seconds: 0.0,
+            restore_seconds: seconds,
+            total_seconds: seconds,
+            peak_memory_bytes: None,
+            psf_memory_bytes: 0,
+            rmse_interior: rmse,
+            rmse_full: rmse,
+            rmse_ratio: 1.0,
+            psnr_db: 0.0,
+            ssim: 0.0,
+            pareto: false,
+        }
+    }
+
+    #[test]
+    fn pareto_front_keeps_only_undominated_points() {
+        let mut rows = vec![
+            row("fast", 1.0, 0.08),
+            row("dominated", 2.0, 0.09),
+            row("better", 3.0, 0.05),
+            row("slow and worse", 4.0, 0.06),
+            row("best", 10.0, 0.04),
+        ];
+        let mut blurred = row("blurred", 0.0, 0.1);
+        blurred.method = "none".into();
+        rows.push(blurred);
+        // The same run listed in another group.
+        rows.push(Row {
+            group: Group::Table2,
+            ..row("better again", 3.0, 0.05)
+        });
+        mark_pareto(&mut rows);
+        let front: Vec<&str> = rows
+            .iter()
+            .filter(|r| r.pareto)
+            .map(|r| r.label.as_str())
+            .collect();
+        assert_eq!(front, ["fast", "better", "best", "better again"]);
+    }
+
+    #[test]
+    fn configurations_cover_table_2_and_every_sweep() {
+        for quick in [true, false] {
+            let list = configurations(quick);
+            let labels: Vec<&str> = list
+                .iter()
+                .filter(|c| c.group == Group::Table2)
+                .map(|c| c.label.as_str())
+                .collect();
+            assert_eq!(
+                labels,
+                [
+                    "blurred image",
+                    "every pixel + RL",
+                    "bilinear grid + RL",
+                    "bilinear grid + TV"
+                ]
+            );
+            let sweeps: &[Group] = if quick {
+                &[Group::Grid, Group::Iterations, Group::Lambda]
+            } else {
+                &[
+                    Group::Grid,
+                    Group::Iterations,
+                    Group::Lambda,
+                    Group::Composition,
+                    Group::Model,
+                ]
+            };
+            for &group in sweeps {
+                assert!(list.iter().filter(|c| c.group == group).count() >= 2);
+            }
+            assert_eq!(
+                list.iter().filter(|c| c.group == Group::Presets).count(),
+                Quality::ALL.len()
+            );
+        }
+        let grids: Vec<usize> = configurations(false)
+            .iter()
+            .filter(|c| c.group == Group::Grid && c.restore.unwrap().method == Method::Tv)
+            .map(|c| c.psf.grid)
+            .collect();
+        assert_eq!(grids, [1, 3, 5, 9, 15, 25]);
+    }
+}

@@ -1,0 +1,115 @@
+//! Quality presets: `--quality fast|balanced|best` on `svdeblur restore` and the `quality` input
+//! of the service's restoration processes. Each preset is a configuration that `svdeblur bench
+//! accuracy` measures (its "Presets" rows) and that lies on the Pareto front of RMSE against
+//! time on the reference natural scene (`docs/accuracy-vs-time.md`; a test checks the committed
+//! results). The expected time scales that measurement with the frame's pixels and channels.
+
+use serde::{Deserialize, Serialize};
+
+use crate::pipeline::{Method, PsfOptions, RestoreOptions};
+
+/// How much accuracy to buy with time.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+    utoipa::ToSchema,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Quality {
+    /// A preview: the cheapest restoration that still removes most of the blur.
+    Fast,
+    /// The default restoration (the paper's 15 x 15 grid and TV).
+    Balanced,
+    /// The most accurate configuration measured, at several times the cost.
+    Best,
+}
+
+/// What a preset runs, and what it was measured to cost.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Preset {
+    pub quality: Quality,
+    pub grid: usize,
+    pub method: Method,
+    /// TV reweighting steps or RL iterations.
+    pub iterations: usize,
+    /// PSF and restoration wall time per megapixel and channel, measured by `svdeblur bench
+    /// accuracy` on the reference natural scene (512 x 512, blur up to about 100 px) on the
+    /// 2-core machine of `docs/accuracy-vs-time.md`.
+    pub seconds_per_megapixel: f64,
+}
+
+impl Quality {
+    pub const ALL: [Quality; 3] = [Quality::Fast, Quality::Balanced, Quality::Best];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Quality::Fast => "fast",
+            Quality::Balanced => "balanced",
+            Quality::Best => "best",
+        }
+    }
+
+    pub fn preset(self) -> Preset {
+        let (grid, method, iterations, seconds_per_megapixel) = match self {
+            Quality::Fast => (9, Method::Tv, 2, 5.0),
+            Quality::Balanced => (15, Method::Tv, 6, 19.0),
+            Quality::Best => (25, Method::Tv, 10, 60.0),
+        };
+        Preset {
+            quality: self,
+            grid,
+            method,
+            iterations,
+            seconds_per_megapixel,
+        }
+    }
+}
+
+impl Preset {
+    /// The PSF options: the preset's grid, default model and composition.
+    pub fn psf_options(&self) -> PsfOptions {
+        PsfOptions {
+            grid: self.grid,
+            ..PsfOptions::default()
+        }
+    }
+
+    /// The restoration options: the preset's method and iterations, defaults otherwise.
+    pub fn restore_options(&self) -> RestoreOptions {
+        RestoreOptions {
+            method: self.method,
+            iterations: Some(self.iterations),
+            ..RestoreOptions::default()
+        }
+    }
+
+    /// Expected wall time for a `width` x `height` frame of `channels` channels on the
+    /// reference machine (time grows linearly with pixels; the channels are restored in turn).
+    pub fn expected_seconds(&self, width: usize, height: usize, channels: usize) -> f64 {
+        self.seconds_per_megapixel * (width * height) as f64 / 1e6 * channels.max(1) as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_buy_accuracy_with_time() {
+        let [fast, balanced, best] = Quality::ALL.map(Quality::preset);
+        assert!(fast.seconds_per_megapixel < balanced.seconds_per_megapixel);
+        assert!(balanced.seconds_per_megapixel < best.seconds_per_megapixel);
+        assert_eq!(balanced.psf_options(), PsfOptions::default());
+        // Linear in pixels and channels.
+        let one = best.expected_seconds(1000, 1000, 1);
+        assert!((one - best.seconds_per_megapixel).abs() < 1e-9);
+        assert!((best.expected_seconds(2000, 1000, 3) - 6.0 * one).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,225 @@
+//! `svdeblur bench accuracy` and the quality presets: the benchmark runs end to end on a small
+//! scene and writes every output; the committed results in `docs/accuracy/` hold each preset as
+//! a measured point on the Pareto front with the time its expected-time model states; and
+//! `svdeblur restore --quality` runs the preset and refuses to mix it with explicit choices.
+
+mod restore_scene;
+
+use std::path::Path;
+use std::process::Command;
+
+use restore_scene::{calibration, interior_rmse, scene, MODERATE};
+use svdeblur::io::formats;
+use svdeblur::io::image::{read_image, write_image, ImageLimits, SampleDepth};
+use svdeblur::presets::Quality;
+
+fn svdeblur() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_svdeblur"))
+}
+
+/// A 96 x 96 starfield with read and PSD noise and a blur of about 10 px.
+const SMALL_SCENE: &str = r#"
+seed = 5
+time_steps = 60
+
+[source]
+kind = "starfield"
+count = 40
+spot_sigma_px = 1.0
+flux = { distribution = "uniform", min = 0.2, max = 1.0 }
+
+[rig]
+width = 96
+height = 96
+exposure_s = 0.2
+sample_rate_hz = 15000
+
+[[rig.psd]]
+id = "p1"
+position_px = [16, 16]
+active_area_px = 24
+
+[[rig.psd]]
+id = "p2"
+position_px = [80, 16]
+active_area_px = 24
+
+[[rig.psd]]
+id = "p3"
+position_px = [16, 80]
+active_area_px = 24
+
+[motion]
+translation = [{ kind = "constant_velocity", velocity = [30.0, 20.0] }]
+rotation_deg = [{ kind = "constant_velocity", velocity = 5.0 }]
+
+[effects.read_noise]
+sigma = 0.005
+
+[effects.psd_noise]
+sigma_v = 0.001
+"#;
+
+#[test]
+fn bench_accuracy_writes_tables_csv_and_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("small.toml");
+    std::fs::write(&scene, SMALL_SCENE).unwrap();
+    let out_dir = dir.path().join("out");
+    let out = svdeblur()
+        .args(["bench", "accuracy", "--quick", "--scene"])
+        .arg(&scene)
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let csv = std::fs::read_to_string(out_dir.join("accuracy.csv")).unwrap();
+    let mut reader = csv::Reader::from_reader(csv.as_bytes());
+    let headers = reader.headers().unwrap().clone();
+    for column in [
+        "scene",
+        "group",
+        "label",
+        "psf_seconds",
+        "restore_seconds",
+        "peak_memory_bytes",
+        "psf_memory_bytes",
+        "rmse_interior",
+        "rmse_full",
+        "psnr_db",
+        "ssim",
+        "pareto",
+    ] {
+        assert!(headers.iter().any(|h| h == column), "no column {column}");
+    }
+    let rows: Vec<csv::StringRecord> = reader.records().map(Result::unwrap).collect();
+    let field = |r: &csv::StringRecord, name: &str| -> String {
+        r[headers.iter().position(|h| h == name).unwrap()].to_string()
+    };
+    let configurations = svdeblur::accuracy::study::configurations(true).len();
+    assert_eq!(rows.len(), configurations);
+    let blurred: f64 = field(&rows[0], "rmse_interior").parse().unwrap();
+    assert_eq!(field(&rows[0], "method"), "none");
+    // Every restoration beats the blurred image here, and some lie on the front.
+    for r in &rows[1..] {
+        let rmse: f64 = field(r, "rmse_interior").parse().unwrap();
+        assert!(rmse < blurred, "{}: {rmse} vs {blurred}", field(r, "label"));
+        let ssim: f64 = field(r, "ssim").parse().unwrap();
+        assert!(ssim > 0.0 && ssim <= 1.0);
+        assert!(field(r, "peak_memory_bytes").parse::<u64>().unwrap() > 0);
+    }
+    assert!(rows.iter().any(|r| field(r, "pareto") == "true"));
+    let md = std::fs::read_to_string(out_dir.join("accuracy.md")).unwrap();
+    for heading in [
+        "#### Table 2",
+        "#### Grid size G",
+        "#### Quality presets",
+        "every pixel + RL",
+        "### PSF for every pixel against the grid",
+    ] {
+        assert!(md.contains(heading), "accuracy.md lacks {heading}");
+    }
+    let plot = read_image(&out_dir.join("pareto.png"), &ImageLimits::default()).unwrap();
+    assert!(plot.width > 500 && plot.height > 500);
+    let cost = std::fs::read_to_string(out_dir.join("psf_cost.csv")).unwrap();
+    assert_eq!(cost.lines().count(), 2);
+}
+
+fn committed_results() -> serde_json::Value {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/accuracy/accuracy.json");
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn presets_are_measured_points_on_the_committed_pareto_front() {
+    let results = committed_results();
+    assert_eq!(results["quick"], false, "commit the full run");
+    let natural = results["scenes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["scene"] == "natural")
+        .expect("the natural scene");
+    let megapixels =
+        natural["frame"][0].as_f64().unwrap() * natural["frame"][1].as_f64().unwrap() / 1e6;
+    for quality in Quality::ALL {
+        let preset = quality.preset();
+        let label = format!("preset {}", quality.as_str());
+        let row = natural["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["label"] == label.as_str())
+            .unwrap_or_else(|| panic!("no row {label}"));
+        assert_eq!(row["grid"], preset.grid, "{label}");
+        assert_eq!(row["iterations"], preset.iterations, "{label}");
+        assert_eq!(
+            row["method"],
+            serde_json::to_value(preset.method).unwrap(),
+            "{label}"
+        );
+        assert_eq!(row["pareto"], true, "{label} is not on the front");
+        let measured = row["total_seconds"].as_f64().unwrap() / megapixels;
+        assert!(
+            (measured - preset.seconds_per_megapixel).abs() <= 0.15 * measured,
+            "{label}: measured {measured:.2} s/MP, preset states {}",
+            preset.seconds_per_megapixel
+        );
+    }
+}
+
+#[test]
+fn restore_with_a_quality_preset() {
+    let s = scene(128, MODERATE, 0.005, 3);
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name);
+    write_image(&s.blurred, &p("blurred.png"), SampleDepth::U16).unwrap();
+    std::fs::write(
+        p("cal.json"),
+        formats::calibration_to_json(&calibration(128, 128)),
+    )
+    .unwrap();
+    formats::write_psd_csv(&s.stream, std::fs::File::create(p("psd.csv")).unwrap()).unwrap();
+    let restore = |extra: &[&str]| {
+        svdeblur()
+            .args(["restore", "--image"])
+            .arg(p("blurred.png"))
+            .arg("--psd")
+            .arg(p("psd.csv"))
+            .arg("--calibration")
+            .arg(p("cal.json"))
+            .arg("--out")
+            .arg(p("restored.png"))
+            .arg("--report")
+            .arg(p("report.json"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = restore(&["--quality", "fast"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("quality fast") && stderr.contains("expected about"));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("report.json")).unwrap()).unwrap();
+    let fast = Quality::Fast.preset();
+    assert_eq!(report["psf"]["gx"], fast.grid);
+    assert!(report["iterations"].as_u64().unwrap() <= fast.iterations as u64);
+    let restored = read_image(&p("restored.png"), &ImageLimits::default()).unwrap();
+    let ratio =
+        interior_rmse(&s, &restored.channels[0]) / interior_rmse(&s, &s.blurred.channels[0]);
+    assert!(ratio < 0.8, "{ratio}");
+
+    let out = restore(&["--quality", "best", "--grid", "5"]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("--quality") && stderr.contains("--grid"),
+        "{stderr}"
+    );
+}
