@@ -22,12 +22,13 @@ use super::config::ServeArgs;
 use super::jobs::{WorkerConfig, Workers};
 use super::problem::{panic_response, Problem};
 use super::routes::{calibrations, captures, jobs, ops, processes};
-use super::store::Store;
+use super::store::{SqliteStore, Store};
 
 /// What every handler can reach.
 #[derive(Clone)]
 pub struct AppState {
-    pub store: Store,
+    /// The database, behind its interface (one SQLite file today).
+    pub store: Arc<dyn Store>,
     pub blobs: BlobStore,
     pub workers: Workers,
     pub config: Arc<ServeArgs>,
@@ -172,7 +173,7 @@ pub async fn run(
     stop: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.data_dir)?;
-    let store = Store::open(&args.database_path()).await?;
+    let store: Arc<dyn Store> = Arc::new(SqliteStore::open(&args.database_path()).await?);
     let blobs = BlobStore::open(&args.data_dir)?;
     let open = store.token_count().await? == 0;
     if open {

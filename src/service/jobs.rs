@@ -7,6 +7,8 @@
 //!
 //! Delivery is at-least-once: a job interrupted by a crash is re-queued at the next start and
 //! re-run from its inputs; outputs are content-addressed, so a re-run gives the same results.
+//! A job with a callback `subscriber` is announced when it starts and when it ends (see
+//! [`callbacks`](super::callbacks)); the notifications go out in the background.
 //! [`run_process`] is the one place a process id becomes pipeline calls.
 
 use std::collections::{BTreeMap, HashMap};
@@ -22,8 +24,13 @@ use tokio::sync::{oneshot, watch, Notify};
 use tokio::task::JoinSet;
 
 use super::blobs::BlobStore;
+use super::callbacks::{Event, Notifier, Subscriber};
 use super::processes::{JobInputs, ProcessId};
-use super::store::{CalibrationRow, CaptureRow, JobRow, Outcome, ResultRow, Store};
+use super::routes::jobs::results_document;
+use super::routes::StatusInfo;
+use super::store::{
+    CalibrationRow, CaptureRow, JobRow, JobStatus, Outcome, ResultRow, Store, StoreError,
+};
 use crate::io::formats::{self, Capture};
 use crate::io::image::{self, ImageLimits, SampleDepth};
 use crate::pipeline::{self, Measurements};
@@ -49,8 +56,9 @@ pub struct DurationStats {
 }
 
 struct Inner {
-    store: Store,
+    store: Arc<dyn Store>,
     blobs: BlobStore,
+    notifier: Notifier,
     compute: rayon::ThreadPool,
     lease: Duration,
     limits: ImageLimits,
@@ -80,15 +88,21 @@ pub struct WorkerConfig {
 
 impl Workers {
     /// Starts `config.workers` claiming tasks on the current runtime.
-    pub fn start(store: Store, blobs: BlobStore, config: WorkerConfig) -> std::io::Result<Self> {
+    pub fn start(
+        store: Arc<dyn Store>,
+        blobs: BlobStore,
+        config: WorkerConfig,
+    ) -> std::io::Result<Self> {
         let compute = rayon::ThreadPoolBuilder::new()
             .num_threads(config.compute_threads)
             .thread_name(|i| format!("svdeblur-compute-{i}"))
             .build()
             .map_err(std::io::Error::other)?;
+        let notifier = Notifier::new().map_err(std::io::Error::other)?;
         let inner = Arc::new(Inner {
             store,
             blobs,
+            notifier,
             compute,
             lease: config.lease,
             limits: config.limits,
@@ -195,6 +209,12 @@ struct JobOutput {
 async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
     let started = Instant::now();
     tracing::info!(job = %job.id, process = %job.process, attempt = job.attempts, "job started");
+    let subscriber = Subscriber::from_row(&job.id, job.subscriber.as_deref());
+    if let Some(s) = &subscriber {
+        inner
+            .notifier
+            .notify(&job.id, s, Event::InProgress, status_document(&job));
+    }
     let loaded = async {
         let capture = inner.store.capture(&job.station, &job.capture_id).await?;
         let calibration = match &capture {
@@ -206,7 +226,7 @@ async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
             }
             None => None,
         };
-        Ok::<_, sqlx::Error>((capture, calibration))
+        Ok::<_, StoreError>((capture, calibration))
     }
     .await;
     let (capture, calibration) = match loaded {
@@ -303,14 +323,55 @@ async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
     record(inner, worker, &job, &outcome, started).await;
 }
 
+/// A job's statusInfo as JSON (what `inProgressUri` and `failedUri` receive).
+fn status_document(job: &JobRow) -> Value {
+    serde_json::to_value(StatusInfo::from(job)).expect("status serialises")
+}
+
+/// Sends the end-of-job callback of a job `record` finished: the results document to
+/// `successUri`, or the statusInfo to `failedUri`, as the job's row now has them.
+async fn notify_end(inner: &Inner, job: &JobRow, subscriber: &Subscriber) {
+    let row = match inner.store.job(&job.station, &job.id).await {
+        Ok(Some(row)) => row,
+        Ok(None) => return,
+        Err(e) => {
+            tracing::error!(job = %job.id, "reading the finished job for its callback failed: {e}");
+            return;
+        }
+    };
+    let (event, body) = match row.status {
+        JobStatus::Successful => {
+            let results = inner.store.job_results(&job.id).await;
+            match results
+                .map_err(|e| e.to_string())
+                .and_then(|r| results_document(&row, &r).map_err(|e| e.to_string()))
+            {
+                Ok(doc) => (Event::Success, doc),
+                Err(e) => {
+                    tracing::error!(job = %job.id, "building the results callback failed: {e}");
+                    return;
+                }
+            }
+        }
+        JobStatus::Failed => (Event::Failed, status_document(&row)),
+        _ => return,
+    };
+    inner.notifier.notify(&job.id, subscriber, event, body);
+}
+
 async fn record(inner: &Inner, worker: &str, job: &JobRow, outcome: &Outcome, started: Instant) {
     match inner.store.finish_job(&job.id, worker, outcome).await {
         Ok(true) => {
             let secs = started.elapsed().as_secs_f64();
-            let mut d = inner.durations.lock().expect("durations");
-            let s = d.entry(job.process.clone()).or_default();
-            s.count += 1;
-            s.sum_seconds += secs;
+            {
+                let mut d = inner.durations.lock().expect("durations");
+                let s = d.entry(job.process.clone()).or_default();
+                s.count += 1;
+                s.sum_seconds += secs;
+            }
+            if let Some(s) = Subscriber::from_row(&job.id, job.subscriber.as_deref()) {
+                notify_end(inner, job, &s).await;
+            }
             match outcome {
                 Outcome::Successful { .. } => tracing::info!(job = %job.id, secs, "job successful"),
                 Outcome::Failed { message } => {

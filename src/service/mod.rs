@@ -3,13 +3,15 @@
 //! content-addressed blob store and provenance for every result.
 //!
 //! Layout: `app` (state, router, life cycle), `routes` (handlers), `processes` (what can be
-//! run and its inputs), `jobs` (workers and the dispatch into `pipeline`), `store` (every SQL
-//! statement), `blobs` (files), `auth` (station tokens), `problem` (RFC 9457), `config` (flags),
-//! `openapi` (the API definition).
+//! run and its inputs), `jobs` (workers and the dispatch into `pipeline`), `callbacks` (OGC
+//! subscriber notifications), `store` (the database interface; every SQL statement is in its
+//! SQLite implementation), `blobs` (files), `auth` (station tokens), `problem` (RFC 9457),
+//! `config` (flags), `openapi` (the API definition, and its OpenAPI 3.0 form in `oas30`).
 
 pub mod app;
 pub mod auth;
 pub mod blobs;
+pub mod callbacks;
 pub mod config;
 pub mod jobs;
 pub mod openapi;
@@ -19,6 +21,8 @@ pub mod routes;
 pub mod store;
 
 use std::path::Path;
+
+use store::Store as _;
 
 use crate::{Error, Result};
 
@@ -82,7 +86,7 @@ pub fn add_token(data_dir: &Path, station: &str, token: &str) -> Result<()> {
         .map_err(|e| Error::io(format!("creating {}", data_dir.display()), e))?;
     let db = config::database_file(data_dir);
     runtime()?.block_on(async {
-        let store = store::Store::open(&db)
+        let store = store::SqliteStore::open(&db)
             .await
             .map_err(|e| failed("opening the database", e))?;
         let hash = auth::token_hash(token);

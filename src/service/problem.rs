@@ -8,6 +8,7 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
 
+use super::store::StoreError;
 use crate::Error;
 
 /// The media type of every error body.
@@ -164,18 +165,27 @@ impl From<Error> for Problem {
     }
 }
 
-impl From<sqlx::Error> for Problem {
-    fn from(e: sqlx::Error) -> Self {
-        if let sqlx::Error::Database(db) = &e {
-            if db.message().contains("full") {
-                return Problem::new(
+impl From<StoreError> for Problem {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::StorageFull(m) => {
+                tracing::error!("disk full: database: {m}");
+                Problem::new(
                     StatusCode::INSUFFICIENT_STORAGE,
                     "storage-full",
-                    format!("database: {}", db.message()),
-                );
+                    format!("database: {m}; nothing was stored"),
+                )
             }
+            StoreError::Unavailable(m) => {
+                tracing::warn!("database unavailable: {m}");
+                Problem::new(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "unavailable",
+                    format!("database unavailable: {m}; retry later"),
+                )
+            }
+            StoreError::Other(m) => Problem::internal(format!("database: {m}")),
         }
-        Problem::internal(format!("database: {e}"))
     }
 }
 

@@ -1,21 +1,23 @@
 //! `POST /calibrations` and `GET /calibrations/{id}`: the rig calibration JSON, validated and
-//! stored with its derived scale, angle and centre per PSD (Appendix A).
+//! stored with its derived scale, angle and centre per PSD (Appendix A). As for captures, a
+//! retried `POST` with the same `Idempotency-Key` gets the first response back, so a ground
+//! station whose link dropped the answer does not store the calibration twice.
 
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
 use axum::extract::{Path, State};
-use axum::http::{header, StatusCode};
-use axum::response::{IntoResponse, Response};
+use axum::http::HeaderMap;
+use axum::response::Response;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
-use super::{body_bytes, Link};
+use super::{body_bytes, created_or_replay, idempotency_key, replay_or_conflict, Link};
 use crate::io::formats;
 use crate::service::app::AppState;
 use crate::service::auth::Station;
 use crate::service::problem::{Json, Problem};
-use crate::service::store::CalibrationRow;
+use crate::service::store::{CalibrationRow, Created, Inserted};
 
 /// A stored calibration.
 #[derive(Debug, Serialize, ToSchema)]
@@ -47,18 +49,31 @@ fn info(row: &CalibrationRow) -> CalibrationInfo {
 /// Store a calibration.
 #[utoipa::path(post, path = "/calibrations", tag = "data",
     request_body(content = Object, description = "calibration JSON (image size, PSDs with pairs or derived values)", content_type = "application/json"),
+    params(("Idempotency-Key" = Option<String>, Header, description = "a retry with the same key and body returns the first response")),
     responses(
-        (status = 201, description = "stored", body = CalibrationInfo),
+        (status = 201, description = "stored (or the first response to this Idempotency-Key)", body = CalibrationInfo),
+        (status = 400, description = "body not UTF-8, or a malformed Idempotency-Key", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "body over the limit", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "invalid calibration (names the field)", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "invalid calibration (names the field), or Idempotency-Key reused with another body", body = Problem, content_type = "application/problem+json"),
     ),
     security(("bearer" = [])))]
 pub async fn create(
     State(state): State<AppState>,
     Station(station): Station,
+    headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, Problem> {
     let bytes = body_bytes(body, state.config.max_json_bytes)?;
+    let key = idempotency_key(
+        &headers,
+        "calibrations",
+        hex::encode(Sha256::digest(&bytes)),
+    )?;
+    if let Some(key) = &key {
+        if let Some(first) = state.store.idempotent_response(&station, key).await? {
+            return replay_or_conflict(first, key);
+        }
+    }
     let text = std::str::from_utf8(&bytes).map_err(|e| {
         Problem::bad_request("invalid-json", format!("the body is not UTF-8: {e}"))
             .at("body", format!("byte {}", e.valid_up_to()))
@@ -72,14 +87,20 @@ pub async fn create(
         document,
         created_at: state.store.now().await?,
     };
-    state.store.insert_calibration(&row).await?;
     let location = format!("/calibrations/{}", row.id);
-    Ok((
-        StatusCode::CREATED,
-        [(header::LOCATION, location)],
-        Json(info(&row)),
-    )
-        .into_response())
+    let body = serde_json::to_string(&info(&row)).expect("calibration info serialises");
+    let created = Created {
+        location: &location,
+        body: &body,
+    };
+    let inserted = state
+        .store
+        .insert_calibration(&row, key.as_ref(), created)
+        .await?;
+    if matches!(inserted, Inserted::New(())) {
+        tracing::info!(calibration = %row.id, "calibration stored");
+    }
+    created_or_replay(inserted, key.as_ref(), location, body)
 }
 
 /// A stored calibration.

@@ -7,21 +7,21 @@
 
 use axum::extract::multipart::{Field, MultipartError, MultipartRejection};
 use axum::extract::{Multipart, Path, State};
-use axum::http::{header, HeaderMap, StatusCode};
-use axum::response::{IntoResponse, Response};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::Response;
 use serde::Serialize;
 use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
-use super::{idempotency_key, replay_or_conflict, Link};
+use super::{created_or_replay, idempotency_key, replay_or_conflict, Link};
 use crate::io::formats::{self, Capture};
 use crate::io::image;
 use crate::service::app::{collect_blobs, AppState};
 use crate::service::auth::Station;
 use crate::service::blobs::BlobWriter;
 use crate::service::problem::{io_problem, Json, Problem};
-use crate::service::store::{BlobRef, CaptureDeletion, CaptureRow, Inserted};
+use crate::service::store::{BlobRef, CaptureDeletion, CaptureRow, Created, Inserted};
 
 /// The parts of a capture upload (for the API description).
 #[derive(ToSchema)]
@@ -397,27 +397,18 @@ pub async fn create(
     .await
     .map_err(|e| Problem::internal(format!("storing task: {e}")))?
     .map_err(|e| io_problem("storing the upload", &e))?;
-    match state
+    let created = Created {
+        location: &location,
+        body: &body,
+    };
+    let inserted = state
         .store
-        .insert_capture(&row, &refs, key.as_ref(), &location, &body)
-        .await?
-    {
-        Inserted::Replay(first) => {
-            replay_or_conflict(first, key.as_ref().expect("a replay has a key"))
-        }
-        Inserted::New(()) => {
-            tracing::info!(capture = %row.id, station = %station, "capture stored");
-            Ok((
-                StatusCode::CREATED,
-                [
-                    (header::LOCATION, location),
-                    (header::CONTENT_TYPE, "application/json".into()),
-                ],
-                body,
-            )
-                .into_response())
-        }
+        .insert_capture(&row, &refs, key.as_ref(), created)
+        .await?;
+    if matches!(inserted, Inserted::New(())) {
+        tracing::info!(capture = %row.id, station = %station, "capture stored");
     }
+    created_or_replay(inserted, key.as_ref(), location, body)
 }
 
 /// A stored capture.

@@ -21,7 +21,7 @@ use super::{Link, StatusInfo};
 use crate::service::app::{collect_blobs, AppState};
 use crate::service::auth::Station;
 use crate::service::problem::{io_problem, Json, Problem, Query};
-use crate::service::store::{JobRow, JobStatus};
+use crate::service::store::{JobRow, JobStatus, ResultRow};
 
 /// How often the event stream looks at the job.
 const EVENT_POLL: Duration = Duration::from_millis(250);
@@ -202,8 +202,18 @@ pub async fn results(
     if job.status != JobStatus::Successful {
         return Err(no_results(&job));
     }
+    let results = state.store.job_results(&id).await?;
+    results_document(&job, &results)
+        .map(Json)
+        .map_err(|e| Problem::internal(format!("stored provenance: {e}")))
+}
+
+/// The results document of a successful job: output name -> link (href, type, sha256, size),
+/// and `provenance` inline. Also what the `successUri` callback receives.
+pub fn results_document(job: &JobRow, results: &[ResultRow]) -> Result<Value, serde_json::Error> {
+    let id = &job.id;
     let mut doc = Map::new();
-    for r in state.store.job_results(&id).await? {
+    for r in results {
         doc.insert(
             r.name.clone(),
             json!({"href": format!("/jobs/{id}/results/{}", r.name), "type": r.media_type, "sha256": r.sha256, "size": r.size}),
@@ -213,11 +223,10 @@ pub async fn results(
         .provenance
         .as_deref()
         .map(serde_json::from_str)
-        .transpose()
-        .map_err(|e| Problem::internal(format!("stored provenance: {e}")))?
+        .transpose()?
         .unwrap_or(Value::Null);
     doc.insert("provenance".into(), json!({"href": format!("/jobs/{id}/provenance"), "type": "application/json", "value": provenance}));
-    Ok(Json(Value::Object(doc)))
+    Ok(Value::Object(doc))
 }
 
 /// One output file.

@@ -10,12 +10,13 @@ pub mod processes;
 
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
-use axum::http::{HeaderMap, StatusCode};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
 
 use super::problem::Problem;
-use super::store::{IdempotencyKey, JobRow, JobStatus, StoredResponse};
+use super::store::{IdempotencyKey, Inserted, JobRow, JobStatus, StoredResponse};
 
 /// A link (OGC API Common).
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -139,8 +140,7 @@ pub fn idempotency_key(
 pub fn replay_or_conflict(
     stored: StoredResponse,
     key: &IdempotencyKey,
-) -> Result<axum::response::Response, Problem> {
-    use axum::response::IntoResponse;
+) -> Result<Response, Problem> {
     if stored.fingerprint != key.fingerprint {
         return Err(Problem::unprocessable(
             "idempotency-key-reused",
@@ -159,6 +159,31 @@ pub fn replay_or_conflict(
         stored.body,
     )
         .into_response())
+}
+
+/// The answer to an insert guarded by an idempotency key: the 201 of the new resource at
+/// `location` with its JSON `body`, or the first response given for the key.
+pub fn created_or_replay(
+    inserted: Inserted,
+    key: Option<&IdempotencyKey>,
+    location: String,
+    body: String,
+) -> Result<Response, Problem> {
+    match (inserted, key) {
+        (Inserted::Replay(first), Some(key)) => replay_or_conflict(first, key),
+        (Inserted::Replay(_), None) => Err(Problem::internal(
+            "the store replayed a response for a request without an Idempotency-Key",
+        )),
+        (Inserted::New(()), _) => Ok((
+            StatusCode::CREATED,
+            [
+                (header::LOCATION, location),
+                (header::CONTENT_TYPE, "application/json".into()),
+            ],
+            body,
+        )
+            .into_response()),
+    }
 }
 
 /// A body read whole, at most `limit` bytes.

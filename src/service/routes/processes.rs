@@ -1,6 +1,7 @@
 //! OGC processes: `GET /processes`, `GET /processes/{id}` and
-//! `POST /processes/{id}/execution`, which validates the inputs, queues a job and answers 201 with
-//! `Location: /jobs/{jobId}` and its `statusInfo` (execution is always asynchronous).
+//! `POST /processes/{id}/execution`, which validates the inputs and the optional callback
+//! `subscriber`, queues a job and answers 201 with `Location: /jobs/{jobId}` and its
+//! `statusInfo` (execution is always asynchronous).
 
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
@@ -13,6 +14,7 @@ use utoipa::ToSchema;
 use super::{idempotency_key, replay_or_conflict, Link, StatusInfo};
 use crate::service::app::AppState;
 use crate::service::auth::Station;
+use crate::service::callbacks::Subscriber;
 use crate::service::problem::{Json, Problem};
 use crate::service::processes::{self, ProcessId};
 use crate::service::store::{Inserted, JobRow, NewJob};
@@ -39,6 +41,12 @@ pub struct ExecuteRequest {
     /// Queue priority (higher first; FIFO within a priority). Extension.
     #[serde(default)]
     pub priority: i64,
+    /// Callback URIs (OGC `callback`): the statusInfo is POSTed to `inProgressUri` when the
+    /// job starts, the results document to `successUri` when it succeeds, the statusInfo to
+    /// `failedUri` when it fails.
+    #[serde(default)]
+    #[schema(value_type = Option<Subscriber>)]
+    pub subscriber: Option<Value>,
 }
 
 fn process_or_404(id: &str) -> Result<ProcessId, Problem> {
@@ -73,7 +81,7 @@ pub async fn get(Path(id): Path<String>) -> Result<Json<Value>, Problem> {
     request_body = ExecuteRequest,
     responses(
         (status = 201, description = "job queued; Location: /jobs/{jobId}", body = StatusInfo),
-        (status = 400, description = "unknown or invalid input (names it)", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "unknown or invalid input or subscriber URI (names it)", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "no such process", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "unknown capture, or Idempotency-Key reused with another body", body = Problem, content_type = "application/problem+json"),
     ),
@@ -88,10 +96,18 @@ pub async fn execute(
     let process = process_or_404(&id)?;
     let inputs = processes::parse_inputs(process, &request.inputs)?;
     let stored_inputs = serde_json::to_string(&inputs).expect("inputs serialise");
-    let fingerprint = hex::encode(Sha256::digest(format!(
-        "{id}:{}:{stored_inputs}",
-        request.priority
-    )));
+    let subscriber = request
+        .subscriber
+        .as_ref()
+        .map(Subscriber::parse)
+        .transpose()?
+        .map(|s| serde_json::to_string(&s).expect("subscriber serialises"));
+    // (A request without a subscriber keeps the fingerprint it had before callbacks existed.)
+    let mut request_text = format!("{id}:{}:{stored_inputs}", request.priority);
+    if let Some(s) = &subscriber {
+        request_text.push_str(&format!(":{s}"));
+    }
+    let fingerprint = hex::encode(Sha256::digest(request_text));
     let key = idempotency_key(&headers, "execution", fingerprint)?;
     if let Some(key) = &key {
         if let Some(first) = state.store.idempotent_response(&station, key).await? {
@@ -117,12 +133,13 @@ pub async fn execute(
         inputs: stored_inputs,
         capture_id: inputs.capture.clone(),
         priority: request.priority,
+        subscriber,
     };
     let respond = |row: &JobRow| {
         let body = serde_json::to_string(&StatusInfo::from(row)).expect("status serialises");
         (format!("/jobs/{}", row.id), body)
     };
-    let (location, body) = match state.store.insert_job(&job, key.as_ref(), respond).await? {
+    let (location, body) = match state.store.insert_job(&job, key.as_ref(), &respond).await? {
         Inserted::Replay(first) => {
             return replay_or_conflict(first, key.as_ref().expect("a replay has a key"))
         }

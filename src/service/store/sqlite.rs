@@ -1,124 +1,112 @@
-//! The service's only door to its database: every SQL statement, and the job claim, live here
-//! behind the methods of [`Store`]. Handlers and workers speak in rows and outcomes, never in SQL,
-//! so a PostgreSQL backend (several API and worker nodes; the claim becomes
-//! `FOR UPDATE SKIP LOCKED`) can replace this file without touching them.
+//! [`SqliteStore`]: the [`Store`] of one service node, a SQLite file. Every SQL statement of
+//! the service is in this file.
 //!
 //! SQLite runs in WAL mode with `synchronous = FULL`: a committed upload or job survives kill -9
-//! and power loss, and readers (job polling) never wait for the writer.
+//! and power loss, and readers (job polling) never wait for the writer. The job claim is one
+//! `UPDATE ... WHERE seq = (SELECT ...) RETURNING`, atomic because SQLite serialises writers.
 
 use std::path::Path;
-use std::str::FromStr;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use serde::{Deserialize, Serialize};
 use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
+    SqliteSynchronous,
 };
 use sqlx::{FromRow, Row};
-use utoipa::ToSchema;
+
+use super::{
+    BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
+    JobResponse, JobRow, JobStatus, NewJob, Outcome, ResultRow, Store, StoreError, StoredResponse,
+};
 
 /// `strftime` of the current UTC time with milliseconds, RFC 3339.
 const NOW: &str = "strftime('%Y-%m-%dT%H:%M:%fZ', 'now')";
 
-/// The state of a job (OGC API - Processes `statusCode`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum JobStatus {
-    Accepted,
-    Running,
-    Successful,
-    Failed,
-    Dismissed,
-}
+/// SQLite's primary result codes the service answers differently (sqlite3.h).
+const SQLITE_BUSY: &str = "5";
+const SQLITE_LOCKED: &str = "6";
+const SQLITE_FULL: &str = "13";
 
-impl JobStatus {
-    pub const ALL: [JobStatus; 5] = [
-        JobStatus::Accepted,
-        JobStatus::Running,
-        JobStatus::Successful,
-        JobStatus::Failed,
-        JobStatus::Dismissed,
-    ];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            JobStatus::Accepted => "accepted",
-            JobStatus::Running => "running",
-            JobStatus::Successful => "successful",
-            JobStatus::Failed => "failed",
-            JobStatus::Dismissed => "dismissed",
+impl From<sqlx::Error> for StoreError {
+    fn from(e: sqlx::Error) -> Self {
+        match &e {
+            sqlx::Error::Database(db) => {
+                // Extended codes keep the primary code in their low byte.
+                let primary = db
+                    .code()
+                    .and_then(|c| c.parse::<i64>().ok())
+                    .map(|c| (c & 0xff).to_string());
+                match primary.as_deref() {
+                    Some(SQLITE_FULL) => StoreError::StorageFull(db.message().to_string()),
+                    _ if db.message().contains("full") => {
+                        StoreError::StorageFull(db.message().to_string())
+                    }
+                    Some(SQLITE_BUSY | SQLITE_LOCKED) => {
+                        StoreError::Unavailable(db.message().to_string())
+                    }
+                    _ => StoreError::Other(e.to_string()),
+                }
+            }
+            sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Io(_) => {
+                StoreError::Unavailable(e.to_string())
+            }
+            _ => StoreError::Other(e.to_string()),
         }
     }
+}
 
-    /// Whether the job can change no more.
-    pub fn is_final(self) -> bool {
-        matches!(
-            self,
-            JobStatus::Successful | JobStatus::Failed | JobStatus::Dismissed
-        )
+impl From<sqlx::migrate::MigrateError> for StoreError {
+    fn from(e: sqlx::migrate::MigrateError) -> Self {
+        StoreError::Other(format!("applying the migrations: {e}"))
     }
 }
 
-impl FromStr for JobStatus {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        JobStatus::ALL
-            .into_iter()
-            .find(|j| j.as_str() == s)
-            .ok_or_else(|| {
-                format!(
-                    "unknown job status '{s}' (accepted, running, successful, failed, dismissed)"
-                )
-            })
-    }
+/// Reads a row type from the columns of the same names.
+macro_rules! from_columns {
+    ($t:ident { $($field:ident),* $(,)? }) => {
+        impl<'r> FromRow<'r, SqliteRow> for $t {
+            fn from_row(row: &'r SqliteRow) -> sqlx::Result<Self> {
+                Ok($t { $($field: row.try_get(stringify!($field))?),* })
+            }
+        }
+    };
 }
 
-#[derive(Debug, Clone, FromRow)]
-pub struct CalibrationRow {
-    pub id: String,
-    pub station: String,
-    pub sha256: String,
-    pub document: String,
-    pub created_at: String,
-}
+from_columns!(CalibrationRow {
+    id,
+    station,
+    sha256,
+    document,
+    created_at
+});
+from_columns!(CaptureRow {
+    id,
+    station,
+    calibration_id,
+    image_sha256,
+    image_name,
+    psd_sha256,
+    width,
+    height,
+    samples,
+    meta,
+    created_at,
+});
+from_columns!(ResultRow {
+    name,
+    sha256,
+    media_type,
+    size
+});
+from_columns!(StoredResponse {
+    fingerprint,
+    status,
+    location,
+    body
+});
 
-#[derive(Debug, Clone, FromRow)]
-pub struct CaptureRow {
-    pub id: String,
-    pub station: String,
-    pub calibration_id: String,
-    pub image_sha256: String,
-    pub image_name: String,
-    pub psd_sha256: String,
-    pub width: i64,
-    pub height: i64,
-    pub samples: i64,
-    pub meta: String,
-    pub created_at: String,
-}
-
-#[derive(Debug, Clone)]
-pub struct JobRow {
-    pub id: String,
-    pub station: String,
-    pub process: String,
-    pub inputs: String,
-    pub capture_id: String,
-    pub priority: i64,
-    pub status: JobStatus,
-    pub progress: f64,
-    pub stage: Option<String>,
-    pub message: Option<String>,
-    pub attempts: i64,
-    pub provenance: Option<String>,
-    pub created_at: String,
-    pub started_at: Option<String>,
-    pub finished_at: Option<String>,
-    pub updated_at: String,
-}
-
-impl<'r> FromRow<'r, sqlx::sqlite::SqliteRow> for JobRow {
-    fn from_row(row: &'r sqlx::sqlite::SqliteRow) -> sqlx::Result<Self> {
+impl<'r> FromRow<'r, SqliteRow> for JobRow {
+    fn from_row(row: &'r SqliteRow) -> sqlx::Result<Self> {
         let status: String = row.try_get("status")?;
         Ok(JobRow {
             id: row.try_get("id")?,
@@ -128,13 +116,14 @@ impl<'r> FromRow<'r, sqlx::sqlite::SqliteRow> for JobRow {
             capture_id: row.try_get("capture_id")?,
             priority: row.try_get("priority")?,
             status: status
-                .parse()
+                .parse::<JobStatus>()
                 .map_err(|e: String| sqlx::Error::Decode(e.into()))?,
             progress: row.try_get("progress")?,
             stage: row.try_get("stage")?,
             message: row.try_get("message")?,
             attempts: row.try_get("attempts")?,
             provenance: row.try_get("provenance")?,
+            subscriber: row.try_get("subscriber")?,
             created_at: row.try_get("created_at")?,
             started_at: row.try_get("started_at")?,
             finished_at: row.try_get("finished_at")?,
@@ -144,81 +133,8 @@ impl<'r> FromRow<'r, sqlx::sqlite::SqliteRow> for JobRow {
 }
 
 const JOB_COLUMNS: &str = "id, station, process, inputs, capture_id, priority, status, progress, \
-     stage, message, attempts, provenance, created_at, started_at, finished_at, updated_at";
-
-/// One output file of a job.
-#[derive(Debug, Clone, FromRow)]
-pub struct ResultRow {
-    pub name: String,
-    pub sha256: String,
-    pub media_type: String,
-    pub size: i64,
-}
-
-/// A stored blob a new row refers to.
-#[derive(Debug, Clone)]
-pub struct BlobRef {
-    pub sha256: String,
-    pub size: u64,
-}
-
-/// An idempotency key with the request it was first used for.
-#[derive(Debug, Clone)]
-pub struct IdempotencyKey {
-    pub scope: &'static str,
-    pub key: String,
-    pub fingerprint: String,
-}
-
-/// The response recorded for an idempotency key.
-#[derive(Debug, Clone, FromRow)]
-pub struct StoredResponse {
-    pub fingerprint: String,
-    pub status: i64,
-    pub location: String,
-    pub body: String,
-}
-
-/// What an insert guarded by an idempotency key did.
-#[derive(Debug)]
-pub enum Inserted<T = ()> {
-    /// Stored now.
-    New(T),
-    /// The key was already used: the first response, not stored again.
-    Replay(StoredResponse),
-}
-
-/// A new job.
-#[derive(Debug, Clone)]
-pub struct NewJob {
-    pub id: String,
-    pub station: String,
-    pub process: String,
-    pub inputs: String,
-    pub capture_id: String,
-    pub priority: i64,
-}
-
-/// What `DELETE /captures/{id}` found.
-#[derive(Debug, PartialEq, Eq)]
-pub enum CaptureDeletion {
-    Deleted,
-    NotFound,
-    /// Jobs that have not finished still use it.
-    InUse(i64),
-}
-
-/// The final state a worker records.
-#[derive(Debug, Clone)]
-pub enum Outcome {
-    Successful {
-        results: Vec<ResultRow>,
-        provenance: String,
-    },
-    Failed {
-        message: String,
-    },
-}
+     stage, message, attempts, provenance, subscriber, created_at, started_at, finished_at, \
+     updated_at";
 
 fn now_ms() -> i64 {
     SystemTime::now()
@@ -227,15 +143,15 @@ fn now_ms() -> i64 {
         .unwrap_or(0)
 }
 
-/// The database of one service node.
+/// The database of one service node: a SQLite file.
 #[derive(Clone)]
-pub struct Store {
+pub struct SqliteStore {
     pool: SqlitePool,
 }
 
-impl Store {
+impl SqliteStore {
     /// Opens (creating it if needed) `path` and applies the migrations in `migrations/`.
-    pub async fn open(path: &Path) -> Result<Self, sqlx::Error> {
+    pub async fn open(path: &Path) -> Result<Self, StoreError> {
         let options = SqliteConnectOptions::new()
             .filename(path)
             .create_if_missing(true)
@@ -248,68 +164,7 @@ impl Store {
             .connect_with(options)
             .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
-        Ok(Store { pool })
-    }
-
-    /// Closes every connection (checkpointing the WAL).
-    pub async fn close(&self) {
-        self.pool.close().await;
-    }
-
-    /// A write that touches the database file: readiness.
-    pub async fn check_writable(&self) -> Result<(), sqlx::Error> {
-        sqlx::query(&format!(
-            "INSERT INTO health (id, checked_at) VALUES (1, {NOW}) \
-             ON CONFLICT (id) DO UPDATE SET checked_at = excluded.checked_at"
-        ))
-        .execute(&self.pool)
-        .await?;
-        Ok(())
-    }
-
-    // ---- tokens ----
-
-    pub async fn insert_token(&self, hash: &str, station: &str) -> Result<(), sqlx::Error> {
-        sqlx::query(&format!(
-            "INSERT INTO tokens (hash, station, created_at) VALUES (?, ?, {NOW})"
-        ))
-        .bind(hash)
-        .bind(station)
-        .execute(&self.pool)
-        .await?;
-        Ok(())
-    }
-
-    pub async fn station_for_token(&self, hash: &str) -> Result<Option<String>, sqlx::Error> {
-        sqlx::query_scalar("SELECT station FROM tokens WHERE hash = ?")
-            .bind(hash)
-            .fetch_optional(&self.pool)
-            .await
-    }
-
-    pub async fn token_count(&self) -> Result<i64, sqlx::Error> {
-        sqlx::query_scalar("SELECT COUNT(*) FROM tokens")
-            .fetch_one(&self.pool)
-            .await
-    }
-
-    // ---- idempotency ----
-
-    /// The response first given for `key`, if it was used before.
-    pub async fn idempotent_response(
-        &self,
-        station: &str,
-        key: &IdempotencyKey,
-    ) -> Result<Option<StoredResponse>, sqlx::Error> {
-        sqlx::query_as(
-            "SELECT fingerprint, status, location, body FROM idempotency \
-             WHERE station = ? AND scope = ? AND key = ?",
-        )
-        .bind(station)
-        .bind(key.scope)
-        .bind(&key.key)
-        .fetch_optional(&self.pool)
-        .await
+        Ok(SqliteStore { pool })
     }
 
     /// Records `key` in `tx`; `Some(first response)` when another request won the race.
@@ -317,22 +172,19 @@ impl Store {
         tx: &mut sqlx::SqliteConnection,
         station: &str,
         key: Option<&IdempotencyKey>,
-        status: u16,
-        location: &str,
-        body: &str,
+        response: Created<'_>,
     ) -> Result<Option<StoredResponse>, sqlx::Error> {
         let Some(key) = key else { return Ok(None) };
         let done = sqlx::query(&format!(
             "INSERT INTO idempotency (station, scope, key, fingerprint, status, location, body, created_at) \
-             VALUES (?, ?, ?, ?, ?, ?, ?, {NOW}) ON CONFLICT DO NOTHING"
+             VALUES (?, ?, ?, ?, 201, ?, ?, {NOW}) ON CONFLICT DO NOTHING"
         ))
         .bind(station)
         .bind(key.scope)
         .bind(&key.key)
         .bind(&key.fingerprint)
-        .bind(status as i64)
-        .bind(location)
-        .bind(body)
+        .bind(response.location)
+        .bind(response.body)
         .execute(&mut *tx)
         .await?;
         if done.rows_affected() == 1 {
@@ -349,10 +201,89 @@ impl Store {
         .await
         .map(Some)
     }
+}
+
+#[async_trait::async_trait]
+impl Store for SqliteStore {
+    async fn close(&self) {
+        self.pool.close().await;
+    }
+
+    async fn check_writable(&self) -> Result<(), StoreError> {
+        sqlx::query(&format!(
+            "INSERT INTO health (id, checked_at) VALUES (1, {NOW}) \
+             ON CONFLICT (id) DO UPDATE SET checked_at = excluded.checked_at"
+        ))
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    async fn now(&self) -> Result<String, StoreError> {
+        Ok(sqlx::query_scalar(&format!("SELECT {NOW}"))
+            .fetch_one(&self.pool)
+            .await?)
+    }
+
+    // ---- tokens ----
+
+    async fn insert_token(&self, hash: &str, station: &str) -> Result<(), StoreError> {
+        sqlx::query(&format!(
+            "INSERT INTO tokens (hash, station, created_at) VALUES (?, ?, {NOW})"
+        ))
+        .bind(hash)
+        .bind(station)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    async fn station_for_token(&self, hash: &str) -> Result<Option<String>, StoreError> {
+        Ok(
+            sqlx::query_scalar("SELECT station FROM tokens WHERE hash = ?")
+                .bind(hash)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
+    }
+
+    async fn token_count(&self) -> Result<i64, StoreError> {
+        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM tokens")
+            .fetch_one(&self.pool)
+            .await?)
+    }
+
+    // ---- idempotency ----
+
+    async fn idempotent_response(
+        &self,
+        station: &str,
+        key: &IdempotencyKey,
+    ) -> Result<Option<StoredResponse>, StoreError> {
+        Ok(sqlx::query_as(
+            "SELECT fingerprint, status, location, body FROM idempotency \
+             WHERE station = ? AND scope = ? AND key = ?",
+        )
+        .bind(station)
+        .bind(key.scope)
+        .bind(&key.key)
+        .fetch_optional(&self.pool)
+        .await?)
+    }
 
     // ---- calibrations ----
 
-    pub async fn insert_calibration(&self, row: &CalibrationRow) -> Result<(), sqlx::Error> {
+    async fn insert_calibration(
+        &self,
+        row: &CalibrationRow,
+        key: Option<&IdempotencyKey>,
+        response: Created<'_>,
+    ) -> Result<Inserted, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        if let Some(first) = Self::claim_key(&mut tx, &row.station, key, response).await? {
+            tx.rollback().await?;
+            return Ok(Inserted::Replay(first));
+        }
         sqlx::query(
             "INSERT INTO calibrations (id, station, sha256, document, created_at) \
              VALUES (?, ?, ?, ?, ?)",
@@ -362,46 +293,37 @@ impl Store {
         .bind(&row.sha256)
         .bind(&row.document)
         .bind(&row.created_at)
-        .execute(&self.pool)
+        .execute(&mut *tx)
         .await?;
-        Ok(())
+        tx.commit().await?;
+        Ok(Inserted::New(()))
     }
 
-    pub async fn calibration(
+    async fn calibration(
         &self,
         station: &str,
         id: &str,
-    ) -> Result<Option<CalibrationRow>, sqlx::Error> {
-        sqlx::query_as("SELECT * FROM calibrations WHERE id = ? AND station = ?")
-            .bind(id)
-            .bind(station)
-            .fetch_optional(&self.pool)
-            .await
-    }
-
-    /// The current time as the store writes it.
-    pub async fn now(&self) -> Result<String, sqlx::Error> {
-        sqlx::query_scalar(&format!("SELECT {NOW}"))
-            .fetch_one(&self.pool)
-            .await
+    ) -> Result<Option<CalibrationRow>, StoreError> {
+        Ok(
+            sqlx::query_as("SELECT * FROM calibrations WHERE id = ? AND station = ?")
+                .bind(id)
+                .bind(station)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
     // ---- captures ----
 
-    /// Stores a capture and the blobs it refers to in one transaction, with its idempotency
-    /// record (`status`, `location`, `body` are the response to replay).
-    pub async fn insert_capture(
+    async fn insert_capture(
         &self,
         row: &CaptureRow,
         blobs: &[BlobRef],
         key: Option<&IdempotencyKey>,
-        location: &str,
-        body: &str,
-    ) -> Result<Inserted, sqlx::Error> {
+        response: Created<'_>,
+    ) -> Result<Inserted, StoreError> {
         let mut tx = self.pool.begin().await?;
-        if let Some(first) =
-            Self::claim_key(&mut tx, &row.station, key, 201, location, body).await?
-        {
+        if let Some(first) = Self::claim_key(&mut tx, &row.station, key, response).await? {
             tx.rollback().await?;
             return Ok(Inserted::Replay(first));
         }
@@ -435,25 +357,17 @@ impl Store {
         Ok(Inserted::New(()))
     }
 
-    pub async fn capture(
-        &self,
-        station: &str,
-        id: &str,
-    ) -> Result<Option<CaptureRow>, sqlx::Error> {
-        sqlx::query_as("SELECT * FROM captures WHERE id = ? AND station = ?")
-            .bind(id)
-            .bind(station)
-            .fetch_optional(&self.pool)
-            .await
+    async fn capture(&self, station: &str, id: &str) -> Result<Option<CaptureRow>, StoreError> {
+        Ok(
+            sqlx::query_as("SELECT * FROM captures WHERE id = ? AND station = ?")
+                .bind(id)
+                .bind(station)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
-    /// Deletes a capture no unfinished job uses, with its finished jobs (the caller then collects
-    /// the blobs nothing refers to).
-    pub async fn delete_capture(
-        &self,
-        station: &str,
-        id: &str,
-    ) -> Result<CaptureDeletion, sqlx::Error> {
+    async fn delete_capture(&self, station: &str, id: &str) -> Result<CaptureDeletion, StoreError> {
         let mut tx = self.pool.begin().await?;
         // A write first: the transaction holds the write lock from its start (a read that
         // upgrades later could fail with SQLITE_BUSY under concurrent writers).
@@ -497,18 +411,16 @@ impl Store {
 
     // ---- jobs ----
 
-    /// Queues a job with its idempotency record; `respond` gives the response to record
-    /// (`location`, `body`) from the stored row, and is what a new job returns.
-    pub async fn insert_job(
+    async fn insert_job(
         &self,
         job: &NewJob,
         key: Option<&IdempotencyKey>,
-        respond: impl FnOnce(&JobRow) -> (String, String),
-    ) -> Result<Inserted<(String, String)>, sqlx::Error> {
+        respond: JobResponse<'_>,
+    ) -> Result<Inserted<(String, String)>, StoreError> {
         let mut tx = self.pool.begin().await?;
         let row: JobRow = sqlx::query_as(&format!(
-            "INSERT INTO jobs (id, station, process, inputs, capture_id, priority, status, \
-             created_at, updated_at) VALUES (?, ?, ?, ?, ?, ?, 'accepted', {NOW}, {NOW}) \
+            "INSERT INTO jobs (id, station, process, inputs, capture_id, priority, subscriber, \
+             status, created_at, updated_at) VALUES (?, ?, ?, ?, ?, ?, ?, 'accepted', {NOW}, {NOW}) \
              RETURNING {JOB_COLUMNS}"
         ))
         .bind(&job.id)
@@ -517,12 +429,15 @@ impl Store {
         .bind(&job.inputs)
         .bind(&job.capture_id)
         .bind(job.priority)
+        .bind(&job.subscriber)
         .fetch_one(&mut *tx)
         .await?;
         let (location, body) = respond(&row);
-        if let Some(first) =
-            Self::claim_key(&mut tx, &job.station, key, 201, &location, &body).await?
-        {
+        let response = Created {
+            location: &location,
+            body: &body,
+        };
+        if let Some(first) = Self::claim_key(&mut tx, &job.station, key, response).await? {
             tx.rollback().await?;
             return Ok(Inserted::Replay(first));
         }
@@ -530,26 +445,25 @@ impl Store {
         Ok(Inserted::New((location, body)))
     }
 
-    pub async fn job(&self, station: &str, id: &str) -> Result<Option<JobRow>, sqlx::Error> {
-        sqlx::query_as(&format!(
+    async fn job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError> {
+        Ok(sqlx::query_as(&format!(
             "SELECT {JOB_COLUMNS} FROM jobs WHERE id = ? AND station = ?"
         ))
         .bind(id)
         .bind(station)
         .fetch_optional(&self.pool)
-        .await
+        .await?)
     }
 
-    /// A station's jobs, newest first, optionally of one status and one process.
-    pub async fn list_jobs(
+    async fn list_jobs(
         &self,
         station: &str,
         status: Option<JobStatus>,
         process: Option<&str>,
         limit: i64,
         offset: i64,
-    ) -> Result<Vec<JobRow>, sqlx::Error> {
-        sqlx::query_as(&format!(
+    ) -> Result<Vec<JobRow>, StoreError> {
+        Ok(sqlx::query_as(&format!(
             "SELECT {JOB_COLUMNS} FROM jobs WHERE station = ?1 AND (?2 IS NULL OR status = ?2) \
              AND (?3 IS NULL OR process = ?3) ORDER BY seq DESC LIMIT ?4 OFFSET ?5"
         ))
@@ -559,27 +473,21 @@ impl Store {
         .bind(limit)
         .bind(offset)
         .fetch_all(&self.pool)
-        .await
+        .await?)
     }
 
-    pub async fn job_results(&self, id: &str) -> Result<Vec<ResultRow>, sqlx::Error> {
-        sqlx::query_as(
+    async fn job_results(&self, id: &str) -> Result<Vec<ResultRow>, StoreError> {
+        Ok(sqlx::query_as(
             "SELECT name, sha256, media_type, size FROM job_results WHERE job_id = ? ORDER BY name",
         )
         .bind(id)
         .fetch_all(&self.pool)
-        .await
+        .await?)
     }
 
-    /// Takes the next job: highest priority, then oldest; also one whose worker stopped
-    /// heartbeating `lease` ago (at-least-once). Atomic: SQLite serialises writers.
-    pub async fn claim_job(
-        &self,
-        worker: &str,
-        lease: Duration,
-    ) -> Result<Option<JobRow>, sqlx::Error> {
+    async fn claim_job(&self, worker: &str, lease: Duration) -> Result<Option<JobRow>, StoreError> {
         let now = now_ms();
-        sqlx::query_as(&format!(
+        Ok(sqlx::query_as(&format!(
             "UPDATE jobs SET status = 'running', worker = ?, heartbeat_ms = ?, attempts = attempts + 1, \
              progress = 0, stage = 'claimed', message = NULL, started_at = {NOW}, updated_at = {NOW} \
              WHERE seq = (SELECT seq FROM jobs WHERE status = 'accepted' \
@@ -590,18 +498,16 @@ impl Store {
         .bind(now)
         .bind(now - lease.as_millis() as i64)
         .fetch_optional(&self.pool)
-        .await
+        .await?)
     }
 
-    /// Records progress and renews the lease; `false` when the job is no longer this worker's
-    /// (dismissed, or reclaimed after a lost lease): the worker must stop it.
-    pub async fn heartbeat(
+    async fn heartbeat(
         &self,
         id: &str,
         worker: &str,
         progress: f64,
         stage: &str,
-    ) -> Result<bool, sqlx::Error> {
+    ) -> Result<bool, StoreError> {
         let done = sqlx::query(&format!(
             "UPDATE jobs SET progress = ?, stage = ?, heartbeat_ms = ?, updated_at = {NOW} \
              WHERE id = ? AND worker = ? AND status = 'running'"
@@ -616,13 +522,12 @@ impl Store {
         Ok(done.rows_affected() == 1)
     }
 
-    /// Records a running job's end; `false` if it was no longer this worker's.
-    pub async fn finish_job(
+    async fn finish_job(
         &self,
         id: &str,
         worker: &str,
         outcome: &Outcome,
-    ) -> Result<bool, sqlx::Error> {
+    ) -> Result<bool, StoreError> {
         let mut tx = self.pool.begin().await?;
         let (status, message, provenance, progress) = match outcome {
             Outcome::Successful { provenance, .. } => {
@@ -676,8 +581,7 @@ impl Store {
         Ok(true)
     }
 
-    /// Puts a job this worker holds back in the queue (shutdown before it finished).
-    pub async fn requeue_job(&self, id: &str, worker: &str) -> Result<bool, sqlx::Error> {
+    async fn requeue_job(&self, id: &str, worker: &str) -> Result<bool, StoreError> {
         let done = sqlx::query(&format!(
             "UPDATE jobs SET status = 'accepted', worker = NULL, heartbeat_ms = NULL, stage = 'requeued', \
              progress = 0, updated_at = {NOW} WHERE id = ? AND worker = ? AND status = 'running'"
@@ -689,9 +593,7 @@ impl Store {
         Ok(done.rows_affected() == 1)
     }
 
-    /// At start of a single-node service every running job was interrupted (crash, kill -9):
-    /// back to the queue. (Several nodes would rely on the lease in [`Self::claim_job`] instead.)
-    pub async fn requeue_interrupted(&self) -> Result<u64, sqlx::Error> {
+    async fn requeue_interrupted(&self) -> Result<u64, StoreError> {
         let done = sqlx::query(&format!(
             "UPDATE jobs SET status = 'accepted', worker = NULL, heartbeat_ms = NULL, stage = 'requeued', \
              progress = 0, updated_at = {NOW} WHERE status = 'running'"
@@ -701,13 +603,7 @@ impl Store {
         Ok(done.rows_affected())
     }
 
-    /// Dismisses a job (OGC dismiss): an unfinished one stops, a finished one loses its results.
-    /// Returns the job as it is afterwards.
-    pub async fn dismiss_job(
-        &self,
-        station: &str,
-        id: &str,
-    ) -> Result<Option<JobRow>, sqlx::Error> {
+    async fn dismiss_job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError> {
         let mut tx = self.pool.begin().await?;
         let done = sqlx::query(&format!(
             "UPDATE jobs SET status = 'dismissed', stage = 'dismissed', worker = NULL, \
@@ -732,17 +628,17 @@ impl Store {
         Ok(Some(row))
     }
 
-    /// Number of jobs in each status (for metrics).
-    pub async fn job_counts(&self) -> Result<Vec<(String, i64)>, sqlx::Error> {
-        sqlx::query_as("SELECT status, COUNT(*) FROM jobs GROUP BY status")
-            .fetch_all(&self.pool)
-            .await
+    async fn job_counts(&self) -> Result<Vec<(String, i64)>, StoreError> {
+        Ok(
+            sqlx::query_as("SELECT status, COUNT(*) FROM jobs GROUP BY status")
+                .fetch_all(&self.pool)
+                .await?,
+        )
     }
 
     // ---- retention ----
 
-    /// Deletes jobs that finished more than `age` ago, with their results; returns how many.
-    pub async fn purge_finished(&self, age: Duration) -> Result<u64, sqlx::Error> {
+    async fn purge_finished(&self, age: Duration) -> Result<u64, StoreError> {
         let modifier = format!("-{} seconds", age.as_secs());
         let mut tx = self.pool.begin().await?;
         let old = "SELECT id FROM jobs WHERE status IN ('successful', 'failed', 'dismissed') \
@@ -759,14 +655,66 @@ impl Store {
         Ok(done.rows_affected())
     }
 
-    /// Forgets blobs nothing refers to and returns their hashes (the caller deletes the files).
-    pub async fn take_unreferenced_blobs(&self) -> Result<Vec<String>, sqlx::Error> {
-        sqlx::query_scalar(
+    async fn take_unreferenced_blobs(&self) -> Result<Vec<String>, StoreError> {
+        Ok(sqlx::query_scalar(
             "DELETE FROM blobs WHERE sha256 NOT IN (SELECT image_sha256 FROM captures) \
              AND sha256 NOT IN (SELECT psd_sha256 FROM captures) \
              AND sha256 NOT IN (SELECT sha256 FROM job_results) RETURNING sha256",
         )
         .fetch_all(&self.pool)
-        .await
+        .await?)
+    }
+}
+
+/// The [`contract`](super::contract) on a fresh SQLite file each.
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::super::contract;
+    use super::*;
+
+    async fn fresh() -> (tempfile::TempDir, Arc<dyn Store>) {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SqliteStore::open(&dir.path().join("svdeblur.db"))
+            .await
+            .unwrap();
+        (dir, Arc::new(store))
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn claim_is_exclusive() {
+        let (_dir, store) = fresh().await;
+        contract::claim_is_exclusive(store).await;
+    }
+
+    #[tokio::test]
+    async fn claim_order_is_priority_then_fifo() {
+        let (_dir, store) = fresh().await;
+        contract::claim_order_is_priority_then_fifo(store).await;
+    }
+
+    #[tokio::test]
+    async fn stale_and_interrupted_jobs_are_requeued() {
+        let (_dir, store) = fresh().await;
+        contract::stale_and_interrupted_jobs_are_requeued(store).await;
+    }
+
+    #[tokio::test]
+    async fn idempotency_records_round_trip() {
+        let (_dir, store) = fresh().await;
+        contract::idempotency_records_round_trip(store).await;
+    }
+
+    #[test]
+    fn sqlite_errors_map_to_what_handlers_answer() {
+        assert!(matches!(
+            StoreError::from(sqlx::Error::PoolTimedOut),
+            StoreError::Unavailable(_)
+        ));
+        assert!(matches!(
+            StoreError::from(sqlx::Error::RowNotFound),
+            StoreError::Other(_)
+        ));
     }
 }

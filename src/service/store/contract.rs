@@ -1,0 +1,268 @@
+//! The contract every [`Store`] keeps, as tests against `dyn Store`: a backend's test module
+//! calls each check with a fresh, empty store of its kind (see the SQLite one in `sqlite.rs`),
+//! so a PostgreSQL backend is held to the same claim and idempotency semantics.
+
+use std::collections::HashSet;
+use std::sync::Arc;
+use std::time::Duration;
+
+use super::{
+    BlobRef, CalibrationRow, CaptureRow, Created, IdempotencyKey, Inserted, JobRow, JobStatus,
+    NewJob, Outcome, Store,
+};
+
+const STATION: &str = "ground-1";
+const LEASE: Duration = Duration::from_secs(60);
+
+/// Stores a calibration and a capture of `STATION`; returns the capture id.
+async fn seed_capture(store: &dyn Store, id: &str) -> String {
+    let now = store.now().await.unwrap();
+    let calibration = CalibrationRow {
+        id: format!("cal-{id}"),
+        station: STATION.into(),
+        sha256: "c".repeat(64),
+        document: "{}".into(),
+        created_at: now.clone(),
+    };
+    let created = Created {
+        location: "/c",
+        body: "{}",
+    };
+    store
+        .insert_calibration(&calibration, None, created)
+        .await
+        .unwrap();
+    let capture = capture_row(id, &calibration.id, &now);
+    let blobs = [BlobRef {
+        sha256: capture.image_sha256.clone(),
+        size: 1,
+    }];
+    let done = store.insert_capture(&capture, &blobs, None, created).await;
+    assert!(matches!(done.unwrap(), Inserted::New(())));
+    capture.id
+}
+
+fn capture_row(id: &str, calibration: &str, now: &str) -> CaptureRow {
+    CaptureRow {
+        id: id.into(),
+        station: STATION.into(),
+        calibration_id: calibration.into(),
+        image_sha256: "a".repeat(64),
+        image_name: "blurred.png".into(),
+        psd_sha256: "a".repeat(64),
+        width: 4,
+        height: 3,
+        samples: 10,
+        meta: "{}".into(),
+        created_at: now.into(),
+    }
+}
+
+/// Queues a job on `capture` with `priority`.
+async fn queue(store: &dyn Store, capture: &str, id: &str, priority: i64) {
+    let job = NewJob {
+        id: id.into(),
+        station: STATION.into(),
+        process: "psf".into(),
+        inputs: "{}".into(),
+        capture_id: capture.into(),
+        priority,
+        subscriber: Some(r#"{"successUri":"http://127.0.0.1:9/ok"}"#.into()),
+    };
+    let respond = |row: &JobRow| (format!("/jobs/{}", row.id), String::new());
+    let done = store.insert_job(&job, None, &respond).await.unwrap();
+    assert!(matches!(done, Inserted::New(_)));
+}
+
+async fn claim(store: &dyn Store, worker: &str, lease: Duration) -> Option<JobRow> {
+    store.claim_job(worker, lease).await.unwrap()
+}
+
+/// Two workers claiming at the same time never get the same job, and together get all.
+pub async fn claim_is_exclusive(store: Arc<dyn Store>) {
+    let capture = seed_capture(store.as_ref(), "cap").await;
+    let n = 24;
+    for i in 0..n {
+        queue(store.as_ref(), &capture, &format!("job-{i:02}"), 0).await;
+    }
+    let mut claimers = tokio::task::JoinSet::new();
+    for w in 0..4 {
+        let store = store.clone();
+        claimers.spawn(async move {
+            let mut got = Vec::new();
+            while let Some(job) = claim(store.as_ref(), &format!("worker-{w}"), LEASE).await {
+                assert_eq!(job.status, JobStatus::Running);
+                got.push(job.id);
+            }
+            got
+        });
+    }
+    let mut all = Vec::new();
+    while let Some(got) = claimers.join_next().await {
+        all.extend(got.unwrap());
+    }
+    let distinct: HashSet<&String> = all.iter().collect();
+    assert_eq!(
+        distinct.len(),
+        all.len(),
+        "a job was claimed twice: {all:?}"
+    );
+    assert_eq!(all.len(), n);
+}
+
+/// Claims take the highest priority first, then the oldest.
+pub async fn claim_order_is_priority_then_fifo(store: Arc<dyn Store>) {
+    let store = store.as_ref();
+    let capture = seed_capture(store, "cap").await;
+    for (id, priority) in [("a", 0), ("b", 5), ("c", 0), ("d", 5), ("e", 1)] {
+        queue(store, &capture, id, priority).await;
+    }
+    let mut order = Vec::new();
+    while let Some(job) = claim(store, "w", LEASE).await {
+        order.push(job.id);
+    }
+    assert_eq!(order, ["b", "d", "e", "a", "c"]);
+}
+
+/// A running job whose worker went silent past the lease is taken over (its old worker can
+/// then neither heartbeat nor finish it); a job interrupted by a stop goes back to the queue.
+pub async fn stale_and_interrupted_jobs_are_requeued(store: Arc<dyn Store>) {
+    let store = store.as_ref();
+    let capture = seed_capture(store, "cap").await;
+    queue(store, &capture, "j1", 0).await;
+    let first = claim(store, "old", LEASE).await.unwrap();
+    assert_eq!((first.id.as_str(), first.attempts), ("j1", 1));
+    assert!(
+        first.subscriber.is_some(),
+        "the subscriber is kept with the job"
+    );
+    assert!(
+        claim(store, "new", LEASE).await.is_none(),
+        "the lease holds"
+    );
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    let taken = claim(store, "new", Duration::from_millis(5)).await.unwrap();
+    assert_eq!((taken.id.as_str(), taken.attempts), ("j1", 2));
+    assert!(!store.heartbeat("j1", "old", 0.5, "x").await.unwrap());
+    let failed = Outcome::Failed {
+        message: "late".into(),
+    };
+    assert!(!store.finish_job("j1", "old", &failed).await.unwrap());
+    assert!(store.heartbeat("j1", "new", 0.5, "x").await.unwrap());
+    assert!(store.requeue_job("j1", "new").await.unwrap());
+    let again = store.job(STATION, "j1").await.unwrap().unwrap();
+    assert_eq!(again.status, JobStatus::Accepted);
+
+    // A crash: every running job is back in the queue at the next start, subscriber and all.
+    let running = claim(store, "crashed", LEASE).await.unwrap();
+    assert_eq!(store.requeue_interrupted().await.unwrap(), 1);
+    let back = claim(store, "restarted", LEASE).await.unwrap();
+    assert_eq!(back.id, running.id);
+    assert_eq!(back.subscriber, running.subscriber);
+    assert!(store.finish_job("j1", "restarted", &failed).await.unwrap());
+    let done = store.job(STATION, "j1").await.unwrap().unwrap();
+    assert_eq!(
+        (done.status, done.message.as_deref()),
+        (JobStatus::Failed, Some("late"))
+    );
+}
+
+/// A key's first response is recorded with the row and replayed for the same key (per station
+/// and endpoint), and the replayed insert stores nothing.
+pub async fn idempotency_records_round_trip(store: Arc<dyn Store>) {
+    let store = store.as_ref();
+    let capture = seed_capture(store, "cap").await;
+    let key = IdempotencyKey {
+        scope: "captures",
+        key: "k-1".into(),
+        fingerprint: "f-1".into(),
+    };
+    assert!(store
+        .idempotent_response(STATION, &key)
+        .await
+        .unwrap()
+        .is_none());
+    let now = store.now().await.unwrap();
+    let first = capture_row("cap-2", &format!("cal-{capture}"), &now);
+    let created = Created {
+        location: "/captures/cap-2",
+        body: r#"{"id":"cap-2"}"#,
+    };
+    let done = store
+        .insert_capture(&first, &[], Some(&key), created)
+        .await
+        .unwrap();
+    assert!(matches!(done, Inserted::New(())));
+    let stored = store
+        .idempotent_response(STATION, &key)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        (
+            stored.fingerprint.as_str(),
+            stored.status,
+            stored.location.as_str(),
+            stored.body.as_str()
+        ),
+        ("f-1", 201, "/captures/cap-2", r#"{"id":"cap-2"}"#)
+    );
+    let retry = capture_row("cap-3", &format!("cal-{capture}"), &now);
+    let other = Created {
+        location: "/captures/cap-3",
+        body: "{}",
+    };
+    match store
+        .insert_capture(&retry, &[], Some(&key), other)
+        .await
+        .unwrap()
+    {
+        Inserted::Replay(r) => assert_eq!(r, stored),
+        Inserted::New(()) => panic!("a used key stored a second capture"),
+    }
+    assert!(store.capture(STATION, "cap-3").await.unwrap().is_none());
+    // Keys are per station and per endpoint.
+    assert!(store
+        .idempotent_response("ground-2", &key)
+        .await
+        .unwrap()
+        .is_none());
+    let calibrations = IdempotencyKey {
+        scope: "calibrations",
+        ..key.clone()
+    };
+    assert!(store
+        .idempotent_response(STATION, &calibrations)
+        .await
+        .unwrap()
+        .is_none());
+    let cal = CalibrationRow {
+        id: "cal-x".into(),
+        station: STATION.into(),
+        sha256: "d".repeat(64),
+        document: "{}".into(),
+        created_at: now,
+    };
+    let cal_created = Created {
+        location: "/calibrations/cal-x",
+        body: r#"{"id":"cal-x"}"#,
+    };
+    let cal_first = store
+        .insert_calibration(&cal, Some(&calibrations), cal_created)
+        .await
+        .unwrap();
+    assert!(matches!(cal_first, Inserted::New(())));
+    let cal_again = CalibrationRow {
+        id: "cal-y".into(),
+        ..cal
+    };
+    match store
+        .insert_calibration(&cal_again, Some(&calibrations), cal_created)
+        .await
+        .unwrap()
+    {
+        Inserted::Replay(r) => assert_eq!(r.location, "/calibrations/cal-x"),
+        Inserted::New(()) => panic!("a used key stored a second calibration"),
+    }
+    assert!(store.calibration(STATION, "cal-y").await.unwrap().is_none());
+}

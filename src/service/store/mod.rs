@@ -1,0 +1,388 @@
+//! The service's only door to its database: the [`Store`] trait, the rows it speaks in and
+//! [`StoreError`]. Handlers and workers hold an `Arc<dyn Store>` and never see SQL, so a
+//! PostgreSQL backend (several API and worker nodes; the claim becomes
+//! `FOR UPDATE SKIP LOCKED`) is one more implementation beside [`SqliteStore`], checked by the
+//! same [`contract`] tests, without touching them.
+
+mod sqlite;
+
+#[cfg(test)]
+pub(crate) mod contract;
+
+use std::str::FromStr;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+pub use sqlite::SqliteStore;
+
+/// The state of a job (OGC API - Processes `statusCode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    Accepted,
+    Running,
+    Successful,
+    Failed,
+    Dismissed,
+}
+
+impl JobStatus {
+    pub const ALL: [JobStatus; 5] = [
+        JobStatus::Accepted,
+        JobStatus::Running,
+        JobStatus::Successful,
+        JobStatus::Failed,
+        JobStatus::Dismissed,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobStatus::Accepted => "accepted",
+            JobStatus::Running => "running",
+            JobStatus::Successful => "successful",
+            JobStatus::Failed => "failed",
+            JobStatus::Dismissed => "dismissed",
+        }
+    }
+
+    /// Whether the job can change no more.
+    pub fn is_final(self) -> bool {
+        matches!(
+            self,
+            JobStatus::Successful | JobStatus::Failed | JobStatus::Dismissed
+        )
+    }
+}
+
+impl FromStr for JobStatus {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        JobStatus::ALL
+            .into_iter()
+            .find(|j| j.as_str() == s)
+            .ok_or_else(|| {
+                format!(
+                    "unknown job status '{s}' (accepted, running, successful, failed, dismissed)"
+                )
+            })
+    }
+}
+
+/// Why a store operation failed, in the terms a handler answers with: a full disk is a 507,
+/// an unreachable or overloaded database a 503, anything else a 500. Backends map their own
+/// errors onto these.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The database could not grow: nothing of the failed write was kept.
+    #[error("database: the disk is full: {0}")]
+    StorageFull(String),
+    /// The database cannot be reached or is too busy right now; the same call may succeed later.
+    #[error("database unavailable: {0}")]
+    Unavailable(String),
+    /// Anything else (a bug, a corrupt row, a failed migration).
+    #[error("database: {0}")]
+    Other(String),
+}
+
+#[derive(Debug, Clone)]
+pub struct CalibrationRow {
+    pub id: String,
+    pub station: String,
+    pub sha256: String,
+    pub document: String,
+    pub created_at: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct CaptureRow {
+    pub id: String,
+    pub station: String,
+    pub calibration_id: String,
+    pub image_sha256: String,
+    pub image_name: String,
+    pub psd_sha256: String,
+    pub width: i64,
+    pub height: i64,
+    pub samples: i64,
+    pub meta: String,
+    pub created_at: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct JobRow {
+    pub id: String,
+    pub station: String,
+    pub process: String,
+    pub inputs: String,
+    pub capture_id: String,
+    pub priority: i64,
+    pub status: JobStatus,
+    pub progress: f64,
+    pub stage: Option<String>,
+    pub message: Option<String>,
+    pub attempts: i64,
+    pub provenance: Option<String>,
+    /// The OGC callback URIs given at execution, JSON (see `callbacks::Subscriber`).
+    pub subscriber: Option<String>,
+    pub created_at: String,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+    pub updated_at: String,
+}
+
+/// One output file of a job.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ResultRow {
+    pub name: String,
+    pub sha256: String,
+    pub media_type: String,
+    pub size: i64,
+}
+
+/// A stored blob a new row refers to.
+#[derive(Debug, Clone)]
+pub struct BlobRef {
+    pub sha256: String,
+    pub size: u64,
+}
+
+/// An idempotency key with the request it was first used for.
+#[derive(Debug, Clone)]
+pub struct IdempotencyKey {
+    /// The endpoint the key is used on (keys of different endpoints never collide).
+    pub scope: &'static str,
+    pub key: String,
+    pub fingerprint: String,
+}
+
+/// The response recorded for an idempotency key.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StoredResponse {
+    pub fingerprint: String,
+    pub status: i64,
+    pub location: String,
+    pub body: String,
+}
+
+/// The response an insert guarded by an idempotency key records (and replays): always a 201.
+#[derive(Debug, Clone, Copy)]
+pub struct Created<'a> {
+    pub location: &'a str,
+    pub body: &'a str,
+}
+
+/// What an insert guarded by an idempotency key did.
+#[derive(Debug)]
+pub enum Inserted<T = ()> {
+    /// Stored now.
+    New(T),
+    /// The key was already used: the first response, not stored again.
+    Replay(StoredResponse),
+}
+
+/// A new job.
+#[derive(Debug, Clone)]
+pub struct NewJob {
+    pub id: String,
+    pub station: String,
+    pub process: String,
+    pub inputs: String,
+    pub capture_id: String,
+    pub priority: i64,
+    /// The OGC callback URIs, JSON.
+    pub subscriber: Option<String>,
+}
+
+/// What `DELETE /captures/{id}` found.
+#[derive(Debug, PartialEq, Eq)]
+pub enum CaptureDeletion {
+    Deleted,
+    NotFound,
+    /// Jobs that have not finished still use it.
+    InUse(i64),
+}
+
+/// The final state a worker records.
+#[derive(Debug, Clone)]
+pub enum Outcome {
+    Successful {
+        results: Vec<ResultRow>,
+        provenance: String,
+    },
+    Failed {
+        message: String,
+    },
+}
+
+/// Gives the response to record for a job from its stored row: `(location, body)`.
+pub type JobResponse<'a> = &'a (dyn Fn(&JobRow) -> (String, String) + Sync);
+
+/// The database of the service. Every method is one atomic step: what it writes is committed
+/// whole or not at all before it returns.
+#[async_trait::async_trait]
+pub trait Store: Send + Sync {
+    /// Closes every connection (a file database checkpoints its log).
+    async fn close(&self);
+
+    /// A write that touches the database: readiness.
+    async fn check_writable(&self) -> Result<(), StoreError>;
+
+    /// The current time as the store writes it (RFC 3339 UTC with milliseconds).
+    async fn now(&self) -> Result<String, StoreError>;
+
+    // ---- tokens ----
+
+    async fn insert_token(&self, hash: &str, station: &str) -> Result<(), StoreError>;
+    async fn station_for_token(&self, hash: &str) -> Result<Option<String>, StoreError>;
+    async fn token_count(&self) -> Result<i64, StoreError>;
+
+    // ---- idempotency ----
+
+    /// The response first given for `key` of `station`, if it was used before.
+    async fn idempotent_response(
+        &self,
+        station: &str,
+        key: &IdempotencyKey,
+    ) -> Result<Option<StoredResponse>, StoreError>;
+
+    // ---- calibrations ----
+
+    /// Stores a calibration with its idempotency record (`response` is what a replay returns).
+    async fn insert_calibration(
+        &self,
+        row: &CalibrationRow,
+        key: Option<&IdempotencyKey>,
+        response: Created<'_>,
+    ) -> Result<Inserted, StoreError>;
+
+    async fn calibration(
+        &self,
+        station: &str,
+        id: &str,
+    ) -> Result<Option<CalibrationRow>, StoreError>;
+
+    // ---- captures ----
+
+    /// Stores a capture and the blobs it refers to with its idempotency record.
+    async fn insert_capture(
+        &self,
+        row: &CaptureRow,
+        blobs: &[BlobRef],
+        key: Option<&IdempotencyKey>,
+        response: Created<'_>,
+    ) -> Result<Inserted, StoreError>;
+
+    async fn capture(&self, station: &str, id: &str) -> Result<Option<CaptureRow>, StoreError>;
+
+    /// Deletes a capture no unfinished job uses, with its finished jobs (the caller then
+    /// collects the blobs nothing refers to).
+    async fn delete_capture(&self, station: &str, id: &str) -> Result<CaptureDeletion, StoreError>;
+
+    // ---- jobs ----
+
+    /// Queues a job with its idempotency record; `respond` gives the response to record from
+    /// the stored row, and is what a new job returns.
+    async fn insert_job(
+        &self,
+        job: &NewJob,
+        key: Option<&IdempotencyKey>,
+        respond: JobResponse<'_>,
+    ) -> Result<Inserted<(String, String)>, StoreError>;
+
+    async fn job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError>;
+
+    /// A station's jobs, newest first, optionally of one status and one process.
+    async fn list_jobs(
+        &self,
+        station: &str,
+        status: Option<JobStatus>,
+        process: Option<&str>,
+        limit: i64,
+        offset: i64,
+    ) -> Result<Vec<JobRow>, StoreError>;
+
+    /// A job's output files, by name.
+    async fn job_results(&self, id: &str) -> Result<Vec<ResultRow>, StoreError>;
+
+    /// Takes the next job for `worker`: highest priority, then oldest; also a running one whose
+    /// worker stopped heartbeating `lease` ago (at-least-once). Exclusive: two concurrent
+    /// claims never return the same job.
+    async fn claim_job(&self, worker: &str, lease: Duration) -> Result<Option<JobRow>, StoreError>;
+
+    /// Records progress and renews the lease; `false` when the job is no longer this worker's
+    /// (dismissed, or reclaimed after a lost lease): the worker must stop it.
+    async fn heartbeat(
+        &self,
+        id: &str,
+        worker: &str,
+        progress: f64,
+        stage: &str,
+    ) -> Result<bool, StoreError>;
+
+    /// Records a running job's end (with its results); `false` if it was no longer this
+    /// worker's, and then nothing is recorded.
+    async fn finish_job(
+        &self,
+        id: &str,
+        worker: &str,
+        outcome: &Outcome,
+    ) -> Result<bool, StoreError>;
+
+    /// Puts a job this worker holds back in the queue (shutdown before it finished).
+    async fn requeue_job(&self, id: &str, worker: &str) -> Result<bool, StoreError>;
+
+    /// At the start of a single-node service every running job was interrupted (crash,
+    /// kill -9): back to the queue. (Several nodes rely on the lease of `claim_job` instead.)
+    async fn requeue_interrupted(&self) -> Result<u64, StoreError>;
+
+    /// Dismisses a job (OGC dismiss): an unfinished one stops, a finished one loses its
+    /// results. Returns the job as it is afterwards.
+    async fn dismiss_job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError>;
+
+    /// Number of jobs in each status (for metrics).
+    async fn job_counts(&self) -> Result<Vec<(String, i64)>, StoreError>;
+
+    // ---- retention ----
+
+    /// Deletes jobs that finished more than `age` ago, with their results; returns how many.
+    async fn purge_finished(&self, age: Duration) -> Result<u64, StoreError>;
+
+    /// Forgets blobs nothing refers to and returns their hashes (the caller deletes the files).
+    async fn take_unreferenced_blobs(&self) -> Result<Vec<String>, StoreError>;
+}
+
+#[cfg(test)]
+mod tests {
+    /// Handlers and workers reach the database through [`super::Store`] only: no file of the
+    /// service outside `store/` names the SQL library, so a second backend needs no change there.
+    #[test]
+    fn only_the_store_names_the_sql_library() {
+        fn walk(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+            for entry in std::fs::read_dir(dir).expect("source directory") {
+                let path = entry.expect("directory entry").path();
+                if path.is_dir() {
+                    if path.file_name() != Some("store".as_ref()) {
+                        walk(&path, out);
+                    }
+                } else if path.extension() == Some("rs".as_ref()) {
+                    out.push(path);
+                }
+            }
+        }
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/service");
+        let mut files = Vec::new();
+        walk(&root, &mut files);
+        assert!(files.iter().any(|f| f.ends_with("routes/jobs.rs")));
+        assert!(files.iter().any(|f| f.ends_with("service/jobs.rs")));
+        for f in files {
+            let text = std::fs::read_to_string(&f).expect("source file");
+            assert!(
+                !text.contains("sqlx"),
+                "{} names sqlx: only src/service/store/ may",
+                f.display()
+            );
+        }
+    }
+}
