@@ -105,6 +105,7 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{id}/results/{name}", get(jobs::result_file))
         .route("/jobs/{id}/provenance", get(jobs::provenance))
         .route("/jobs/{id}/events", get(jobs::events))
+        .route(super::openapi::OAS30_PATH, get(super::openapi::document_30))
         .merge(SwaggerUi::new("/swagger-ui").url("/openapi.json", super::openapi::document()))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)

@@ -47,7 +47,7 @@ fn info(row: &CalibrationRow) -> CalibrationInfo {
 }
 
 /// Store a calibration.
-#[utoipa::path(post, path = "/calibrations", tag = "data",
+#[utoipa::path(post, path = "/calibrations", operation_id = "createCalibration", tag = "data",
     request_body(content = Object, description = "calibration JSON (image size, PSDs with pairs or derived values)", content_type = "application/json"),
     params(("Idempotency-Key" = Option<String>, Header, description = "a retry with the same key and body returns the first response")),
     responses(
@@ -104,7 +104,7 @@ pub async fn create(
 }
 
 /// A stored calibration.
-#[utoipa::path(get, path = "/calibrations/{id}", tag = "data",
+#[utoipa::path(get, path = "/calibrations/{id}", operation_id = "getCalibration", tag = "data",
     params(("id" = String, Path, description = "calibration id")),
     responses(
         (status = 200, body = CalibrationInfo),

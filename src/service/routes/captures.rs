@@ -218,7 +218,7 @@ fn parse_meta(bytes: &[u8]) -> Result<(String, Capture, Map<String, Value>), Pro
 }
 
 /// Upload a capture.
-#[utoipa::path(post, path = "/captures", tag = "data",
+#[utoipa::path(post, path = "/captures", operation_id = "createCapture", tag = "data",
     request_body(content = CaptureUpload, content_type = "multipart/form-data"),
     params(("Idempotency-Key" = Option<String>, Header, description = "a retry with the same key returns the first response")),
     responses(
@@ -412,7 +412,7 @@ pub async fn create(
 }
 
 /// A stored capture.
-#[utoipa::path(get, path = "/captures/{id}", tag = "data",
+#[utoipa::path(get, path = "/captures/{id}", operation_id = "getCapture", tag = "data",
     params(("id" = String, Path, description = "capture id")),
     responses((status = 200, body = CaptureInfo), (status = 404, body = Problem, content_type = "application/problem+json")),
     security(("bearer" = [])))]
@@ -430,7 +430,7 @@ pub async fn get(
 }
 
 /// Delete a capture (refused while a job uses it).
-#[utoipa::path(delete, path = "/captures/{id}", tag = "data",
+#[utoipa::path(delete, path = "/captures/{id}", operation_id = "deleteCapture", tag = "data",
     params(("id" = String, Path, description = "capture id")),
     responses(
         (status = 204, description = "deleted, with its finished jobs and the blobs nothing else uses"),

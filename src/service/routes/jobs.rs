@@ -72,7 +72,7 @@ async fn job_or_404(state: &AppState, station: &str, id: &str) -> Result<JobRow,
 }
 
 /// The jobs of the caller's station, newest first.
-#[utoipa::path(get, path = "/jobs", tag = "jobs", params(JobQuery),
+#[utoipa::path(get, path = "/jobs", operation_id = "getJobs", tag = "jobs", params(JobQuery),
     responses((status = 200, body = JobList), (status = 400, body = Problem, content_type = "application/problem+json")),
     security(("bearer" = [])))]
 pub async fn list(
@@ -131,7 +131,7 @@ pub async fn list(
 }
 
 /// The status of a job.
-#[utoipa::path(get, path = "/jobs/{id}", tag = "jobs",
+#[utoipa::path(get, path = "/jobs/{id}", operation_id = "getStatus", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
     responses(
         (status = 200, description = "status; Retry-After while not final", body = StatusInfo),
@@ -184,7 +184,7 @@ fn no_results(job: &JobRow) -> Problem {
 }
 
 /// Links to a successful job's outputs, and its provenance.
-#[utoipa::path(get, path = "/jobs/{id}/results", tag = "jobs",
+#[utoipa::path(get, path = "/jobs/{id}/results", operation_id = "getResults", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
     responses(
         (status = 200, description = "output name -> link (href, type, sha256, size); `provenance` inline", body = Object),
@@ -230,7 +230,7 @@ pub fn results_document(job: &JobRow, results: &[ResultRow]) -> Result<Value, se
 }
 
 /// One output file.
-#[utoipa::path(get, path = "/jobs/{id}/results/{name}", tag = "jobs",
+#[utoipa::path(get, path = "/jobs/{id}/results/{name}", operation_id = "getResultFile", tag = "jobs",
     params(("id" = String, Path, description = "job id"), ("name" = String, Path, description = "output name, e.g. psf_grid.npy")),
     responses(
         (status = 200, description = "the file; ETag is its SHA-256", content_type = "application/octet-stream"),
@@ -281,7 +281,7 @@ pub async fn result_file(
 
 /// The provenance of a successful job: input hashes, process and parameters, software version
 /// and commit, stage timings, PSF grid summary, invalid-sample and fallback counts, warnings.
-#[utoipa::path(get, path = "/jobs/{id}/provenance", tag = "jobs",
+#[utoipa::path(get, path = "/jobs/{id}/provenance", operation_id = "getProvenance", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
     responses((status = 200, body = Object), (status = 404, body = Problem, content_type = "application/problem+json")),
     security(("bearer" = [])))]
@@ -300,7 +300,7 @@ pub async fn provenance(
 }
 
 /// Dismiss a job: a queued or running one stops, a finished one loses its results.
-#[utoipa::path(delete, path = "/jobs/{id}", tag = "jobs",
+#[utoipa::path(delete, path = "/jobs/{id}", operation_id = "dismiss", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
     responses((status = 200, description = "dismissed", body = StatusInfo), (status = 404, body = Problem, content_type = "application/problem+json")),
     security(("bearer" = [])))]
@@ -321,7 +321,7 @@ pub async fn dismiss(
 }
 
 /// Server-sent events: a `status` event (statusInfo JSON) at every change, until final.
-#[utoipa::path(get, path = "/jobs/{id}/events", tag = "jobs",
+#[utoipa::path(get, path = "/jobs/{id}/events", operation_id = "getJobEvents", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
     responses((status = 200, description = "event stream of statusInfo", content_type = "text/event-stream"), (status = 404, body = Problem, content_type = "application/problem+json")),
     security(("bearer" = [])))]

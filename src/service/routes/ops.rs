@@ -40,7 +40,7 @@ pub struct Health {
 }
 
 /// Landing page.
-#[utoipa::path(get, path = "/", tag = "ogc", responses((status = 200, body = LandingPage)))]
+#[utoipa::path(get, path = "/", operation_id = "getLandingPage", tag = "ogc", responses((status = 200, body = LandingPage)))]
 pub async fn landing() -> Json<LandingPage> {
     let rel = |r: &str| format!("http://www.opengis.net/def/rel/ogc/1.0/{r}");
     Json(LandingPage {
@@ -49,6 +49,7 @@ pub async fn landing() -> Json<LandingPage> {
         links: vec![
             Link::new("/", "self", Some("application/json")),
             Link::new("/openapi.json", "service-desc", Some("application/vnd.oai.openapi+json;version=3.1")),
+            Link::new(super::super::openapi::OAS30_PATH, "service-desc", Some(super::super::openapi::OAS30_MEDIA_TYPE)),
             Link::new("/swagger-ui/", "service-doc", Some("text/html")),
             Link::new("/conformance", &rel("conformance"), Some("application/json")),
             Link::new("/processes", &rel("processes"), Some("application/json")),
@@ -58,7 +59,7 @@ pub async fn landing() -> Json<LandingPage> {
 }
 
 /// Conformance classes.
-#[utoipa::path(get, path = "/conformance", tag = "ogc", responses((status = 200, body = Conformance)))]
+#[utoipa::path(get, path = "/conformance", operation_id = "getConformance", tag = "ogc", responses((status = 200, body = Conformance)))]
 pub async fn conformance() -> Json<Conformance> {
     let base = "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf";
     Json(Conformance {
@@ -66,8 +67,10 @@ pub async fn conformance() -> Json<Conformance> {
             "core",
             "json",
             "ogc-process-description",
+            "oas30",
             "job-list",
             "dismiss",
+            "callback",
         ]
         .iter()
         .map(|c| format!("{base}/{c}"))
@@ -76,7 +79,7 @@ pub async fn conformance() -> Json<Conformance> {
 }
 
 /// Liveness: the process answers.
-#[utoipa::path(get, path = "/healthz", tag = "operations", responses((status = 200, body = Health)))]
+#[utoipa::path(get, path = "/healthz", operation_id = "getHealth", tag = "operations", responses((status = 200, body = Health)))]
 pub async fn healthz() -> Json<Health> {
     Json(Health {
         status: "ok".into(),
@@ -97,7 +100,7 @@ fn free_bytes(dir: &Path) -> std::io::Result<u64> {
 }
 
 /// Readiness: the database takes a write and the disk has room.
-#[utoipa::path(get, path = "/readyz", tag = "operations",
+#[utoipa::path(get, path = "/readyz", operation_id = "getReadiness", tag = "operations",
     responses((status = 200, body = Health), (status = 503, body = Problem, content_type = "application/problem+json")))]
 pub async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, Problem> {
     let unavailable =
@@ -122,7 +125,7 @@ pub async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, Probl
 }
 
 /// Prometheus metrics.
-#[utoipa::path(get, path = "/metrics", tag = "operations",
+#[utoipa::path(get, path = "/metrics", operation_id = "getMetrics", tag = "operations",
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
 pub async fn metrics(State(state): State<AppState>) -> Result<Response, Problem> {
     let counts = state.store.job_counts().await?;

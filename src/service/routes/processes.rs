@@ -54,7 +54,7 @@ fn process_or_404(id: &str) -> Result<ProcessId, Problem> {
 }
 
 /// The processes offered.
-#[utoipa::path(get, path = "/processes", tag = "processes",
+#[utoipa::path(get, path = "/processes", operation_id = "getProcesses", tag = "processes",
     responses((status = 200, body = ProcessDocument)))]
 pub async fn list() -> Json<Value> {
     Json(json!({
@@ -64,7 +64,7 @@ pub async fn list() -> Json<Value> {
 }
 
 /// One process with its inputs and outputs.
-#[utoipa::path(get, path = "/processes/{id}", tag = "processes",
+#[utoipa::path(get, path = "/processes/{id}", operation_id = "getProcessDescription", tag = "processes",
     params(("id" = String, Path, description = "psf, restore-tv, restore-lr or restore-lr-pixel")),
     responses((status = 200, body = ProcessDocument), (status = 404, body = Problem, content_type = "application/problem+json")))]
 pub async fn get(Path(id): Path<String>) -> Result<Json<Value>, Problem> {
@@ -72,7 +72,7 @@ pub async fn get(Path(id): Path<String>) -> Result<Json<Value>, Problem> {
 }
 
 /// Execute a process (asynchronously): queues a job.
-#[utoipa::path(post, path = "/processes/{id}/execution", tag = "processes",
+#[utoipa::path(post, path = "/processes/{id}/execution", operation_id = "execute", tag = "processes",
     params(
         ("id" = String, Path, description = "process id"),
         ("Prefer" = Option<String>, Header, description = "respond-async (the only mode)"),
