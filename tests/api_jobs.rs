@@ -320,7 +320,7 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
     }
     let conformance = app.get_json("/conformance").await;
     let classes = conformance["conformsTo"].as_array().unwrap();
-    for c in ["core", "json", "job-list", "dismiss"] {
+    for c in ["core", "json", "oas30", "job-list", "dismiss", "callback"] {
         assert!(
             classes
                 .iter()
@@ -408,26 +408,7 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
 #[tokio::test]
 async fn a_failed_job_records_a_clear_message_and_the_server_goes_on() {
     let app = spawn_app(&[]);
-    let mut f = small();
-    // Every sum reading below the valid 1-6 V: no PSD sample can be trusted.
-    let csv = String::from_utf8(f.psd_csv.clone()).unwrap();
-    let dark: Vec<String> = csv
-        .lines()
-        .enumerate()
-        .map(|(i, line)| {
-            if i == 0 {
-                return line.to_string();
-            }
-            let cells: Vec<&str> = line.split(',').collect();
-            cells
-                .iter()
-                .enumerate()
-                .map(|(c, v)| if c > 0 && c % 3 == 0 { "0.2" } else { v })
-                .collect::<Vec<_>>()
-                .join(",")
-        })
-        .collect();
-    f.psd_csv = (dark.join("\n") + "\n").into_bytes();
+    let f = small().with_dark_psd();
     let cal_id = app.calibration_id(&f.calibration).await;
     let capture = app.capture_id(&f, json!({"calibration_id": cal_id})).await;
     let job = app.job_id("psf", json!({"capture": capture})).await;

@@ -103,6 +103,61 @@ async fn a_retried_upload_returns_the_first_result() {
 }
 
 #[tokio::test]
+async fn a_retried_calibration_returns_the_first_result() {
+    let app = spawn_app(&[]);
+    let f = small();
+    let first = app
+        .post_calibration_with_key(&f.calibration, Some("cal-1"))
+        .await;
+    assert_eq!(first.status(), StatusCode::CREATED);
+    let location = first.headers()["location"].clone();
+    let first: Value = first.json().await.unwrap();
+    let again = app
+        .post_calibration_with_key(&f.calibration, Some("cal-1"))
+        .await;
+    assert_eq!(again.status(), StatusCode::CREATED);
+    assert_eq!(again.headers()["idempotent-replayed"], "true");
+    assert_eq!(again.headers()["location"], location);
+    assert_eq!(again.json::<Value>().await.unwrap(), first);
+    assert_eq!(
+        api_support::row_count(&app.data_dir, "calibrations").await,
+        1
+    );
+    // The same key with another body is refused, naming the header; nothing is stored.
+    let other = f.calibration.replacen('{', "{ ", 1);
+    let b = assert_problem(
+        app.post_calibration_with_key(&other, Some("cal-1")).await,
+        StatusCode::UNPROCESSABLE_ENTITY,
+    )
+    .await;
+    assert_eq!(b["source"], "Idempotency-Key", "{b}");
+    let b = assert_problem(
+        app.post_calibration_with_key(&f.calibration, Some(""))
+            .await,
+        StatusCode::BAD_REQUEST,
+    )
+    .await;
+    assert_eq!(b["source"], "Idempotency-Key", "{b}");
+    assert_eq!(
+        api_support::row_count(&app.data_dir, "calibrations").await,
+        1
+    );
+    // Another key, or none, stores a new one.
+    let new: Value = app
+        .post_calibration_with_key(&f.calibration, Some("cal-2"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_ne!(new["id"], first["id"]);
+    app.calibration_id(&f.calibration).await;
+    assert_eq!(
+        api_support::row_count(&app.data_dir, "calibrations").await,
+        3
+    );
+}
+
+#[tokio::test]
 async fn every_bad_input_gets_its_problem_and_the_server_keeps_serving() {
     let app = spawn_app(&[
         "--max-pixels",

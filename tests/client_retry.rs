@@ -1,7 +1,8 @@
 //! The client on a flaky link: a TCP proxy between it and a real server cuts the first
 //! connection, either mid-upload (the server never gets the whole request) or after the server
-//! answered (the server stored the capture but the client never hears so). The client must retry
-//! with the same idempotency key and succeed, and the server must hold exactly one capture.
+//! answered (the server stored the capture or calibration but the client never hears so). The
+//! client must retry with the same idempotency key and succeed, and the server must hold exactly
+//! one capture (or calibration).
 
 mod api_support;
 
@@ -9,7 +10,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use api_support::{capture_count, small, spawn_app, Fixture};
+use api_support::{row_count, small, spawn_app, Fixture};
 use reqwest::StatusCode;
 use svdeblur::client::{Backoff, CaptureFiles, Client};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -113,7 +114,7 @@ async fn upload_through(cut: impl FnOnce(&Fixture) -> Cut) {
     assert!(accepted.load(Ordering::SeqCst) >= 2, "no retry happened");
     let stored = app.get(&format!("/captures/{id}")).await;
     assert_eq!(stored.status(), StatusCode::OK);
-    assert_eq!(capture_count(&app.data_dir).await, 1);
+    assert_eq!(row_count(&app.data_dir, "captures").await, 1);
 }
 
 #[tokio::test]
@@ -124,4 +125,28 @@ async fn connection_dropped_mid_upload_is_retried() {
 #[tokio::test]
 async fn lost_response_is_retried_and_replayed_not_stored_twice() {
     upload_through(|_| Cut::AtResponse).await;
+}
+
+#[tokio::test]
+async fn lost_calibration_response_is_retried_and_one_calibration_stored() {
+    let app = spawn_app(&[]);
+    let dir = tempfile::tempdir().unwrap();
+    let files = small().write_files(dir.path());
+    let (proxy, accepted) = flaky_proxy(&app.address, Cut::AtResponse).await;
+    let backoff = Backoff {
+        attempts: 4,
+        first_delay: Duration::from_millis(50),
+        max_delay: Duration::from_millis(200),
+    };
+    let flaky = Client::new(&proxy, None, backoff).unwrap();
+    let path = files.calibration.to_str().unwrap();
+    let id = flaky.calibration(path).await.unwrap();
+    assert!(accepted.load(Ordering::SeqCst) >= 2, "no retry happened");
+    assert_eq!(row_count(&app.data_dir, "calibrations").await, 1);
+    let stored = app.get(&format!("/calibrations/{id}")).await;
+    assert_eq!(stored.status(), StatusCode::OK);
+    // The key is the file's hash: submitting the same file again reuses the calibration.
+    let direct = Client::new(&app.address, None, Backoff::default()).unwrap();
+    assert_eq!(direct.calibration(path).await.unwrap(), id);
+    assert_eq!(row_count(&app.data_dir, "calibrations").await, 1);
 }

@@ -1,6 +1,7 @@
 //! The ground-station client (`svdeblur client`, and the demo): talks to the service over plain
 //! HTTP and survives a flaky link. Every request is retried with exponential backoff on a
-//! connection error or a 502/503/504; uploads and job starts carry an `Idempotency-Key` derived
+//! connection error or a 502/503/504; calibrations, uploads and job starts carry an
+//! `Idempotency-Key` derived
 //! from the request's content, so a retry of a request the server did receive gets the first
 //! response back instead of a second capture or job.
 
@@ -172,7 +173,9 @@ impl Client {
     }
 
     /// The id of the calibration `spec`: a calibration JSON file is checked locally and stored
-    /// (`POST /calibrations`); anything else is the id of a stored one, which must exist.
+    /// (`POST /calibrations`, with an idempotency key that is the hash of the file, so a retry
+    /// or a later submit of the same file gets the calibration stored first); anything else is
+    /// the id of a stored one, which must exist.
     pub async fn calibration(&self, spec: &str) -> Result<String> {
         let path = Path::new(spec);
         if !path.is_file() {
@@ -192,12 +195,14 @@ impl Client {
         }
         formats::read_calibration_file(path)?;
         let doc = read(path)?;
+        let key = format!("calibration-{}", &sha256_hex(&doc)[..40]);
         let what = "POST /calibrations";
         let r = self
             .send(what, || {
                 self.http
                     .post(self.url("/calibrations"))
                     .header("content-type", "application/json")
+                    .header("Idempotency-Key", &key)
                     .body(doc.clone())
             })
             .await?;

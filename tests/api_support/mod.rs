@@ -145,12 +145,19 @@ impl TestApp {
     }
 
     pub async fn post_calibration(&self, body: &str) -> Response {
-        self.auth(self.client.post(self.url("/calibrations")))
+        self.post_calibration_with_key(body, None).await
+    }
+
+    /// `POST /calibrations`, with an `Idempotency-Key` if given.
+    pub async fn post_calibration_with_key(&self, body: &str, key: Option<&str>) -> Response {
+        let mut r = self
+            .auth(self.client.post(self.url("/calibrations")))
             .header("content-type", "application/json")
-            .body(body.to_string())
-            .send()
-            .await
-            .expect("request")
+            .body(body.to_string());
+        if let Some(k) = key {
+            r = r.header("Idempotency-Key", k);
+        }
+        r.send().await.expect("request")
     }
 
     /// Stores a calibration and returns its id.
@@ -299,6 +306,30 @@ pub struct Fixture {
 }
 
 impl Fixture {
+    /// The same capture with every PSD sum reading below the valid 1-6 V: no sample can be
+    /// trusted, so a job on it fails (in the motion stage).
+    pub fn with_dark_psd(mut self) -> Self {
+        let csv = String::from_utf8(self.psd_csv.clone()).unwrap();
+        let dark: Vec<String> = csv
+            .lines()
+            .enumerate()
+            .map(|(i, line)| {
+                if i == 0 {
+                    return line.to_string();
+                }
+                let cells: Vec<&str> = line.split(',').collect();
+                cells
+                    .iter()
+                    .enumerate()
+                    .map(|(c, v)| if c > 0 && c % 3 == 0 { "0.2" } else { v })
+                    .collect::<Vec<_>>()
+                    .join(",")
+            })
+            .collect();
+        self.psd_csv = (dark.join("\n") + "\n").into_bytes();
+        self
+    }
+
     /// The three upload parts with `meta`.
     pub fn parts(&self, meta: Value) -> Vec<(&'static str, &'static str, Vec<u8>)> {
         vec![
@@ -416,8 +447,8 @@ impl Fixture {
     }
 }
 
-/// Rows in the `captures` table of the server's database.
-pub async fn capture_count(data_dir: &Path) -> i64 {
+/// Rows in `table` (`captures`, `calibrations`) of the server's database.
+pub async fn row_count(data_dir: &Path, table: &str) -> i64 {
     use sqlx::Connection;
     let url = format!(
         "sqlite://{}?mode=ro",
@@ -426,7 +457,7 @@ pub async fn capture_count(data_dir: &Path) -> i64 {
     let mut db = sqlx::SqliteConnection::connect(&url)
         .await
         .expect("database");
-    sqlx::query_scalar("SELECT COUNT(*) FROM captures")
+    sqlx::query_scalar(&format!("SELECT COUNT(*) FROM {table}"))
         .fetch_one(&mut db)
         .await
         .expect("count")

@@ -132,6 +132,10 @@ impl<'r> FromRow<'r, SqliteRow> for JobRow {
     }
 }
 
+/// The response recorded for one key of a station and endpoint.
+const IDEMPOTENCY_RECORD: &str = "SELECT fingerprint, status, location, body FROM idempotency \
+     WHERE station = ? AND scope = ? AND key = ?";
+
 const JOB_COLUMNS: &str = "id, station, process, inputs, capture_id, priority, status, progress, \
      stage, message, attempts, provenance, subscriber, created_at, started_at, finished_at, \
      updated_at";
@@ -190,16 +194,13 @@ impl SqliteStore {
         if done.rows_affected() == 1 {
             return Ok(None);
         }
-        sqlx::query_as(
-            "SELECT fingerprint, status, location, body FROM idempotency \
-             WHERE station = ? AND scope = ? AND key = ?",
-        )
-        .bind(station)
-        .bind(key.scope)
-        .bind(&key.key)
-        .fetch_one(&mut *tx)
-        .await
-        .map(Some)
+        sqlx::query_as(IDEMPOTENCY_RECORD)
+            .bind(station)
+            .bind(key.scope)
+            .bind(&key.key)
+            .fetch_one(&mut *tx)
+            .await
+            .map(Some)
     }
 }
 
@@ -260,15 +261,12 @@ impl Store for SqliteStore {
         station: &str,
         key: &IdempotencyKey,
     ) -> Result<Option<StoredResponse>, StoreError> {
-        Ok(sqlx::query_as(
-            "SELECT fingerprint, status, location, body FROM idempotency \
-             WHERE station = ? AND scope = ? AND key = ?",
-        )
-        .bind(station)
-        .bind(key.scope)
-        .bind(&key.key)
-        .fetch_optional(&self.pool)
-        .await?)
+        Ok(sqlx::query_as(IDEMPOTENCY_RECORD)
+            .bind(station)
+            .bind(key.scope)
+            .bind(&key.key)
+            .fetch_optional(&self.pool)
+            .await?)
     }
 
     // ---- calibrations ----
