@@ -22,12 +22,13 @@ use super::config::ServeArgs;
 use super::jobs::{WorkerConfig, Workers};
 use super::problem::{panic_response, Problem};
 use super::routes::{calibrations, captures, jobs, ops, processes};
-use super::store::Store;
+use super::store::{SqliteStore, Store};
 
 /// What every handler can reach.
 #[derive(Clone)]
 pub struct AppState {
-    pub store: Store,
+    /// The database, behind its interface (one SQLite file today).
+    pub store: Arc<dyn Store>,
     pub blobs: BlobStore,
     pub workers: Workers,
     pub config: Arc<ServeArgs>,
@@ -104,6 +105,7 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{id}/results/{name}", get(jobs::result_file))
         .route("/jobs/{id}/provenance", get(jobs::provenance))
         .route("/jobs/{id}/events", get(jobs::events))
+        .route(super::openapi::OAS30_PATH, get(super::openapi::document_30))
         .merge(SwaggerUi::new("/swagger-ui").url("/openapi.json", super::openapi::document()))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
@@ -172,7 +174,7 @@ pub async fn run(
     stop: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.data_dir)?;
-    let store = Store::open(&args.database_path()).await?;
+    let store: Arc<dyn Store> = Arc::new(SqliteStore::open(&args.database_path()).await?);
     let blobs = BlobStore::open(&args.data_dir)?;
     let open = store.token_count().await? == 0;
     if open {

@@ -21,7 +21,7 @@ use super::{Link, StatusInfo};
 use crate::service::app::{collect_blobs, AppState};
 use crate::service::auth::Station;
 use crate::service::problem::{io_problem, Json, Problem, Query};
-use crate::service::store::{JobRow, JobStatus};
+use crate::service::store::{JobRow, JobStatus, ResultRow};
 
 /// How often the event stream looks at the job.
 const EVENT_POLL: Duration = Duration::from_millis(250);
@@ -72,7 +72,7 @@ async fn job_or_404(state: &AppState, station: &str, id: &str) -> Result<JobRow,
 }
 
 /// The jobs of the caller's station, newest first.
-#[utoipa::path(get, path = "/jobs", tag = "jobs", params(JobQuery),
+#[utoipa::path(get, path = "/jobs", operation_id = "getJobs", tag = "jobs", params(JobQuery),
     responses((status = 200, body = JobList), (status = 400, body = Problem, content_type = "application/problem+json")),
     security(("bearer" = [])))]
 pub async fn list(
@@ -131,7 +131,7 @@ pub async fn list(
 }
 
 /// The status of a job.
-#[utoipa::path(get, path = "/jobs/{id}", tag = "jobs",
+#[utoipa::path(get, path = "/jobs/{id}", operation_id = "getStatus", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
     responses(
         (status = 200, description = "status; Retry-After while not final", body = StatusInfo),
@@ -184,7 +184,7 @@ fn no_results(job: &JobRow) -> Problem {
 }
 
 /// Links to a successful job's outputs, and its provenance.
-#[utoipa::path(get, path = "/jobs/{id}/results", tag = "jobs",
+#[utoipa::path(get, path = "/jobs/{id}/results", operation_id = "getResults", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
     responses(
         (status = 200, description = "output name -> link (href, type, sha256, size); `provenance` inline", body = Object),
@@ -202,8 +202,18 @@ pub async fn results(
     if job.status != JobStatus::Successful {
         return Err(no_results(&job));
     }
+    let results = state.store.job_results(&id).await?;
+    results_document(&job, &results)
+        .map(Json)
+        .map_err(|e| Problem::internal(format!("stored provenance: {e}")))
+}
+
+/// The results document of a successful job: output name -> link (href, type, sha256, size),
+/// and `provenance` inline. Also what the `successUri` callback receives.
+pub fn results_document(job: &JobRow, results: &[ResultRow]) -> Result<Value, serde_json::Error> {
+    let id = &job.id;
     let mut doc = Map::new();
-    for r in state.store.job_results(&id).await? {
+    for r in results {
         doc.insert(
             r.name.clone(),
             json!({"href": format!("/jobs/{id}/results/{}", r.name), "type": r.media_type, "sha256": r.sha256, "size": r.size}),
@@ -213,15 +223,14 @@ pub async fn results(
         .provenance
         .as_deref()
         .map(serde_json::from_str)
-        .transpose()
-        .map_err(|e| Problem::internal(format!("stored provenance: {e}")))?
+        .transpose()?
         .unwrap_or(Value::Null);
     doc.insert("provenance".into(), json!({"href": format!("/jobs/{id}/provenance"), "type": "application/json", "value": provenance}));
-    Ok(Json(Value::Object(doc)))
+    Ok(Value::Object(doc))
 }
 
 /// One output file.
-#[utoipa::path(get, path = "/jobs/{id}/results/{name}", tag = "jobs",
+#[utoipa::path(get, path = "/jobs/{id}/results/{name}", operation_id = "getResultFile", tag = "jobs",
     params(("id" = String, Path, description = "job id"), ("name" = String, Path, description = "output name, e.g. psf_grid.npy")),
     responses(
         (status = 200, description = "the file; ETag is its SHA-256", content_type = "application/octet-stream"),
@@ -272,7 +281,7 @@ pub async fn result_file(
 
 /// The provenance of a successful job: input hashes, process and parameters, software version
 /// and commit, stage timings, PSF grid summary, invalid-sample and fallback counts, warnings.
-#[utoipa::path(get, path = "/jobs/{id}/provenance", tag = "jobs",
+#[utoipa::path(get, path = "/jobs/{id}/provenance", operation_id = "getProvenance", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
     responses((status = 200, body = Object), (status = 404, body = Problem, content_type = "application/problem+json")),
     security(("bearer" = [])))]
@@ -291,7 +300,7 @@ pub async fn provenance(
 }
 
 /// Dismiss a job: a queued or running one stops, a finished one loses its results.
-#[utoipa::path(delete, path = "/jobs/{id}", tag = "jobs",
+#[utoipa::path(delete, path = "/jobs/{id}", operation_id = "dismiss", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
     responses((status = 200, description = "dismissed", body = StatusInfo), (status = 404, body = Problem, content_type = "application/problem+json")),
     security(("bearer" = [])))]
@@ -312,7 +321,7 @@ pub async fn dismiss(
 }
 
 /// Server-sent events: a `status` event (statusInfo JSON) at every change, until final.
-#[utoipa::path(get, path = "/jobs/{id}/events", tag = "jobs",
+#[utoipa::path(get, path = "/jobs/{id}/events", operation_id = "getJobEvents", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
     responses((status = 200, description = "event stream of statusInfo", content_type = "text/event-stream"), (status = 404, body = Problem, content_type = "application/problem+json")),
     security(("bearer" = [])))]
