@@ -67,7 +67,8 @@ enum Command {
 enum BenchCommand {
     /// What accuracy costs in time: simulates the reference scenes, restores them under the
     /// paper's Table 2 configurations and sweeps of grid size, iterations, lambda, composition
-    /// and model; writes accuracy.md, accuracy.csv, psf_cost.csv, accuracy.json and pareto.png.
+    /// and model; writes accuracy-vs-time.{md,csv,json,png} and accuracy-vs-time-psf-cost.csv
+    /// (`--out docs` regenerates docs/accuracy-vs-time.md).
     Accuracy {
         /// The reduced sweep (under 2 minutes on 2 cores) instead of the full one.
         #[arg(long)]

@@ -1,5 +1,5 @@
 //! `svdeblur bench accuracy` and the quality presets: the benchmark runs end to end on a small
-//! scene and writes every output; the committed results in `docs/accuracy/` hold each preset as
+//! scene and writes every output; the committed results (`docs/accuracy-vs-time.json`) hold each preset as
 //! a measured point on the Pareto front with the time its expected-time model states; and
 //! `svdeblur restore --quality` runs the preset and refuses to mix it with explicit choices.
 
@@ -78,7 +78,7 @@ fn bench_accuracy_writes_tables_csv_and_plot() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let csv = std::fs::read_to_string(out_dir.join("accuracy.csv")).unwrap();
+    let csv = std::fs::read_to_string(out_dir.join("accuracy-vs-time.csv")).unwrap();
     let mut reader = csv::Reader::from_reader(csv.as_bytes());
     let headers = reader.headers().unwrap().clone();
     for column in [
@@ -114,24 +114,28 @@ fn bench_accuracy_writes_tables_csv_and_plot() {
         assert!(field(r, "peak_memory_bytes").parse::<u64>().unwrap() > 0);
     }
     assert!(rows.iter().any(|r| field(r, "pareto") == "true"));
-    let md = std::fs::read_to_string(out_dir.join("accuracy.md")).unwrap();
+    let page = std::fs::read_to_string(out_dir.join("accuracy-vs-time.md")).unwrap();
     for heading in [
-        "#### Table 2",
-        "#### Grid size G",
-        "#### Quality presets",
+        "### Table 2",
+        "### Grid size G",
+        "### Quality presets",
         "every pixel + RL",
-        "### PSF for every pixel against the grid",
+        "## PSF for every pixel against the grid",
     ] {
-        assert!(md.contains(heading), "accuracy.md lacks {heading}");
+        assert!(page.contains(heading), "the page lacks {heading}");
     }
-    let plot = read_image(&out_dir.join("pareto.png"), &ImageLimits::default()).unwrap();
+    let plot = read_image(
+        &out_dir.join("accuracy-vs-time.png"),
+        &ImageLimits::default(),
+    )
+    .unwrap();
     assert!(plot.width > 500 && plot.height > 500);
-    let cost = std::fs::read_to_string(out_dir.join("psf_cost.csv")).unwrap();
+    let cost = std::fs::read_to_string(out_dir.join("accuracy-vs-time-psf-cost.csv")).unwrap();
     assert_eq!(cost.lines().count(), 2);
 }
 
 fn committed_results() -> serde_json::Value {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/accuracy/accuracy.json");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/accuracy-vs-time.json");
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
@@ -171,6 +175,19 @@ fn presets_are_measured_points_on_the_committed_pareto_front() {
             preset.seconds_per_megapixel
         );
     }
+}
+
+#[test]
+fn readme_headline_is_the_committed_run() {
+    let results: Vec<svdeblur::accuracy::study::SceneResult> =
+        serde_json::from_value(committed_results()["scenes"].clone()).unwrap();
+    let headline = svdeblur::accuracy::report::headline(&results);
+    let readme =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
+    assert!(
+        readme.contains(&headline),
+        "README's accuracy table differs from docs/accuracy-vs-time.json; paste:\n{headline}"
+    );
 }
 
 #[test]

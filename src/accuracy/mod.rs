@@ -50,8 +50,13 @@ pub fn run(scenes: &[PathBuf], quick: bool, out: &Path) -> Result<Vec<study::Sce
     }
     report::write(out, &results, &machine, quick)?;
     eprintln!(
-        "wrote {} (accuracy.md, accuracy.csv, psf_cost.csv, accuracy.json, pareto.png) in {:.0} s",
+        "wrote {} ({}, {}, {}, {}, {}) in {:.0} s",
         out.display(),
+        report::PAGE,
+        report::CSV,
+        report::PSF_COST_CSV,
+        report::JSON,
+        report::PLOT,
         started.elapsed().as_secs_f64()
     );
     Ok(results)

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use std::time::Instant;
 
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::metrics::{interior_rmse, psnr, rmse, ssim, PeakMemory};
 use crate::io::image::Image;
@@ -24,7 +24,7 @@ use crate::simulate::{LoadedScene, Simulation};
 use crate::{restore, Result};
 
 /// What a configuration belongs to in the report.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Group {
     /// The rows of the paper's Table 2.
@@ -180,7 +180,7 @@ pub fn configurations(quick: bool) -> Vec<Config> {
 }
 
 /// One configuration's result on one scene.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Row {
     pub scene: String,
     pub group: Group,
@@ -209,7 +209,7 @@ pub struct Row {
 }
 
 /// Computing a PSF for every pixel against the grid (the paper's 12 h against 2 min).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PsfCost {
     pub scene: String,
     /// Side of the kernels that hold every pixel's path.
@@ -227,7 +227,7 @@ pub struct PsfCost {
 }
 
 /// One scene's results.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SceneResult {
     pub scene: String,
     pub frame: [usize; 2],

@@ -10,6 +10,7 @@ use super::problem::Problem;
 use crate::motion::{Composition, MotionModel};
 use crate::operator::Boundary;
 use crate::pipeline::{Method, PsfOptions, RestoreOptions, DEFAULT_GRID};
+use crate::presets::Quality;
 
 /// Largest PSF grid per side a job may ask for.
 pub const MAX_GRID: usize = 64;
@@ -158,6 +159,14 @@ fn input_table(process: ProcessId) -> Vec<(&'static str, &'static str, Value)> {
             json!({"type": "string", "enum": ["direct", "recursive"], "default": "direct"}),
         ),
     ];
+    if process == ProcessId::RestoreTv {
+        // The presets are TV configurations: the front of `bench accuracy` is TV throughout.
+        inputs.push((
+            "quality",
+            "Quality preset, a measured point of the accuracy-vs-time front (docs/accuracy-vs-time.md): sets grid and iterations; the job status states its expected time",
+            json!({"type": "string", "enum": Quality::ALL.map(Quality::as_str)}),
+        ));
+    }
     if process.is_restoration() {
         inputs.push((
             "options",
@@ -176,6 +185,12 @@ pub struct JobInputs {
     /// Solver options of a restoration (passed on to the restoration stage).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub restore: Option<Map<String, Value>>,
+    /// The preset that chose the grid and iterations.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quality: Option<Quality>,
+    /// The preset's expected wall time for the capture's frame (see [`crate::presets`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expected_seconds: Option<f64>,
 }
 
 fn input_problem(name: &str, detail: impl Into<String>) -> Problem {
@@ -249,6 +264,29 @@ pub fn parse_inputs(process: ProcessId, inputs: &Map<String, Value>) -> Result<J
             ))
         }
     };
+    let mut restore = restore;
+    let quality = match inputs.get("quality") {
+        None => None,
+        Some(v) => Some(enum_input::<Quality>("quality", v, "fast, balanced, best")?),
+    };
+    if let Some(q) = quality {
+        let preset = q.preset();
+        if inputs.contains_key("grid") {
+            return Err(input_problem(
+                "grid",
+                "inputs.quality chooses the grid: give inputs.grid or inputs.quality, not both",
+            ));
+        }
+        let options = restore.get_or_insert_with(Map::new);
+        if options.contains_key("iterations") {
+            return Err(input_problem(
+                "options.iterations",
+                "inputs.quality chooses the iterations: give inputs.options.iterations or inputs.quality, not both",
+            ));
+        }
+        psf.grid = preset.grid;
+        options.insert("iterations".into(), preset.iterations.into());
+    }
     if let Some(options) = &restore {
         restore_options(process, options)?;
     }
@@ -256,6 +294,8 @@ pub fn parse_inputs(process: ProcessId, inputs: &Map<String, Value>) -> Result<J
         capture,
         psf,
         restore,
+        quality,
+        expected_seconds: None,
     })
 }
 

@@ -66,12 +66,26 @@ pub struct StatusInfo {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub finished: Option<String>,
     pub updated: String,
+    /// The quality preset the job runs (extension; restore-tv's `quality` input).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub quality: Option<crate::presets::Quality>,
+    /// The preset's expected wall time in seconds for the capture's frame on the reference
+    /// machine of docs/accuracy-vs-time.md (extension).
+    #[serde(rename = "expectedSeconds", skip_serializing_if = "Option::is_none")]
+    pub expected_seconds: Option<f64>,
     pub links: Vec<Link>,
 }
 
 impl From<&JobRow> for StatusInfo {
     fn from(j: &JobRow) -> Self {
         let base = format!("/jobs/{}", j.id);
+        // Rows are written by `execute` from validated inputs; an old row without the fields
+        // simply has no preset.
+        let preset: Option<crate::service::processes::JobInputs> =
+            serde_json::from_str(&j.inputs).ok();
+        let expected = preset
+            .as_ref()
+            .and_then(|i| Some((i.quality?, i.expected_seconds?)));
         let mut links = vec![
             Link::new(&base, "self", Some("application/json")),
             Link::new(
@@ -92,7 +106,14 @@ impl From<&JobRow> for StatusInfo {
             kind: "process".into(),
             job_id: j.id.clone(),
             status: j.status,
-            message: j.message.clone(),
+            message: j.message.clone().or_else(|| {
+                expected.map(|(q, secs)| {
+                    format!(
+                        "quality {}: expected about {secs:.2} s on the reference machine",
+                        q.as_str()
+                    )
+                })
+            }),
             progress: (j.progress.clamp(0.0, 1.0) * 100.0).round() as u8,
             stage: j.stage.clone(),
             priority: j.priority,
@@ -101,6 +122,8 @@ impl From<&JobRow> for StatusInfo {
             started: j.started_at.clone(),
             finished: j.finished_at.clone(),
             updated: j.updated_at.clone(),
+            quality: expected.map(|e| e.0),
+            expected_seconds: expected.map(|e| e.1),
             links,
         }
     }

@@ -19,6 +19,23 @@ use crate::service::problem::{Json, Problem};
 use crate::service::processes::{self, ProcessId};
 use crate::service::store::{Inserted, JobRow, NewJob};
 
+/// Colour channels of a stored image, from its header alone (1 where it cannot be read: the
+/// upload validated it, so that means a store problem the job itself will report).
+async fn image_channels(path: std::path::PathBuf) -> usize {
+    tokio::task::spawn_blocking(move || -> Option<usize> {
+        let reader = image::ImageReader::open(path)
+            .ok()?
+            .with_guessed_format()
+            .ok()?;
+        let decoder = image::ImageDecoder::color_type(&reader.into_decoder().ok()?);
+        Some(if decoder.has_color() { 3 } else { 1 })
+    })
+    .await
+    .ok()
+    .flatten()
+    .unwrap_or(1)
+}
+
 /// An OGC process list or description.
 #[derive(ToSchema)]
 #[schema(value_type = Object)]
@@ -94,7 +111,7 @@ pub async fn execute(
     Json(request): Json<ExecuteRequest>,
 ) -> Result<Response, Problem> {
     let process = process_or_404(&id)?;
-    let inputs = processes::parse_inputs(process, &request.inputs)?;
+    let mut inputs = processes::parse_inputs(process, &request.inputs)?;
     let stored_inputs = serde_json::to_string(&inputs).expect("inputs serialise");
     let subscriber = request
         .subscriber
@@ -114,23 +131,26 @@ pub async fn execute(
             return replay_or_conflict(first, key);
         }
     }
-    if state
-        .store
-        .capture(&station, &inputs.capture)
-        .await?
-        .is_none()
-    {
+    let Some(capture) = state.store.capture(&station, &inputs.capture).await? else {
         return Err(Problem::unprocessable(
             "unknown-capture",
             format!("no capture '{}'", inputs.capture),
         )
         .at("inputs", "capture"));
+    };
+    if let Some(quality) = inputs.quality {
+        let channels = image_channels(state.blobs.path(&capture.image_sha256)).await;
+        inputs.expected_seconds = Some(quality.preset().expected_seconds(
+            capture.width as usize,
+            capture.height as usize,
+            channels,
+        ));
     }
     let job = NewJob {
         id: uuid::Uuid::new_v4().to_string(),
         station,
         process: id.clone(),
-        inputs: stored_inputs,
+        inputs: serde_json::to_string(&inputs).expect("inputs serialise"),
         capture_id: inputs.capture.clone(),
         priority: request.priority,
         subscriber,
