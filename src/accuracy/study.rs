@@ -87,9 +87,17 @@ impl Config {
         self
     }
 
-    /// What is computed, without the group and label: configurations listed in two groups run once.
+    /// What is computed, without the group and label, and with default iterations spelt out:
+    /// configurations listed in two groups run once.
     fn key(&self) -> String {
-        format!("{:?} {:?} {}", self.psf, self.restore, self.lambda_factor)
+        let restore = self.restore.map(|mut r| {
+            r.iterations = Some(r.iterations.unwrap_or(match r.method {
+                Method::Tv => TvOptions::default().max_outer,
+                Method::Lr | Method::LrPixel => DEFAULT_LR_ITERATIONS,
+            }));
+            r
+        });
+        format!("{:?} {restore:?} {}", self.psf, self.lambda_factor)
     }
 }
 
@@ -505,6 +513,17 @@ mod tests {
             .map(|r| r.label.as_str())
             .collect();
         assert_eq!(front, ["fast", "better", "best", "better again"]);
+    }
+
+    #[test]
+    fn default_iterations_name_the_same_run() {
+        let tv = Config::new(Group::Table2, "a", Method::Tv, 15);
+        let six = Config::new(Group::Iterations, "b", Method::Tv, 15)
+            .iterations(TvOptions::default().max_outer);
+        assert_eq!(tv.key(), six.key());
+        assert_ne!(tv.key(), six.iterations(2).key());
+        let rl = Config::new(Group::Table2, "c", Method::Lr, 15);
+        assert_eq!(rl.key(), rl.clone().iterations(DEFAULT_LR_ITERATIONS).key());
     }
 
     #[test]
