@@ -1,15 +1,21 @@
 //! Linear operators the solvers work with: the one [`LinearOperator`] trait (apply and adjoint),
-//! the spatially-variant blur `H` of Eq. (15) with its adjoint Eq. (19) (`sv_conv`), the image
-//! gradient of the TV term (`gradient`), and the [`dot_test`] every operator is checked with.
+//! the spatially-variant blur `H` of Eq. (15) with its adjoint Eq. (19) over the PSF grid
+//! (`sv_conv`), `H` of Eq. (5) with every pixel's own PSF from the dwell points (`pixel_psf`),
+//! the [`Domain`] of the estimate both use, the image gradient of the TV term (`gradient`), and
+//! the [`dot_test`] every operator is checked with.
 
+pub mod domain;
 mod fft;
 pub mod gradient;
+pub mod pixel_psf;
 pub mod sv_conv;
 
+pub use domain::{Boundary, Domain};
 pub use fft::fast_len;
 pub(crate) use fft::{Fft2, Planner, Work};
 pub use gradient::Gradient;
-pub use sv_conv::{Boundary, SvConv};
+pub use pixel_psf::PixelPsf;
+pub use sv_conv::SvConv;
 
 use rand::{Rng, SeedableRng};
 

@@ -20,23 +20,10 @@
 
 use std::sync::Mutex;
 
+use super::{Boundary, Domain, Fft2, LinearOperator, Planner, Work};
+use crate::psf::PsfGrid;
 use rayon::prelude::*;
 use rustfft::num_complex::Complex32;
-use serde::{Deserialize, Serialize};
-
-use super::{Fft2, LinearOperator, Planner, Work};
-use crate::psf::PsfGrid;
-
-/// Where the unknown image lives relative to the observed frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Boundary {
-    /// `u` on the frame enlarged by the PSF radius (no ringing at the frame edge).
-    #[default]
-    Enlarged,
-    /// `u` on the frame, zero outside.
-    Frame,
-}
 
 /// One grid point's window.
 struct Window {
@@ -60,6 +47,7 @@ struct Window {
 
 /// `H` of Eq. (15) from a PSF grid, for a given [`Boundary`].
 pub struct SvConv {
+    domain: Domain,
     width: usize,
     height: usize,
     pad: usize,
@@ -135,12 +123,9 @@ impl SvConv {
     /// Builds the operator: plans every window's FFT and computes the grid PSFs' spectra.
     pub fn new(grid: &PsfGrid, boundary: Boundary) -> Self {
         let r = grid.radius();
-        let pad = match boundary {
-            Boundary::Enlarged => r,
-            Boundary::Frame => 0,
-        };
         let (width, height) = (grid.width, grid.height);
-        let (dw, dh) = (width + 2 * pad, height + 2 * pad);
+        let domain = Domain::new(width, height, boundary, r);
+        let (pad, (dw, dh)) = (domain.pad, domain.size());
         let k = grid.k;
         let mut planner = Planner::default();
         let mut windows = Vec::with_capacity(grid.gx() * grid.gy());
@@ -186,6 +171,7 @@ impl SvConv {
             .map(|w| vec![0.0f32; (w.ow * w.oh).max(w.sw * w.sh)])
             .collect();
         SvConv {
+            domain,
             width,
             height,
             pad,
@@ -196,9 +182,14 @@ impl SvConv {
         }
     }
 
+    /// The domain of the estimate `u` around the frame.
+    pub fn domain(&self) -> &Domain {
+        &self.domain
+    }
+
     /// Size of the domain (the estimate `u`): the frame grown by the boundary margin.
     pub fn domain_size(&self) -> (usize, usize) {
-        (self.dw, self.dh)
+        self.domain.size()
     }
 
     /// Margin between the domain and the frame on each side.
@@ -222,27 +213,14 @@ impl SvConv {
         spectra + buffers
     }
 
-    /// Crops a domain image to the frame.
+    /// Crops a domain image to the frame ([`Domain::crop`]).
     pub fn crop(&self, u: &[f32]) -> Vec<f32> {
-        let p = self.pad;
-        (0..self.height)
-            .flat_map(|y| u[(y + p) * self.dw + p..][..self.width].iter().copied())
-            .collect()
+        self.domain.crop(u)
     }
 
-    /// Extends a frame image onto the domain by repeating its edge pixels.
+    /// Extends a frame image onto the domain by repeating its edge pixels ([`Domain::extend`]).
     pub fn extend(&self, z: &[f32]) -> Vec<f32> {
-        let p = self.pad as isize;
-        let (w, h) = (self.width as isize, self.height as isize);
-        let mut u = Vec::with_capacity(self.dw * self.dh);
-        for y in 0..self.dh as isize {
-            let sy = (y - p).clamp(0, h - 1);
-            for x in 0..self.dw as isize {
-                let sx = (x - p).clamp(0, w - 1);
-                u.push(z[(sy * w + sx) as usize]);
-            }
-        }
-        u
+        self.domain.extend(z)
     }
 
     /// One window of Eq. (15): `h_i * (alpha_i u)` on the observed window, into `out`.
