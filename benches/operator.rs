@@ -1,9 +1,14 @@
 //! Criterion benchmarks of the SV blur operator H (Eq. 15) and its adjoint (Eq. 19) on a
 //! 512 x 512 frame with a 15 x 15 PSF grid, for 31 x 31 and 101 x 101 PSFs (issue 4 targets:
-//! 15 ms and 60 ms for H). Run: `cargo bench --bench operator`.
+//! 15 ms and 60 ms for H), and of H with every pixel's own PSF from the dwell points
+//! (`PixelPsf`, Eq. 5) on the 512 x 512 heavy-blur capture of the restoration benchmark.
+//! Run: `cargo bench --bench operator`.
+
+#[path = "../tests/restore_scene/mod.rs"]
+mod restore_scene;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use svdeblur::operator::{Boundary, LinearOperator, SvConv};
+use svdeblur::operator::{Boundary, LinearOperator, PixelPsf, SvConv};
 use svdeblur::psf::grid::grid_positions;
 use svdeblur::psf::PsfGrid;
 
@@ -42,5 +47,21 @@ fn bench_operator(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_operator);
+fn bench_pixel_psf(c: &mut Criterion) {
+    let s = restore_scene::scene(512, restore_scene::HEAVY_512, 0.005, 1);
+    let dwell = &s.measured.dwell;
+    let op = PixelPsf::new(dwell, 512, 512, Boundary::Enlarged);
+    let mut group = c.benchmark_group(format!("pixel_psf_512_heavy_{}dwell", dwell.len()));
+    group.sample_size(10);
+    let u: Vec<f32> = (0..op.domain_len())
+        .map(|i| (i % 97) as f32 / 97.0)
+        .collect();
+    let mut z = vec![0.0; op.range_len()];
+    group.bench_function("H", |b| b.iter(|| op.apply(&u, &mut z)));
+    let mut back = vec![0.0; op.domain_len()];
+    group.bench_function("Hadj", |b| b.iter(|| op.adjoint(&z, &mut back)));
+    group.finish();
+}
+
+criterion_group!(benches, bench_operator, bench_pixel_psf);
 criterion_main!(benches);

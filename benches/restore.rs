@@ -42,9 +42,10 @@ fn main() {
     let s = scene(512, HEAVY_512, 0.005, 1);
     let summary = s.measured.summary();
     println!(
-        "max blur extent {:.1} px, kernels {k} x {k}, PSF memory {:.1} MB",
+        "max blur extent {:.1} px, kernels {k} x {k}, PSF memory {:.1} MB, {} dwell points",
         summary.max_extent_px,
         summary.memory_bytes as f64 / 1e6,
+        s.measured.dwell.len(),
         k = summary.k
     );
     let blurred = interior_rmse(&s, &s.blurred.channels[0]);

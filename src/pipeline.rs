@@ -342,19 +342,15 @@ pub fn restore(
                 cancel,
             )?,
             Method::LrPixel => {
-                let mut sol = lucy::lucy_pixelwise(
-                    &stage.dwell,
+                let pixel = crate::operator::PixelPsf::new(&stage.dwell, w, h, options.boundary);
+                lucy::lucy(
+                    &pixel,
                     z,
-                    w,
-                    h,
-                    options.tile,
+                    pixel.domain().extend(z),
                     options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS),
                     &sub,
                     cancel,
-                )?;
-                // Onto the operator's domain, for the residual below.
-                sol.u = op.extend(&sol.u);
-                sol
+                )?
             }
         };
         restore::check_finite(&sol.u, "restoration")?;

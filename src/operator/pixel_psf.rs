@@ -132,24 +132,41 @@ impl PixelPsf {
     /// the padded-grid index of the top-left of the four pixels around `M_d p` and their
     /// bilinear weights times the dwell weight (the splat of
     /// [`rasterize`](crate::psf::rasterize)). The one place both directions take their weights
-    /// from, so they are exact transposes.
+    /// from, so they are exact transposes. Positions step along the row in 32.32 fixed point
+    /// (error below 1e-6 px over any row), which keeps the floor and fraction to integer
+    /// operations.
     #[inline(always)]
     fn row_taps(&self, sy: usize, p: &Point, mut f: impl FnMut(usize, usize, [f32; 4])) {
+        const ONE: f64 = (1u64 << FRACTION_BITS) as f64;
         let m = &p.map;
-        let (x0, y0) = (m.b * sy as f64 + m.c, m.e * sy as f64 + m.f);
+        // Non-negative by the margin.
+        let mut x = ((m.b * sy as f64 + m.c) * ONE).round() as i64;
+        let mut y = ((m.e * sy as f64 + m.f) * ONE).round() as i64;
+        let (step_x, step_y) = ((m.a * ONE).round() as i64, (m.d * ONE).round() as i64);
+        let pw = self.pw as i64;
         for sx in 0..self.dw {
-            let (x, y) = (x0 + m.a * sx as f64, y0 + m.d * sx as f64);
-            // Positive by the margin, so truncation is the floor.
-            let (ix, iy) = (x as usize, y as usize);
-            let (fx, fy) = ((x - ix as f64) as f32, (y - iy as f64) as f32);
+            let i = (y >> FRACTION_BITS) * pw + (x >> FRACTION_BITS);
+            let (fx, fy) = (fraction(x), fraction(y));
             let (wy0, wy1) = (p.weight * (1.0 - fy), p.weight * fy);
             f(
                 sx,
-                iy * self.pw + ix,
+                i as usize,
                 [wy0 * (1.0 - fx), wy0 * fx, wy1 * (1.0 - fx), wy1 * fx],
             );
+            x += step_x;
+            y += step_y;
         }
     }
+}
+
+/// Fractional bits of the fixed-point positions in [`PixelPsf::row_taps`].
+const FRACTION_BITS: u32 = 32;
+
+/// The fractional part of a fixed-point position, to the 24 bits an f32 holds (below 1).
+#[inline(always)]
+fn fraction(v: i64) -> f32 {
+    const BITS: u32 = FRACTION_BITS - 24;
+    ((v >> BITS) & 0xff_ffff) as f32 * (1.0 / (1u32 << 24) as f32)
 }
 
 impl LinearOperator for PixelPsf {
