@@ -276,7 +276,8 @@ struct RestoreArgs {
     /// Domain of the estimate: the frame enlarged by the PSF radius, or the frame itself.
     #[arg(long, value_enum, default_value_t = Boundary::Enlarged)]
     boundary: Boundary,
-    /// lr-pixel: pixels sharing one neighbourhood and PSF (1 = every pixel its own).
+    /// lr-pixel: 1 = every pixel its own PSF, exactly, over the whole frame; N > 1 = Fig. 11's
+    /// neighbourhoods, N x N pixels sharing one and the PSF of their centre.
     #[arg(long, default_value_t = pipeline::DEFAULT_LR_PIXEL_TILE)]
     tile: usize,
     /// Restored image; the input's depth unless --depth (f32 needs a .tif path).

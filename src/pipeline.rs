@@ -154,8 +154,11 @@ pub enum Method {
 
 /// Default Richardson-Lucy iterations (both variants).
 pub const DEFAULT_LR_ITERATIONS: usize = 30;
-/// Default pixel-wise RL block: pixels sharing one neighbourhood and PSF (1 = Fig. 11 exactly).
-pub const DEFAULT_LR_PIXEL_TILE: usize = 8;
+/// Default pixel-wise RL block. 1: every pixel its own PSF, Eq. (20) over the exact per-pixel
+/// operator of Eq. (5) ([`PixelPsf`](crate::operator::PixelPsf)) on the whole frame. N > 1:
+/// Fig. 11's scheme with N x N blocks sharing one neighbourhood deconvolution and the PSF of
+/// their centre ([`lucy_pixelwise`](crate::restore::lucy::lucy_pixelwise)).
+pub const DEFAULT_LR_PIXEL_TILE: usize = 1;
 
 /// How to restore.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -166,7 +169,8 @@ pub struct RestoreOptions {
     /// TV weight; default from the estimated noise level ([`lambda_from_noise`]).
     pub lambda: Option<f64>,
     pub boundary: crate::operator::Boundary,
-    /// Block size of pixel-wise RL.
+    /// Block size of pixel-wise RL ([`DEFAULT_LR_PIXEL_TILE`]: 1 is the exact per-pixel
+    /// operator, N > 1 Fig. 11's neighbourhoods of N x N blocks).
     pub tile: usize,
 }
 
@@ -341,16 +345,38 @@ pub fn restore(
                 &sub,
                 cancel,
             )?,
-            Method::LrPixel => {
+            Method::LrPixel if options.tile <= 1 => {
+                // Every pixel's own PSF, exactly: Eq. (20) over Eq. (5) from the dwell points.
                 let pixel = crate::operator::PixelPsf::new(&stage.dwell, w, h, options.boundary);
-                lucy::lucy(
+                let mut sol = lucy::lucy(
                     &pixel,
                     z,
                     pixel.domain().extend(z),
                     options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS),
                     &sub,
                     cancel,
-                )?
+                )?;
+                // Both domains come from the same PSF radius; re-extend should they not.
+                if pixel.domain() != op.domain() {
+                    sol.u = op.extend(&pixel.domain().crop(&sol.u));
+                }
+                sol
+            }
+            Method::LrPixel => {
+                // Fig. 11's neighbourhoods, one per block of `tile` x `tile` pixels.
+                let mut sol = lucy::lucy_pixelwise(
+                    &stage.dwell,
+                    z,
+                    w,
+                    h,
+                    options.tile,
+                    options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS),
+                    &sub,
+                    cancel,
+                )?;
+                // Onto the operator's domain, for the residual below.
+                sol.u = op.extend(&sol.u);
+                sol
             }
         };
         restore::check_finite(&sol.u, "restoration")?;

@@ -5,24 +5,27 @@
 mod restore_scene;
 
 use restore_scene::{interior_rmse, scene, Motion, Scene, HEAVY, MODERATE};
-use svdeblur::pipeline::{restore, Method, PsfStage, RestoreOptions};
+use svdeblur::pipeline::{restore, Method, PsfStage, RestoreOptions, DEFAULT_LR_PIXEL_TILE};
 use svdeblur::progress::{CancelFlag, NoProgress};
 
 const SIGMA: f64 = 0.005;
 
 fn ratio(s: &Scene, stage: &PsfStage, method: Method) -> f64 {
+    ratio_with(s, stage, method, DEFAULT_LR_PIXEL_TILE)
+}
+
+/// The ratio with pixel-wise RL over blocks of `tile` pixels (1: every pixel its own PSF).
+fn ratio_with(s: &Scene, stage: &PsfStage, method: Method, tile: usize) -> f64 {
     let options = RestoreOptions {
         method,
-        // Pixel-wise RL with 16 x 16 blocks keeps the test short; the benchmark runs the
-        // default blocks.
-        tile: 16,
+        tile,
         ..RestoreOptions::default()
     };
     let r = restore(&s.blurred, stage, &options, &NoProgress, &CancelFlag::new()).unwrap();
     assert!(r.image.channels[0].iter().all(|v| v.is_finite()));
     let q = interior_rmse(s, &r.image.channels[0]) / interior_rmse(s, &s.blurred.channels[0]);
     eprintln!(
-        "{method:?}: ratio {q:.4}, max extent {:.1} px, {} iterations, {} operator pairs",
+        "{method:?} (tile {tile}): ratio {q:.4}, max extent {:.1} px, {} iterations, {} operator pairs",
         stage.summary().max_extent_px,
         r.report.iterations,
         r.report.operator_pairs
@@ -64,8 +67,11 @@ fn grid_lucy_meets_bound() {
 #[test]
 fn pixelwise_lucy_meets_bound() {
     let s = checked_scene(HEAVY, 40.0..=55.0);
-    let q = ratio(&s, &s.measured, Method::LrPixel);
-    assert!(q <= 0.50, "{q}");
+    // Every pixel's own PSF (the default), and Fig. 11's neighbourhoods of 16 x 16 blocks.
+    let exact = ratio(&s, &s.measured, Method::LrPixel);
+    assert!(exact <= 0.50, "{exact}");
+    let blocks = ratio_with(&s, &s.measured, Method::LrPixel, 16);
+    assert!(blocks <= 0.50, "{blocks}");
 }
 
 #[test]
@@ -87,10 +93,16 @@ fn rgb_progress_and_cancellation() {
         channels: vec![z.clone(), z.iter().map(|v| 0.5 * v).collect(), z.clone()],
         ..s.blurred.clone()
     };
-    for method in [Method::Tv, Method::Lr, Method::LrPixel] {
+    // Pixel-wise RL both ways: every pixel's own PSF, and 16 x 16 blocks.
+    for (method, tile) in [
+        (Method::Tv, 1),
+        (Method::Lr, 1),
+        (Method::LrPixel, 1),
+        (Method::LrPixel, 16),
+    ] {
         let options = RestoreOptions {
             method,
-            tile: 16,
+            tile,
             ..RestoreOptions::default()
         };
         let progress = Record(Mutex::new(Vec::new()));

@@ -1,11 +1,13 @@
 //! Richardson-Lucy, Eq. (20): `u_{i+1} = u_i H*(z / H u_i) / H* 1`. The division by `H* 1`
 //! (1 wherever a source pixel's PSF lies inside the frame, since PSFs sum to 1) keeps the
 //! margin of the enlarged domain consistent. Two ways, as in section 7:
-//! - [`lucy`] over any operator, in practice the bilinear grid (Eq. 15, 19);
+//! - [`lucy`] over any operator: the bilinear grid (Eq. 15, 19), or every pixel's own PSF
+//!   exactly ([`PixelPsf`](crate::operator::PixelPsf), Eq. 5 from the dwell points), which is
+//!   what pixel-by-pixel RL runs by default;
 //! - [`lucy_pixelwise`], Fig. 11: a pixel's own PSF rasterised from the motion, a neighbourhood
 //!   deconvolved space-invariantly with it, the centre kept. `tile` pixels share one
-//!   neighbourhood and the PSF of their centre (`tile = 1` is Fig. 11 exactly; larger tiles
-//!   trade PSF resolution for time).
+//!   neighbourhood and the PSF of their centre (`tile = 1` is Fig. 11 exactly, at one
+//!   neighbourhood deconvolution per pixel; larger tiles trade PSF resolution for time).
 //!
 //! Safe everywhere: the data are clamped to be non-negative, a ratio whose denominator is not
 //! positive leaves the pixel unchanged, as do margin pixels that hardly reach the frame, and
