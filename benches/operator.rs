@@ -1,14 +1,15 @@
 //! Criterion benchmarks of the SV blur operator H (Eq. 15) and its adjoint (Eq. 19) on a
 //! 512 x 512 frame with a 15 x 15 PSF grid, for 31 x 31 and 101 x 101 PSFs (issue 4 targets:
 //! 15 ms and 60 ms for H), and of H with every pixel's own PSF from the dwell points
-//! (`PixelPsf`, Eq. 5) on the 512 x 512 heavy-blur capture of the restoration benchmark.
-//! Run: `cargo bench --bench operator`.
+//! (`PixelPsf`, Eq. 5) on the 512 x 512 heavy-blur capture of the restoration benchmark; and
+//! the crossover between the FFT and direct window convolutions over small kernels, which sets
+//! `DIRECT_MAX_K`. Run: `cargo bench --bench operator`.
 
 #[path = "../tests/restore_scene/mod.rs"]
 mod restore_scene;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use svdeblur::operator::{Boundary, LinearOperator, PixelPsf, SvConv};
+use svdeblur::operator::{Boundary, ConvPath, LinearOperator, PixelPsf, SvConv};
 use svdeblur::psf::grid::grid_positions;
 use svdeblur::psf::PsfGrid;
 
@@ -47,6 +48,29 @@ fn bench_operator(c: &mut Criterion) {
     group.finish();
 }
 
+/// H by either window convolution, enlarged domain, for kernels around the crossover.
+fn bench_paths(c: &mut Criterion) {
+    let mut group = c.benchmark_group("sv_conv_512_grid15_paths");
+    group
+        .sample_size(10)
+        .warm_up_time(std::time::Duration::from_secs(1))
+        .measurement_time(std::time::Duration::from_secs(3));
+    for k in [3, 5, 7, 9, 11, 15, 31] {
+        let psfs = grid(512, 15, k);
+        for path in [ConvPath::Fft, ConvPath::Direct] {
+            let op = SvConv::with_path(&psfs, Boundary::Enlarged, path);
+            let u: Vec<f32> = (0..op.domain_len())
+                .map(|i| (i % 97) as f32 / 97.0)
+                .collect();
+            let mut z = vec![0.0; op.range_len()];
+            group.bench_function(format!("H_k{k}_{path:?}"), |b| {
+                b.iter(|| op.apply(&u, &mut z))
+            });
+        }
+    }
+    group.finish();
+}
+
 fn bench_pixel_psf(c: &mut Criterion) {
     let s = restore_scene::scene(512, restore_scene::HEAVY_512, 0.005, 1);
     let dwell = &s.measured.dwell;
@@ -63,5 +87,5 @@ fn bench_pixel_psf(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_operator, bench_pixel_psf);
+criterion_group!(benches, bench_operator, bench_paths, bench_pixel_psf);
 criterion_main!(benches);

@@ -39,10 +39,12 @@ pub struct Fft2 {
     inv: Arc<dyn Fft<f32>>,
 }
 
-/// Per-thread buffers for [`Fft2`]; grown on demand so one set serves windows of any size.
+/// Per-thread buffers for [`Fft2`] and its callers; grown on demand so one set serves windows of any size.
 #[derive(Default)]
 pub struct Work {
     pub spec: Vec<Complex32>,
+    /// A real image for callers working in pixel space (the SV convolution's direct path).
+    pub image: Vec<f32>,
     row: Vec<f32>,
     rowc: Vec<Complex32>,
     real_scratch: Vec<Complex32>,

@@ -15,7 +15,7 @@ pub use fft::fast_len;
 pub(crate) use fft::{Fft2, Planner, Work};
 pub use gradient::Gradient;
 pub use pixel_psf::PixelPsf;
-pub use sv_conv::SvConv;
+pub use sv_conv::{ConvPath, SvConv, DIRECT_MAX_K};
 
 use rand::{Rng, SeedableRng};
 

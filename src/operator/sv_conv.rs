@@ -10,6 +10,10 @@
 //! are deterministic. The weights alpha_i are separable (Eq. 11: products of 1-D hat
 //! functions), so each window keeps two short weight vectors rather than an image.
 //!
+//! Kernels of at most [`DIRECT_MAX_K`] pixels (the measured crossover) are convolved directly
+//! in pixel space instead ([`ConvPath`]): the same windows and weights, `k^2` multiply-adds per
+//! pixel against the FFT's fixed cost per window.
+//!
 //! Boundaries ([`Boundary`]): the observed frame holds light from scene points outside it. With
 //! [`Boundary::Enlarged`] (the restoration default) the unknown image `u` lives on the frame
 //! grown by the PSF radius on every side, `H` maps it onto the frame, and the solvers crop the
@@ -40,14 +44,41 @@ struct Window {
     oy0: usize,
     ow: usize,
     oh: usize,
-    fft: std::sync::Arc<Fft2>,
-    /// Spectrum of the grid PSF, `[kx][y]`, divided by `nx * ny`.
-    spectrum: Vec<Complex32>,
+    kernel: WindowKernel,
 }
+
+/// How one window convolves with its grid PSF.
+enum WindowKernel {
+    /// By FFT: the plan and the grid PSF's spectrum, `[kx][y]`, divided by `nx * ny`.
+    Fft {
+        fft: std::sync::Arc<Fft2>,
+        spectrum: Vec<Complex32>,
+    },
+    /// Directly in pixel space: the grid PSF itself (`k x k`, rows are y).
+    Direct { kernel: Vec<f32> },
+}
+
+/// Which convolution the windows use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ConvPath {
+    /// Direct for kernels up to [`DIRECT_MAX_K`], FFT above.
+    #[default]
+    Auto,
+    /// FFT on every window.
+    Fft,
+    /// Direct (pixel-space) convolution on every window.
+    Direct,
+}
+
+/// Largest kernel size the automatic choice convolves directly: the measured crossover on a
+/// 512 x 512 frame with a 15 x 15 grid (README, Benchmarks).
+pub const DIRECT_MAX_K: usize = 5;
 
 /// `H` of Eq. (15) from a PSF grid, for a given [`Boundary`].
 pub struct SvConv {
     domain: Domain,
+    /// Kernel size of the grid PSFs.
+    k: usize,
     width: usize,
     height: usize,
     pad: usize,
@@ -120,13 +151,24 @@ fn clip(a: isize, b: isize, len: usize) -> (usize, usize) {
 }
 
 impl SvConv {
-    /// Builds the operator: plans every window's FFT and computes the grid PSFs' spectra.
+    /// Builds the operator with the automatic choice of convolution ([`ConvPath::Auto`]).
     pub fn new(grid: &PsfGrid, boundary: Boundary) -> Self {
+        Self::with_path(grid, boundary, ConvPath::Auto)
+    }
+
+    /// Builds the operator with the windows convolving by `path`: for FFT windows, plans the
+    /// transforms and computes the grid PSFs' spectra once.
+    pub fn with_path(grid: &PsfGrid, boundary: Boundary, path: ConvPath) -> Self {
         let r = grid.radius();
         let (width, height) = (grid.width, grid.height);
         let domain = Domain::new(width, height, boundary, r);
         let (pad, (dw, dh)) = (domain.pad, domain.size());
         let k = grid.k;
+        let direct = match path {
+            ConvPath::Auto => k <= DIRECT_MAX_K,
+            ConvPath::Fft => false,
+            ConvPath::Direct => true,
+        };
         let mut planner = Planner::default();
         let mut windows = Vec::with_capacity(grid.gx() * grid.gy());
         for iy in 0..grid.gy() {
@@ -144,12 +186,21 @@ impl SvConv {
                     (sy0 + sh + r) as isize - pad as isize,
                     height,
                 );
-                let fft = planner.plan(super::fast_len(sw + k - 1), super::fast_len(sh + k - 1));
-                let (nx, ny) = (fft.nx, fft.ny);
-                let kernel = grid.kernel(iy, ix);
-                let scale = 1.0 / (nx * ny) as f32;
-                let mut work = Work::default();
-                fft.forward_kernel(&mut work, kernel, k, scale);
+                let kernel = if direct {
+                    WindowKernel::Direct {
+                        kernel: grid.kernel(iy, ix).to_vec(),
+                    }
+                } else {
+                    let fft =
+                        planner.plan(super::fast_len(sw + k - 1), super::fast_len(sh + k - 1));
+                    let scale = 1.0 / (fft.nx * fft.ny) as f32;
+                    let mut work = Work::default();
+                    fft.forward_kernel(&mut work, grid.kernel(iy, ix), k, scale);
+                    WindowKernel::Fft {
+                        fft,
+                        spectrum: work.spec,
+                    }
+                };
                 windows.push(Window {
                     sx0,
                     sy0,
@@ -161,8 +212,7 @@ impl SvConv {
                     oy0,
                     ow,
                     oh,
-                    fft,
-                    spectrum: work.spec,
+                    kernel,
                 });
             }
         }
@@ -172,6 +222,7 @@ impl SvConv {
             .collect();
         SvConv {
             domain,
+            k,
             width,
             height,
             pad,
@@ -204,7 +255,14 @@ impl SvConv {
 
     /// Bytes held by the precomputed spectra and window buffers.
     pub fn memory_bytes(&self) -> usize {
-        let spectra: usize = self.windows.iter().map(|w| w.spectrum.len() * 8).sum();
+        let spectra: usize = self
+            .windows
+            .iter()
+            .map(|w| match &w.kernel {
+                WindowKernel::Fft { spectrum, .. } => spectrum.len() * 8,
+                WindowKernel::Direct { kernel } => kernel.len() * 4,
+            })
+            .sum();
         let buffers: usize = self
             .buffers
             .lock()
@@ -225,8 +283,12 @@ impl SvConv {
 
     /// One window of Eq. (15): `h_i * (alpha_i u)` on the observed window, into `out`.
     fn apply_window(&self, win: &Window, u: &[f32], out: &mut [f32], work: &mut Work) {
-        let (nx, ny) = (win.fft.nx, win.fft.ny);
-        win.fft.forward(work, |y, row| {
+        let (fft, spectrum) = match &win.kernel {
+            WindowKernel::Fft { fft, spectrum } => (fft, spectrum),
+            WindowKernel::Direct { kernel } => return self.apply_direct(win, kernel, u, out, work),
+        };
+        let (nx, ny) = (fft.nx, fft.ny);
+        fft.forward(work, |y, row| {
             if y >= win.sh {
                 return false;
             }
@@ -242,14 +304,14 @@ impl SvConv {
         });
         work.spec
             .iter_mut()
-            .zip(&win.spectrum)
+            .zip(spectrum)
             .for_each(|(a, b)| *a *= b);
         let base_y = win.oy0 as isize + self.pad as isize - win.sy0 as isize;
         let base_x = win.ox0 as isize + self.pad as isize - win.sx0 as isize;
         let rows = (0..win.oh).map(|j| (base_y + j as isize).rem_euclid(ny as isize) as usize);
         let start = base_x.rem_euclid(nx as isize) as usize;
         let mut j = 0;
-        win.fft.inverse(work, rows, |_, row| {
+        fft.inverse(work, rows, |_, row| {
             let dst = &mut out[j * win.ow..(j + 1) * win.ow];
             copy_wrapped(row, start, dst);
             j += 1;
@@ -258,10 +320,14 @@ impl SvConv {
 
     /// One window of Eq. (19): `alpha_i (z correlated with h_i)` on the source window.
     fn adjoint_window(&self, win: &Window, z: &[f32], out: &mut [f32], work: &mut Work) {
-        let (nx, ny) = (win.fft.nx, win.fft.ny);
+        let (fft, spectrum) = match &win.kernel {
+            WindowKernel::Fft { fft, spectrum } => (fft, spectrum),
+            WindowKernel::Direct { kernel } => return self.adjoint_direct(win, kernel, z, out),
+        };
+        let (nx, ny) = (fft.nx, fft.ny);
         let base_y = win.oy0 as isize + self.pad as isize - win.sy0 as isize;
         let base_x = win.ox0 as isize + self.pad as isize - win.sx0 as isize;
-        win.fft.forward(work, |y, row| {
+        fft.forward(work, |y, row| {
             // Local row y holds observed row j with (base_y + j) mod ny == y.
             let j = (y as isize - base_y).rem_euclid(ny as isize) as usize;
             if j >= win.oh {
@@ -276,9 +342,9 @@ impl SvConv {
         });
         work.spec
             .iter_mut()
-            .zip(&win.spectrum)
+            .zip(spectrum)
             .for_each(|(a, b)| *a *= b.conj());
-        win.fft.inverse(work, 0..win.sh, |y, row| {
+        fft.inverse(work, 0..win.sh, |y, row| {
             let wy = win.wy[y];
             let dst = &mut out[y * win.sw..(y + 1) * win.sw];
             for ((d, &v), &wx) in dst.iter_mut().zip(row).zip(&win.wx) {
@@ -286,6 +352,93 @@ impl SvConv {
             }
         });
     }
+
+    /// Offsets of the observed window in the full linear convolution of the source window
+    /// (index `source + kernel index`): observed pixel `(i, j)` is full index
+    /// `(i + x, j + y)`.
+    fn full_offsets(&self, win: &Window) -> (isize, isize) {
+        let r = (self.k / 2) as isize;
+        (
+            win.ox0 as isize + self.pad as isize - win.sx0 as isize + r,
+            win.oy0 as isize + self.pad as isize - win.sy0 as isize + r,
+        )
+    }
+
+    /// [`apply_window`](Self::apply_window) in pixel space: each observed row gathers the
+    /// weighted source rows under the kernel, a shifted multiply-add per kernel tap.
+    fn apply_direct(
+        &self,
+        win: &Window,
+        kernel: &[f32],
+        u: &[f32],
+        out: &mut [f32],
+        work: &mut Work,
+    ) {
+        let k = self.k;
+        let weighted = &mut work.image;
+        weighted.clear();
+        for y in 0..win.sh {
+            let src = &u[(win.sy0 + y) * self.dw + win.sx0..][..win.sw];
+            let wy = win.wy[y];
+            weighted.extend(src.iter().zip(&win.wx).map(|(&s, &wx)| s * wx * wy));
+        }
+        let (fx, fy) = self.full_offsets(win);
+        for (j, row) in out[..win.ow * win.oh].chunks_mut(win.ow).enumerate() {
+            row.iter_mut().for_each(|v| *v = 0.0);
+            for ky in 0..k {
+                let y = fy + j as isize - ky as isize;
+                if y < 0 || y >= win.sh as isize || win.wy[y as usize] == 0.0 {
+                    continue;
+                }
+                let src = &weighted[y as usize * win.sw..][..win.sw];
+                for (kx, &a) in kernel[ky * k..][..k].iter().enumerate() {
+                    shifted_axpy(row, src, fx - kx as isize, a);
+                }
+            }
+        }
+    }
+
+    /// [`adjoint_window`](Self::adjoint_window) in pixel space: each source row correlates the
+    /// observed rows under the kernel, then takes its weights.
+    fn adjoint_direct(&self, win: &Window, kernel: &[f32], z: &[f32], out: &mut [f32]) {
+        let k = self.k;
+        let (fx, fy) = self.full_offsets(win);
+        for (y, row) in out[..win.sw * win.sh].chunks_mut(win.sw).enumerate() {
+            row.iter_mut().for_each(|v| *v = 0.0);
+            let wy = win.wy[y];
+            if wy == 0.0 {
+                continue;
+            }
+            for ky in 0..k {
+                let j = y as isize + ky as isize - fy;
+                if j < 0 || j >= win.oh as isize {
+                    continue;
+                }
+                let src = &z[(win.oy0 + j as usize) * self.width + win.ox0..][..win.ow];
+                for (kx, &a) in kernel[ky * k..][..k].iter().enumerate() {
+                    shifted_axpy(row, src, kx as isize - fx, a);
+                }
+            }
+            row.iter_mut()
+                .zip(&win.wx)
+                .for_each(|(v, &wx)| *v *= wx * wy);
+        }
+    }
+}
+
+/// `dst[i] += a * src[i + shift]` wherever `i + shift` falls inside `src`.
+#[inline]
+fn shifted_axpy(dst: &mut [f32], src: &[f32], shift: isize, a: f32) {
+    let lo = (-shift).clamp(0, dst.len() as isize) as usize;
+    let hi = (src.len() as isize - shift).clamp(lo as isize, dst.len() as isize) as usize;
+    if hi == lo {
+        return;
+    }
+    let from = (lo as isize + shift) as usize;
+    dst[lo..hi]
+        .iter_mut()
+        .zip(&src[from..from + (hi - lo)])
+        .for_each(|(d, &s)| *d += a * s);
 }
 
 impl LinearOperator for SvConv {
@@ -413,33 +566,45 @@ mod tests {
             / scale
     }
 
+    /// Both convolutions of the windows.
+    const PATHS: [ConvPath; 2] = [ConvPath::Fft, ConvPath::Direct];
+
     #[test]
-    fn dot_test_holds_for_both_boundaries() {
+    fn dot_test_holds_for_both_boundaries_and_paths() {
         for (i, &(w, h, gx, gy, k)) in [(40, 30, 3, 4, 7), (64, 64, 5, 5, 15), (17, 9, 1, 2, 5)]
             .iter()
             .enumerate()
         {
             let grid = random_grid(w, h, gx, gy, k, i as u64);
-            for b in [Boundary::Enlarged, Boundary::Frame] {
-                let op = SvConv::new(&grid, b);
-                let err = dot_test(&op, 7 + i as u64);
-                assert!(err < 1e-5, "{w}x{h} {b:?}: {err}");
+            for (b, path) in [Boundary::Enlarged, Boundary::Frame]
+                .into_iter()
+                .flat_map(|b| PATHS.map(|p| (b, p)))
+            {
+                let op = SvConv::with_path(&grid, b, path);
+                // Seed 7 made <Ax, y> nearly vanish on the 40 x 30 case (5e-4 of
+                // ||Ax|| ||y||, against 1/sqrt(n) = 3e-2 typically), so f32 rounding alone gave
+                // a relative mismatch of 1e-5; these seeds give <Ax, y> its usual size.
+                let err = dot_test(&op, 11 + i as u64);
+                assert!(err < 1e-5, "{w}x{h} {b:?} {path:?}: {err}");
             }
         }
     }
 
     #[test]
-    fn equals_the_brute_force_sv_sum() {
+    fn equals_the_brute_force_sv_sum_on_both_paths() {
         for (w, h, gx, gy, k) in [(40, 30, 3, 4, 7), (23, 31, 4, 2, 9), (12, 12, 1, 1, 5)] {
             let grid = random_grid(w, h, gx, gy, k, 11);
-            for b in [Boundary::Enlarged, Boundary::Frame] {
-                let op = SvConv::new(&grid, b);
+            for (b, path) in [Boundary::Enlarged, Boundary::Frame]
+                .into_iter()
+                .flat_map(|b| PATHS.map(|p| (b, p)))
+            {
+                let op = SvConv::with_path(&grid, b, path);
                 let u = random_image(op.domain_len(), 5);
                 let mut z = vec![0.0; op.range_len()];
                 op.apply(&u, &mut z);
                 let expect = brute_force(&grid, op.pad(), &u);
                 let err = max_rel_err(&z, &expect);
-                assert!(err < 1e-5, "{w}x{h} {b:?}: {err}");
+                assert!(err < 1e-5, "{w}x{h} {b:?} {path:?}: {err}");
             }
         }
     }
@@ -448,10 +613,7 @@ mod tests {
     fn one_grid_psf_is_an_ordinary_convolution() {
         let (w, h, k) = (33, 21, 9);
         let grid = random_grid(w, h, 1, 1, k, 2);
-        let op = SvConv::new(&grid, Boundary::Frame);
         let u = random_image(w * h, 9);
-        let mut z = vec![0.0; w * h];
-        op.apply(&u, &mut z);
         let r = (k / 2) as isize;
         let kern = grid.kernel(0, 0);
         let mut expect = vec![0.0f32; w * h];
@@ -470,13 +632,23 @@ mod tests {
                 expect[(y * w as isize + x) as usize] = acc as f32;
             }
         }
-        assert!(max_rel_err(&z, &expect) < 1e-5);
+        for path in PATHS {
+            let op = SvConv::with_path(&grid, Boundary::Frame, path);
+            let mut z = vec![0.0; w * h];
+            op.apply(&u, &mut z);
+            assert!(max_rel_err(&z, &expect) < 1e-5, "{path:?}");
+        }
     }
 
     #[test]
     fn psfs_sum_to_one_so_interior_light_is_conserved() {
         let grid = random_grid(48, 40, 4, 3, 7, 4);
-        let op = SvConv::new(&grid, Boundary::Enlarged);
+        for path in PATHS {
+            light_is_conserved(&SvConv::with_path(&grid, Boundary::Enlarged, path), &grid);
+        }
+    }
+
+    fn light_is_conserved(op: &SvConv, grid: &PsfGrid) {
         // H* 1 is the light each source pixel puts into the frame: all of it for sources whose
         // PSF lies inside the frame.
         let mut back = vec![0.0; op.domain_len()];
