@@ -8,7 +8,10 @@
 #[path = "../tests/restore_scene/mod.rs"]
 mod restore_scene;
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use std::time::Duration;
+
+use criterion::measurement::WallTime;
+use criterion::{criterion_group, criterion_main, BenchmarkGroup, Criterion};
 use svdeblur::operator::{Boundary, ConvPath, LinearOperator, PixelPsf, SvConv};
 use svdeblur::psf::grid::grid_positions;
 use svdeblur::psf::PsfGrid;
@@ -25,6 +28,26 @@ fn grid(size: usize, g: usize, k: usize) -> PsfGrid {
     }
 }
 
+/// Benchmarks `H` as `{name}H` and, with `adjoint`, `H*` as `{name}Hadj`.
+fn bench_op(
+    group: &mut BenchmarkGroup<'_, WallTime>,
+    name: &str,
+    op: &dyn LinearOperator,
+    adjoint: bool,
+) {
+    let u: Vec<f32> = (0..op.domain_len())
+        .map(|i| (i % 97) as f32 / 97.0)
+        .collect();
+    let mut z = vec![0.0; op.range_len()];
+    group.bench_function(format!("{name}H"), |b| b.iter(|| op.apply(&u, &mut z)));
+    if adjoint {
+        let mut back = vec![0.0; op.domain_len()];
+        group.bench_function(format!("{name}Hadj"), |b| {
+            b.iter(|| op.adjoint(&z, &mut back))
+        });
+    }
+}
+
 fn bench_operator(c: &mut Criterion) {
     let mut group = c.benchmark_group("sv_conv_512_grid15");
     group.sample_size(20);
@@ -32,17 +55,7 @@ fn bench_operator(c: &mut Criterion) {
         let psfs = grid(512, 15, k);
         for boundary in [Boundary::Frame, Boundary::Enlarged] {
             let op = SvConv::new(&psfs, boundary);
-            let u: Vec<f32> = (0..op.domain_len())
-                .map(|i| (i % 97) as f32 / 97.0)
-                .collect();
-            let mut z = vec![0.0; op.range_len()];
-            group.bench_function(format!("H_k{k}_{boundary:?}"), |b| {
-                b.iter(|| op.apply(&u, &mut z))
-            });
-            let mut back = vec![0.0; op.domain_len()];
-            group.bench_function(format!("Hadj_k{k}_{boundary:?}"), |b| {
-                b.iter(|| op.adjoint(&z, &mut back))
-            });
+            bench_op(&mut group, &format!("k{k}_{boundary:?}_"), &op, true);
         }
     }
     group.finish();
@@ -53,19 +66,13 @@ fn bench_paths(c: &mut Criterion) {
     let mut group = c.benchmark_group("sv_conv_512_grid15_paths");
     group
         .sample_size(10)
-        .warm_up_time(std::time::Duration::from_secs(1))
-        .measurement_time(std::time::Duration::from_secs(3));
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(Duration::from_secs(3));
     for k in [3, 5, 7, 9, 11, 15, 31] {
         let psfs = grid(512, 15, k);
         for path in [ConvPath::Fft, ConvPath::Direct] {
             let op = SvConv::with_path(&psfs, Boundary::Enlarged, path);
-            let u: Vec<f32> = (0..op.domain_len())
-                .map(|i| (i % 97) as f32 / 97.0)
-                .collect();
-            let mut z = vec![0.0; op.range_len()];
-            group.bench_function(format!("H_k{k}_{path:?}"), |b| {
-                b.iter(|| op.apply(&u, &mut z))
-            });
+            bench_op(&mut group, &format!("k{k}_{path:?}_"), &op, false);
         }
     }
     group.finish();
@@ -77,13 +84,7 @@ fn bench_pixel_psf(c: &mut Criterion) {
     let op = PixelPsf::new(dwell, 512, 512, Boundary::Enlarged);
     let mut group = c.benchmark_group(format!("pixel_psf_512_heavy_{}dwell", dwell.len()));
     group.sample_size(10);
-    let u: Vec<f32> = (0..op.domain_len())
-        .map(|i| (i % 97) as f32 / 97.0)
-        .collect();
-    let mut z = vec![0.0; op.range_len()];
-    group.bench_function("H", |b| b.iter(|| op.apply(&u, &mut z)));
-    let mut back = vec![0.0; op.domain_len()];
-    group.bench_function("Hadj", |b| b.iter(|| op.adjoint(&z, &mut back)));
+    bench_op(&mut group, "", &op, true);
     group.finish();
 }
 

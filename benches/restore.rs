@@ -1,9 +1,9 @@
 //! Whole-restoration benchmark (issue 4): a 512 x 512 capture with blur extents up to about
 //! 55 px (exact warp-and-integrate blur, noise 0.005, PSFs from the simulated PSD stream),
-//! restored by TV, grid RL (30 iterations) and pixel-wise RL; prints median wall times, the
-//! quality ratio, peak memory (VmHWM), and how an operator pair and its memory grow for 1, 4
-//! and 16 MP frames. Run: `cargo bench --bench restore` (add `-- --skip-pixel` to skip the
-//! slow pixel-wise RL).
+//! restored by TV, grid RL (30 iterations) and pixel-wise RL (every pixel's own PSF, and Fig.
+//! 11's neighbourhoods of 8 x 8 blocks); prints median wall times, the quality ratio, peak
+//! memory (VmHWM), and how an operator pair and its memory grow for 1, 4 and 16 MP frames.
+//! Run: `cargo bench --bench restore` (add `-- --skip-pixel` to skip pixel-wise RL).
 
 #[path = "../tests/restore_scene/mod.rs"]
 mod restore_scene;
@@ -49,13 +49,15 @@ fn main() {
         k = summary.k
     );
     let blurred = interior_rmse(&s, &s.blurred.channels[0]);
-    let mut methods = vec![(Method::Tv, 3), (Method::Lr, 3)];
+    // (method, tile, runs)
+    let mut methods = vec![(Method::Tv, 1, 3), (Method::Lr, 1, 3)];
     if !skip_pixel {
-        methods.push((Method::LrPixel, 1));
+        methods.extend([(Method::LrPixel, 1, 3), (Method::LrPixel, 8, 1)]);
     }
-    for (method, runs) in methods {
+    for (method, tile, runs) in methods {
         let options = RestoreOptions {
             method,
+            tile,
             ..RestoreOptions::default()
         };
         let mut times = Vec::new();
@@ -75,7 +77,7 @@ fn main() {
         }
         let r = last.expect("at least one run");
         println!(
-            "{method:?}: median {:.2} s over {runs}, ratio {:.3}, iterations {}, operator pairs {}, \
+            "{method:?} (tile {tile}): median {:.2} s over {runs}, ratio {:.3}, iterations {}, operator pairs {}, \
              peak RSS so far {:.0} MB",
             median(times),
             interior_rmse(&s, &r.image.channels[0]) / blurred,
