@@ -28,7 +28,7 @@ fn grid(size: usize, g: usize, k: usize) -> PsfGrid {
     }
 }
 
-/// Benchmarks `H` as `{name}H` and, with `adjoint`, `H*` as `{name}Hadj`.
+/// Benchmarks `H` as `H_{name}` and, with `adjoint`, `H*` as `Hadj_{name}`.
 fn bench_op(
     group: &mut BenchmarkGroup<'_, WallTime>,
     name: &str,
@@ -39,10 +39,10 @@ fn bench_op(
         .map(|i| (i % 97) as f32 / 97.0)
         .collect();
     let mut z = vec![0.0; op.range_len()];
-    group.bench_function(format!("{name}H"), |b| b.iter(|| op.apply(&u, &mut z)));
+    group.bench_function(format!("H_{name}"), |b| b.iter(|| op.apply(&u, &mut z)));
     if adjoint {
         let mut back = vec![0.0; op.domain_len()];
-        group.bench_function(format!("{name}Hadj"), |b| {
+        group.bench_function(format!("Hadj_{name}"), |b| {
             b.iter(|| op.adjoint(&z, &mut back))
         });
     }
@@ -55,7 +55,7 @@ fn bench_operator(c: &mut Criterion) {
         let psfs = grid(512, 15, k);
         for boundary in [Boundary::Frame, Boundary::Enlarged] {
             let op = SvConv::new(&psfs, boundary);
-            bench_op(&mut group, &format!("k{k}_{boundary:?}_"), &op, true);
+            bench_op(&mut group, &format!("k{k}_{boundary:?}"), &op, true);
         }
     }
     group.finish();
@@ -72,7 +72,7 @@ fn bench_paths(c: &mut Criterion) {
         let psfs = grid(512, 15, k);
         for path in [ConvPath::Fft, ConvPath::Direct] {
             let op = SvConv::with_path(&psfs, Boundary::Enlarged, path);
-            bench_op(&mut group, &format!("k{k}_{path:?}_"), &op, false);
+            bench_op(&mut group, &format!("k{k}_{path:?}"), &op, false);
         }
     }
     group.finish();
@@ -84,7 +84,7 @@ fn bench_pixel_psf(c: &mut Criterion) {
     let op = PixelPsf::new(dwell, 512, 512, Boundary::Enlarged);
     let mut group = c.benchmark_group(format!("pixel_psf_512_heavy_{}dwell", dwell.len()));
     group.sample_size(10);
-    bench_op(&mut group, "", &op, true);
+    bench_op(&mut group, "Enlarged", &op, true);
     group.finish();
 }
 

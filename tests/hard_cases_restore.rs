@@ -397,11 +397,9 @@ fn case_11_frames_smaller_than_the_psf_odd_non_square_and_one_pixel_wide_restore
             );
             // The scene is in [0.2, 0.8]; the estimate stays within [0, 1].
             assert!(lo >= 0.0 && hi <= 1.0, "{w} x {h} {method:?}: [{lo}, {hi}]");
-            // The grid methods fit H u = z on the enlarged domain; lr-pixel's frame is
-            // extended by its edge pixels for the report, which need not explain z.
-            if method != Method::LrPixel {
-                assert!(r.report.final_residual < 0.1, "{w} x {h} {method:?}");
-            }
+            // Every method fits H u = z on the enlarged domain (lr-pixel with every pixel's
+            // own PSF; the report measures the residual with the grid's H).
+            assert!(r.report.final_residual < 0.1, "{w} x {h} {method:?}");
         }
     }
 }
