@@ -39,17 +39,6 @@ impl Domain {
         (self.width + 2 * self.pad, self.height + 2 * self.pad)
     }
 
-    /// Domain pixels.
-    pub fn len(&self) -> usize {
-        let (dw, dh) = self.size();
-        dw * dh
-    }
-
-    /// Whether the domain holds no pixel.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
     /// Crops a domain image to the frame.
     pub fn crop(&self, u: &[f32]) -> Vec<f32> {
         let (p, dw) = (self.pad, self.size().0);

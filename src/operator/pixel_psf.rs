@@ -113,21 +113,6 @@ impl PixelPsf {
         &self.domain
     }
 
-    /// Dwell points the operator sums over.
-    pub fn points(&self) -> usize {
-        self.points.len()
-    }
-
-    /// Bytes held by the scatter buffers and the dwell points.
-    pub fn memory_bytes(&self) -> usize {
-        let buffers: usize = self
-            .buffers
-            .lock()
-            .map(|b| b.iter().map(|v| v.len() * 4).sum())
-            .unwrap_or(0);
-        buffers + self.points.len() * std::mem::size_of::<Point>()
-    }
-
     /// Calls `f(sx, index, weights)` for every pixel of domain row `sy` and dwell point `p`:
     /// the padded-grid index of the top-left of the four pixels around `M_d p` and their
     /// bilinear weights times the dwell weight (the splat of
