@@ -11,6 +11,7 @@ mod restore_scene;
 use std::time::Instant;
 
 use restore_scene::{interior_rmse, scene, HEAVY_512};
+use svdeblur::operator::pixel_psf::DWELL_TOLERANCE_PX;
 use svdeblur::operator::{Boundary, LinearOperator, SvConv};
 use svdeblur::pipeline::{restore, Method, RestoreOptions};
 use svdeblur::progress::{CancelFlag, NoProgress};
@@ -42,10 +43,15 @@ fn main() {
     let s = scene(512, HEAVY_512, 0.005, 1);
     let summary = s.measured.summary();
     println!(
-        "max blur extent {:.1} px, kernels {k} x {k}, PSF memory {:.1} MB, {} dwell points",
+        "max blur extent {:.1} px, kernels {k} x {k}, PSF memory {:.1} MB, {} dwell points \
+         ({} at the {DWELL_TOLERANCE_PX} px of the per-pixel operator)",
         summary.max_extent_px,
         summary.memory_bytes as f64 / 1e6,
         s.measured.dwell.len(),
+        s.measured
+            .trajectory
+            .dwell_points(512.0, 512.0, DWELL_TOLERANCE_PX)
+            .len(),
         k = summary.k
     );
     let blurred = interior_rmse(&s, &s.blurred.channels[0]);

@@ -346,8 +346,13 @@ pub fn restore(
                 cancel,
             )?,
             Method::LrPixel if options.tile <= 1 => {
-                // Every pixel's own PSF, exactly: Eq. (20) over Eq. (5) from the dwell points.
-                let pixel = crate::operator::PixelPsf::new(&stage.dwell, w, h, options.boundary);
+                // Every pixel's own PSF, exactly: Eq. (20) over Eq. (5) from the dwell points,
+                // merged to the operator's coarser tolerance.
+                use crate::operator::pixel_psf::{PixelPsf, DWELL_TOLERANCE_PX};
+                let dwell = stage
+                    .trajectory
+                    .dwell_points(w as f64, h as f64, DWELL_TOLERANCE_PX);
+                let pixel = PixelPsf::new(&dwell, w, h, options.boundary);
                 let mut sol = lucy::lucy(
                     &pixel,
                     z,
