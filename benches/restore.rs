@@ -1,9 +1,9 @@
 //! Whole-restoration benchmark (issue 4): a 512 x 512 capture with blur extents up to about
 //! 55 px (exact warp-and-integrate blur, noise 0.005, PSFs from the simulated PSD stream),
-//! restored by TV, grid RL (30 iterations) and pixel-wise RL; prints median wall times, the
-//! quality ratio, peak memory (VmHWM), and how an operator pair and its memory grow for 1, 4
-//! and 16 MP frames. Run: `cargo bench --bench restore` (add `-- --skip-pixel` to skip the
-//! slow pixel-wise RL).
+//! restored by TV, grid RL (30 iterations) and pixel-wise RL (every pixel's own PSF, and Fig.
+//! 11's neighbourhoods of 8 x 8 blocks); prints median wall times, the quality ratio, peak
+//! memory (VmHWM), and how an operator pair and its memory grow for 1, 4 and 16 MP frames.
+//! Run: `cargo bench --bench restore` (add `-- --skip-pixel` to skip pixel-wise RL).
 
 #[path = "../tests/restore_scene/mod.rs"]
 mod restore_scene;
@@ -11,6 +11,7 @@ mod restore_scene;
 use std::time::Instant;
 
 use restore_scene::{interior_rmse, scene, HEAVY_512};
+use svdeblur::operator::pixel_psf::DWELL_TOLERANCE_PX;
 use svdeblur::operator::{Boundary, LinearOperator, SvConv};
 use svdeblur::pipeline::{restore, Method, RestoreOptions};
 use svdeblur::progress::{CancelFlag, NoProgress};
@@ -42,19 +43,27 @@ fn main() {
     let s = scene(512, HEAVY_512, 0.005, 1);
     let summary = s.measured.summary();
     println!(
-        "max blur extent {:.1} px, kernels {k} x {k}, PSF memory {:.1} MB",
+        "max blur extent {:.1} px, kernels {k} x {k}, PSF memory {:.1} MB, {} dwell points \
+         ({} at the {DWELL_TOLERANCE_PX} px of the per-pixel operator)",
         summary.max_extent_px,
         summary.memory_bytes as f64 / 1e6,
+        s.measured.dwell.len(),
+        s.measured
+            .trajectory
+            .dwell_points(512.0, 512.0, DWELL_TOLERANCE_PX)
+            .len(),
         k = summary.k
     );
     let blurred = interior_rmse(&s, &s.blurred.channels[0]);
-    let mut methods = vec![(Method::Tv, 3), (Method::Lr, 3)];
+    // (method, tile, runs)
+    let mut methods = vec![(Method::Tv, 1, 3), (Method::Lr, 1, 3)];
     if !skip_pixel {
-        methods.push((Method::LrPixel, 1));
+        methods.extend([(Method::LrPixel, 1, 3), (Method::LrPixel, 8, 1)]);
     }
-    for (method, runs) in methods {
+    for (method, tile, runs) in methods {
         let options = RestoreOptions {
             method,
+            tile,
             ..RestoreOptions::default()
         };
         let mut times = Vec::new();
@@ -74,7 +83,7 @@ fn main() {
         }
         let r = last.expect("at least one run");
         println!(
-            "{method:?}: median {:.2} s over {runs}, ratio {:.3}, iterations {}, operator pairs {}, \
+            "{method:?} (tile {tile}): median {:.2} s over {runs}, ratio {:.3}, iterations {}, operator pairs {}, \
              peak RSS so far {:.0} MB",
             median(times),
             interior_rmse(&s, &r.image.channels[0]) / blurred,
