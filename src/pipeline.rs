@@ -311,6 +311,8 @@ pub fn restore(
     let mut domains = Vec::with_capacity(nch);
     let (mut iterations, mut cg_iterations, mut pairs, mut change) = (0, 0, 0, 0.0f64);
     let mut cg_residual: Option<f64> = None;
+    // What the solver's PSFs occupy: the grid, or the dwell points of the per-pixel operator.
+    let mut psf_memory = grid.memory_bytes();
     for (c, z) in image.channels.iter().enumerate() {
         let sub = SubProgress {
             parent: progress,
@@ -353,6 +355,7 @@ pub fn restore(
                     .trajectory
                     .dwell_points(w as f64, h as f64, DWELL_TOLERANCE_PX);
                 let pixel = PixelPsf::new(&dwell, w, h, options.boundary);
+                psf_memory = std::mem::size_of_val(dwell.as_slice());
                 let mut sol = lucy::lucy(
                     &pixel,
                     z,
@@ -438,7 +441,7 @@ pub fn restore(
         final_change: change,
         final_residual: (res2 / z2.max(f64::MIN_POSITIVE)).sqrt(),
         cg_residual,
-        psf_memory_bytes: grid.memory_bytes(),
+        psf_memory_bytes: psf_memory,
         operator_memory_bytes: op.memory_bytes(),
         out_of_range_samples: out_of_range,
         clipped_samples: 0,

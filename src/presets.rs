@@ -60,7 +60,7 @@ impl Quality {
         let (grid, method, iterations, seconds_per_megapixel) = match self {
             Quality::Fast => (9, Method::Tv, 2, 5.0),
             Quality::Balanced => (15, Method::Tv, 6, 19.0),
-            Quality::Best => (25, Method::Tv, 10, 60.0),
+            Quality::Best => (25, Method::Tv, 6, 60.0),
         };
         Preset {
             quality: self,
