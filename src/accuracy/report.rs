@@ -166,7 +166,8 @@ restoration (operator set-up and solver); peak memory is the process's resident 
 configuration. RMSE, PSNR and SSIM are against the motionless truth (interior: 10 % of each side
 cut), with restored values clamped to [0, 1] as an 8/16-bit output holds them. The truth is the
 scene at exposure start, so the blurred image's RMSE includes the displacement of the whole
-frame. `*` marks the scene's Pareto front: no faster configuration is as accurate. The quality
+frame. `*` marks the scene's Pareto front: no faster configuration is more than 1 % more
+accurate (a tolerance for the noise of one scene and one run). The quality
 presets (`--quality fast|balanced|best`, the `quality` input of the service) are the rows of
 the last sweep; a test checks that they lie on the natural scene's front of the committed run.
 

@@ -434,29 +434,25 @@ pub fn run_scene(
     })
 }
 
-/// Marks, per scene, the restorations no other restoration beats in both time and interior
-/// RMSE (the blurred image is the reference, not a choice).
+/// RMSE differences below this share are within what the noise of one simulated scene and
+/// one run decides: a configuration must be this much more accurate to dominate another.
+pub const PARETO_RMSE_TOLERANCE: f64 = 0.01;
+
+/// Marks, per scene, the restorations on the Pareto front of interior RMSE against total time:
+/// those that no faster restoration beats by more than [`PARETO_RMSE_TOLERANCE`] in RMSE (the
+/// blurred image is the reference, not a choice). The tolerance keeps a configuration whose twin
+/// ran a little faster with an RMSE equal to three digits from falling off by chance.
 pub fn mark_pareto(rows: &mut [Row]) {
-    let mut order: Vec<usize> = (0..rows.len())
-        .filter(|&i| rows[i].method != "none")
+    let restored: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.method != "none")
+        .map(|r| (r.total_seconds, r.rmse_interior))
         .collect();
-    order.sort_by(|&a, &b| {
-        rows[a]
-            .total_seconds
-            .total_cmp(&rows[b].total_seconds)
-            .then(rows[a].rmse_interior.total_cmp(&rows[b].rmse_interior))
-    });
-    let mut best = f64::INFINITY;
-    let mut front = Vec::new();
-    for i in order {
-        if rows[i].rmse_interior < best {
-            best = rows[i].rmse_interior;
-            front.push((rows[i].total_seconds, rows[i].rmse_interior));
-        }
-    }
-    // A configuration listed in two groups ran once: both rows share its place.
     for r in rows.iter_mut() {
-        r.pareto = r.method != "none" && front.contains(&(r.total_seconds, r.rmse_interior));
+        r.pareto = r.method != "none"
+            && !restored.iter().any(|&(seconds, rmse)| {
+                seconds < r.total_seconds && rmse < r.rmse_interior * (1.0 - PARETO_RMSE_TOLERANCE)
+            });
     }
 }
 
@@ -501,18 +497,23 @@ mod tests {
         let mut blurred = row("blurred", 0.0, 0.1);
         blurred.method = "none".into();
         rows.push(blurred);
-        // The same run listed in another group.
+        // The same run listed in another group, and a twin whose faster run is only a
+        // rounding error better.
         rows.push(Row {
             group: Group::Table2,
             ..row("better again", 3.0, 0.05)
         });
+        rows.push(row("twin of better", 2.9, 0.04999));
         mark_pareto(&mut rows);
         let front: Vec<&str> = rows
             .iter()
             .filter(|r| r.pareto)
             .map(|r| r.label.as_str())
             .collect();
-        assert_eq!(front, ["fast", "better", "best", "better again"]);
+        assert_eq!(
+            front,
+            ["fast", "better", "best", "better again", "twin of better"]
+        );
     }
 
     #[test]
