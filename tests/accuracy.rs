@@ -8,9 +8,8 @@ mod restore_scene;
 use std::path::Path;
 use std::process::Command;
 
-use restore_scene::{calibration, interior_rmse, scene, MODERATE};
-use svdeblur::io::formats;
-use svdeblur::io::image::{read_image, write_image, ImageLimits, SampleDepth};
+use restore_scene::{interior_rmse, scene, write_capture_files, MODERATE};
+use svdeblur::io::image::{read_image, ImageLimits};
 use svdeblur::presets::Quality;
 
 fn svdeblur() -> Command {
@@ -195,13 +194,7 @@ fn restore_with_a_quality_preset() {
     let s = scene(128, MODERATE, 0.005, 3);
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name);
-    write_image(&s.blurred, &p("blurred.png"), SampleDepth::U16).unwrap();
-    std::fs::write(
-        p("cal.json"),
-        formats::calibration_to_json(&calibration(128, 128)),
-    )
-    .unwrap();
-    formats::write_psd_csv(&s.stream, std::fs::File::create(p("psd.csv")).unwrap()).unwrap();
+    write_capture_files(&s, dir.path());
     let restore = |extra: &[&str]| {
         svdeblur()
             .args(["restore", "--image"])

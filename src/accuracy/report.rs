@@ -112,6 +112,15 @@ const PAPER_TABLE_2: [(&str, &str, &str, &str); 4] = [
     ("bilinear grid + TV", "140 s", "560 kB", "0.044"),
 ];
 
+/// `text` for a restoration, nothing for the blurred image (it has no cost).
+fn restored_only(r: &Row, text: String) -> String {
+    if r.method == "none" {
+        String::new()
+    } else {
+        text
+    }
+}
+
 fn table_header(out: &mut String, first: &str) {
     let _ = writeln!(
         out,
@@ -132,11 +141,7 @@ fn table_row(out: &mut String, first: &str, r: &Row) {
         seconds(r.total_seconds),
         r.peak_memory_bytes
             .map_or("n/a".into(), |b| megabytes(b as f64)),
-        if r.method == "none" {
-            String::new()
-        } else {
-            megabytes(r.psf_memory_bytes as f64)
-        },
+        restored_only(r, megabytes(r.psf_memory_bytes as f64)),
         r.rmse_interior,
         r.rmse_full,
         r.rmse_ratio,
@@ -215,16 +220,8 @@ pub fn markdown(results: &[SceneResult], machine: &Machine, quick: bool) -> Stri
                 out,
                 "| {} | {} | {} | {:.4} | {:.4} | {:.2} | {:.4} | {} | {} | {} |",
                 r.label,
-                if r.method == "none" {
-                    String::new()
-                } else {
-                    seconds(r.total_seconds)
-                },
-                if r.method == "none" {
-                    String::new()
-                } else {
-                    megabytes(r.psf_memory_bytes as f64)
-                },
+                restored_only(r, seconds(r.total_seconds)),
+                restored_only(r, megabytes(r.psf_memory_bytes as f64)),
                 r.rmse_interior,
                 r.rmse_full,
                 r.psnr_db,
@@ -303,17 +300,12 @@ pub fn headline(results: &[SceneResult]) -> String {
                 "| {} | {} | {} | {} | {:.4} | {:.3} | {} |",
                 result.scene,
                 r.label,
-                if r.method == "none" {
-                    String::new()
-                } else {
-                    seconds(r.total_seconds)
-                },
-                if r.method == "none" {
-                    String::new()
-                } else {
+                restored_only(r, seconds(r.total_seconds)),
+                restored_only(
+                    r,
                     r.peak_memory_bytes
                         .map_or("n/a".into(), |b| megabytes(b as f64))
-                },
+                ),
                 r.rmse_interior,
                 r.ssim,
                 if r.pareto { "*" } else { "" }

@@ -320,7 +320,7 @@ pub fn run_scene(
     let inputs = Measurements {
         stream: sim.stream.clone(),
         calibration: sim.calibration.clone(),
-        capture: sim.capture.clone(),
+        capture: sim.capture,
     };
     let cancel = CancelFlag::new();
     let blurred_planes = clamped(&sim.blurred);

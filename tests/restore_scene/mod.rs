@@ -191,6 +191,22 @@ pub fn scene(size: usize, m: Motion, sigma: f64, seed: u64) -> Scene {
     }
 }
 
+/// Writes the scene as a user's files into `dir`: `blurred.png` (16-bit), `cal.json`, `psd.csv`.
+pub fn write_capture_files(scene: &Scene, dir: &std::path::Path) {
+    svdeblur::io::image::write_image(&scene.blurred, &dir.join("blurred.png"), SampleDepth::U16)
+        .unwrap();
+    std::fs::write(
+        dir.join("cal.json"),
+        svdeblur::io::formats::calibration_to_json(&calibration(scene.width, scene.height)),
+    )
+    .unwrap();
+    svdeblur::io::formats::write_psd_csv(
+        &scene.stream,
+        std::fs::File::create(dir.join("psd.csv")).unwrap(),
+    )
+    .unwrap();
+}
+
 /// RMSE against the truth over the interior (10 % margin on each side).
 pub fn interior_rmse(scene: &Scene, img: &[f32]) -> f64 {
     let (w, h) = (scene.width, scene.height);
