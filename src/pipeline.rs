@@ -311,8 +311,23 @@ pub fn restore(
     let mut domains = Vec::with_capacity(nch);
     let (mut iterations, mut cg_iterations, mut pairs, mut change) = (0, 0, 0, 0.0f64);
     let mut cg_residual: Option<f64> = None;
+    // Pixel RL with every pixel's own PSF, exactly: Eq. (20) over Eq. (5) from the dwell
+    // points, merged to the operator's coarser tolerance. It also scores the residual below.
+    let pixel_op = (options.method == Method::LrPixel && options.tile <= 1).then(|| {
+        use crate::operator::pixel_psf::DWELL_TOLERANCE_PX;
+        let dwell = stage
+            .trajectory
+            .dwell_points(w as f64, h as f64, DWELL_TOLERANCE_PX);
+        let bytes = std::mem::size_of_val(dwell.as_slice());
+        (
+            crate::operator::pixel_psf::PixelPsf::new(&dwell, w, h, options.boundary),
+            bytes,
+        )
+    });
     // What the solver's PSFs occupy: the grid, or the dwell points of the per-pixel operator.
-    let mut psf_memory = grid.memory_bytes();
+    let psf_memory = pixel_op
+        .as_ref()
+        .map_or(grid.memory_bytes(), |(_, bytes)| *bytes);
     for (c, z) in image.channels.iter().enumerate() {
         let sub = SubProgress {
             parent: progress,
@@ -347,17 +362,10 @@ pub fn restore(
                 &sub,
                 cancel,
             )?,
-            Method::LrPixel if options.tile <= 1 => {
-                // Every pixel's own PSF, exactly: Eq. (20) over Eq. (5) from the dwell points,
-                // merged to the operator's coarser tolerance.
-                use crate::operator::pixel_psf::{PixelPsf, DWELL_TOLERANCE_PX};
-                let dwell = stage
-                    .trajectory
-                    .dwell_points(w as f64, h as f64, DWELL_TOLERANCE_PX);
-                let pixel = PixelPsf::new(&dwell, w, h, options.boundary);
-                psf_memory = std::mem::size_of_val(dwell.as_slice());
+            Method::LrPixel if pixel_op.is_some() => {
+                let (pixel, _) = pixel_op.as_ref().expect("checked by the guard");
                 let mut sol = lucy::lucy(
-                    &pixel,
+                    pixel,
                     z,
                     pixel.domain().extend(z),
                     options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS),
@@ -408,7 +416,12 @@ pub fn restore(
     let (mut res2, mut z2) = (0.0f64, 0.0f64);
     let mut hu = vec![0.0f32; op.range_len()];
     for (u, z) in domains.iter().zip(&image.channels) {
-        op.apply(u, &mut hu);
+        // Against the model the solver used.
+        match &pixel_op {
+            Some((pixel, _)) if pixel.domain() == op.domain() => pixel.apply(u, &mut hu),
+            Some((pixel, _)) => pixel.apply(&pixel.domain().extend(&op.crop(u)), &mut hu),
+            None => op.apply(u, &mut hu),
+        }
         res2 += hu
             .iter()
             .zip(z)
