@@ -121,6 +121,7 @@ async fn stream_part(
 struct Checked {
     width: usize,
     height: usize,
+    channels: usize,
     samples: usize,
 }
 
@@ -178,6 +179,7 @@ fn check_parts(
     Ok(Checked {
         width: img.width,
         height: img.height,
+        channels: img.channels,
         samples: stream.len(),
     })
 }
@@ -379,6 +381,7 @@ pub async fn create(
         psd_sha256: psd_blob.sha256.clone(),
         width: checked.width as i64,
         height: checked.height as i64,
+        channels: checked.channels as i64,
         samples: checked.samples as i64,
         meta: serde_json::to_string(&json!({"capture": capture, "tags": tags}))
             .expect("meta serialises"),

@@ -19,23 +19,6 @@ use crate::service::problem::{Json, Problem};
 use crate::service::processes::{self, ProcessId};
 use crate::service::store::{Inserted, JobRow, NewJob};
 
-/// Colour channels of a stored image, from its header alone (1 where it cannot be read: the
-/// upload validated it, so that means a store problem the job itself will report).
-async fn image_channels(path: std::path::PathBuf) -> usize {
-    tokio::task::spawn_blocking(move || -> Option<usize> {
-        let reader = image::ImageReader::open(path)
-            .ok()?
-            .with_guessed_format()
-            .ok()?;
-        let decoder = image::ImageDecoder::color_type(&reader.into_decoder().ok()?);
-        Some(if decoder.has_color() { 3 } else { 1 })
-    })
-    .await
-    .ok()
-    .flatten()
-    .unwrap_or(1)
-}
-
 /// An OGC process list or description.
 #[derive(ToSchema)]
 #[schema(value_type = Object)]
@@ -139,11 +122,10 @@ pub async fn execute(
         .at("inputs", "capture"));
     };
     if let Some(quality) = inputs.quality {
-        let channels = image_channels(state.blobs.path(&capture.image_sha256)).await;
         inputs.expected_seconds = Some(quality.preset().expected_seconds(
             capture.width as usize,
             capture.height as usize,
-            channels,
+            capture.channels as usize,
         ));
     }
     let job = NewJob {

@@ -52,6 +52,7 @@ fn capture_row(id: &str, calibration: &str, now: &str) -> CaptureRow {
         psd_sha256: "a".repeat(64),
         width: 4,
         height: 3,
+        channels: 1,
         samples: 10,
         meta: "{}".into(),
         created_at: now.into(),

@@ -105,6 +105,8 @@ pub struct CaptureRow {
     pub psd_sha256: String,
     pub width: i64,
     pub height: i64,
+    /// Colour channels of the image (1 gray, 3 RGB).
+    pub channels: i64,
     pub samples: i64,
     pub meta: String,
     pub created_at: String,

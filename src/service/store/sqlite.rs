@@ -88,6 +88,7 @@ from_columns!(CaptureRow {
     psd_sha256,
     width,
     height,
+    channels,
     samples,
     meta,
     created_at,
@@ -336,7 +337,8 @@ impl Store for SqliteStore {
         }
         sqlx::query(
             "INSERT INTO captures (id, station, calibration_id, image_sha256, image_name, psd_sha256, \
-             width, height, samples, meta, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+             width, height, channels, samples, meta, created_at) \
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&row.id)
         .bind(&row.station)
@@ -346,6 +348,7 @@ impl Store for SqliteStore {
         .bind(&row.psd_sha256)
         .bind(row.width)
         .bind(row.height)
+        .bind(row.channels)
         .bind(row.samples)
         .bind(&row.meta)
         .bind(&row.created_at)
