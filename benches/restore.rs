@@ -19,14 +19,8 @@ use svdeblur::psf::grid::grid_positions;
 use svdeblur::psf::PsfGrid;
 
 fn peak_rss_mb() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map_or(f64::NAN, |kb| kb / 1024.0)
+    svdeblur::accuracy::metrics::PeakMemory::peak_bytes()
+        .map_or(f64::NAN, |b| b as f64 / 1_048_576.0)
 }
 
 fn median(mut v: Vec<f64>) -> f64 {

@@ -7,6 +7,7 @@ mod restore_scene;
 mod rig;
 
 use std::process::Command;
+use svdeblur::accuracy::metrics::rmse;
 
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -55,15 +56,6 @@ fn with(method: Method) -> RestoreOptions {
         iterations: Some(if method == Method::Tv { 3 } else { 10 }),
         ..RestoreOptions::default()
     }
-}
-
-fn rmse(a: &[f32], b: &[f32]) -> f64 {
-    (a.iter()
-        .zip(b)
-        .map(|(x, y)| ((x - y) as f64).powi(2))
-        .sum::<f64>()
-        / a.len() as f64)
-        .sqrt()
 }
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {

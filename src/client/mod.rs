@@ -193,8 +193,12 @@ impl Client {
             .await?;
             return Self::id_of(&what, &body, "id");
         }
-        formats::read_calibration_file(path)?;
         let doc = read(path)?;
+        // Checked here, so a bad file fails before anything is sent.
+        let name = path.display().to_string();
+        let text = std::str::from_utf8(&doc)
+            .map_err(|e| Error::input(&name, "file", format!("not UTF-8 text: {e}")))?;
+        formats::parse_calibration(text, &name)?;
         let key = format!("calibration-{}", &sha256_hex(&doc)[..40]);
         let what = "POST /calibrations";
         let r = self

@@ -17,7 +17,7 @@ use serde_json::{json, Map, Value};
 use tokio::io::AsyncReadExt;
 use utoipa::{IntoParams, ToSchema};
 
-use super::{Link, StatusInfo};
+use super::{percent, Link, StatusInfo};
 use crate::service::app::{collect_blobs, AppState};
 use crate::service::auth::Station;
 use crate::service::problem::{io_problem, Json, Problem, Query};
@@ -372,12 +372,13 @@ pub async fn events(
                     }
                 }
             };
-            let info = StatusInfo::from(&job);
-            let key = (info.status, info.progress, info.stage.clone());
+            // Compared on the row, so an unchanged poll builds no document.
+            let key = (job.status, percent(job.progress), job.stage.clone());
             if w.last.as_ref() == Some(&key) {
                 continue;
             }
             w.last = Some(key);
+            let info = StatusInfo::from(&job);
             w.done = job.status.is_final();
             let event = Event::default()
                 .event("status")

@@ -76,6 +76,11 @@ pub struct StatusInfo {
     pub links: Vec<Link>,
 }
 
+/// A job's progress fraction as the whole percent `statusInfo` reports.
+pub fn percent(progress: f64) -> u8 {
+    (progress.clamp(0.0, 1.0) * 100.0).round() as u8
+}
+
 impl From<&JobRow> for StatusInfo {
     fn from(j: &JobRow) -> Self {
         let base = format!("/jobs/{}", j.id);
@@ -114,7 +119,7 @@ impl From<&JobRow> for StatusInfo {
                     )
                 })
             }),
-            progress: (j.progress.clamp(0.0, 1.0) * 100.0).round() as u8,
+            progress: percent(j.progress),
             stage: j.stage.clone(),
             priority: j.priority,
             attempts: j.attempts,

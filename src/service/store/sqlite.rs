@@ -172,6 +172,22 @@ impl SqliteStore {
         Ok(SqliteStore { pool })
     }
 
+    /// Records a blob in `tx` (a blob stored before keeps its first record).
+    async fn insert_blob(
+        tx: &mut sqlx::SqliteConnection,
+        sha256: &str,
+        size: i64,
+    ) -> Result<(), sqlx::Error> {
+        sqlx::query(&format!(
+            "INSERT INTO blobs (sha256, size, created_at) VALUES (?, ?, {NOW}) ON CONFLICT DO NOTHING"
+        ))
+        .bind(sha256)
+        .bind(size)
+        .execute(tx)
+        .await?;
+        Ok(())
+    }
+
     /// Records `key` in `tx`; `Some(first response)` when another request won the race.
     async fn claim_key(
         tx: &mut sqlx::SqliteConnection,
@@ -327,13 +343,7 @@ impl Store for SqliteStore {
             return Ok(Inserted::Replay(first));
         }
         for b in blobs {
-            sqlx::query(&format!(
-                "INSERT INTO blobs (sha256, size, created_at) VALUES (?, ?, {NOW}) ON CONFLICT DO NOTHING"
-            ))
-            .bind(&b.sha256)
-            .bind(b.size as i64)
-            .execute(&mut *tx)
-            .await?;
+            Self::insert_blob(&mut tx, &b.sha256, b.size as i64).await?;
         }
         sqlx::query(
             "INSERT INTO captures (id, station, calibration_id, image_sha256, image_name, psd_sha256, \
@@ -557,13 +567,7 @@ impl Store for SqliteStore {
         }
         if let Outcome::Successful { results, .. } = outcome {
             for r in results {
-                sqlx::query(&format!(
-                    "INSERT INTO blobs (sha256, size, created_at) VALUES (?, ?, {NOW}) ON CONFLICT DO NOTHING"
-                ))
-                .bind(&r.sha256)
-                .bind(r.size)
-                .execute(&mut *tx)
-                .await?;
+                Self::insert_blob(&mut tx, &r.sha256, r.size).await?;
                 sqlx::query(
                     "INSERT INTO job_results (job_id, name, sha256, media_type, size) VALUES (?, ?, ?, ?, ?) \
                      ON CONFLICT (job_id, name) DO UPDATE SET sha256 = excluded.sha256, \
