@@ -68,8 +68,13 @@ async fn sigterm_requeues_a_job_that_outlives_the_grace_period() {
     let mut app = spawn_app_in(dir.path(), &["--shutdown-grace-seconds", "0"]);
     let cal = app.calibration_id(&f.calibration).await;
     let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+    // A restoration of many steps, so the job is still running when the signal lands (a PSF
+    // job on this frame can finish in the moment between the poll and the signal).
     let job = app
-        .job_id("psf", json!({"capture": capture, "grid": 64}))
+        .job_id(
+            "restore-tv",
+            json!({"capture": capture, "grid": 64, "options": {"iterations": 30}}),
+        )
         .await;
     app.wait_status(&job, "running", WAIT).await;
     assert!(app.terminate(), "graceful exit: {}", app.log());
@@ -93,8 +98,13 @@ async fn sigterm_lets_a_running_job_finish_within_the_grace_period() {
     let mut app = spawn_app_in(dir.path(), &["--shutdown-grace-seconds", "60"]);
     let cal = app.calibration_id(&f.calibration).await;
     let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+    // A restoration of many steps, so the job is still running when the signal lands (a PSF
+    // job on this frame can finish in the moment between the poll and the signal).
     let job = app
-        .job_id("psf", json!({"capture": capture, "grid": 64}))
+        .job_id(
+            "restore-tv",
+            json!({"capture": capture, "grid": 64, "options": {"iterations": 30}}),
+        )
         .await;
     app.wait_status(&job, "running", WAIT).await;
     assert!(app.terminate(), "graceful exit: {}", app.log());
