@@ -249,11 +249,15 @@ async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
     };
 
     let cancel = CancelFlag::new();
-    inner
-        .running
-        .lock()
-        .expect("running map")
-        .insert(job.id.clone(), cancel.clone());
+    {
+        // Registered under the lock `shutdown` cancels under: a job that reaches this point
+        // after the grace period ran out starts cancelled instead of running to its end.
+        let mut running = inner.running.lock().expect("running map");
+        if inner.requeue_cancelled.load(Ordering::SeqCst) {
+            cancel.cancel();
+        }
+        running.insert(job.id.clone(), cancel.clone());
+    }
     let progress = Arc::new(SharedProgress::default());
     let (tx, mut rx) = oneshot::channel();
     {
