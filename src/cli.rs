@@ -308,6 +308,9 @@ struct RestoreArgs {
     /// neighbourhoods, N x N pixels sharing one and the PSF of their centre.
     #[arg(long, default_value_t = pipeline::DEFAULT_LR_PIXEL_TILE)]
     tile: usize,
+    /// TV: precondition conjugate gradients with the circulant system of the mean PSF.
+    #[arg(long)]
+    precondition: bool,
     /// Restored image; the input's depth unless --depth (f32 needs a .tif path).
     #[arg(long)]
     out: PathBuf,
@@ -481,6 +484,7 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
         lambda: args.lambda,
         boundary: args.boundary,
         tile: args.tile,
+        precondition: args.precondition,
     };
     if let Some(p) = &preset {
         psf_options.grid = p.grid;

@@ -172,6 +172,9 @@ pub struct RestoreOptions {
     /// Block size of pixel-wise RL ([`DEFAULT_LR_PIXEL_TILE`]: 1 is the exact per-pixel
     /// operator, N > 1 Fig. 11's neighbourhoods of N x N blocks).
     pub tile: usize,
+    /// TV: precondition each Eq. (8) solve with the circulant system of the grid's mean PSF
+    /// (its price and gain are measured in docs/accuracy-vs-time.md).
+    pub precondition: bool,
 }
 
 impl Default for RestoreOptions {
@@ -182,6 +185,7 @@ impl Default for RestoreOptions {
             lambda: None,
             boundary: crate::operator::Boundary::Enlarged,
             tile: DEFAULT_LR_PIXEL_TILE,
+            precondition: false,
         }
     }
 }
@@ -211,6 +215,8 @@ pub struct RestoreReport {
     pub channels: usize,
     /// TV weight used (None for RL).
     pub lambda: Option<f64>,
+    /// TV: whether CG ran with the circulant mean-PSF preconditioner.
+    pub preconditioned: bool,
     /// Estimated noise standard deviation per channel.
     pub noise_sigma: Vec<f64>,
     /// Outer iterations of the last channel (TV reweighting steps, RL iterations).
@@ -350,6 +356,7 @@ pub fn restore(
                     // The smoothing of |grad u| is in image units: a multiple of full scale.
                     epsilon: defaults.epsilon * scale,
                     max_outer: options.iterations.unwrap_or(defaults.max_outer),
+                    precondition: options.precondition,
                     ..defaults
                 };
                 tv::restore_tv(&op, grid, z, op.extend(z), &tv_options, &sub, cancel)?
@@ -447,6 +454,7 @@ pub fn restore(
         height: h,
         channels: nch,
         lambda: report_lambda,
+        preconditioned: options.method == Method::Tv && options.precondition,
         noise_sigma,
         iterations,
         cg_iterations,

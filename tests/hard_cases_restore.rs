@@ -390,7 +390,7 @@ fn case_11_frames_smaller_than_the_psf_odd_non_square_and_one_pixel_wide_restore
             // The scene is in [0.2, 0.8]; the estimate stays within [0, 1].
             assert!(lo >= 0.0 && hi <= 1.0, "{w} x {h} {method:?}: [{lo}, {hi}]");
             // Every method fits H u = z on the enlarged domain (lr-pixel with every pixel's
-            // own PSF; the report measures the residual with the grid's H).
+            // own PSF, and the report measures its residual with that operator).
             assert!(r.report.final_residual < 0.1, "{w} x {h} {method:?}");
         }
     }

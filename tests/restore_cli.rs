@@ -19,7 +19,12 @@ fn restore_and_blur_commands_run_end_to_end() {
     let p = |name: &str| dir.path().join(name);
     write_capture_files(&s, dir.path());
 
-    for method in ["tv", "lr"] {
+    for (method, extra) in [
+        ("tv", &[][..]),
+        ("tv", &["--precondition"][..]),
+        ("lr", &[]),
+        ("lr-pixel", &[]),
+    ] {
         let out = svdeblur()
             .args(["restore", "--image"])
             .arg(p("blurred.png"))
@@ -27,7 +32,9 @@ fn restore_and_blur_commands_run_end_to_end() {
             .arg(p("psd.csv"))
             .arg("--calibration")
             .arg(p("cal.json"))
-            .args(["--method", method, "--grid", "7", "--out"])
+            .args(["--method", method, "--grid", "7"])
+            .args(extra)
+            .arg("--out")
             .arg(p("restored.png"))
             .arg("--report")
             .arg(p("report.json"))
@@ -56,6 +63,7 @@ fn restore_and_blur_commands_run_end_to_end() {
             assert!(report.get(field).is_some(), "{method}: {field} missing");
         }
         assert_eq!(report["method"], method);
+        assert_eq!(report["preconditioned"], !extra.is_empty(), "{method}");
         assert!(report["final_residual"].as_f64().unwrap() < 0.05);
     }
 

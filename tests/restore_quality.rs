@@ -4,7 +4,8 @@
 
 mod restore_scene;
 
-use restore_scene::{interior_rmse, scene, Motion, Scene, HEAVY, MODERATE};
+use restore_scene::{edge_rmse, interior_rmse, scene, Motion, Scene, HEAVY, MODERATE};
+use svdeblur::operator::Boundary;
 use svdeblur::pipeline::{restore, Method, PsfStage, RestoreOptions, DEFAULT_LR_PIXEL_TILE};
 use svdeblur::progress::{CancelFlag, NoProgress};
 
@@ -55,6 +56,34 @@ fn tv_moderate_blur_meets_bound() {
     let s = checked_scene(MODERATE, 20.0..=30.0);
     let q = ratio(&s, &s.measured, Method::Tv);
     assert!(q <= 0.33, "{q}");
+}
+
+#[test]
+fn the_enlarged_domain_does_not_ring_at_the_frame_edge() {
+    // Light from outside the frame enters the exact warp-and-integrate blur. Estimating u on
+    // the domain enlarged by the PSF radius explains it; a frame-sized estimate cannot, and
+    // rings along the edges.
+    let s = checked_scene(MODERATE, 20.0..=30.0);
+    let blurred = edge_rmse(&s, &s.blurred.channels[0]);
+    let edge = |boundary: Boundary| {
+        let options = RestoreOptions {
+            boundary,
+            ..RestoreOptions::default()
+        };
+        let r = restore(
+            &s.blurred,
+            &s.measured,
+            &options,
+            &NoProgress,
+            &CancelFlag::new(),
+        )
+        .unwrap();
+        edge_rmse(&s, &r.image.channels[0]) / blurred
+    };
+    let (enlarged, frame) = (edge(Boundary::Enlarged), edge(Boundary::Frame));
+    eprintln!("edge-band RMSE ratio: enlarged {enlarged:.4}, frame {frame:.4}");
+    assert!(enlarged < 0.5, "{enlarged}");
+    assert!(enlarged < 0.5 * frame, "{enlarged} vs {frame}");
 }
 
 #[test]

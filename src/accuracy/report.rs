@@ -236,6 +236,7 @@ pub fn markdown(results: &[SceneResult], machine: &Machine, quick: bool) -> Stri
             Group::Grid,
             Group::Iterations,
             Group::Lambda,
+            Group::Solver,
             Group::Composition,
             Group::Model,
             Group::Presets,
@@ -322,6 +323,7 @@ fn colour(group: Group) -> Rgb {
         Group::Grid => BLUE,
         Group::Iterations => ORANGE,
         Group::Lambda => GREEN,
+        Group::Solver => [23, 190, 207],
         Group::Composition | Group::Model => [148, 103, 189],
         Group::Presets => [140, 86, 75],
     }
@@ -392,6 +394,7 @@ pub fn plot(results: &[SceneResult]) -> Chart {
                 ("GRID", colour(Group::Grid)),
                 ("ITERATIONS", colour(Group::Iterations)),
                 ("LAMBDA", colour(Group::Lambda)),
+                ("TV SOLVER", colour(Group::Solver)),
                 ("COMPOSITION, MODEL", colour(Group::Model)),
                 ("PRESETS", colour(Group::Presets)),
                 ("PARETO FRONT", BLACK),

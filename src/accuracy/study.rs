@@ -34,6 +34,8 @@ pub enum Group {
     Lambda,
     Composition,
     Model,
+    /// How the Eq. (8) solves are accelerated.
+    Solver,
     /// The quality presets of [`crate::presets`].
     Presets,
 }
@@ -47,6 +49,7 @@ impl Group {
             Group::Lambda => "TV weight lambda",
             Group::Composition => "PSF composition",
             Group::Model => "Motion model",
+            Group::Solver => "TV solver",
             Group::Presets => "Quality presets",
         }
     }
@@ -160,6 +163,18 @@ pub fn configurations(quick: bool) -> Vec<Config> {
     for &f in factors {
         let mut c = Config::new(Group::Lambda, format!("TV, lambda x {f}"), Tv, g);
         c.lambda_factor = f;
+        list.push(c);
+    }
+    for precondition in [false, true] {
+        let label = if precondition {
+            "TV, circulant mean-PSF preconditioner"
+        } else {
+            "TV, plain conjugate gradients"
+        };
+        let mut c = Config::new(Group::Solver, label, Tv, g);
+        if let Some(r) = c.restore.as_mut() {
+            r.precondition = precondition;
+        }
         list.push(c);
     }
     if !quick {
@@ -546,12 +561,13 @@ mod tests {
                 ]
             );
             let sweeps: &[Group] = if quick {
-                &[Group::Grid, Group::Iterations, Group::Lambda]
+                &[Group::Grid, Group::Iterations, Group::Lambda, Group::Solver]
             } else {
                 &[
                     Group::Grid,
                     Group::Iterations,
                     Group::Lambda,
+                    Group::Solver,
                     Group::Composition,
                     Group::Model,
                 ]

@@ -535,6 +535,33 @@ mod tests {
     }
 
     #[test]
+    fn out_of_range_samples_are_clipped_and_counted() {
+        // Two samples below 0, one above 1, one non-finite, in both channels' worth of RGB.
+        let values = [-0.2f32, 0.5, 1.3, f32::NAN, 0.25, -1e-3];
+        for nch in [1, 3] {
+            let img = Image {
+                width: 3,
+                height: 2,
+                channels: vec![values.to_vec(); nch],
+                depth: SampleDepth::U16,
+            };
+            for (tiff, depth) in [
+                (false, SampleDepth::U8),
+                (false, SampleDepth::U16),
+                (true, SampleDepth::U16),
+            ] {
+                let (clipped, bytes) = encode_image(&img, tiff, depth, "t").unwrap();
+                assert_eq!(clipped, 4 * nch, "{tiff} {depth:?}");
+                let back = decode_image(&bytes, "t", &ImageLimits::default()).unwrap();
+                let expected = [0.0, 0.5, 1.0, 0.0, 0.25, 0.0];
+                for (x, y) in back.channels[nch - 1].iter().zip(expected) {
+                    assert!((x - y).abs() < 3e-3, "{tiff} {depth:?}: {x} vs {y}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn inspection_agrees_with_decoding_and_finds_the_same_faults() {
         let limits = ImageLimits::default();
         for (nch, tiff, depth) in [

@@ -218,6 +218,81 @@ mod tests {
         assert!(zero.u.iter().all(|v| *v == 0.0));
     }
 
+    /// A 2 x 2 grid of 3 x 3 kernels whose spectra stay positive (centre weight >= 0.5), so the
+    /// SV operator is invertible and the noise-free data have one maximum-likelihood answer.
+    fn invertible_grid(w: usize, h: usize) -> PsfGrid {
+        let kernels = [0.5f32, 0.6, 0.7, 0.8]
+            .iter()
+            .flat_map(|&c| (0..9).map(move |i| if i == 4 { c } else { (1.0 - c) / 8.0 }))
+            .collect();
+        PsfGrid {
+            width: w,
+            height: h,
+            grid_x: crate::psf::grid::grid_positions(2, w),
+            grid_y: crate::psf::grid::grid_positions(2, h),
+            k: 3,
+            kernels,
+        }
+    }
+
+    /// The Poisson negative log-likelihood RL maximises, up to a constant: KL(z || H u).
+    fn kl(op: &SvConv, z: &[f32], u: &[f32]) -> f64 {
+        let mut hu = vec![0.0f32; z.len()];
+        op.apply(u, &mut hu);
+        z.iter()
+            .zip(&hu)
+            .map(|(&z, &m)| {
+                let (z, m) = (z as f64, (m as f64).max(1e-30));
+                if z > 0.0 {
+                    z * (z / m).ln() - z + m
+                } else {
+                    m
+                }
+            })
+            .sum()
+    }
+
+    #[test]
+    fn lucy_converges_to_the_known_answer_with_falling_likelihood_distance() {
+        // Noise-free data of a smooth positive scene through an invertible SV blur: the EM
+        // iterations of Eq. (20) never raise KL(z || H u) and approach the scene itself.
+        let (w, h) = (40, 32);
+        let op = SvConv::new(&invertible_grid(w, h), Boundary::Frame);
+        let truth: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                0.2 + 0.3 * (x / 5.0).sin().powi(2)
+                    + 0.4 * ((x - 20.0).hypot(y - 16.0) < 8.0) as u8 as f32
+            })
+            .collect();
+        let mut z = vec![0.0; w * h];
+        op.apply(&truth, &mut z);
+        let rmse = |u: &[f32]| {
+            (u.iter()
+                .zip(&truth)
+                .map(|(a, b)| ((a - b) as f64).powi(2))
+                .sum::<f64>()
+                / u.len() as f64)
+                .sqrt()
+        };
+        let mut u = z.clone();
+        let mut previous = kl(&op, &z, &u);
+        for it in 0..300 {
+            u = lucy(&op, &z, u, 1, &NoProgress, &CancelFlag::new())
+                .unwrap()
+                .u;
+            let now = kl(&op, &z, &u);
+            assert!(
+                now <= previous * (1.0 + 1e-5) + 1e-9,
+                "iteration {it}: {previous} -> {now}"
+            );
+            previous = now;
+        }
+        let (before, after) = (rmse(&z), rmse(&u));
+        eprintln!("blurred {before:.5}, after 300 RL iterations {after:.5}, KL {previous:.3e}");
+        assert!(after < 0.01 * before, "{before} -> {after}");
+    }
+
     #[test]
     fn pixelwise_lucy_matches_grid_lucy_for_a_translation() {
         // Uniform motion: every pixel's PSF is the same, so each neighbourhood's deconvolution

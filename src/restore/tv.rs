@@ -2,10 +2,10 @@
 //! the reweighted quadratic scheme of Eq. (8). `|grad u|` is smoothed to
 //! `sqrt(|grad u|^2 + eps^2)`; each outer step fixes the weights `1 / sqrt(|grad u_k|^2 + eps^2)`
 //! from the current estimate and solves
-//! `(H* H + lambda D* W D) u = H* z` by preconditioned conjugate gradients, warm-started from
-//! the current estimate. The preconditioner is the same system with the grid's mean PSF and the
-//! mean weight, which is circulant and inverted by FFT. Stops when the estimate changes by less
-//! than `tol` (relative) between outer steps, or at the step cap.
+//! `(H* H + lambda D* W D) u = H* z` by conjugate gradients, warm-started from the current
+//! estimate; optionally preconditioned by the same system with the grid's mean PSF and a typical
+//! weight, which is circulant and inverted by FFT. Stops when the estimate changes by less than
+//! `tol` (relative) between outer steps, or at the step cap.
 
 use std::sync::Mutex;
 
@@ -42,9 +42,8 @@ impl Default for TvOptions {
             cg_iterations: 4,
             cg_tol: 1e-3,
             tol: 2e-3,
-            // Measured on the quality scenes: at equal operator counts the mean-PSF circulant
-            // preconditioner did not lower the error (heavy blur 0.272 with, 0.249 without),
-            // so it is opt-in.
+            // Opt-in: at equal operator counts the mean-PSF circulant preconditioner does not
+            // lower the error of SV blur (docs/accuracy-vs-time.md, group "TV solver").
             precondition: false,
         }
     }
@@ -308,14 +307,9 @@ mod tests {
         assert!(dot_test(&c, 2) < 1e-5);
     }
 
-    #[test]
-    fn piecewise_constant_scene_is_recovered() {
-        // A blocky scene blurred by the model itself, without noise: TV with a small lambda
-        // must come close to it (known answer), far closer than the blurred frame.
-        let (w, h_) = (48, 40);
-        let grid = box_grid(w, h_, 5);
-        let op = SvConv::new(&grid, Boundary::Frame);
-        let truth: Vec<f32> = (0..w * h_)
+    /// A blocky `w` x `h` scene: TV's favourite known answer.
+    fn blocks(w: usize, h: usize) -> Vec<f32> {
+        (0..w * h)
             .map(|i| {
                 let (x, y) = (i % w, i / w);
                 if (10..30).contains(&x) && (8..25).contains(&y) {
@@ -326,7 +320,107 @@ mod tests {
                     0.1
                 }
             })
-            .collect();
+            .collect()
+    }
+
+    /// Eq. (7) with the smoothed norm: `1/2 ||z - H u||^2 + lambda sum sqrt(|grad u|^2 + eps^2)`.
+    fn objective(h: &SvConv, z: &[f32], u: &[f32], options: &TvOptions) -> f64 {
+        let (dw, dh) = h.domain_size();
+        let mut hu = vec![0.0f32; z.len()];
+        h.apply(u, &mut hu);
+        let data: f64 = hu
+            .iter()
+            .zip(z)
+            .map(|(a, b)| ((a - b) as f64).powi(2))
+            .sum();
+        let mut g = vec![0.0f32; 2 * dw * dh];
+        Gradient {
+            width: dw,
+            height: dh,
+        }
+        .apply(u, &mut g);
+        let (gx, gy) = g.split_at(dw * dh);
+        let tv: f64 = gx
+            .iter()
+            .zip(gy)
+            .map(|(&a, &b)| ((a * a + b * b) as f64 + options.epsilon.powi(2)).sqrt())
+            .sum();
+        0.5 * data + options.lambda * tv
+    }
+
+    #[test]
+    fn reweighting_steps_lower_the_objective_at_default_settings() {
+        // Each step of Eq. (8) minimises (partly, by a few CG iterations from the current
+        // estimate) a quadratic that majorises Eq. (7) and touches it there, so Eq. (7) never
+        // rises; with the default step and CG caps the steps settle and the blocky scene
+        // (known answer) comes back from its noise-free SV blur.
+        let (w, h_) = (48, 40);
+        let op = SvConv::new(&box_grid(w, h_, 5), Boundary::Enlarged);
+        let truth = op.extend(&blocks(w, h_));
+        let mut z = vec![0.0; w * h_];
+        op.apply(&truth, &mut z);
+        let options = TvOptions {
+            lambda: 1e-4,
+            tol: 0.0,
+            ..TvOptions::default()
+        };
+        let grid = box_grid(w, h_, 5);
+        let mut values = vec![objective(&op, &z, &op.extend(&z), &options)];
+        let mut last = Solution::default();
+        for steps in 1..=options.max_outer {
+            let o = TvOptions {
+                max_outer: steps,
+                ..options
+            };
+            last = restore_tv(
+                &op,
+                &grid,
+                &z,
+                op.extend(&z),
+                &o,
+                &NoProgress,
+                &CancelFlag::new(),
+            )
+            .unwrap();
+            values.push(objective(&op, &z, &last.u, &options));
+        }
+        eprintln!("objective by step: {values:?}");
+        for (k, pair) in values.windows(2).enumerate() {
+            assert!(
+                pair[1] <= pair[0] * (1.0 + 1e-5),
+                "step {}: {values:?}",
+                k + 1
+            );
+        }
+        // The last step gains little next to the first: the scheme settles.
+        let n = values.len();
+        assert!(
+            values[n - 2] - values[n - 1] < 0.1 * (values[0] - values[1]),
+            "{values:?}"
+        );
+        let frame = |u: &[f32]| op.crop(u);
+        let rmse = |a: &[f32], b: &[f32]| {
+            (a.iter()
+                .zip(b)
+                .map(|(x, y)| ((x - y) as f64).powi(2))
+                .sum::<f64>()
+                / a.len() as f64)
+                .sqrt()
+        };
+        let truth_frame = frame(&truth);
+        let (before, after) = (rmse(&z, &truth_frame), rmse(&frame(&last.u), &truth_frame));
+        eprintln!("blurred {before:.4}, TV at default caps {after:.4}");
+        assert!(after < 0.5 * before, "{before} -> {after}");
+    }
+
+    #[test]
+    fn piecewise_constant_scene_is_recovered() {
+        // A blocky scene blurred by the model itself, without noise: TV with a small lambda
+        // must come close to it (known answer), far closer than the blurred frame.
+        let (w, h_) = (48, 40);
+        let grid = box_grid(w, h_, 5);
+        let op = SvConv::new(&grid, Boundary::Frame);
+        let truth = blocks(w, h_);
         let mut z = vec![0.0; w * h_];
         op.apply(&truth, &mut z);
         let options = TvOptions {

@@ -347,6 +347,7 @@ pub fn restore_options(
         lambda: given.lambda,
         boundary: given.boundary.unwrap_or(defaults.boundary),
         tile: given.tile.unwrap_or(defaults.tile),
+        ..defaults
     })
 }
 

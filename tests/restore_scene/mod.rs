@@ -209,15 +209,27 @@ pub fn write_capture_files(scene: &Scene, dir: &std::path::Path) {
 
 /// RMSE against the truth over the interior (10 % margin on each side).
 pub fn interior_rmse(scene: &Scene, img: &[f32]) -> f64 {
+    band_rmse(scene, img, true)
+}
+
+/// RMSE against the truth over the frame's outer band (the 10 % margin the interior leaves).
+pub fn edge_rmse(scene: &Scene, img: &[f32]) -> f64 {
+    band_rmse(scene, img, false)
+}
+
+fn band_rmse(scene: &Scene, img: &[f32], interior: bool) -> f64 {
     let (w, h) = (scene.width, scene.height);
     let (mx, my) = (w / 10, h / 10);
     let mut acc = 0.0;
     let mut n = 0usize;
-    for y in my..h - my {
-        for x in mx..w - mx {
-            let d = (img[y * w + x] - scene.truth[y * w + x]) as f64;
-            acc += d * d;
-            n += 1;
+    for y in 0..h {
+        for x in 0..w {
+            let inside = (mx..w - mx).contains(&x) && (my..h - my).contains(&y);
+            if inside == interior {
+                let d = (img[y * w + x] - scene.truth[y * w + x]) as f64;
+                acc += d * d;
+                n += 1;
+            }
         }
     }
     (acc / n as f64).sqrt()
