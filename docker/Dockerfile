@@ -11,6 +11,9 @@ COPY Cargo.toml Cargo.lock build.rs ./
 COPY src ./src
 COPY migrations ./migrations
 COPY benches ./benches
+# The demo's scene, built into the binary.
+COPY examples/scenes/natural_image.toml ./examples/scenes/
+COPY examples/images/astronaut_gray.png ./examples/images/
 RUN cargo build --release --locked --bin svdeblur \
     && install -m 0755 target/release/svdeblur /usr/local/bin/svdeblur
 

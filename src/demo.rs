@@ -2,7 +2,8 @@
 //! example natural-image scene, starts the service in-process on a loopback port, and restores the
 //! capture through it exactly as a ground station would (`client`: calibration, upload, job,
 //! polling, download); then writes blurred (with the PSF overlay) | restored | truth side by side
-//! as `demo.png` and prints the RMSE and the timings.
+//! as `demo.png` and prints the RMSE and the timings. The scene is built into the binary, so
+//! the demo runs from any directory.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -17,8 +18,19 @@ use crate::io::image::{self, Image, ImageLimits, SampleDepth};
 use crate::service::config::ServeArgs;
 use crate::{Error, Result};
 
-/// The scene the demo simulates, relative to the working directory (the repository's root).
-pub const SCENE: &str = "examples/scenes/natural_image.toml";
+/// The scene the demo simulates, under `examples/`.
+pub const SCENE: &str = "scenes/natural_image.toml";
+/// The scene and the files it references, built into the binary: paths under `examples/`.
+const EXAMPLE: [(&str, &[u8]); 2] = [
+    (
+        SCENE,
+        include_bytes!("../examples/scenes/natural_image.toml"),
+    ),
+    (
+        "images/astronaut_gray.png",
+        include_bytes!("../examples/images/astronaut_gray.png"),
+    ),
+];
 /// The process it runs.
 pub const PROCESS: &str = "restore-tv";
 
@@ -57,17 +69,32 @@ fn side_by_side(panels: &[&Image]) -> Image {
     }
 }
 
-/// Runs the demo into `out`: `scene/` (the simulation), `data/` (the service's), `results/`
-/// (the job's outputs and provenance) and `demo.png`.
+/// Writes the built-in [`EXAMPLE`] files under `dir`; returns the scene file's path.
+fn write_example(dir: &Path) -> Result<PathBuf> {
+    for (name, bytes) in EXAMPLE {
+        let path = dir.join(name);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent)
+                .map_err(|e| Error::io(format!("creating {}", parent.display()), e))?;
+        }
+        std::fs::write(&path, bytes)
+            .map_err(|e| Error::io(format!("writing {}", path.display()), e))?;
+    }
+    Ok(dir.join(SCENE))
+}
+
+/// Runs the demo into `out`: `example/` (the built-in scene), `scene/` (the simulation),
+/// `data/` (the service's), `results/` (the job's outputs and provenance) and `demo.png`.
 pub fn run(out: &Path) -> Result<()> {
     let started = Instant::now();
     let scene_dir = out.join("scene");
-    let loaded = crate::simulate::LoadedScene::load(Path::new(SCENE))?;
+    let scene = write_example(&out.join("example"))?;
+    let loaded = crate::simulate::LoadedScene::load(&scene)?;
     let sim = crate::simulate::simulate(&loaded)?;
     crate::simulate::write_outputs(&sim, &scene_dir)?;
     let simulated = started.elapsed().as_secs_f64();
     eprintln!(
-        "simulated {SCENE}: {} x {} frame, {} PSD samples ({simulated:.1} s)",
+        "simulated examples/{SCENE}: {} x {} frame, {} PSD samples ({simulated:.1} s)",
         sim.blurred.width,
         sim.blurred.height,
         sim.stream.len()

@@ -1,5 +1,5 @@
 //! `svdeblur demo`: the example scene restored through the in-process service, as the README's
-//! Quick start runs it.
+//! Quick start runs it, from a directory holding nothing (the scene is built into the binary).
 
 use std::process::Command;
 
@@ -17,13 +17,14 @@ fn number_after(text: &str, label: &str) -> f64 {
 
 #[test]
 fn demo_restores_the_example_scene_through_the_service() {
-    let dir = tempfile::tempdir().unwrap();
+    let cwd = tempfile::tempdir().unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_svdeblur"))
-        .args(["demo", "--out"])
-        .arg(dir.path())
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg("demo")
+        .current_dir(cwd.path())
         .output()
         .expect("demo runs");
+    // The default --out, under the working directory.
+    let dir = cwd.path().join("demo");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -38,7 +39,7 @@ fn demo_restores_the_example_scene_through_the_service() {
     );
     assert!(stdout.contains("timings: simulate "), "{stdout}");
 
-    let picture = image::open(dir.path().join("demo.png")).unwrap();
+    let picture = image::open(dir.join("demo.png")).unwrap();
     assert_eq!((picture.width(), picture.height()), (3 * 512, 512));
     for name in [
         "restored.tiff",
@@ -46,10 +47,10 @@ fn demo_restores_the_example_scene_through_the_service() {
         "report.json",
         "provenance.json",
     ] {
-        assert!(dir.path().join("results").join(name).is_file(), "{name}");
+        assert!(dir.join("results").join(name).is_file(), "{name}");
     }
     let provenance: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.path().join("results/provenance.json")).unwrap())
+        serde_json::from_slice(&std::fs::read(dir.join("results/provenance.json")).unwrap())
             .unwrap();
     assert_eq!(provenance["process"], "restore-tv");
 }
