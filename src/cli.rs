@@ -94,6 +94,11 @@ struct ServerArgs {
     /// Attempts per request on connection errors and 502/503/504 (exponential backoff).
     #[arg(long, default_value_t = crate::client::Backoff::default().attempts)]
     attempts: u32,
+    /// Seconds the link may stay silent (waiting for an answer, an upload included, or for the
+    /// next piece of one) before the attempt fails and is retried.
+    #[arg(long, env = "SVDEBLUR_TIMEOUT_SECONDS", value_parser = clap::value_parser!(u64).range(1..),
+        default_value_t = crate::client::Backoff::default().timeout.as_secs())]
+    timeout_seconds: u64,
 }
 
 impl ServerArgs {
@@ -103,6 +108,7 @@ impl ServerArgs {
             self.token.clone(),
             crate::client::Backoff {
                 attempts: self.attempts,
+                timeout: std::time::Duration::from_secs(self.timeout_seconds),
                 ..Default::default()
             },
         )

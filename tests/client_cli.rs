@@ -4,7 +4,8 @@
 mod api_support;
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
 
 use api_support::{binary, small, spawn_app};
 use serde_json::Value;
@@ -52,6 +53,41 @@ fn health_answers_and_fails_clearly_without_a_server() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("GET /healthz") && err.contains("gave up after 2 attempts"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_server_that_never_answers_times_out_and_gives_up() {
+    // Accepts connections and holds them open without a byte of answer.
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let server = format!("http://{}", listener.local_addr().unwrap());
+    std::thread::spawn(move || {
+        let held: Vec<_> = listener.incoming().collect();
+        drop(held);
+    });
+    let mut child = Command::new(binary())
+        .args(["client", "health", "--server", &server])
+        .args(["--attempts", "2", "--timeout-seconds", "1"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if started.elapsed() > Duration::from_secs(20) {
+            child.kill().unwrap();
+            panic!("the client still waits after {:?}", started.elapsed());
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let out = child.wait_with_output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("GET /healthz: the link was silent for 1s; retrying")
+            && err.contains(
+                "error: GET /healthz: the link was silent for 1s (gave up after 2 attempts)"
+            ),
         "{err}"
     );
 }
@@ -147,9 +183,7 @@ async fn submit_reuses_a_stored_calibration_and_names_a_missing_one() {
         ])
     };
     let job = ok(&submit(&calibration)).trim().to_string();
-    let done = app
-        .wait_final(&job, std::time::Duration::from_secs(60))
-        .await;
+    let done = app.wait_final(&job, Duration::from_secs(60)).await;
     assert_eq!(done["status"], "successful", "{done}");
 
     let out = submit("no-such-calibration");

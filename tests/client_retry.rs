@@ -2,7 +2,8 @@
 //! connection, either mid-upload (the server never gets the whole request) or after the server
 //! answered (the server stored the capture or calibration but the client never hears so). The
 //! client must retry with the same idempotency key and succeed, and the server must hold exactly
-//! one capture (or calibration).
+//! one capture (or calibration). A scripted server checks downloads: a result cut short or
+//! stalled mid-body is fetched again, and a corrupted one never takes the result's name.
 
 mod api_support;
 
@@ -12,6 +13,7 @@ use std::time::Duration;
 
 use api_support::{row_count, small, spawn_app, Fixture};
 use reqwest::StatusCode;
+use sha2::Digest;
 use svdeblur::client::{Backoff, CaptureFiles, Client};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
@@ -85,6 +87,16 @@ async fn cut_connection(client: TcpStream, server: TcpStream, cut: Cut) {
     }
 }
 
+/// Four attempts with short delays and a 1 s silence timeout.
+fn quick() -> Backoff {
+    Backoff {
+        attempts: 4,
+        first_delay: Duration::from_millis(50),
+        max_delay: Duration::from_millis(200),
+        timeout: Duration::from_secs(1),
+    }
+}
+
 async fn upload_through(cut: impl FnOnce(&Fixture) -> Cut) {
     let app = spawn_app(&[]);
     let f = small();
@@ -98,11 +110,7 @@ async fn upload_through(cut: impl FnOnce(&Fixture) -> Cut) {
         .unwrap();
 
     let (proxy, accepted) = flaky_proxy(&app.address, cut).await;
-    let backoff = Backoff {
-        attempts: 4,
-        first_delay: Duration::from_millis(50),
-        max_delay: Duration::from_millis(200),
-    };
+    let backoff = quick();
     let flaky = Client::new(&proxy, None, backoff).unwrap();
     let capture = CaptureFiles {
         image: files.image,
@@ -133,11 +141,7 @@ async fn lost_calibration_response_is_retried_and_one_calibration_stored() {
     let dir = tempfile::tempdir().unwrap();
     let files = small().write_files(dir.path());
     let (proxy, accepted) = flaky_proxy(&app.address, Cut::AtResponse).await;
-    let backoff = Backoff {
-        attempts: 4,
-        first_delay: Duration::from_millis(50),
-        max_delay: Duration::from_millis(200),
-    };
+    let backoff = quick();
     let flaky = Client::new(&proxy, None, backoff).unwrap();
     let path = files.calibration.to_str().unwrap();
     let id = flaky.calibration(path).await.unwrap();
@@ -149,4 +153,143 @@ async fn lost_calibration_response_is_retried_and_one_calibration_stored() {
     let direct = Client::new(&app.address, None, Backoff::default()).unwrap();
     assert_eq!(direct.calibration(path).await.unwrap(), id);
     assert_eq!(row_count(&app.data_dir, "calibrations").await, 1);
+}
+
+/// What the scripted server does to the result file's body.
+#[derive(Clone, Copy)]
+enum BodyFault {
+    /// The first response closes the connection halfway through the body.
+    CutOnce,
+    /// The first response stops halfway through the body and keeps the connection open.
+    StallOnce,
+    /// Every response has one byte changed (the listed SHA-256 never matches).
+    Corrupt,
+}
+
+const RESULT: &[u8] = &[7u8; 100_000];
+
+/// A server with one successful job `j` whose result `out.bin` is [`RESULT`]; returns its URL
+/// and the number of requests for the result.
+async fn results_server(fault: BodyFault) -> (String, Arc<AtomicUsize>) {
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("http://{}", listener.local_addr().unwrap());
+    let downloads = Arc::new(AtomicUsize::new(0));
+    let count = downloads.clone();
+    tokio::spawn(async move {
+        loop {
+            let Ok((stream, _)) = listener.accept().await else {
+                return;
+            };
+            let count = count.clone();
+            tokio::spawn(async move { answer(stream, fault, &count).await });
+        }
+    });
+    (url, downloads)
+}
+
+/// Answers one request (`Connection: close`).
+async fn answer(mut stream: TcpStream, fault: BodyFault, downloads: &AtomicUsize) {
+    let mut request = Vec::new();
+    let mut buf = [0u8; 1024];
+    while !request.windows(4).any(|w| w == b"\r\n\r\n") {
+        match stream.read(&mut buf).await {
+            Ok(0) | Err(_) => return,
+            Ok(n) => request.extend_from_slice(&buf[..n]),
+        }
+    }
+    let text = String::from_utf8_lossy(&request);
+    let path = text.split_whitespace().nth(1).unwrap_or("");
+    let sha = hex::encode(sha2::Sha256::digest(RESULT));
+    let (body, cut): (Vec<u8>, bool) = match path {
+        "/jobs/j/results" => (
+            serde_json::json!({"out.bin": {"href": "/jobs/j/results/out.bin", "sha256": sha}})
+                .to_string()
+                .into_bytes(),
+            false,
+        ),
+        "/jobs/j/results/out.bin" => {
+            let first = downloads.fetch_add(1, Ordering::SeqCst) == 0;
+            let mut body = RESULT.to_vec();
+            if matches!(fault, BodyFault::Corrupt) {
+                body[RESULT.len() / 3] ^= 1;
+            }
+            (body, first && !matches!(fault, BodyFault::Corrupt))
+        }
+        "/jobs/j/provenance" => (br#"{"process": "psf"}"#.to_vec(), false),
+        _ => (b"{}".to_vec(), false),
+    };
+    let head = format!(
+        "HTTP/1.1 200 OK\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+        body.len()
+    );
+    let sent = if cut { body.len() / 2 } else { body.len() };
+    if stream.write_all(head.as_bytes()).await.is_err()
+        || stream.write_all(&body[..sent]).await.is_err()
+    {
+        return;
+    }
+    let _ = stream.flush().await;
+    if cut && matches!(fault, BodyFault::StallOnce) {
+        tokio::time::sleep(Duration::from_secs(30)).await;
+    }
+}
+
+/// Fetches job `j` from a [`results_server`] with `fault`: the outcome, the output directory
+/// and the number of result downloads.
+async fn fetch_with(
+    fault: BodyFault,
+) -> (
+    svdeblur::Result<Vec<std::path::PathBuf>>,
+    tempfile::TempDir,
+    usize,
+) {
+    let (url, downloads) = results_server(fault).await;
+    let out = tempfile::tempdir().unwrap();
+    let client = Client::new(&url, None, quick()).unwrap();
+    let fetched = tokio::time::timeout(Duration::from_secs(20), client.fetch("j", out.path()))
+        .await
+        .expect("the fetch ends in bounded time");
+    (fetched, out, downloads.load(Ordering::SeqCst))
+}
+
+/// The names in `dir`.
+fn listing(dir: &std::path::Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
+
+#[tokio::test]
+async fn download_cut_mid_body_is_fetched_again() {
+    let (fetched, out, downloads) = fetch_with(BodyFault::CutOnce).await;
+    fetched.unwrap();
+    assert_eq!(downloads, 2);
+    assert_eq!(std::fs::read(out.path().join("out.bin")).unwrap(), RESULT);
+    assert_eq!(listing(out.path()), ["out.bin", "provenance.json"]);
+}
+
+#[tokio::test]
+async fn download_stalled_mid_body_times_out_and_is_fetched_again() {
+    let (fetched, out, downloads) = fetch_with(BodyFault::StallOnce).await;
+    fetched.unwrap();
+    assert_eq!(downloads, 2);
+    assert_eq!(std::fs::read(out.path().join("out.bin")).unwrap(), RESULT);
+    assert_eq!(listing(out.path()), ["out.bin", "provenance.json"]);
+}
+
+#[tokio::test]
+async fn corrupted_download_fails_naming_it_and_leaves_no_file() {
+    let (fetched, out, downloads) = fetch_with(BodyFault::Corrupt).await;
+    let err = fetched.unwrap_err().to_string();
+    assert!(
+        err.contains("GET /jobs/j/results/out.bin")
+            && err.contains("does not match the listed")
+            && err.contains("gave up after 4 attempts"),
+        "{err}"
+    );
+    assert_eq!(downloads, 4);
+    assert!(listing(out.path()).is_empty(), "{:?}", listing(out.path()));
 }

@@ -1,9 +1,10 @@
 //! The ground-station client (`svdeblur client`, and the demo): talks to the service over plain
-//! HTTP and survives a flaky link. Every request is retried with exponential backoff on a
-//! connection error or a 502/503/504; calibrations, uploads and job starts carry an
-//! `Idempotency-Key` derived
-//! from the request's content, so a retry of a request the server did receive gets the first
-//! response back instead of a second capture or job.
+//! HTTP and survives a flaky link. Every request, reading its whole answer included, is retried
+//! with exponential backoff on a connection error, a silent link (see [`Backoff::timeout`]), an
+//! answer cut short or a 502/503/504; calibrations, uploads and job starts carry an
+//! `Idempotency-Key` derived from the request's content, so a retry of a request the server did
+//! receive gets the first response back instead of a second capture or job. Downloads go to a
+//! temporary file that takes the result's name only once complete and checked.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -12,6 +13,7 @@ use reqwest::multipart::{Form, Part};
 use reqwest::{RequestBuilder, Response, StatusCode};
 use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
 
 use crate::io::formats::{self, Capture};
 use crate::progress::Progress;
@@ -19,8 +21,10 @@ use crate::{Error, Result};
 
 /// How often `wait` polls a running job.
 const POLL: Duration = Duration::from_millis(250);
+/// Longest wait for a connection to the server.
+const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
 
-/// Retries of a request that failed on the link.
+/// When an attempt has failed on the link, and how it is retried.
 #[derive(Debug, Clone, Copy)]
 pub struct Backoff {
     /// Attempts in all (at least 1).
@@ -28,6 +32,10 @@ pub struct Backoff {
     /// Delay before the first retry; doubled after each further failure.
     pub first_delay: Duration,
     pub max_delay: Duration,
+    /// Longest silence of the link: from sending a request (its upload included) until the
+    /// answer starts, and then between two pieces of the answer. An attempt is also failed when
+    /// connecting takes over 10 s, so every attempt that makes no progress ends.
+    pub timeout: Duration,
 }
 
 impl Default for Backoff {
@@ -36,8 +44,21 @@ impl Default for Backoff {
             attempts: 6,
             first_delay: Duration::from_millis(200),
             max_delay: Duration::from_secs(5),
+            timeout: Duration::from_secs(60),
         }
     }
+}
+
+/// Why an attempt failed: on the link (retried) or for good.
+enum Failure {
+    Link(String),
+    Final(Error),
+}
+
+/// An answer read in full: its status and body.
+struct Answer {
+    status: StatusCode,
+    text: String,
 }
 
 fn failed(context: impl Into<String>, detail: impl std::fmt::Display) -> Error {
@@ -87,7 +108,8 @@ impl Client {
             ));
         }
         let http = reqwest::Client::builder()
-            .connect_timeout(Duration::from_secs(10))
+            .connect_timeout(CONNECT_TIMEOUT)
+            .read_timeout(backoff.timeout)
             .build()
             .map_err(|e| failed("building the HTTP client", e))?;
         Ok(Client {
@@ -102,9 +124,24 @@ impl Client {
         format!("{}{path}", self.base)
     }
 
-    /// Sends the request `build` makes, again after a link failure or a 502/503/504, with
-    /// exponential backoff; `what` names the request in errors.
-    async fn send(&self, what: &str, build: impl Fn() -> RequestBuilder) -> Result<Response> {
+    /// What went wrong on the link, naming a silence as such.
+    fn link_problem(&self, e: &reqwest::Error) -> String {
+        if e.is_timeout() && !e.is_connect() {
+            format!("the link was silent for {:?}", self.backoff.timeout)
+        } else {
+            error_chain(e)
+        }
+    }
+
+    /// Sends the request `build` makes and hands its answer to `read`; both again after a
+    /// link failure (of either) or a 502/503/504, with exponential backoff. `what` names the
+    /// request in errors.
+    async fn exchange<T>(
+        &self,
+        what: &str,
+        build: impl Fn() -> RequestBuilder,
+        read: impl AsyncFn(Response) -> std::result::Result<T, Failure>,
+    ) -> Result<T> {
         let mut delay = self.backoff.first_delay;
         let attempts = self.backoff.attempts.max(1);
         let mut attempt = 1;
@@ -117,9 +154,13 @@ impl Client {
                 Ok(r) if matches!(r.status().as_u16(), 502..=504) => {
                     format!("the server answered {}", r.status())
                 }
-                Ok(r) => return Ok(r),
+                Ok(r) => match read(r).await {
+                    Ok(v) => return Ok(v),
+                    Err(Failure::Link(problem)) => problem,
+                    Err(Failure::Final(e)) => return Err(e),
+                },
                 Err(e) if e.is_builder() => return Err(failed(what, e)),
-                Err(e) => error_chain(&e),
+                Err(e) => self.link_problem(&e),
             };
             if attempt >= attempts {
                 return Err(failed(
@@ -134,13 +175,23 @@ impl Client {
         }
     }
 
-    /// The body of a response with status `want`, or an error with the server's problem detail.
-    async fn expect_json(what: &str, r: Response, want: StatusCode) -> Result<Value> {
-        let status = r.status();
-        let text = r
-            .text()
-            .await
-            .map_err(|e| failed(what, format!("reading the response: {e}")))?;
+    /// Sends the request `build` makes and reads its answer in full, retried as [`Self::exchange`]
+    /// says.
+    async fn send(&self, what: &str, build: impl Fn() -> RequestBuilder) -> Result<Answer> {
+        self.exchange(what, build, async |r: Response| {
+            let status = r.status();
+            let text = r.text().await.map_err(|e| {
+                Failure::Link(format!("reading the response: {}", self.link_problem(&e)))
+            })?;
+            Ok(Answer { status, text })
+        })
+        .await
+    }
+
+    /// The JSON body of an answer with status `want`, or an error with the server's problem
+    /// detail.
+    fn expect_json(what: &str, answer: Answer, want: StatusCode) -> Result<Value> {
+        let Answer { status, text } = answer;
         if status != want {
             let detail = serde_json::from_str::<Value>(&text)
                 .ok()
@@ -167,9 +218,7 @@ impl Client {
         let r = self
             .send("GET /healthz", || self.http.get(self.url("/healthz")))
             .await?;
-        Self::expect_json("GET /healthz", r, StatusCode::OK)
-            .await
-            .map(|_| ())
+        Self::expect_json("GET /healthz", r, StatusCode::OK).map(|_| ())
     }
 
     /// The id of the calibration `spec`: a calibration JSON file is checked locally and stored
@@ -189,8 +238,7 @@ impl Client {
                 &format!("{what} (--calibration is neither a file nor a stored id)"),
                 r,
                 StatusCode::OK,
-            )
-            .await?;
+            )?;
             return Self::id_of(&what, &body, "id");
         }
         let doc = read(path)?;
@@ -210,7 +258,7 @@ impl Client {
                     .body(doc.clone())
             })
             .await?;
-        let body = Self::expect_json(what, r, StatusCode::CREATED).await?;
+        let body = Self::expect_json(what, r, StatusCode::CREATED)?;
         Self::id_of(what, &body, "id")
     }
 
@@ -258,7 +306,7 @@ impl Client {
                     .multipart(form)
             })
             .await?;
-        let body = Self::expect_json(what, r, StatusCode::CREATED).await?;
+        let body = Self::expect_json(what, r, StatusCode::CREATED)?;
         Self::id_of(what, &body, "id")
     }
 
@@ -287,7 +335,7 @@ impl Client {
                     .json(&body)
             })
             .await?;
-        let body = Self::expect_json(&what, r, StatusCode::CREATED).await?;
+        let body = Self::expect_json(&what, r, StatusCode::CREATED)?;
         Self::id_of(&what, &body, "jobID")
     }
 
@@ -297,7 +345,7 @@ impl Client {
         let r = self
             .send(&what, || self.http.get(self.url(&format!("/jobs/{job}"))))
             .await?;
-        Self::expect_json(&what, r, StatusCode::OK).await
+        Self::expect_json(&what, r, StatusCode::OK)
     }
 
     /// Polls the job until it is final, reporting its progress; an error unless it succeeded.
@@ -332,7 +380,7 @@ impl Client {
                 self.http.get(self.url(&format!("/jobs/{job}/results")))
             })
             .await?;
-        let results = Self::expect_json(&what, r, StatusCode::OK).await?;
+        let results = Self::expect_json(&what, r, StatusCode::OK)?;
         let Value::Object(results) = results else {
             return Err(failed(&what, "the response is not an object"));
         };
@@ -349,30 +397,9 @@ impl Client {
             let href = link["href"]
                 .as_str()
                 .ok_or_else(|| failed(&what, format!("result '{name}' has no href")))?;
-            let file_what = format!("GET {href}");
-            let r = self
-                .send(&file_what, || self.http.get(self.url(href)))
-                .await?;
-            if r.status() != StatusCode::OK {
-                return Err(failed(
-                    &file_what,
-                    format!("the server answered {}", r.status()),
-                ));
-            }
-            let bytes = r
-                .bytes()
-                .await
-                .map_err(|e| failed(&file_what, format!("reading the file: {e}")))?;
-            if let Some(want) = link["sha256"].as_str() {
-                let got = sha256_hex(&bytes);
-                if got != want {
-                    return Err(failed(
-                        &file_what,
-                        format!("SHA-256 {got} does not match the listed {want}"),
-                    ));
-                }
-            }
-            written.push(write_file(&out.join(name), &bytes)?);
+            let dest = out.join(name);
+            self.download(href, link["sha256"].as_str(), &dest).await?;
+            written.push(dest);
         }
         let what = format!("GET /jobs/{job}/provenance");
         let r = self
@@ -380,10 +407,59 @@ impl Client {
                 self.http.get(self.url(&format!("/jobs/{job}/provenance")))
             })
             .await?;
-        let provenance = Self::expect_json(&what, r, StatusCode::OK).await?;
+        let provenance = Self::expect_json(&what, r, StatusCode::OK)?;
         let text = serde_json::to_string_pretty(&provenance).expect("JSON serialises");
         written.push(write_file(&out.join("provenance.json"), text.as_bytes())?);
         Ok(written)
+    }
+
+    /// Downloads `href` into `dest` through a temporary file beside it, checking the SHA-256
+    /// against `sha256` if given. A transfer cut short, stalled or corrupted is retried; a partial
+    /// file never takes `dest`'s name.
+    async fn download(&self, href: &str, sha256: Option<&str>, dest: &Path) -> Result<()> {
+        let what = format!("GET {href}");
+        let part = partial(dest);
+        self.exchange(
+            &what,
+            || self.http.get(self.url(href)),
+            async |r: Response| {
+                if r.status() != StatusCode::OK {
+                    return Err(Failure::Final(failed(
+                        &what,
+                        format!("the server answered {}", r.status()),
+                    )));
+                }
+                let saved = match (self.save(r, &part).await, sha256) {
+                    (Ok(got), Some(want)) if got != want => Err(Failure::Link(format!(
+                        "SHA-256 {got} does not match the listed {want}"
+                    ))),
+                    (Ok(_), _) => rename(&part, dest).map_err(Failure::Final),
+                    (Err(f), _) => Err(f),
+                };
+                if saved.is_err() {
+                    let _ = std::fs::remove_file(&part);
+                }
+                saved
+            },
+        )
+        .await
+    }
+
+    /// Writes the body of `r` to `path`; returns its SHA-256.
+    async fn save(&self, mut r: Response, path: &Path) -> std::result::Result<String, Failure> {
+        let io = |e| Failure::Final(Error::io(format!("writing {}", path.display()), e));
+        let mut file = tokio::fs::File::create(path).await.map_err(io)?;
+        let mut hash = Sha256::new();
+        while let Some(chunk) = r
+            .chunk()
+            .await
+            .map_err(|e| Failure::Link(format!("reading the file: {}", self.link_problem(&e))))?
+        {
+            hash.update(&chunk);
+            file.write_all(&chunk).await.map_err(io)?;
+        }
+        file.flush().await.map_err(io)?;
+        Ok(hex::encode(hash.finalize()))
     }
 
     /// Calibration, upload, job start, wait (with `progress`) and download into `out`: what a
@@ -420,8 +496,29 @@ pub struct Submission<'a> {
     pub out: Option<&'a Path>,
 }
 
+/// The temporary file `path` is written to before it takes its name: hidden, beside it.
+fn partial(path: &Path) -> PathBuf {
+    path.with_file_name(format!(".{}.part", file_name(path)))
+}
+
+fn rename(from: &Path, to: &Path) -> Result<()> {
+    std::fs::rename(from, to).map_err(|e| {
+        Error::io(
+            format!("renaming {} to {}", from.display(), to.display()),
+            e,
+        )
+    })
+}
+
+/// Writes `bytes` to `path` through [`partial`], so `path` is whole or absent.
 fn write_file(path: &Path, bytes: &[u8]) -> Result<PathBuf> {
-    std::fs::write(path, bytes).map_err(|e| Error::io(format!("writing {}", path.display()), e))?;
+    let part = partial(path);
+    std::fs::write(&part, bytes)
+        .map_err(|e| Error::io(format!("writing {}", part.display()), e))
+        .and_then(|()| rename(&part, path))
+        .inspect_err(|_| {
+            let _ = std::fs::remove_file(&part);
+        })?;
     Ok(path.to_path_buf())
 }
 
