@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use axum::extract::DefaultBodyLimit;
 use axum::extract::Request;
-use axum::http::{header, HeaderValue, StatusCode, Uri};
+use axum::http::{header, HeaderValue};
 use axum::middleware::Next;
 use axum::response::Response;
 use axum::routing::{get, post};
@@ -20,7 +20,7 @@ use utoipa_swagger_ui::SwaggerUi;
 use super::blobs::BlobStore;
 use super::config::ServeArgs;
 use super::jobs::{WorkerConfig, Workers};
-use super::problem::{panic_response, Problem};
+use super::problem::{panic_response, problem_errors};
 use super::routes::{calibrations, captures, jobs, ops, processes};
 use super::store::{SqliteStore, Store};
 
@@ -40,22 +40,6 @@ pub struct AppState {
     pub blob_lock: Arc<RwLock<()>>,
     /// Turns true when the server is shutting down (ends event streams).
     pub shutdown: watch::Receiver<bool>,
-}
-
-async fn not_found(uri: Uri) -> Problem {
-    Problem::new(
-        StatusCode::NOT_FOUND,
-        "not-found",
-        format!("no resource at {}", uri.path()),
-    )
-}
-
-async fn method_not_allowed() -> Problem {
-    Problem::new(
-        StatusCode::METHOD_NOT_ALLOWED,
-        "method-not-allowed",
-        "this resource does not take that method",
-    )
 }
 
 /// An error answered before the request body was read whole (a refused upload) leaves the
@@ -107,8 +91,7 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{id}/events", get(jobs::events))
         .route(super::openapi::OAS30_PATH, get(super::openapi::document_30))
         .merge(SwaggerUi::new("/swagger-ui").url("/openapi.json", super::openapi::document()))
-        .fallback(not_found)
-        .method_not_allowed_fallback(method_not_allowed)
+        .layer(axum::middleware::from_fn(problem_errors))
         .layer(axum::middleware::from_fn(close_after_refused_body))
         .layer(CatchPanicLayer::custom(panic_response))
         .layer(TraceLayer::new_for_http())

@@ -1,9 +1,13 @@
 //! RFC 9457 problem details: every 4xx/5xx the service sends is an `application/problem+json`
 //! body naming what was wrong (`source` is the upload part or input, `location` the line, column,
-//! field or sample). Crate errors, axum's extractor rejections and panics all end up here.
+//! field or sample). Crate errors, axum's extractor rejections, its bare 404/405 answers and
+//! panics all end up here.
 
-use axum::extract::rejection::{JsonRejection, QueryRejection};
+use axum::extract::path::ErrorKind;
+use axum::extract::rejection::{JsonRejection, PathRejection, QueryRejection};
+use axum::extract::Request;
 use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -209,6 +213,28 @@ impl From<QueryRejection> for Problem {
     }
 }
 
+impl From<PathRejection> for Problem {
+    fn from(r: PathRejection) -> Self {
+        if r.status().is_server_error() {
+            return Problem::internal(r.body_text());
+        }
+        let key = match &r {
+            PathRejection::FailedToDeserializePathParams(e) => match e.kind() {
+                ErrorKind::InvalidUtf8InPathParam { key }
+                | ErrorKind::ParseErrorAtKey { key, .. }
+                | ErrorKind::DeserializeError { key, .. } => Some(key.clone()),
+                _ => None,
+            },
+            _ => None,
+        };
+        let problem = Problem::new(r.status(), "invalid-path", r.body_text());
+        match key {
+            Some(key) => problem.at("path", key),
+            None => problem,
+        }
+    }
+}
+
 /// A JSON body whose rejections are problems.
 #[derive(axum::extract::FromRequest)]
 #[from_request(via(axum::Json), rejection(Problem))]
@@ -224,6 +250,59 @@ impl<T: Serialize> IntoResponse for Json<T> {
 #[derive(axum::extract::FromRequestParts)]
 #[from_request(via(axum::extract::Query), rejection(Problem))]
 pub struct Query<T>(pub T);
+
+/// Path parameters whose rejections are problems naming the parameter.
+#[derive(axum::extract::FromRequestParts)]
+#[from_request(via(axum::extract::Path), rejection(Problem))]
+pub struct Path<T>(pub T);
+
+/// Gives an error response that is not a problem yet (axum's bare 404 and 405, a nested router's
+/// empty 404, a plain-text rejection) a problem body naming the method and path. Headers such
+/// as `Allow` are kept.
+pub async fn problem_errors(request: Request, next: Next) -> Response {
+    let (method, path) = (request.method().clone(), request.uri().path().to_string());
+    let response = next.run(request).await;
+    let status = response.status();
+    let is_problem = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(PROBLEM_JSON.as_bytes()));
+    if is_problem || !(status.is_client_error() || status.is_server_error()) {
+        return response;
+    }
+    let (mut parts, body) = response.into_parts();
+    let problem = match status {
+        StatusCode::NOT_FOUND => {
+            Problem::new(status, "not-found", format!("no resource at {path}"))
+        }
+        StatusCode::METHOD_NOT_ALLOWED => Problem::new(
+            status,
+            "method-not-allowed",
+            format!("{method} is not allowed on {path}; the Allow header lists what is"),
+        ),
+        _ => {
+            let text = axum::body::to_bytes(body, 4096)
+                .await
+                .ok()
+                .and_then(|b| String::from_utf8(b.to_vec()).ok())
+                .filter(|t| !t.trim().is_empty());
+            let detail = text.unwrap_or_else(|| {
+                let reason = status.canonical_reason().unwrap_or("error");
+                format!("{method} {path}: {reason}")
+            });
+            if status.is_server_error() {
+                Problem::internal(detail)
+            } else {
+                Problem::new(status, "invalid-request", detail)
+            }
+        }
+    };
+    parts.headers.remove(header::CONTENT_TYPE);
+    parts.headers.remove(header::CONTENT_LENGTH);
+    let mut out = problem.into_response();
+    out.headers_mut().extend(parts.headers);
+    out
+}
 
 /// Turns a panic inside a handler into a 500 problem (the server keeps serving).
 pub fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Response {

@@ -5,7 +5,7 @@
 
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::HeaderMap;
 use axum::response::Response;
 use serde::Serialize;
@@ -16,7 +16,7 @@ use super::{body_bytes, created_or_replay, idempotency_key, replay_or_conflict, 
 use crate::io::formats;
 use crate::service::app::AppState;
 use crate::service::auth::Station;
-use crate::service::problem::{Json, Problem};
+use crate::service::problem::{Json, Path, Problem};
 use crate::service::store::{CalibrationRow, Created, Inserted};
 
 /// A stored calibration.

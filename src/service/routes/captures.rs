@@ -6,7 +6,7 @@
 //! with the same `Idempotency-Key` gets the first response back.
 
 use axum::extract::multipart::{Field, MultipartError, MultipartRejection};
-use axum::extract::{Multipart, Path, State};
+use axum::extract::{Multipart, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::Response;
 use serde::Serialize;
@@ -20,7 +20,7 @@ use crate::io::image;
 use crate::service::app::{collect_blobs, AppState};
 use crate::service::auth::Station;
 use crate::service::blobs::BlobWriter;
-use crate::service::problem::{io_problem, Json, Problem};
+use crate::service::problem::{io_problem, Json, Path, Problem};
 use crate::service::store::{BlobRef, CaptureDeletion, CaptureRow, Created, Inserted};
 
 /// The parts of a capture upload (for the API description).

@@ -7,7 +7,7 @@ use std::convert::Infallible;
 use std::time::Duration;
 
 use axum::body::{Body, Bytes};
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
@@ -20,7 +20,7 @@ use utoipa::{IntoParams, ToSchema};
 use super::{percent, Link, StatusInfo};
 use crate::service::app::{collect_blobs, AppState};
 use crate::service::auth::Station;
-use crate::service::problem::{io_problem, Json, Problem, Query};
+use crate::service::problem::{io_problem, Json, Path, Problem, Query};
 use crate::service::store::{JobRow, JobStatus, ResultRow};
 
 /// How often the event stream looks at the job.

@@ -3,7 +3,7 @@
 //! `subscriber`, queues a job and answers 201 with `Location: /jobs/{jobId}` and its
 //! `statusInfo` (execution is always asynchronous).
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
@@ -15,7 +15,7 @@ use super::{idempotency_key, replay_or_conflict, Link, StatusInfo};
 use crate::service::app::AppState;
 use crate::service::auth::Station;
 use crate::service::callbacks::Subscriber;
-use crate::service::problem::{Json, Problem};
+use crate::service::problem::{Json, Path, Problem};
 use crate::service::processes::{self, ProcessId};
 use crate::service::store::{Inserted, JobRow, NewJob};
 
