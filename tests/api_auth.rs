@@ -6,6 +6,7 @@ mod api_support;
 use api_support::{assert_problem, create_token, small, spawn_app_in};
 use reqwest::StatusCode;
 use serde_json::json;
+use std::time::{Duration, Instant};
 
 #[tokio::test]
 async fn stations_cannot_see_each_others_data() {
@@ -104,6 +105,46 @@ async fn stations_cannot_see_each_others_data() {
     assert!(
         !db.windows(needle.len()).any(|w| w == needle),
         "token stored in clear"
+    );
+}
+
+#[tokio::test]
+async fn a_running_open_server_closes_when_a_token_is_created() {
+    let dir = tempfile::tempdir().unwrap();
+    let app = spawn_app_in(dir.path(), &["--workers", "0"]);
+    assert_eq!(app.get("/jobs").await.status(), StatusCode::OK);
+
+    let token = create_token(dir.path(), "kiruna");
+    // Within a couple of seconds, a request without a token is refused.
+    let start = Instant::now();
+    let refused = loop {
+        let r = app.get("/jobs").await;
+        if r.status() != StatusCode::OK {
+            break r;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(3),
+            "still open after {:?}",
+            start.elapsed()
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(refused.headers()["www-authenticate"], "Bearer");
+    let b = assert_problem(refused, StatusCode::UNAUTHORIZED).await;
+    assert_eq!(b["source"], "Authorization");
+    let app = app.with_token(&token);
+    assert_eq!(
+        app.get_json("/jobs").await["jobs"]
+            .as_array()
+            .unwrap()
+            .len(),
+        0
+    );
+    assert_eq!(
+        app.log().matches("open mode ends").count(),
+        1,
+        "{}",
+        app.log()
     );
 }
 

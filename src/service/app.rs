@@ -17,6 +17,7 @@ use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::trace::TraceLayer;
 use utoipa_swagger_ui::SwaggerUi;
 
+use super::auth::OpenMode;
 use super::blobs::BlobStore;
 use super::config::ServeArgs;
 use super::jobs::{WorkerConfig, Workers};
@@ -32,8 +33,8 @@ pub struct AppState {
     pub blobs: BlobStore,
     pub workers: Workers,
     pub config: Arc<ServeArgs>,
-    /// No token exists: every request is the anonymous station (loopback only).
-    pub open: bool,
+    /// While no token exists, every request is the anonymous station (loopback only).
+    pub open: Arc<OpenMode>,
     /// Bounds how many uploads are decoded for validation at once (memory).
     pub validation: Arc<Semaphore>,
     /// Held (shared) while an upload commits blobs, (exclusive) while retention deletes them.
@@ -197,7 +198,7 @@ pub async fn run(
         blobs,
         workers: workers.clone(),
         config: Arc::new(args),
-        open,
+        open: Arc::new(OpenMode::new(open)),
         validation: Arc::new(Semaphore::new(1)),
         blob_lock: Arc::new(RwLock::new(())),
         shutdown: stop_rx.clone(),

@@ -1,7 +1,12 @@
 //! Bearer tokens per ground station. `svdeblur token create` prints a token once and stores only
 //! its SHA-256; a request's station is the one its token belongs to, and every query is scoped to
-//! it, so another station's captures and jobs answer 404. With no token at all the service runs
-//! open (every request is the anonymous station ""), which `app` allows on loopback only.
+//! it, so another station's captures and jobs answer 404. While no token exists at all the
+//! service runs open (every request is the anonymous station ""), which `app` allows on loopback
+//! only; the first token created, even while the server runs, ends open mode for good.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
 
 use axum::extract::FromRequestParts;
 use axum::http::request::Parts;
@@ -11,6 +16,45 @@ use sha2::{Digest, Sha256};
 
 use super::app::AppState;
 use super::problem::Problem;
+use super::store::{Store, StoreError};
+
+/// How long an open server trusts its last look at the token table.
+const OPEN_RECHECK: Duration = Duration::from_secs(1);
+
+/// Whether requests need no token: only while the token table is empty, looked at again at most
+/// every [`OPEN_RECHECK`]. Once a token exists the server stays closed until it restarts.
+pub struct OpenMode {
+    open: AtomicBool,
+    next_check: Mutex<Instant>,
+}
+
+impl OpenMode {
+    pub fn new(open: bool) -> Self {
+        OpenMode {
+            open: AtomicBool::new(open),
+            next_check: Mutex::new(Instant::now() + OPEN_RECHECK),
+        }
+    }
+
+    /// Whether a request without a token is served now.
+    pub async fn is_open(&self, store: &dyn Store) -> Result<bool, StoreError> {
+        if !self.open.load(Ordering::Acquire) {
+            return Ok(false);
+        }
+        {
+            let mut next = self.next_check.lock().expect("open-mode clock");
+            let now = Instant::now();
+            if now < *next {
+                return Ok(true);
+            }
+            *next = now + OPEN_RECHECK;
+        }
+        if store.token_count().await? > 0 && self.open.swap(false, Ordering::AcqRel) {
+            tracing::warn!("a station token exists: open mode ends, every request needs a token");
+        }
+        Ok(self.open.load(Ordering::Acquire))
+    }
+}
 
 /// The station a request acts for.
 #[derive(Debug, Clone)]
@@ -39,7 +83,7 @@ impl FromRequestParts<AppState> for Station {
     type Rejection = Problem;
 
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Problem> {
-        if state.open {
+        if state.open.is_open(state.store.as_ref()).await? {
             return Ok(Station(String::new()));
         }
         let value = parts
