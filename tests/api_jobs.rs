@@ -270,18 +270,23 @@ async fn queued_jobs_can_be_dismissed_and_captures_deleted_only_when_unused() {
 
 #[tokio::test]
 async fn a_running_job_stops_when_dismissed() {
-    // A big grid on a large frame runs long enough to be caught running.
-    let app = spawn_app(&[]);
+    // One worker, and a restoration of many solver steps on a large frame: it would hold the
+    // worker for minutes if the dismissal did not stop it.
+    let app = spawn_app(&["--workers", "1"]);
     let f = api_support::fixture(1024, 768, 4000, 40.0);
     let cal_id = app.calibration_id(&f.calibration).await;
     let capture_id = app.capture_id(&f, json!({"calibration_id": cal_id})).await;
     let job_id = app
-        .job_id("psf", json!({"capture": capture_id, "grid": 64}))
+        .job_id(
+            "restore-tv",
+            json!({"capture": capture_id, "grid": 64, "options": {"iterations": 200}}),
+        )
         .await;
-    app.wait_status(&job_id, "running", WAIT).await;
+    // Dismissed while the solver runs.
+    app.wait_field(&job_id, "stage", "tv", WAIT).await;
     let r = app.delete(&format!("/jobs/{job_id}")).await;
     assert_eq!(r.status(), StatusCode::OK);
-    // It stays dismissed (the worker's late result is dropped) and the worker is free again.
+    // The worker stops it at its next check and is free for the next job.
     let next = app
         .job_id("psf", json!({"capture": capture_id, "grid": 3}))
         .await;
@@ -291,12 +296,13 @@ async fn a_running_job_stops_when_dismissed() {
         app.get_json(&format!("/jobs/{job_id}")).await["status"],
         "dismissed"
     );
-    // The worker saw the dismissal: it stopped at its next check, or dropped its late result.
     let log = app.log();
     assert!(
-        log.contains("job stopped: dismissed") || log.contains("job result dropped"),
+        log.lines()
+            .any(|l| l.contains("job stopped: dismissed") && l.contains(&job_id)),
         "{log}"
     );
+    assert!(!log.contains("job result dropped"), "{log}");
 }
 
 #[tokio::test]

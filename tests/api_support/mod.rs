@@ -236,13 +236,21 @@ impl TestApp {
 
     /// Polls until the job has the given status.
     pub async fn wait_status(&self, id: &str, status: &str, timeout: Duration) -> Value {
+        self.wait_field(id, "status", status, timeout).await
+    }
+
+    /// Polls until the job's statusInfo has `field` (e.g. `stage`) equal to `value`.
+    pub async fn wait_field(&self, id: &str, field: &str, value: &str, timeout: Duration) -> Value {
         let start = Instant::now();
         loop {
             let job = self.get_json(&format!("/jobs/{id}")).await;
-            if job["status"] == status {
+            if job[field] == value {
                 return job;
             }
-            assert!(start.elapsed() < timeout, "job {id} never {status}: {job}");
+            assert!(
+                start.elapsed() < timeout,
+                "job {id} never {field} {value}: {job}"
+            );
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
