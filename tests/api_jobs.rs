@@ -306,6 +306,69 @@ async fn a_running_job_stops_when_dismissed() {
 }
 
 #[tokio::test]
+async fn the_job_list_takes_the_ogc_type_and_comma_separated_lists() {
+    // No worker: jobs stay where they are put.
+    let app = spawn_app(&["--workers", "0"]);
+    let f = small();
+    let cal = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+    let psf = app.job_id("psf", json!({"capture": capture})).await;
+    let tv = app.job_id("restore-tv", json!({"capture": capture})).await;
+    assert_eq!(
+        app.delete(&format!("/jobs/{psf}")).await.status(),
+        StatusCode::OK
+    );
+    let ids = |list: &Value| -> Vec<String> {
+        list["jobs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|j| j["jobID"].as_str().unwrap().to_string())
+            .collect()
+    };
+    let both = vec![tv.clone(), psf.clone()];
+    for (query, expected) in [
+        ("type=process", both.clone()),
+        ("type=process&status=accepted", vec![tv.clone()]),
+        ("status=accepted,dismissed", both.clone()),
+        ("status=dismissed", vec![psf.clone()]),
+        ("processID=psf,restore-tv", both.clone()),
+        ("processID=restore-tv,restore-lr", vec![tv.clone()]),
+        ("status=running,accepted&processID=psf", vec![]),
+        // Every job here is an OGC process job: other types have none.
+        ("type=wps", vec![]),
+    ] {
+        let list = app.get_json(&format!("/jobs?{query}")).await;
+        assert_eq!(ids(&list), expected, "{query}: {list}");
+    }
+    // The filter is kept in the paging links.
+    let page = app
+        .get_json("/jobs?type=process&status=accepted,dismissed&limit=1")
+        .await;
+    let hrefs: Vec<&str> = page["links"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l["href"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        hrefs,
+        [
+            "/jobs?limit=1&offset=0&status=accepted,dismissed&type=process",
+            "/jobs?limit=1&offset=1&status=accepted,dismissed&type=process"
+        ]
+    );
+    // A bad value is named.
+    let b = assert_problem(
+        app.get("/jobs?status=accepted,finished").await,
+        StatusCode::BAD_REQUEST,
+    )
+    .await;
+    assert_eq!(b["location"], "status", "{b}");
+    assert!(b["detail"].as_str().unwrap().contains("'finished'"), "{b}");
+}
+
+#[tokio::test]
 async fn processes_are_described_and_every_restoration_runs_end_to_end() {
     let app = spawn_app(&[]);
     let landing = app.get_json("/").await;

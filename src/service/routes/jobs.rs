@@ -35,20 +35,30 @@ pub struct JobList {
     pub links: Vec<Link>,
 }
 
-/// `GET /jobs` query.
+/// `GET /jobs` query. The list parameters are comma-separated (OGC: form style, explode=false).
 #[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
 pub struct JobQuery {
-    /// Only jobs in this status.
+    /// Only jobs of these types (every job here is a `process` job).
+    #[serde(rename = "type")]
+    #[param(rename = "type", style = Form, explode = false, value_type = Option<Vec<String>>)]
+    pub kind: Option<String>,
+    /// Only jobs in one of these statuses.
+    #[param(style = Form, explode = false, value_type = Option<Vec<JobStatus>>)]
     pub status: Option<String>,
-    /// Only jobs of this process.
+    /// Only jobs of one of these processes.
     #[serde(rename = "processID")]
-    #[param(rename = "processID")]
+    #[param(rename = "processID", style = Form, explode = false, value_type = Option<Vec<String>>)]
     pub process_id: Option<String>,
     /// Page size, 1-1000 (default 100).
     pub limit: Option<i64>,
     /// Jobs to skip (newest first).
     pub offset: Option<i64>,
+}
+
+/// The values of a comma-separated list parameter; none when it is absent.
+fn comma_list(v: Option<&str>) -> Vec<&str> {
+    v.map(|s| s.split(',').collect()).unwrap_or_default()
 }
 
 /// Percent-encodes everything but unreserved characters (RFC 3986) for a query value.
@@ -80,12 +90,13 @@ pub async fn list(
     Station(station): Station,
     Query(q): Query<JobQuery>,
 ) -> Result<Json<JobList>, Problem> {
-    let status = q
-        .status
-        .as_deref()
+    let statuses = comma_list(q.status.as_deref())
+        .into_iter()
         .map(str::parse::<JobStatus>)
-        .transpose()
+        .collect::<Result<Vec<_>, _>>()
         .map_err(|e| Problem::bad_request("invalid-query", e).at("query", "status"))?;
+    let processes = comma_list(q.process_id.as_deref());
+    let types = comma_list(q.kind.as_deref());
     let limit = q.limit.unwrap_or(100);
     if !(1..=1000).contains(&limit) {
         return Err(Problem::bad_request(
@@ -101,16 +112,26 @@ pub async fn list(
                 .at("query", "offset"),
         );
     }
-    let rows = state
-        .store
-        .list_jobs(&station, status, q.process_id.as_deref(), limit, offset)
-        .await?;
+    // /req/job-list/type-response: only jobs of a listed type, and all of these are processes.
+    let rows = if types.is_empty() || types.contains(&"process") {
+        state
+            .store
+            .list_jobs(&station, &statuses, &processes, limit, offset)
+            .await?
+    } else {
+        Vec::new()
+    };
+    let status_names: Vec<&str> = statuses.iter().map(|s| s.as_str()).collect();
     let mut filter = String::new();
-    if let Some(s) = status {
-        filter.push_str(&format!("&status={}", s.as_str()));
-    }
-    if let Some(p) = &q.process_id {
-        filter.push_str(&format!("&processID={}", percent_encode(p)));
+    for (name, values) in [
+        ("status", &status_names),
+        ("processID", &processes),
+        ("type", &types),
+    ] {
+        if !values.is_empty() {
+            let encoded: Vec<String> = values.iter().map(|v| percent_encode(v)).collect();
+            filter.push_str(&format!("&{name}={}", encoded.join(",")));
+        }
     }
     let mut links = vec![Link::new(
         format!("/jobs?limit={limit}&offset={offset}{filter}"),

@@ -295,12 +295,13 @@ pub trait Store: Send + Sync {
 
     async fn job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError>;
 
-    /// A station's jobs, newest first, optionally of one status and one process.
+    /// A station's jobs, newest first, in one of `status` and of one of `process` (an empty
+    /// list is any).
     async fn list_jobs(
         &self,
         station: &str,
-        status: Option<JobStatus>,
-        process: Option<&str>,
+        status: &[JobStatus],
+        process: &[&str],
         limit: i64,
         offset: i64,
     ) -> Result<Vec<JobRow>, StoreError>;

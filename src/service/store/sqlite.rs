@@ -469,18 +469,24 @@ impl Store for SqliteStore {
     async fn list_jobs(
         &self,
         station: &str,
-        status: Option<JobStatus>,
-        process: Option<&str>,
+        status: &[JobStatus],
+        process: &[&str],
         limit: i64,
         offset: i64,
     ) -> Result<Vec<JobRow>, StoreError> {
+        // Each list is bound as a JSON array, or NULL for any.
+        let any_of = |names: Vec<&str>| {
+            (!names.is_empty()).then(|| serde_json::Value::from(names).to_string())
+        };
         Ok(sqlx::query_as(&format!(
-            "SELECT {JOB_COLUMNS} FROM jobs WHERE station = ?1 AND (?2 IS NULL OR status = ?2) \
-             AND (?3 IS NULL OR process = ?3) ORDER BY seq DESC LIMIT ?4 OFFSET ?5"
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE station = ?1 \
+             AND (?2 IS NULL OR status IN (SELECT value FROM json_each(?2))) \
+             AND (?3 IS NULL OR process IN (SELECT value FROM json_each(?3))) \
+             ORDER BY seq DESC LIMIT ?4 OFFSET ?5"
         ))
         .bind(station)
-        .bind(status.map(JobStatus::as_str))
-        .bind(process)
+        .bind(any_of(status.iter().map(|s| s.as_str()).collect()))
+        .bind(any_of(process.to_vec()))
         .bind(limit)
         .bind(offset)
         .fetch_all(&self.pool)
