@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use axum::extract::DefaultBodyLimit;
 use axum::extract::Request;
-use axum::http::{header, HeaderValue, StatusCode, Uri};
+use axum::http::{header, HeaderValue};
 use axum::middleware::Next;
 use axum::response::Response;
 use axum::routing::{get, post};
@@ -17,10 +17,11 @@ use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::trace::TraceLayer;
 use utoipa_swagger_ui::SwaggerUi;
 
+use super::auth::OpenMode;
 use super::blobs::BlobStore;
 use super::config::ServeArgs;
 use super::jobs::{WorkerConfig, Workers};
-use super::problem::{panic_response, Problem};
+use super::problem::{panic_response, problem_errors};
 use super::routes::{calibrations, captures, jobs, ops, processes};
 use super::store::{SqliteStore, Store};
 
@@ -32,30 +33,14 @@ pub struct AppState {
     pub blobs: BlobStore,
     pub workers: Workers,
     pub config: Arc<ServeArgs>,
-    /// No token exists: every request is the anonymous station (loopback only).
-    pub open: bool,
+    /// While no token exists, every request is the anonymous station (loopback only).
+    pub open: Arc<OpenMode>,
     /// Bounds how many uploads are decoded for validation at once (memory).
     pub validation: Arc<Semaphore>,
     /// Held (shared) while an upload commits blobs, (exclusive) while retention deletes them.
     pub blob_lock: Arc<RwLock<()>>,
     /// Turns true when the server is shutting down (ends event streams).
     pub shutdown: watch::Receiver<bool>,
-}
-
-async fn not_found(uri: Uri) -> Problem {
-    Problem::new(
-        StatusCode::NOT_FOUND,
-        "not-found",
-        format!("no resource at {}", uri.path()),
-    )
-}
-
-async fn method_not_allowed() -> Problem {
-    Problem::new(
-        StatusCode::METHOD_NOT_ALLOWED,
-        "method-not-allowed",
-        "this resource does not take that method",
-    )
 }
 
 /// An error answered before the request body was read whole (a refused upload) leaves the
@@ -107,8 +92,7 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{id}/events", get(jobs::events))
         .route(super::openapi::OAS30_PATH, get(super::openapi::document_30))
         .merge(SwaggerUi::new("/swagger-ui").url("/openapi.json", super::openapi::document()))
-        .fallback(not_found)
-        .method_not_allowed_fallback(method_not_allowed)
+        .layer(axum::middleware::from_fn(problem_errors))
         .layer(axum::middleware::from_fn(close_after_refused_body))
         .layer(CatchPanicLayer::custom(panic_response))
         .layer(TraceLayer::new_for_http())
@@ -214,7 +198,7 @@ pub async fn run(
         blobs,
         workers: workers.clone(),
         config: Arc::new(args),
-        open,
+        open: Arc::new(OpenMode::new(open)),
         validation: Arc::new(Semaphore::new(1)),
         blob_lock: Arc::new(RwLock::new(())),
         shutdown: stop_rx.clone(),
