@@ -1,6 +1,7 @@
 //! The application: shared state, the router, and the server's life — open the store, re-queue
-//! jobs a crash interrupted, start the workers, serve, and on SIGINT/SIGTERM stop accepting, let
-//! running jobs finish within the grace period and re-queue the rest.
+//! jobs a crash interrupted, sweep blob files no row knows, start the workers, serve (with a
+//! periodic maintenance sweep), and on SIGINT/SIGTERM stop accepting, let running jobs finish
+//! within the grace period and re-queue the rest.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -36,7 +37,8 @@ pub struct AppState {
     pub open: bool,
     /// Bounds how many uploads are decoded for validation at once (memory).
     pub validation: Arc<Semaphore>,
-    /// Held (shared) while an upload commits blobs, (exclusive) while retention deletes them.
+    /// Held (shared) while an upload or a worker commits blobs and records them, (exclusive)
+    /// while blobs are deleted; see [`finish_with_outputs`](super::jobs::finish_with_outputs).
     pub blob_lock: Arc<RwLock<()>>,
     /// Turns true when the server is shutting down (ends event streams).
     pub shutdown: watch::Receiver<bool>,
@@ -131,14 +133,67 @@ async fn shutdown_signal() {
     tokio::select! { _ = ctrl_c => {}, _ = term => {} }
 }
 
-/// Deletes finished jobs past the retention age, then blobs nothing refers to.
-async fn sweep(state: &AppState, age: Duration) {
-    match state.store.purge_finished(age).await {
-        Ok(n) if n > 0 => tracing::info!(jobs = n, "retention: finished jobs deleted"),
+/// Blob files no row knows are deleted once they are this old: a file younger may belong to
+/// a write of another node (a shared store) still on its way to its row.
+const ORPHAN_AGE: Duration = Duration::from_secs(3600);
+
+/// The maintenance sweep: finished jobs past the retention age (`None`: kept) and expired
+/// idempotency records are deleted, then the blobs nothing refers to and the orphan files.
+async fn sweep(state: &AppState, retention: Option<Duration>) {
+    if let Some(age) = retention {
+        match state.store.purge_finished(age).await {
+            Ok(n) if n > 0 => tracing::info!(jobs = n, "retention: finished jobs deleted"),
+            Ok(_) => {}
+            Err(e) => tracing::error!("retention: deleting jobs failed: {e}"),
+        }
+    }
+    match state.store.purge_expired_keys().await {
+        Ok(n) if n > 0 => tracing::info!(keys = n, "expired idempotency records deleted"),
         Ok(_) => {}
-        Err(e) => tracing::error!("retention: deleting jobs failed: {e}"),
+        Err(e) => tracing::error!("deleting expired idempotency records failed: {e}"),
     }
     collect_blobs(state).await;
+    sweep_orphans(state).await;
+}
+
+/// Deletes the blob files older than [`ORPHAN_AGE`] that no row knows (left by a crash or a
+/// full disk between an output's commit and its record, or by a dropped result).
+async fn sweep_orphans(state: &AppState) {
+    let _exclusive = state.blob_lock.write().await;
+    let blobs = state.blobs.clone();
+    let old = tokio::task::spawn_blocking(move || blobs.files_older_than(ORPHAN_AGE))
+        .await
+        .unwrap_or_else(|e| Err(std::io::Error::other(e)));
+    match old {
+        Ok(hashes) => remove_unrecorded(state.store.as_ref(), &state.blobs, hashes).await,
+        Err(e) => tracing::error!("listing the blob files failed: {e}"),
+    }
+}
+
+/// Deletes the files of those of `hashes` that have no blob row. The caller holds the blob
+/// lock exclusively (no write is between a file's commit and its row).
+pub async fn remove_unrecorded(store: &dyn Store, blobs: &BlobStore, hashes: Vec<String>) {
+    if hashes.is_empty() {
+        return;
+    }
+    match store.unknown_blobs(&hashes).await {
+        Ok(unknown) => {
+            remove_files(blobs, &unknown);
+            if !unknown.is_empty() {
+                tracing::info!(blobs = unknown.len(), "blob files no row knows deleted");
+            }
+        }
+        Err(e) => tracing::error!("checking blob files against the store failed: {e}"),
+    }
+}
+
+/// Deletes blob files, logging (not returning) failures.
+fn remove_files(blobs: &BlobStore, hashes: &[String]) {
+    for h in hashes {
+        if let Err(e) = blobs.remove(h) {
+            tracing::error!(blob = %h, "deleting a blob failed: {e}");
+        }
+    }
 }
 
 /// Deletes the blobs no capture or job result refers to any more (after a retention sweep, a
@@ -147,11 +202,7 @@ pub async fn collect_blobs(state: &AppState) {
     let _exclusive = state.blob_lock.write().await;
     match state.store.take_unreferenced_blobs().await {
         Ok(hashes) => {
-            for h in &hashes {
-                if let Err(e) = state.blobs.remove(h) {
-                    tracing::error!(blob = %h, "deleting a blob failed: {e}");
-                }
-            }
+            remove_files(&state.blobs, &hashes);
             if !hashes.is_empty() {
                 tracing::info!(blobs = hashes.len(), "unreferenced blobs deleted");
             }
@@ -174,7 +225,11 @@ pub async fn run(
     stop: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.data_dir)?;
-    let store: Arc<dyn Store> = Arc::new(SqliteStore::open(&args.database_path()).await?);
+    let store: Arc<dyn Store> = Arc::new(
+        SqliteStore::open(&args.database_path())
+            .await?
+            .with_idempotency_ttl(Duration::from_secs(args.idempotency_seconds)),
+    );
     let blobs = BlobStore::open(&args.data_dir)?;
     let open = store.token_count().await? == 0;
     if open {
@@ -195,9 +250,11 @@ pub async fn run(
             "re-queued jobs interrupted by the last stop"
         );
     }
+    let blob_lock = Arc::new(RwLock::new(()));
     let workers = Workers::start(
         store.clone(),
         blobs.clone(),
+        blob_lock.clone(),
         WorkerConfig {
             workers: args.workers,
             compute_threads: args.compute_threads,
@@ -207,7 +264,16 @@ pub async fn run(
     )?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let grace = Duration::from_secs(args.shutdown_grace_seconds);
-    let retention = Duration::from_secs(args.retention_seconds);
+    let retention = Some(Duration::from_secs(args.retention_seconds)).filter(|r| !r.is_zero());
+    // Each lifetime is checked four times over, at most hourly (orphans are an hour old).
+    let every = [retention, Some(Duration::from_secs(args.idempotency_seconds))]
+        .into_iter()
+        .flatten()
+        .chain([ORPHAN_AGE])
+        .min()
+        .expect("the orphan age is always there")
+        / 4;
+    let every = every.clamp(Duration::from_secs(1), Duration::from_secs(3600));
     let addr = listener.local_addr()?;
     let state = AppState {
         store: store.clone(),
@@ -216,16 +282,18 @@ pub async fn run(
         config: Arc::new(args),
         open,
         validation: Arc::new(Semaphore::new(1)),
-        blob_lock: Arc::new(RwLock::new(())),
+        blob_lock,
         shutdown: stop_rx.clone(),
     };
-    if !retention.is_zero() {
+    // The first sweep runs before the address is announced: files orphaned by the last run
+    // are gone before the first request.
+    sweep(&state, retention).await;
+    {
         let (state, mut stop) = (state.clone(), stop_rx.clone());
-        let every = (retention / 4).clamp(Duration::from_secs(1), Duration::from_secs(3600));
         tokio::spawn(async move {
             loop {
-                sweep(&state, retention).await;
                 tokio::select! { _ = tokio::time::sleep(every) => {}, _ = stop.changed() => return }
+                sweep(&state, retention).await;
             }
         });
     }

@@ -7,6 +7,7 @@
 use std::fs::File;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime};
 
 use sha2::{Digest, Sha256};
 use tempfile::NamedTempFile;
@@ -82,8 +83,9 @@ impl BlobStore {
         fsync_dir(&self.root)
     }
 
-    /// Hashes and stores an existing file (a job output), returning `(sha256, size)`.
-    pub fn ingest_file(&self, path: &Path) -> std::io::Result<(String, u64)> {
+    /// Copies an existing file (a job output) into a fsynced temporary file and hashes it; the
+    /// caller commits it.
+    pub fn stage_file(&self, path: &Path) -> std::io::Result<PendingBlob> {
         let mut w = self.writer()?;
         let mut src = File::open(path)?;
         let mut buf = vec![0u8; 1 << 16];
@@ -94,9 +96,29 @@ impl BlobStore {
             }
             w.write(&buf[..n])?;
         }
-        let pending = w.finish()?;
-        let out = (pending.sha256.clone(), pending.size);
-        self.commit(pending)?;
+        w.finish()
+    }
+
+    /// The hashes of the blob files last modified more than `age` ago.
+    pub fn files_older_than(&self, age: Duration) -> std::io::Result<Vec<String>> {
+        let cutoff = SystemTime::now() - age;
+        let mut out = Vec::new();
+        for dir in std::fs::read_dir(&self.root)? {
+            let dir = dir?;
+            if !dir.file_type()?.is_dir() {
+                continue;
+            }
+            for file in std::fs::read_dir(dir.path())? {
+                let file = file?;
+                let name = file.file_name().to_string_lossy().into_owned();
+                let is_blob = name.len() == 64
+                    && name.bytes().all(|b| b.is_ascii_hexdigit())
+                    && dir.file_name().to_str() == Some(&name[..2]);
+                if is_blob && file.metadata()?.modified()? < cutoff {
+                    out.push(name);
+                }
+            }
+        }
         Ok(out)
     }
 

@@ -51,6 +51,11 @@ pub struct ServeArgs {
     /// finished; 0 keeps everything.
     #[arg(long, env = "SVDEBLUR_RETENTION_SECONDS", default_value_t = 0)]
     pub retention_seconds: u64,
+    /// An `Idempotency-Key` is remembered this many seconds (less if what it created is
+    /// deleted, dismissed or purged); a retry after that is a new request.
+    #[arg(long, env = "SVDEBLUR_IDEMPOTENCY_SECONDS", default_value_t = 24 * 3600,
+        value_parser = clap::value_parser!(u64).range(1..))]
+    pub idempotency_seconds: u64,
     /// `/readyz` fails when the data directory's file system has less free space than this.
     #[arg(long, env = "SVDEBLUR_MIN_FREE_BYTES", default_value_t = 256 * 1024 * 1024)]
     pub min_free_bytes: u64,

@@ -7,6 +7,8 @@
 //!
 //! Delivery is at-least-once: a job interrupted by a crash is re-queued at the next start and
 //! re-run from its inputs; outputs are content-addressed, so a re-run gives the same results.
+//! Outputs are hashed on the compute pool but enter the blob store only with the job's end, under
+//! the shared blob lock (see [`finish_with_outputs`]); a dropped result leaves no file behind.
 //! A job with a callback `subscriber` is announced when it starts and when it ends (see
 //! [`callbacks`](super::callbacks)); the notifications go out in the background.
 //! [`run_process`] is the one place a process id becomes pipeline calls.
@@ -20,10 +22,11 @@ use std::time::{Duration, Instant};
 
 use serde::Deserialize;
 use serde_json::{json, Map, Value};
-use tokio::sync::{oneshot, watch, Notify};
+use tokio::sync::{oneshot, watch, Notify, RwLock};
 use tokio::task::JoinSet;
 
-use super::blobs::BlobStore;
+use super::app::remove_unrecorded;
+use super::blobs::{BlobStore, PendingBlob};
 use super::callbacks::{Event, Notifier, Subscriber};
 use super::processes::{JobInputs, ProcessId};
 use super::routes::jobs::results_document;
@@ -58,6 +61,9 @@ pub struct DurationStats {
 struct Inner {
     store: Arc<dyn Store>,
     blobs: BlobStore,
+    /// The blob lock of [`AppState`](super::app::AppState): held shared while outputs are
+    /// committed and recorded.
+    blob_lock: Arc<RwLock<()>>,
     notifier: Notifier,
     compute: rayon::ThreadPool,
     lease: Duration,
@@ -91,6 +97,7 @@ impl Workers {
     pub fn start(
         store: Arc<dyn Store>,
         blobs: BlobStore,
+        blob_lock: Arc<RwLock<()>>,
         config: WorkerConfig,
     ) -> std::io::Result<Self> {
         let compute = rayon::ThreadPoolBuilder::new()
@@ -102,6 +109,7 @@ impl Workers {
         let inner = Arc::new(Inner {
             store,
             blobs,
+            blob_lock,
             notifier,
             compute,
             lease: config.lease,
@@ -200,10 +208,11 @@ impl Progress for SharedProgress {
     }
 }
 
-/// What one job's computation produced.
+/// What one job's computation produced: its output files are hashed but not yet in the store.
 struct JobOutput {
     results: Vec<ResultRow>,
     provenance: Value,
+    pending: Vec<PendingBlob>,
 }
 
 async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
@@ -215,8 +224,9 @@ async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
             .notifier
             .notify(&job.id, s, Event::InProgress, status_document(&job));
     }
+    let capture_id = job.capture_id.as_deref().unwrap_or_default();
     let loaded = async {
-        let capture = inner.store.capture(&job.station, &job.capture_id).await?;
+        let capture = inner.store.capture(&job.station, capture_id).await?;
         let calibration = match &capture {
             Some(c) => {
                 inner
@@ -233,12 +243,9 @@ async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
         Ok((Some(c), Some(k))) => (c, k),
         Ok(_) => {
             let outcome = Outcome::Failed {
-                message: format!(
-                    "capture '{}' or its calibration no longer exists",
-                    job.capture_id
-                ),
+                message: format!("capture '{capture_id}' or its calibration no longer exists"),
             };
-            record(inner, worker, &job, &outcome, started).await;
+            record(inner, worker, &job, outcome, Vec::new(), started).await;
             return;
         }
         Err(e) => {
@@ -293,11 +300,15 @@ async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
         }
     };
     inner.running.lock().expect("running map").remove(&job.id);
+    let mut pending = Vec::new();
     let outcome = match result {
-        Ok(Ok(Ok(out))) => Outcome::Successful {
-            results: out.results,
-            provenance: out.provenance.to_string(),
-        },
+        Ok(Ok(Ok(out))) => {
+            pending = out.pending;
+            Outcome::Successful {
+                results: out.results,
+                provenance: out.provenance.to_string(),
+            }
+        }
         Ok(Ok(Err(Error::Cancelled))) => {
             if inner.requeue_cancelled.load(Ordering::SeqCst) {
                 let _ = inner.store.requeue_job(&job.id, worker).await;
@@ -324,7 +335,7 @@ async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
             message: "internal error: the compute pool dropped the job".into(),
         },
     };
-    record(inner, worker, &job, &outcome, started).await;
+    record(inner, worker, &job, outcome, pending, started).await;
 }
 
 /// A job's statusInfo as JSON (what `inProgressUri` and `failedUri` receive).
@@ -363,8 +374,26 @@ async fn notify_end(inner: &Inner, job: &JobRow, subscriber: &Subscriber) {
     inner.notifier.notify(&job.id, subscriber, event, body);
 }
 
-async fn record(inner: &Inner, worker: &str, job: &JobRow, outcome: &Outcome, started: Instant) {
-    match inner.store.finish_job(&job.id, worker, outcome).await {
+/// Records a job's end with its `pending` outputs, then counts, announces and logs it.
+async fn record(
+    inner: &Inner,
+    worker: &str,
+    job: &JobRow,
+    outcome: Outcome,
+    pending: Vec<PendingBlob>,
+    started: Instant,
+) {
+    let (outcome, finished) = finish_with_outputs(
+        inner.store.as_ref(),
+        &inner.blobs,
+        &inner.blob_lock,
+        &job.id,
+        worker,
+        outcome,
+        pending,
+    )
+    .await;
+    match finished {
         Ok(true) => {
             let secs = started.elapsed().as_secs_f64();
             {
@@ -388,6 +417,56 @@ async fn record(inner: &Inner, worker: &str, job: &JobRow, outcome: &Outcome, st
         }
         Err(e) => tracing::error!(job = %job.id, "recording the job's end failed: {e}"),
     }
+}
+
+/// Moves a job's `pending` outputs into the blob store and records its end (an output that
+/// cannot be stored fails the job); returns the outcome recorded and whether it was.
+///
+/// The invariant that keeps a result from pointing at a deleted file: a blob file without a
+/// row appears only under the shared blob lock, and the rows referring to it are committed
+/// before the lock is released, while deletions (of unreferenced rows and their files, and of
+/// files without a row) hold the lock exclusively. So `commit` finding a file already there and
+/// keeping it is safe: no deletion can run until `finish_job` has referenced it. When the end
+/// is not recorded (dismissed, taken over, database error), the outputs no row knows are
+/// deleted, again under the exclusive lock.
+pub(crate) async fn finish_with_outputs(
+    store: &dyn Store,
+    blobs: &BlobStore,
+    blob_lock: &RwLock<()>,
+    id: &str,
+    worker: &str,
+    outcome: Outcome,
+    pending: Vec<PendingBlob>,
+) -> (Outcome, std::result::Result<bool, StoreError>) {
+    let hashes: Vec<String> = pending.iter().map(|p| p.sha256.clone()).collect();
+    let (outcome, finished) = {
+        let _shared = blob_lock.read().await;
+        let committed = {
+            let blobs = blobs.clone();
+            tokio::task::spawn_blocking(move || {
+                pending.into_iter().try_for_each(|p| blobs.commit(p))
+            })
+            .await
+            .unwrap_or_else(|e| Err(std::io::Error::other(e)))
+        };
+        let outcome = match committed {
+            Ok(()) => outcome,
+            Err(e) => Outcome::Failed {
+                message: format!("storing the results: {e}"),
+            },
+        };
+        let finished = store.finish_job(id, worker, &outcome).await;
+        (outcome, finished)
+    };
+    let kept = matches!(
+        (&outcome, &finished),
+        (Outcome::Successful { .. }, Ok(true))
+    );
+    if !kept && !hashes.is_empty() {
+        let _exclusive = blob_lock.write().await;
+        remove_unrecorded(store, blobs, hashes).await;
+    }
+    (outcome, finished)
 }
 
 /// Seconds since `t`.
@@ -456,18 +535,20 @@ fn execute(
     let t_store = Instant::now();
     progress.update(1.0, "storing results");
     let mut results = Vec::new();
+    let mut pending = Vec::new();
     for (name, media_type, _) in process.outputs() {
         let path = scratch.path().join(name);
-        let (sha256, size) = inner
+        let blob = inner
             .blobs
-            .ingest_file(&path)
+            .stage_file(&path)
             .map_err(|e| Error::io(format!("storing output {name}"), e))?;
         results.push(ResultRow {
             name: name.to_string(),
-            sha256,
+            sha256: blob.sha256.clone(),
             media_type: media_type.to_string(),
-            size: size as i64,
+            size: blob.size as i64,
         });
+        pending.push(blob);
     }
     report.timings.insert("load_s".into(), load_s.into());
     report
@@ -507,6 +588,7 @@ fn execute(
     Ok(JobOutput {
         results,
         provenance,
+        pending,
     })
 }
 

@@ -78,6 +78,11 @@ impl Problem {
         )
     }
 
+    /// An execution's `capture` input names no capture of the station.
+    pub fn unknown_capture(id: &str) -> Self {
+        Self::unprocessable("unknown-capture", format!("no capture '{id}'")).at("inputs", "capture")
+    }
+
     pub fn too_large(source: &str, limit: u64) -> Self {
         Self::new(
             StatusCode::PAYLOAD_TOO_LARGE,
@@ -184,6 +189,8 @@ impl From<StoreError> for Problem {
                     format!("database unavailable: {m}; retry later"),
                 )
             }
+            // Only a job insert reports it: the capture went while the execution was checked.
+            StoreError::UnknownCapture(id) => Problem::unknown_capture(&id),
             StoreError::Other(m) => Problem::internal(format!("database: {m}")),
         }
     }
@@ -233,4 +240,21 @@ pub fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Respons
         .or_else(|| panic.downcast_ref::<&str>().copied())
         .unwrap_or("unknown panic");
     Problem::internal(format!("handler panicked: {what}")).into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A job insert that finds its capture gone answers like an unknown capture (422 naming
+    /// the input), not a 500.
+    #[test]
+    fn a_capture_deleted_meanwhile_is_an_unknown_capture() {
+        let p = Problem::from(StoreError::UnknownCapture("c-1".into()));
+        assert_eq!(
+            (p.status, p.kind, p.source.as_deref(), p.location.as_deref()),
+            (422, "unknown-capture", Some("inputs"), Some("capture"))
+        );
+        assert_eq!(p.detail, "no capture 'c-1'");
+    }
 }

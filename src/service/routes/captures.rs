@@ -436,7 +436,7 @@ pub async fn get(
 #[utoipa::path(delete, path = "/captures/{id}", operation_id = "deleteCapture", tag = "data",
     params(("id" = String, Path, description = "capture id")),
     responses(
-        (status = 204, description = "deleted, with its finished jobs and the blobs nothing else uses"),
+        (status = 204, description = "deleted, with the blobs nothing else uses; its finished jobs keep their results and provenance"),
         (status = 404, body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "an unfinished job uses it", body = Problem, content_type = "application/problem+json"),
     ),

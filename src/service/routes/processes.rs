@@ -115,11 +115,7 @@ pub async fn execute(
         }
     }
     let Some(capture) = state.store.capture(&station, &inputs.capture).await? else {
-        return Err(Problem::unprocessable(
-            "unknown-capture",
-            format!("no capture '{}'", inputs.capture),
-        )
-        .at("inputs", "capture"));
+        return Err(Problem::unknown_capture(&inputs.capture));
     };
     if let Some(quality) = inputs.quality {
         inputs.expected_seconds = Some(quality.preset().expected_seconds(

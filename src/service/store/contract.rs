@@ -7,15 +7,17 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::{
-    BlobRef, CalibrationRow, CaptureRow, Created, IdempotencyKey, Inserted, JobRow, JobStatus,
-    NewJob, Outcome, Store,
+    BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
+    JobRow, JobStatus, NewJob, Outcome, ResultRow, Store, StoreError,
 };
 
 const STATION: &str = "ground-1";
 const LEASE: Duration = Duration::from_secs(60);
+/// The idempotency lifetime of the store [`idempotency_records_expire`] is given.
+pub const SHORT_KEY_TTL: Duration = Duration::from_millis(200);
 
 /// Stores a calibration and a capture of `STATION`; returns the capture id.
-async fn seed_capture(store: &dyn Store, id: &str) -> String {
+pub async fn seed_capture(store: &dyn Store, id: &str) -> String {
     let now = store.now().await.unwrap();
     let calibration = CalibrationRow {
         id: format!("cal-{id}"),
@@ -60,8 +62,21 @@ fn capture_row(id: &str, calibration: &str, now: &str) -> CaptureRow {
 }
 
 /// Queues a job on `capture` with `priority`.
-async fn queue(store: &dyn Store, capture: &str, id: &str, priority: i64) {
-    let job = NewJob {
+pub async fn queue(store: &dyn Store, capture: &str, id: &str, priority: i64) {
+    let done = store
+        .insert_job(&new_job(capture, id, priority), None, &job_response)
+        .await
+        .unwrap();
+    assert!(matches!(done, Inserted::New(_)));
+}
+
+/// What `insert_job` records for a job: its location.
+fn job_response(row: &JobRow) -> (String, String) {
+    (format!("/jobs/{}", row.id), String::new())
+}
+
+fn new_job(capture: &str, id: &str, priority: i64) -> NewJob {
+    NewJob {
         id: id.into(),
         station: STATION.into(),
         process: "psf".into(),
@@ -69,10 +84,7 @@ async fn queue(store: &dyn Store, capture: &str, id: &str, priority: i64) {
         capture_id: capture.into(),
         priority,
         subscriber: Some(r#"{"successUri":"http://127.0.0.1:9/ok"}"#.into()),
-    };
-    let respond = |row: &JobRow| (format!("/jobs/{}", row.id), String::new());
-    let done = store.insert_job(&job, None, &respond).await.unwrap();
-    assert!(matches!(done, Inserted::New(_)));
+    }
 }
 
 async fn claim(store: &dyn Store, worker: &str, lease: Duration) -> Option<JobRow> {
@@ -266,4 +278,125 @@ pub async fn idempotency_records_round_trip(store: Arc<dyn Store>) {
         Inserted::New(()) => panic!("a used key stored a second calibration"),
     }
     assert!(store.calibration(STATION, "cal-y").await.unwrap().is_none());
+}
+
+/// An idempotency key of `scope`.
+fn key(scope: &'static str, key: &str) -> IdempotencyKey {
+    IdempotencyKey {
+        scope,
+        key: key.into(),
+        fingerprint: format!("f-{key}"),
+    }
+}
+
+/// Queues a job under idempotency key `k`.
+async fn queue_with_key(store: &dyn Store, capture: &str, id: &str, k: &IdempotencyKey) {
+    let done = store
+        .insert_job(&new_job(capture, id, 0), Some(k), &job_response)
+        .await
+        .unwrap();
+    assert!(matches!(done, Inserted::New(_)));
+}
+
+async fn has_key(store: &dyn Store, k: &IdempotencyKey) -> bool {
+    store.idempotent_response(STATION, k).await.unwrap().is_some()
+}
+
+/// Deleting a capture keeps its finished jobs (results, provenance) and drops the capture's
+/// idempotency record; a job on the deleted capture is refused with `UnknownCapture`; a
+/// dismissed or purged job loses its records; only the capture's blobs become unreferenced.
+pub async fn records_follow_their_resources(store: Arc<dyn Store>) {
+    let store = store.as_ref();
+    let capture = seed_capture(store, "cap").await;
+    let upload = key("captures", "up");
+    let now = store.now().await.unwrap();
+    let keyed = capture_row("cap-k", &format!("cal-{capture}"), &now);
+    let created = Created {
+        location: "/captures/cap-k",
+        body: "{}",
+    };
+    let done = store
+        .insert_capture(&keyed, &[], Some(&upload), created)
+        .await
+        .unwrap();
+    assert!(matches!(done, Inserted::New(())));
+
+    let (kept, dismissed, purged) = (
+        key("execution", "kept"),
+        key("execution", "dismissed"),
+        key("execution", "purged"),
+    );
+    queue_with_key(store, "cap-k", "j-kept", &kept).await;
+    let result = ResultRow {
+        name: "psf_grid.npy".into(),
+        sha256: "b".repeat(64),
+        media_type: "application/octet-stream".into(),
+        size: 3,
+    };
+    let success = Outcome::Successful {
+        results: vec![result.clone()],
+        provenance: "{}".into(),
+    };
+    assert_eq!(claim(store, "w", LEASE).await.unwrap().id, "j-kept");
+    assert!(store.finish_job("j-kept", "w", &success).await.unwrap());
+
+    assert_eq!(
+        store.delete_capture(STATION, "cap-k").await.unwrap(),
+        CaptureDeletion::Deleted
+    );
+    assert!(!has_key(store, &upload).await, "the capture's key outlived it");
+    let job = store.job(STATION, "j-kept").await.unwrap().unwrap();
+    assert_eq!((job.status, job.capture_id), (JobStatus::Successful, None));
+    assert_eq!(job.provenance.as_deref(), Some("{}"));
+    assert_eq!(store.job_results("j-kept").await.unwrap(), [result.clone()]);
+    assert!(has_key(store, &kept).await, "the kept job's key went");
+    match store
+        .insert_job(&new_job("cap-k", "j-late", 0), None, &job_response)
+        .await
+    {
+        Err(StoreError::UnknownCapture(id)) => assert_eq!(id, "cap-k"),
+        other => panic!("a job on a deleted capture: {other:?}"),
+    }
+    let gone = store.take_unreferenced_blobs().await.unwrap();
+    assert!(!gone.contains(&result.sha256), "{gone:?}");
+    let candidates = ["a".repeat(64), result.sha256.clone(), "e".repeat(64)];
+    assert_eq!(
+        store.unknown_blobs(&candidates).await.unwrap(),
+        ["e".repeat(64)],
+        "the capture blob 'a' is still the first capture's"
+    );
+
+    queue_with_key(store, &capture, "j-dismissed", &dismissed).await;
+    store.dismiss_job(STATION, "j-dismissed").await.unwrap();
+    assert!(!has_key(store, &dismissed).await, "a dismissed job's key");
+    queue_with_key(store, &capture, "j-purged", &purged).await;
+    assert_eq!(claim(store, "w", LEASE).await.unwrap().id, "j-purged");
+    assert!(store.finish_job("j-purged", "w", &success).await.unwrap());
+    tokio::time::sleep(Duration::from_millis(5)).await;
+    assert_eq!(store.purge_finished(Duration::ZERO).await.unwrap(), 3);
+    assert!(!has_key(store, &purged).await, "a purged job's key");
+    assert!(!has_key(store, &kept).await, "a purged job's key");
+}
+
+/// A record older than the store's lifetime ([`SHORT_KEY_TTL`]) is not replayed: the key
+/// stores a new resource, and the expired records can be purged.
+pub async fn idempotency_records_expire(store: Arc<dyn Store>) {
+    let store = store.as_ref();
+    let capture = seed_capture(store, "cap").await;
+    let (first, other) = (key("execution", "k"), key("execution", "other"));
+    queue_with_key(store, &capture, "j-1", &first).await;
+    queue_with_key(store, &capture, "j-old", &other).await;
+    assert!(has_key(store, &first).await);
+    tokio::time::sleep(SHORT_KEY_TTL + Duration::from_millis(50)).await;
+    assert!(!has_key(store, &first).await, "an expired key replayed");
+    queue_with_key(store, &capture, "j-2", &first).await;
+    let replay = store
+        .insert_job(&new_job(&capture, "j-3", 0), Some(&first), &job_response)
+        .await
+        .unwrap();
+    match replay {
+        Inserted::Replay(r) => assert_eq!(r.location, "/jobs/j-2"),
+        Inserted::New(_) => panic!("the renewed key did not replay"),
+    }
+    assert_eq!(store.purge_expired_keys().await.unwrap(), 1, "only 'other'");
 }

@@ -71,7 +71,8 @@ impl FromStr for JobStatus {
 }
 
 /// Why a store operation failed, in the terms a handler answers with: a full disk is a 507,
-/// an unreachable or overloaded database a 503, anything else a 500. Backends map their own
+/// an unreachable or overloaded database a 503, a job on an unknown capture a 422, anything
+/// else a 500. Backends map their own
 /// errors onto these.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -81,6 +82,9 @@ pub enum StoreError {
     /// The database cannot be reached or is too busy right now; the same call may succeed later.
     #[error("database unavailable: {0}")]
     Unavailable(String),
+    /// A new job names a capture the station does not have (deleted since it was looked up).
+    #[error("no capture '{0}'")]
+    UnknownCapture(String),
     /// Anything else (a bug, a corrupt row, a failed migration).
     #[error("database: {0}")]
     Other(String),
@@ -118,7 +122,8 @@ pub struct JobRow {
     pub station: String,
     pub process: String,
     pub inputs: String,
-    pub capture_id: String,
+    /// `None` once the capture was deleted (a finished job outlives it).
+    pub capture_id: Option<String>,
     pub priority: i64,
     pub status: JobStatus,
     pub progress: f64,
@@ -242,7 +247,9 @@ pub trait Store: Send + Sync {
 
     // ---- idempotency ----
 
-    /// The response first given for `key` of `station`, if it was used before.
+    /// The response first given for `key` of `station`, if it was used before and its record
+    /// has not expired. A record lives for the store's configured lifetime, and goes sooner
+    /// with the resource it created (capture deleted, job dismissed or purged).
     async fn idempotent_response(
         &self,
         station: &str,
@@ -278,14 +285,16 @@ pub trait Store: Send + Sync {
 
     async fn capture(&self, station: &str, id: &str) -> Result<Option<CaptureRow>, StoreError>;
 
-    /// Deletes a capture no unfinished job uses, with its finished jobs (the caller then
-    /// collects the blobs nothing refers to).
+    /// Deletes a capture no unfinished job uses, and its idempotency records; its finished jobs
+    /// stay, results and provenance, without the capture (the caller then collects the blobs
+    /// nothing refers to).
     async fn delete_capture(&self, station: &str, id: &str) -> Result<CaptureDeletion, StoreError>;
 
     // ---- jobs ----
 
     /// Queues a job with its idempotency record; `respond` gives the response to record from
-    /// the stored row, and is what a new job returns.
+    /// the stored row, and is what a new job returns. [`StoreError::UnknownCapture`] when the
+    /// station has no such capture (checked in the same transaction as the insert).
     async fn insert_job(
         &self,
         job: &NewJob,
@@ -340,7 +349,7 @@ pub trait Store: Send + Sync {
     async fn requeue_interrupted(&self) -> Result<u64, StoreError>;
 
     /// Dismisses a job (OGC dismiss): an unfinished one stops, a finished one loses its
-    /// results. Returns the job as it is afterwards.
+    /// results; its idempotency records go. Returns the job as it is afterwards.
     async fn dismiss_job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError>;
 
     /// Number of jobs in each status (for metrics).
@@ -348,11 +357,18 @@ pub trait Store: Send + Sync {
 
     // ---- retention ----
 
-    /// Deletes jobs that finished more than `age` ago, with their results; returns how many.
+    /// Deletes jobs that finished more than `age` ago, with their results and idempotency
+    /// records; returns how many.
     async fn purge_finished(&self, age: Duration) -> Result<u64, StoreError>;
+
+    /// Deletes the expired idempotency records; returns how many.
+    async fn purge_expired_keys(&self) -> Result<u64, StoreError>;
 
     /// Forgets blobs nothing refers to and returns their hashes (the caller deletes the files).
     async fn take_unreferenced_blobs(&self) -> Result<Vec<String>, StoreError>;
+
+    /// Those of `hashes` that have no blob row (files on disk the store does not know).
+    async fn unknown_blobs(&self, hashes: &[String]) -> Result<Vec<String>, StoreError>;
 }
 
 #[cfg(test)]

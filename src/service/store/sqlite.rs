@@ -133,9 +133,14 @@ impl<'r> FromRow<'r, SqliteRow> for JobRow {
     }
 }
 
-/// The response recorded for one key of a station and endpoint.
+/// The unexpired response recorded for one key of a station and endpoint; the fourth parameter
+/// is the lifetime modifier ([`SqliteStore::key_lifetime`]).
 const IDEMPOTENCY_RECORD: &str = "SELECT fingerprint, status, location, body FROM idempotency \
-     WHERE station = ? AND scope = ? AND key = ?";
+     WHERE station = ? AND scope = ? AND key = ? \
+     AND created_at >= strftime('%Y-%m-%dT%H:%M:%fZ', 'now', ?)";
+
+/// How long an idempotency record lives unless [`SqliteStore::with_idempotency_ttl`] says.
+const DEFAULT_KEY_TTL: Duration = Duration::from_secs(24 * 3600);
 
 const JOB_COLUMNS: &str = "id, station, process, inputs, capture_id, priority, status, progress, \
      stage, message, attempts, provenance, subscriber, created_at, started_at, finished_at, \
@@ -152,6 +157,7 @@ fn now_ms() -> i64 {
 #[derive(Clone)]
 pub struct SqliteStore {
     pool: SqlitePool,
+    key_ttl: Duration,
 }
 
 impl SqliteStore {
@@ -169,7 +175,21 @@ impl SqliteStore {
             .connect_with(options)
             .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
-        Ok(SqliteStore { pool })
+        Ok(SqliteStore {
+            pool,
+            key_ttl: DEFAULT_KEY_TTL,
+        })
+    }
+
+    /// Sets how long an idempotency record lives (a day by default).
+    pub fn with_idempotency_ttl(mut self, ttl: Duration) -> Self {
+        self.key_ttl = ttl;
+        self
+    }
+
+    /// The `strftime` modifier of the oldest live idempotency record's time.
+    fn key_lifetime(&self) -> String {
+        format!("-{:.3} seconds", self.key_ttl.as_secs_f64())
     }
 
     /// Records a blob in `tx` (a blob stored before keeps its first record).
@@ -188,17 +208,31 @@ impl SqliteStore {
         Ok(())
     }
 
-    /// Records `key` in `tx`; `Some(first response)` when another request won the race.
+    /// Records `key` in `tx` for the resource `target` (an expired record of the key is
+    /// replaced); `Some(first response)` when another request won the race.
     async fn claim_key(
+        &self,
         tx: &mut sqlx::SqliteConnection,
         station: &str,
         key: Option<&IdempotencyKey>,
+        target: &str,
         response: Created<'_>,
     ) -> Result<Option<StoredResponse>, sqlx::Error> {
         let Some(key) = key else { return Ok(None) };
+        let lifetime = self.key_lifetime();
+        sqlx::query(
+            "DELETE FROM idempotency WHERE station = ? AND scope = ? AND key = ? \
+             AND created_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now', ?)",
+        )
+        .bind(station)
+        .bind(key.scope)
+        .bind(&key.key)
+        .bind(&lifetime)
+        .execute(&mut *tx)
+        .await?;
         let done = sqlx::query(&format!(
-            "INSERT INTO idempotency (station, scope, key, fingerprint, status, location, body, created_at) \
-             VALUES (?, ?, ?, ?, 201, ?, ?, {NOW}) ON CONFLICT DO NOTHING"
+            "INSERT INTO idempotency (station, scope, key, fingerprint, status, location, body, target, created_at) \
+             VALUES (?, ?, ?, ?, 201, ?, ?, ?, {NOW}) ON CONFLICT DO NOTHING"
         ))
         .bind(station)
         .bind(key.scope)
@@ -206,6 +240,7 @@ impl SqliteStore {
         .bind(&key.fingerprint)
         .bind(response.location)
         .bind(response.body)
+        .bind(target)
         .execute(&mut *tx)
         .await?;
         if done.rows_affected() == 1 {
@@ -215,9 +250,26 @@ impl SqliteStore {
             .bind(station)
             .bind(key.scope)
             .bind(&key.key)
+            .bind(&lifetime)
             .fetch_one(&mut *tx)
             .await
             .map(Some)
+    }
+
+    /// Deletes in `tx` the idempotency records of the resources `targets` selects (SQL with
+    /// one parameter, `arg`).
+    async fn forget_keys(
+        tx: &mut sqlx::SqliteConnection,
+        targets: &str,
+        arg: &str,
+    ) -> Result<(), sqlx::Error> {
+        sqlx::query(&format!(
+            "DELETE FROM idempotency WHERE target IN ({targets})"
+        ))
+        .bind(arg)
+        .execute(tx)
+        .await?;
+        Ok(())
     }
 }
 
@@ -282,6 +334,7 @@ impl Store for SqliteStore {
             .bind(station)
             .bind(key.scope)
             .bind(&key.key)
+            .bind(self.key_lifetime())
             .fetch_optional(&self.pool)
             .await?)
     }
@@ -295,7 +348,10 @@ impl Store for SqliteStore {
         response: Created<'_>,
     ) -> Result<Inserted, StoreError> {
         let mut tx = self.pool.begin().await?;
-        if let Some(first) = Self::claim_key(&mut tx, &row.station, key, response).await? {
+        if let Some(first) = self
+            .claim_key(&mut tx, &row.station, key, &row.id, response)
+            .await?
+        {
             tx.rollback().await?;
             return Ok(Inserted::Replay(first));
         }
@@ -338,7 +394,10 @@ impl Store for SqliteStore {
         response: Created<'_>,
     ) -> Result<Inserted, StoreError> {
         let mut tx = self.pool.begin().await?;
-        if let Some(first) = Self::claim_key(&mut tx, &row.station, key, response).await? {
+        if let Some(first) = self
+            .claim_key(&mut tx, &row.station, key, &row.id, response)
+            .await?
+        {
             tx.rollback().await?;
             return Ok(Inserted::Replay(first));
         }
@@ -401,17 +460,9 @@ impl Store for SqliteStore {
         if busy > 0 {
             return Ok(CaptureDeletion::InUse(busy));
         }
-        // Finished jobs keep their results and provenance but lose the link to the capture.
-        sqlx::query(
-            "DELETE FROM job_results WHERE job_id IN (SELECT id FROM jobs WHERE capture_id = ?)",
-        )
-        .bind(id)
-        .execute(&mut *tx)
-        .await?;
-        sqlx::query("DELETE FROM jobs WHERE capture_id = ?")
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
+        Self::forget_keys(&mut tx, "?", id).await?;
+        // Finished jobs keep their results and provenance but lose the link to the capture
+        // (`jobs.capture_id` is `ON DELETE SET NULL`).
         sqlx::query("DELETE FROM captures WHERE id = ?")
             .bind(id)
             .execute(&mut *tx)
@@ -429,9 +480,12 @@ impl Store for SqliteStore {
         respond: JobResponse<'_>,
     ) -> Result<Inserted<(String, String)>, StoreError> {
         let mut tx = self.pool.begin().await?;
-        let row: JobRow = sqlx::query_as(&format!(
+        // The capture is checked by the insert itself, under the write lock: a deletion racing
+        // the request either happened before (no row: unknown capture) or waits for the job.
+        let row: Option<JobRow> = sqlx::query_as(&format!(
             "INSERT INTO jobs (id, station, process, inputs, capture_id, priority, subscriber, \
-             status, created_at, updated_at) VALUES (?, ?, ?, ?, ?, ?, ?, 'accepted', {NOW}, {NOW}) \
+             status, created_at, updated_at) SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, 'accepted', {NOW}, {NOW} \
+             WHERE EXISTS (SELECT 1 FROM captures WHERE id = ?5 AND station = ?2) \
              RETURNING {JOB_COLUMNS}"
         ))
         .bind(&job.id)
@@ -441,14 +495,21 @@ impl Store for SqliteStore {
         .bind(&job.capture_id)
         .bind(job.priority)
         .bind(&job.subscriber)
-        .fetch_one(&mut *tx)
+        .fetch_optional(&mut *tx)
         .await?;
+        let Some(row) = row else {
+            tx.rollback().await?;
+            return Err(StoreError::UnknownCapture(job.capture_id.clone()));
+        };
         let (location, body) = respond(&row);
         let response = Created {
             location: &location,
             body: &body,
         };
-        if let Some(first) = Self::claim_key(&mut tx, &job.station, key, response).await? {
+        if let Some(first) = self
+            .claim_key(&mut tx, &job.station, key, &job.id, response)
+            .await?
+        {
             tx.rollback().await?;
             return Ok(Inserted::Replay(first));
         }
@@ -625,6 +686,7 @@ impl Store for SqliteStore {
             .bind(id)
             .execute(&mut *tx)
             .await?;
+        Self::forget_keys(&mut tx, "?", id).await?;
         let row = sqlx::query_as(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = ?"))
             .bind(id)
             .fetch_one(&mut *tx)
@@ -652,6 +714,7 @@ impl Store for SqliteStore {
             .bind(&modifier)
             .execute(&mut *tx)
             .await?;
+        Self::forget_keys(&mut tx, old, &modifier).await?;
         let done = sqlx::query(&format!("DELETE FROM jobs WHERE id IN ({old})"))
             .bind(&modifier)
             .execute(&mut *tx)
@@ -666,6 +729,26 @@ impl Store for SqliteStore {
              AND sha256 NOT IN (SELECT psd_sha256 FROM captures) \
              AND sha256 NOT IN (SELECT sha256 FROM job_results) RETURNING sha256",
         )
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
+    async fn purge_expired_keys(&self) -> Result<u64, StoreError> {
+        let done = sqlx::query(
+            "DELETE FROM idempotency WHERE created_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now', ?)",
+        )
+        .bind(self.key_lifetime())
+        .execute(&self.pool)
+        .await?;
+        Ok(done.rows_affected())
+    }
+
+    async fn unknown_blobs(&self, hashes: &[String]) -> Result<Vec<String>, StoreError> {
+        let list = serde_json::to_string(hashes).expect("hashes serialise");
+        Ok(sqlx::query_scalar(
+            "SELECT value FROM json_each(?) WHERE value NOT IN (SELECT sha256 FROM blobs)",
+        )
+        .bind(list)
         .fetch_all(&self.pool)
         .await?)
     }
@@ -709,6 +792,86 @@ mod tests {
     async fn idempotency_records_round_trip() {
         let (_dir, store) = fresh().await;
         contract::idempotency_records_round_trip(store).await;
+    }
+
+    #[tokio::test]
+    async fn records_follow_their_resources() {
+        let (_dir, store) = fresh().await;
+        contract::records_follow_their_resources(store).await;
+    }
+
+    #[tokio::test]
+    async fn idempotency_records_expire() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SqliteStore::open(&dir.path().join("svdeblur.db"))
+            .await
+            .unwrap()
+            .with_idempotency_ttl(contract::SHORT_KEY_TTL);
+        contract::idempotency_records_expire(Arc::new(store)).await;
+    }
+
+    /// A database of the first schema with a finished job keeps the job and its results through
+    /// the migration that lets jobs outlive their capture.
+    #[tokio::test]
+    async fn migrating_keeps_jobs_results_and_keys() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("svdeblur.db");
+        let options = SqliteConnectOptions::new()
+            .filename(&path)
+            .create_if_missing(true)
+            .foreign_keys(true);
+        let pool = SqlitePool::connect_with(options).await.unwrap();
+        let migrator = sqlx::migrate!("./migrations");
+        for m in migrator.iter().take(3) {
+            sqlx::raw_sql(&m.sql).execute(&pool).await.unwrap();
+        }
+        sqlx::raw_sql(
+            "INSERT INTO blobs VALUES ('b', 1, 't'); \
+             INSERT INTO calibrations VALUES ('cal', 's', 'h', '{}', 't'); \
+             INSERT INTO captures (id, station, calibration_id, image_sha256, image_name, \
+                 psd_sha256, width, height, samples, meta, created_at) \
+                 VALUES ('cap', 's', 'cal', 'b', 'i.png', 'b', 1, 1, 1, '{}', 't'); \
+             INSERT INTO jobs (id, station, process, inputs, capture_id, status, created_at, \
+                 updated_at) VALUES ('j', 's', 'psf', '{}', 'cap', 'successful', 't', 't'); \
+             INSERT INTO job_results VALUES ('j', 'psf_grid.npy', 'b', 'x', 1); \
+             INSERT INTO idempotency VALUES ('s', 'execution', 'k', 'f', 201, '/jobs/j', '{}', 't');",
+        )
+        .execute(&pool)
+        .await
+        .unwrap();
+        // Mark the three applied, as sqlx would have.
+        sqlx::raw_sql(
+            "CREATE TABLE _sqlx_migrations (version BIGINT PRIMARY KEY, description TEXT NOT NULL, \
+             installed_on TIMESTAMP NOT NULL DEFAULT CURRENT_TIMESTAMP, success BOOLEAN NOT NULL, \
+             checksum BLOB NOT NULL, execution_time BIGINT NOT NULL)",
+        )
+        .execute(&pool)
+        .await
+        .unwrap();
+        for m in migrator.iter().take(3) {
+            sqlx::query(
+                "INSERT INTO _sqlx_migrations (version, description, success, checksum, \
+                 execution_time) VALUES (?, ?, 1, ?, 0)",
+            )
+            .bind(m.version)
+            .bind(&*m.description)
+            .bind(&*m.checksum)
+            .execute(&pool)
+            .await
+            .unwrap();
+        }
+        pool.close().await;
+
+        let store = SqliteStore::open(&path).await.unwrap();
+        assert_eq!(store.job_results("j").await.unwrap().len(), 1);
+        let job = store.job("s", "j").await.unwrap().unwrap();
+        assert_eq!(job.capture_id.as_deref(), Some("cap"));
+        let target: Option<String> =
+            sqlx::query_scalar("SELECT target FROM idempotency WHERE key = 'k'")
+                .fetch_one(&store.pool)
+                .await
+                .unwrap();
+        assert_eq!(target.as_deref(), Some("j"));
     }
 
     #[test]
