@@ -266,12 +266,15 @@ pub async fn run(
     let grace = Duration::from_secs(args.shutdown_grace_seconds);
     let retention = Some(Duration::from_secs(args.retention_seconds)).filter(|r| !r.is_zero());
     // Each lifetime is checked four times over, at most hourly (orphans are an hour old).
-    let every = [retention, Some(Duration::from_secs(args.idempotency_seconds))]
-        .into_iter()
-        .flatten()
-        .chain([ORPHAN_AGE])
-        .min()
-        .expect("the orphan age is always there")
+    let every = [
+        retention,
+        Some(Duration::from_secs(args.idempotency_seconds)),
+    ]
+    .into_iter()
+    .flatten()
+    .chain([ORPHAN_AGE])
+    .min()
+    .expect("the orphan age is always there")
         / 4;
     let every = every.clamp(Duration::from_secs(1), Duration::from_secs(3600));
     let addr = listener.local_addr()?;

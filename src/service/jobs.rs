@@ -689,3 +689,76 @@ pub fn run_process(
         .insert("restore_write_s".into(), secs(t_write).into());
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::store::{contract, SqliteStore};
+
+    /// Stages a file of `content` as a job output; returns it with its result row.
+    fn output(blobs: &BlobStore, dir: &Path, content: &[u8]) -> (PendingBlob, ResultRow) {
+        let path = dir.join(hex::encode(content));
+        std::fs::write(&path, content).unwrap();
+        let blob = blobs.stage_file(&path).unwrap();
+        let row = ResultRow {
+            name: hex::encode(content),
+            sha256: blob.sha256.clone(),
+            media_type: "application/octet-stream".into(),
+            size: blob.size as i64,
+        };
+        (blob, row)
+    }
+
+    /// A result dropped because its job was dismissed at the end leaves none of its new output
+    /// files behind, while an output identical to a blob another job's result refers to stays.
+    #[tokio::test]
+    async fn a_dropped_result_leaves_no_file_behind() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SqliteStore::open(&dir.path().join("db")).await.unwrap();
+        let blobs = BlobStore::open(dir.path()).unwrap();
+        let scratch = blobs.scratch_dir().unwrap();
+        let lock = RwLock::new(());
+        let capture = contract::seed_capture(&store, "cap").await;
+        let lease = Duration::from_secs(60);
+        let finish = |id: &'static str, pending: Vec<(PendingBlob, ResultRow)>| {
+            let (pending, results): (Vec<_>, Vec<_>) = pending.into_iter().unzip();
+            let outcome = Outcome::Successful {
+                results,
+                provenance: "{}".into(),
+            };
+            finish_with_outputs(&store, &blobs, &lock, id, "w", outcome, pending)
+        };
+
+        contract::queue(&store, &capture, "kept", 0).await;
+        assert_eq!(
+            store.claim_job("w", lease).await.unwrap().unwrap().id,
+            "kept"
+        );
+        let shared = output(&blobs, scratch.path(), b"shared");
+        let shared_file = blobs.path(&shared.0.sha256);
+        let (_, done) = finish("kept", vec![shared]).await;
+        assert!(done.unwrap());
+        assert!(shared_file.exists());
+
+        contract::queue(&store, &capture, "late", 0).await;
+        assert_eq!(
+            store.claim_job("w", lease).await.unwrap().unwrap().id,
+            "late"
+        );
+        store
+            .dismiss_job("ground-1", "late")
+            .await
+            .unwrap()
+            .unwrap();
+        let again = output(&blobs, scratch.path(), b"shared");
+        let own = output(&blobs, scratch.path(), b"own");
+        let own_file = blobs.path(&own.0.sha256);
+        let (_, done) = finish("late", vec![again, own]).await;
+        assert!(!done.unwrap(), "a dismissed job's result was recorded");
+        assert!(!own_file.exists(), "the dropped result's file stayed");
+        assert!(
+            shared_file.exists(),
+            "a blob a result refers to was deleted"
+        );
+    }
+}

@@ -299,7 +299,11 @@ async fn queue_with_key(store: &dyn Store, capture: &str, id: &str, k: &Idempote
 }
 
 async fn has_key(store: &dyn Store, k: &IdempotencyKey) -> bool {
-    store.idempotent_response(STATION, k).await.unwrap().is_some()
+    store
+        .idempotent_response(STATION, k)
+        .await
+        .unwrap()
+        .is_some()
 }
 
 /// Deleting a capture keeps its finished jobs (results, provenance) and drops the capture's
@@ -344,7 +348,10 @@ pub async fn records_follow_their_resources(store: Arc<dyn Store>) {
         store.delete_capture(STATION, "cap-k").await.unwrap(),
         CaptureDeletion::Deleted
     );
-    assert!(!has_key(store, &upload).await, "the capture's key outlived it");
+    assert!(
+        !has_key(store, &upload).await,
+        "the capture's key outlived it"
+    );
     let job = store.job(STATION, "j-kept").await.unwrap().unwrap();
     assert_eq!((job.status, job.capture_id), (JobStatus::Successful, None));
     assert_eq!(job.provenance.as_deref(), Some("{}"));
