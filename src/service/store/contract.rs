@@ -355,7 +355,10 @@ pub async fn records_follow_their_resources(store: Arc<dyn Store>) {
     let job = store.job(STATION, "j-kept").await.unwrap().unwrap();
     assert_eq!((job.status, job.capture_id), (JobStatus::Successful, None));
     assert_eq!(job.provenance.as_deref(), Some("{}"));
-    assert_eq!(store.job_results("j-kept").await.unwrap(), [result.clone()]);
+    assert_eq!(
+        store.job_results("j-kept").await.unwrap(),
+        std::slice::from_ref(&result)
+    );
     assert!(has_key(store, &kept).await, "the kept job's key went");
     match store
         .insert_job(&new_job("cap-k", "j-late", 0), None, &job_response)
