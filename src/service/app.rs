@@ -158,14 +158,18 @@ async fn sweep(state: &AppState, retention: Option<Duration>) {
 
 /// Deletes the blob files older than [`ORPHAN_AGE`] that no row knows (left by a crash or a
 /// full disk between an output's commit and its record, or by a dropped result).
+/// The listing needs no lock: a candidate that gets its row meanwhile is known by the time the
+/// check runs under the lock.
 async fn sweep_orphans(state: &AppState) {
-    let _exclusive = state.blob_lock.write().await;
     let blobs = state.blobs.clone();
     let old = tokio::task::spawn_blocking(move || blobs.files_older_than(ORPHAN_AGE))
         .await
         .unwrap_or_else(|e| Err(std::io::Error::other(e)));
     match old {
-        Ok(hashes) => remove_unrecorded(state.store.as_ref(), &state.blobs, hashes).await,
+        Ok(hashes) => {
+            let _exclusive = state.blob_lock.write().await;
+            remove_unrecorded(state.store.as_ref(), &state.blobs, hashes).await
+        }
         Err(e) => tracing::error!("listing the blob files failed: {e}"),
     }
 }
@@ -265,18 +269,12 @@ pub async fn run(
     let (stop_tx, stop_rx) = watch::channel(false);
     let grace = Duration::from_secs(args.shutdown_grace_seconds);
     let retention = Some(Duration::from_secs(args.retention_seconds)).filter(|r| !r.is_zero());
-    // Each lifetime is checked four times over, at most hourly (orphans are an hour old).
-    let every = [
-        retention,
-        Some(Duration::from_secs(args.idempotency_seconds)),
-    ]
-    .into_iter()
-    .flatten()
-    .chain([ORPHAN_AGE])
-    .min()
-    .expect("the orphan age is always there")
-        / 4;
-    let every = every.clamp(Duration::from_secs(1), Duration::from_secs(3600));
+    // The sweep runs four times in the shortest lifetime it enforces (at least every second).
+    let idempotency = Duration::from_secs(args.idempotency_seconds);
+    let shortest = retention
+        .map_or(idempotency, |r| r.min(idempotency))
+        .min(ORPHAN_AGE);
+    let every = (shortest / 4).max(Duration::from_secs(1));
     let addr = listener.local_addr()?;
     let state = AppState {
         store: store.clone(),

@@ -2,7 +2,9 @@
 //! its SHA-256 under `blobs/sha256/ab/abcdef...`. Uploads stream into a temporary file in
 //! `tmp/` (same file system) while they are hashed and counted; the file is fsynced, renamed into
 //! place and the directory fsynced, so a blob is either whole or absent. Identical content is
-//! stored once, which also makes re-run jobs idempotent.
+//! stored once, which also makes re-run jobs idempotent. Files no database row knows (a crash
+//! between a commit and its row) are found by age with [`BlobStore::files_older_than`] and
+//! swept by the service.
 
 use std::fs::File;
 use std::io::{Read, Write};

@@ -761,4 +761,48 @@ mod tests {
             "a blob a result refers to was deleted"
         );
     }
+
+    /// Outputs are committed and recorded only under the shared blob lock: while a deletion
+    /// holds it exclusively the job's end waits, so no deletion runs between an output's file
+    /// and the row referring to it.
+    #[tokio::test]
+    async fn outputs_wait_for_a_deletion_holding_the_blob_lock() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Arc::new(SqliteStore::open(&dir.path().join("db")).await.unwrap());
+        let blobs = BlobStore::open(dir.path()).unwrap();
+        let scratch = blobs.scratch_dir().unwrap();
+        let capture = contract::seed_capture(store.as_ref(), "cap").await;
+        contract::queue(store.as_ref(), &capture, "j", 0).await;
+        store.claim_job("w", Duration::from_secs(60)).await.unwrap();
+        let (blob, row) = output(&blobs, scratch.path(), b"out");
+        let file = blobs.path(&blob.sha256);
+        let lock = Arc::new(RwLock::new(()));
+        let deleting = lock.clone().write_owned().await;
+        let end = {
+            let (store, blobs, lock) = (store.clone(), blobs.clone(), lock.clone());
+            tokio::spawn(async move {
+                let outcome = Outcome::Successful {
+                    results: vec![row],
+                    provenance: "{}".into(),
+                };
+                let done = finish_with_outputs(
+                    store.as_ref(),
+                    &blobs,
+                    &lock,
+                    "j",
+                    "w",
+                    outcome,
+                    vec![blob],
+                );
+                done.await.1
+            })
+        };
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert!(!file.exists(), "an output was committed during a deletion");
+        let job = store.job("ground-1", "j").await.unwrap().unwrap();
+        assert_eq!(job.status, JobStatus::Running);
+        drop(deleting);
+        assert!(end.await.unwrap().unwrap());
+        assert!(file.exists());
+    }
 }
