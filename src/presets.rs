@@ -59,8 +59,8 @@ impl Quality {
     pub fn preset(self) -> Preset {
         let (grid, method, iterations, seconds_per_megapixel) = match self {
             Quality::Fast => (9, Method::Tv, 2, 2.1),
-            Quality::Balanced => (15, Method::Tv, 6, 11.3),
-            Quality::Best => (25, Method::Tv, 6, 23.3),
+            Quality::Balanced => (15, Method::Tv, 6, 8.0),
+            Quality::Best => (25, Method::Tv, 6, 19.6),
         };
         Preset {
             quality: self,

@@ -166,7 +166,7 @@ on 2 cores, `--quick` about 1). Each reference scene of `examples/scenes/accurac
 image and a starfield, 512 x 512, exact warp-and-integrate blur with extents up to about 100 px,
 camera read noise 0.005 and PSD noise 0.001 V) is simulated once; every configuration then
 computes its PSFs from the simulated PSD stream, as a user would, and restores. Times are
-wall-clock seconds of one run split into the PSF stage (motion fit and PSF grid) and the
+wall-clock seconds of one run (after an untimed warm-up restoration) split into the PSF stage (motion fit and PSF grid) and the
 restoration (operator set-up and solver); peak memory is the process's resident peak during the
 configuration (an upper bound: it includes heap the allocator kept from earlier configurations). RMSE, PSNR and SSIM are against the motionless truth (interior: 10 % of each side
 cut), with restored values clamped to [0, 1] as an 8/16-bit output holds them. The truth is the

@@ -345,11 +345,14 @@ pub fn run_scene(
         pipeline::lambda_from_noise(restore::noise_sigma(z, w, h), restore::full_scale(z))
     };
 
-    // One untimed restoration first: the first run pays for page faults and the FFT planner's
-    // caches, which would otherwise inflate whichever configuration comes first.
+    // One untimed iteration of the first restoration: the first run pays for page faults and
+    // the FFT planner's caches, which would otherwise inflate whichever configuration is first.
     if let Some(first) = configs.iter().find(|c| c.restore.is_some()) {
         let stage = pipeline::compute_psf(&inputs, w, h, &first.psf, &NoProgress, &cancel)?;
-        let options = first.restore.expect("found with restore options");
+        let options = RestoreOptions {
+            iterations: Some(1),
+            ..first.restore.expect("found with restore options")
+        };
         pipeline::restore(&sim.blurred, &stage, &options, &NoProgress, &cancel)?;
     }
     let mut rows: Vec<Row> = Vec::new();

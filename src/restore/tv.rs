@@ -42,8 +42,9 @@ impl Default for TvOptions {
             cg_iterations: 4,
             cg_tol: 1e-3,
             tol: 2e-3,
-            // Opt-in: at equal operator counts the mean-PSF circulant preconditioner does not
-            // lower the error of SV blur (docs/accuracy-vs-time.md, group "TV solver").
+            // Opt-in: the mean-PSF circulant preconditioner costs accuracy on the natural
+            // reference scene and gains a little on the starfield (docs/accuracy-vs-time.md,
+            // group "TV solver").
             precondition: false,
         }
     }
