@@ -169,6 +169,7 @@ pub fn lucy_pixelwise(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::accuracy::metrics::rmse;
     use crate::geometry::Affine;
     use crate::operator::SvConv;
     use crate::progress::NoProgress;
@@ -267,14 +268,6 @@ mod tests {
             .collect();
         let mut z = vec![0.0; w * h];
         op.apply(&truth, &mut z);
-        let rmse = |u: &[f32]| {
-            (u.iter()
-                .zip(&truth)
-                .map(|(a, b)| ((a - b) as f64).powi(2))
-                .sum::<f64>()
-                / u.len() as f64)
-                .sqrt()
-        };
         let mut u = z.clone();
         let mut previous = kl(&op, &z, &u);
         for it in 0..300 {
@@ -288,7 +281,7 @@ mod tests {
             );
             previous = now;
         }
-        let (before, after) = (rmse(&z), rmse(&u));
+        let (before, after) = (rmse(&z, &truth), rmse(&u, &truth));
         eprintln!("blurred {before:.5}, after 300 RL iterations {after:.5}, KL {previous:.3e}");
         assert!(after < 0.01 * before, "{before} -> {after}");
     }

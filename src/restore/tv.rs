@@ -271,6 +271,7 @@ pub fn restore_tv(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::accuracy::metrics::rmse;
     use crate::operator::{dot_test, Boundary};
     use crate::progress::NoProgress;
 
@@ -399,17 +400,11 @@ mod tests {
             values[n - 2] - values[n - 1] < 0.1 * (values[0] - values[1]),
             "{values:?}"
         );
-        let frame = |u: &[f32]| op.crop(u);
-        let rmse = |a: &[f32], b: &[f32]| {
-            (a.iter()
-                .zip(b)
-                .map(|(x, y)| ((x - y) as f64).powi(2))
-                .sum::<f64>()
-                / a.len() as f64)
-                .sqrt()
-        };
-        let truth_frame = frame(&truth);
-        let (before, after) = (rmse(&z, &truth_frame), rmse(&frame(&last.u), &truth_frame));
+        let truth_frame = op.crop(&truth);
+        let (before, after) = (
+            rmse(&z, &truth_frame),
+            rmse(&op.crop(&last.u), &truth_frame),
+        );
         eprintln!("blurred {before:.4}, TV at default caps {after:.4}");
         assert!(after < 0.5 * before, "{before} -> {after}");
     }
@@ -441,15 +436,7 @@ mod tests {
             &CancelFlag::new(),
         )
         .unwrap();
-        let rmse = |a: &[f32]| {
-            (a.iter()
-                .zip(&truth)
-                .map(|(x, y)| ((x - y) as f64).powi(2))
-                .sum::<f64>()
-                / a.len() as f64)
-                .sqrt()
-        };
-        let (before, after) = (rmse(&z), rmse(&sol.u));
+        let (before, after) = (rmse(&z, &truth), rmse(&sol.u, &truth));
         assert!(after < 0.25 * before, "{before} -> {after}");
     }
 }
