@@ -232,15 +232,7 @@ pub fn markdown(results: &[SceneResult], machine: &Machine, quick: bool) -> Stri
             );
         }
         let _ = writeln!(out);
-        for group in [
-            Group::Grid,
-            Group::Iterations,
-            Group::Lambda,
-            Group::Solver,
-            Group::Composition,
-            Group::Model,
-            Group::Presets,
-        ] {
+        for group in Group::SWEEPS.into_iter().chain([Group::Presets]) {
             if !result.rows.iter().any(|r| r.group == group) {
                 continue;
             }

@@ -41,6 +41,16 @@ pub enum Group {
 }
 
 impl Group {
+    /// The sweeps, in the report's order (`--quick` leaves out composition and model).
+    pub const SWEEPS: [Group; 6] = [
+        Group::Grid,
+        Group::Iterations,
+        Group::Lambda,
+        Group::Solver,
+        Group::Composition,
+        Group::Model,
+    ];
+
     pub fn title(self) -> &'static str {
         match self {
             Group::Table2 => "Table 2",
@@ -570,19 +580,10 @@ mod tests {
                     "bilinear grid + TV"
                 ]
             );
-            let sweeps: &[Group] = if quick {
-                &[Group::Grid, Group::Iterations, Group::Lambda, Group::Solver]
-            } else {
-                &[
-                    Group::Grid,
-                    Group::Iterations,
-                    Group::Lambda,
-                    Group::Solver,
-                    Group::Composition,
-                    Group::Model,
-                ]
-            };
-            for &group in sweeps {
+            let sweeps = Group::SWEEPS
+                .into_iter()
+                .filter(|g| !quick || !matches!(g, Group::Composition | Group::Model));
+            for group in sweeps {
                 assert!(list.iter().filter(|c| c.group == group).count() >= 2);
             }
             assert_eq!(

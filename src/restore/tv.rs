@@ -357,7 +357,8 @@ mod tests {
         // rises; with the default step and CG caps the steps settle and the blocky scene
         // (known answer) comes back from its noise-free SV blur.
         let (w, h_) = (48, 40);
-        let op = SvConv::new(&box_grid(w, h_, 5), Boundary::Enlarged);
+        let grid = box_grid(w, h_, 5);
+        let op = SvConv::new(&grid, Boundary::Enlarged);
         let truth = op.extend(&blocks(w, h_));
         let mut z = vec![0.0; w * h_];
         op.apply(&truth, &mut z);
@@ -366,7 +367,6 @@ mod tests {
             tol: 0.0,
             ..TvOptions::default()
         };
-        let grid = box_grid(w, h_, 5);
         let mut values = vec![objective(&op, &z, &op.extend(&z), &options)];
         let mut last = Solution::default();
         for steps in 1..=options.max_outer {
