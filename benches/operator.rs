@@ -1,12 +1,11 @@
 //! Criterion benchmarks of the SV blur operator H (Eq. 15) and its adjoint (Eq. 19) on a
-//! 512 x 512 frame with a 15 x 15 PSF grid, for 31 x 31 and 101 x 101 PSFs (issue 4 targets:
+//! 512 x 512 frame with a 15 x 15 PSF grid, for 31 x 31 and 101 x 101 PSFs (targets:
 //! 15 ms and 60 ms for H), and of H with every pixel's own PSF from the dwell points
 //! (`PixelPsf`, Eq. 5) on the 512 x 512 heavy-blur capture of the restoration benchmark; and
 //! the crossover between the FFT and direct window convolutions over small kernels, which sets
 //! `DIRECT_MAX_K`. Run: `cargo bench --bench operator`.
 
-#[path = "../tests/restore_scene/mod.rs"]
-mod restore_scene;
+use svdeblur::simulate::fixtures::scenes;
 
 use std::time::Duration;
 
@@ -80,7 +79,7 @@ fn bench_paths(c: &mut Criterion) {
 }
 
 fn bench_pixel_psf(c: &mut Criterion) {
-    let s = restore_scene::scene(512, restore_scene::HEAVY_512, 0.005, 1);
+    let s = scenes::scene(512, scenes::HEAVY_512, 0.005, 1);
     // The dwell points pixel-by-pixel RL runs on.
     let dwell = &s
         .measured

@@ -1,4 +1,4 @@
-//! PSF speed (issue 2): the 15 x 15 grid from a 3 x 30,000-sample stream (target < 100 ms on
+//! PSF speed: the 15 x 15 grid from a 3 x 30,000-sample stream (target < 100 ms on
 //! 2 cores), and a PSF for every pixel of a 512 x 512 frame (the paper's 12 h case; target
 //! < 1 min). The motion is a drift with vibration and roll, about 25 px of blur as in the paper.
 

@@ -1,16 +1,15 @@
-//! Whole-restoration benchmark (issue 4): a 512 x 512 capture with blur extents up to about
+//! Whole-restoration benchmark: a 512 x 512 capture with blur extents up to about
 //! 55 px (exact warp-and-integrate blur, noise 0.005, PSFs from the simulated PSD stream),
 //! restored by TV, grid RL (30 iterations) and pixel-wise RL (every pixel's own PSF, and Fig.
 //! 11's neighbourhoods of 8 x 8 blocks); prints median wall times, the quality ratio, peak
 //! memory (VmHWM), and how an operator pair and its memory grow for 1, 4 and 16 MP frames.
 //! Run: `cargo bench --bench restore` (add `-- --skip-pixel` to skip pixel-wise RL).
 
-#[path = "../tests/restore_scene/mod.rs"]
-mod restore_scene;
+use svdeblur::simulate::fixtures::scenes;
 
 use std::time::Instant;
 
-use restore_scene::{interior_rmse, scene, HEAVY_512};
+use scenes::{interior_rmse, scene, HEAVY_512};
 use svdeblur::operator::pixel_psf::DWELL_TOLERANCE_PX;
 use svdeblur::operator::{Boundary, LinearOperator, SvConv};
 use svdeblur::pipeline::{restore, Method, RestoreOptions};

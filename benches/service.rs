@@ -1,4 +1,4 @@
-//! Service benchmarks: they measure, print, then check the targets.
+//! Service benchmarks: they measure, print, then check the targets the README states.
 //!
 //! `cargo bench --bench service`
 //!
@@ -6,13 +6,16 @@
 //! - upload memory: a 20 MP 16-bit TIFF with a 3 x 30,000-sample stream; target: the server's
 //!   peak resident memory grows by less than 100 MB.
 
-#[path = "../tests/api_support/mod.rs"]
-mod api_support;
+// The HTTP tests' harness (start the real server on a loopback port, act as a station); the
+// benchmark uses only part of it.
+#[allow(dead_code)]
+#[path = "../tests/api/support.rs"]
+mod support;
 
 use std::time::{Duration, Instant};
 
-use api_support::{fixture, spawn_app};
 use serde_json::json;
+use support::{fixture, spawn_app};
 use svdeblur::io::formats;
 use svdeblur::io::image::{encode_image, Image, SampleDepth};
 

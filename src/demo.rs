@@ -19,17 +19,11 @@ use crate::service::config::ServeArgs;
 use crate::{Error, Result};
 
 /// The scene the demo simulates, under `examples/`.
-pub const SCENE: &str = "scenes/natural_image.toml";
+pub const SCENE: &str = crate::simulate::examples::NATURAL_IMAGE_SCENE.0;
 /// The scene and the files it references, built into the binary: paths under `examples/`.
 const EXAMPLE: [(&str, &[u8]); 2] = [
-    (
-        SCENE,
-        include_bytes!("../examples/scenes/natural_image.toml"),
-    ),
-    (
-        "images/astronaut_gray.png",
-        include_bytes!("../examples/images/astronaut_gray.png"),
-    ),
+    crate::simulate::examples::NATURAL_IMAGE_SCENE,
+    crate::simulate::examples::ASTRONAUT_GRAY,
 ];
 /// The process it runs.
 pub const PROCESS: &str = "restore-tv";

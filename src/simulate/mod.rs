@@ -5,6 +5,8 @@
 //! its outputs, `study` reproduces the paper's background tracking study (Fig. 4-5).
 
 pub mod effects;
+pub mod examples;
+pub mod fixtures;
 pub mod motion;
 pub mod plot;
 pub mod render;

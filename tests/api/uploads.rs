@@ -2,9 +2,7 @@
 //! input gets its 4xx problem naming the part, line, field or sample — while the server keeps
 //! serving and what it accepted before stays intact.
 
-mod api_support;
-
-use api_support::{assert_problem, small, spawn_app, TestApp};
+use crate::support::{assert_problem, small, spawn_app, TestApp};
 use reqwest::StatusCode;
 use serde_json::{json, Value};
 
@@ -120,7 +118,7 @@ async fn a_retried_calibration_returns_the_first_result() {
     assert_eq!(again.headers()["location"], location);
     assert_eq!(again.json::<Value>().await.unwrap(), first);
     assert_eq!(
-        api_support::row_count(&app.data_dir, "calibrations").await,
+        crate::support::row_count(&app.data_dir, "calibrations").await,
         1
     );
     // The same key with another body is refused, naming the header; nothing is stored.
@@ -139,7 +137,7 @@ async fn a_retried_calibration_returns_the_first_result() {
     .await;
     assert_eq!(b["source"], "Idempotency-Key", "{b}");
     assert_eq!(
-        api_support::row_count(&app.data_dir, "calibrations").await,
+        crate::support::row_count(&app.data_dir, "calibrations").await,
         1
     );
     // Another key, or none, stores a new one.
@@ -152,7 +150,7 @@ async fn a_retried_calibration_returns_the_first_result() {
     assert_ne!(new["id"], first["id"]);
     app.calibration_id(&f.calibration).await;
     assert_eq!(
-        api_support::row_count(&app.data_dir, "calibrations").await,
+        crate::support::row_count(&app.data_dir, "calibrations").await,
         3
     );
 }
@@ -228,7 +226,7 @@ async fn every_bad_input_gets_its_problem_and_the_server_keeps_serving() {
         &["not a PNG or TIFF"],
     )
     .await;
-    let big = api_support::fixture(200, 100, 50, 1.0);
+    let big = crate::support::fixture(200, 100, 50, 1.0);
     let cal_big = app.calibration_id(&big.calibration).await;
     rejected(
         &app,
@@ -241,7 +239,7 @@ async fn every_bad_input_gets_its_problem_and_the_server_keeps_serving() {
     let mut p = parts();
     replace(&mut p, "image", vec![0u8; 400_000]);
     rejected(&app, p, StatusCode::PAYLOAD_TOO_LARGE, "image", &["300000"]).await;
-    let wrong_size = api_support::fixture(64, 64, 50, 1.0);
+    let wrong_size = crate::support::fixture(64, 64, 50, 1.0);
     let mut p = parts();
     replace(&mut p, "image", wrong_size.image_png.clone());
     let b = rejected(

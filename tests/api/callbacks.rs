@@ -3,12 +3,10 @@
 //! attempt: delivery retries) and the statusInfo when another fails; a job queued before a
 //! restart still notifies; bad URIs are refused naming the field.
 
-mod api_support;
-
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use api_support::{assert_problem, small, spawn_app, spawn_app_in, TestApp};
+use crate::support::{assert_problem, small, spawn_app, spawn_app_in, TestApp};
 use axum::extract::{Path, State};
 use axum::http::StatusCode as AxumStatus;
 use axum::routing::post;

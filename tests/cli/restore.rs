@@ -1,10 +1,10 @@
 //! Black-box tests of `svdeblur restore` and `svdeblur blur` on a small simulated capture.
 
-mod restore_scene;
+use svdeblur::simulate::fixtures::scenes;
 
 use std::process::Command;
 
-use restore_scene::{interior_rmse, scene, write_capture_files, MODERATE};
+use scenes::{interior_rmse, scene, write_capture_files, MODERATE};
 use svdeblur::io::formats;
 use svdeblur::io::image::{read_image, write_image, ImageLimits, SampleDepth};
 
@@ -17,7 +17,7 @@ fn restore_and_blur_commands_run_end_to_end() {
     let s = scene(128, MODERATE, 0.005, 3);
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name);
-    write_capture_files(&s, dir.path());
+    write_capture_files(&s, dir.path()).unwrap();
 
     for (method, extra) in [
         ("tv", &[][..]),

@@ -3,8 +3,6 @@
 //! HTTP with methods that read like a ground station's actions. Test data is made here with the
 //! crate's own writers and the exact simulator (`simulate::render`).
 
-#![allow(dead_code)] // each test binary uses a different part of this module
-
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -268,7 +266,8 @@ impl TestApp {
         self.child.wait().expect("wait").success()
     }
 
-    /// The server's process id.
+    /// The server's process id (the service benchmark reads its memory in /proc).
+    #[allow(dead_code)]
     pub fn pid(&self) -> u32 {
         self.child.id()
     }
@@ -306,11 +305,8 @@ pub async fn assert_problem(r: Response, status: StatusCode) -> Value {
 /// A consistent capture: calibration, blurred image, PSD stream.
 pub struct Fixture {
     pub calibration: String,
-    pub calibration_value: Calibration,
     pub image_png: Vec<u8>,
     pub psd_csv: Vec<u8>,
-    pub width: usize,
-    pub height: usize,
 }
 
 impl Fixture {
@@ -420,11 +416,8 @@ pub fn fixture(width: usize, height: usize, samples: usize, shift_px: f64) -> Fi
     let (_, image_png) = encode_image(&image, false, SampleDepth::U16, "fixture").unwrap();
     Fixture {
         calibration,
-        calibration_value: cal,
         image_png,
         psd_csv,
-        width,
-        height,
     }
 }
 

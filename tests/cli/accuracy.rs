@@ -3,12 +3,12 @@
 //! a measured point on the Pareto front with the time its expected-time model states; and
 //! `svdeblur restore --quality` runs the preset and refuses to mix it with explicit choices.
 
-mod restore_scene;
+use svdeblur::simulate::fixtures::scenes;
 
 use std::path::Path;
 use std::process::Command;
 
-use restore_scene::{interior_rmse, scene, write_capture_files, MODERATE};
+use scenes::{interior_rmse, scene, write_capture_files, MODERATE};
 use svdeblur::io::image::{read_image, ImageLimits};
 use svdeblur::presets::Quality;
 
@@ -194,7 +194,7 @@ fn restore_with_a_quality_preset() {
     let s = scene(128, MODERATE, 0.005, 3);
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name);
-    write_capture_files(&s, dir.path());
+    write_capture_files(&s, dir.path()).unwrap();
     let restore = |extra: &[&str]| {
         svdeblur()
             .args(["restore", "--image"])

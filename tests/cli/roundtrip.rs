@@ -1,6 +1,6 @@
 //! simulate -> restore round trip through the binary: a scene file with read noise and PSD
 //! noise, simulated by exact warp-and-integrate, then restored from the files the simulator
-//! wrote, with PSFs computed from its PSD stream. The quality bound is issue 4's for TV on a
+//! wrote, with PSFs computed from its PSD stream. The quality bound is the one for TV on a
 //! natural image (interior RMSE at most 0.42 of the blurred image's).
 
 use std::path::Path;

@@ -1,10 +1,10 @@
-//! The hard cases of issue 6 that concern the restoration stage (operator, TV with CG,
+//! The hard cases that concern the restoration stage (operator, TV with CG,
 //! Richardson-Lucy) and the image files the CLI reads. Each asserts a finite result within a
 //! stated bound or a clear error; the case number is in the test name and the README says what
 //! each protects against.
 
-mod restore_scene;
-mod rig;
+use svdeblur::simulate::fixtures::rig;
+use svdeblur::simulate::fixtures::scenes;
 
 use std::process::Command;
 use svdeblur::accuracy::metrics::rmse;
@@ -102,11 +102,11 @@ fn rotation(w: usize, h: usize, angle: f64, shift: [f64; 2]) -> impl Fn(f64) -> 
 
 #[test]
 fn case_01_blur_over_100_px_at_the_corners_is_finite_and_tv_beats_the_blurred_frame() {
-    let m = restore_scene::Motion {
+    let m = scenes::Motion {
         shift: 12.0,
         angle: 0.8,
     };
-    let s = restore_scene::scene(192, m, 0.005, 11);
+    let s = scenes::scene(192, m, 0.005, 11);
     // A 9 x 9 grid: the bilinear interpolation between grid PSFs of a 0.8 rad rotation is
     // too coarse at 5 x 5 (TV then fits the interpolation error, RMSE 0.21 -> 0.23).
     let stage = PsfStage {
@@ -116,8 +116,8 @@ fn case_01_blur_over_100_px_at_the_corners_is_finite_and_tv_beats_the_blurred_fr
     assert!(stage.grid.k > 201, "kernel {}", stage.grid.k);
     let r = run(&s.blurred, &stage, with(Method::Tv));
     let (before, after) = (
-        restore_scene::interior_rmse(&s, &s.blurred.channels[0]),
-        restore_scene::interior_rmse(&s, &r.image.channels[0]),
+        scenes::interior_rmse(&s, &s.blurred.channels[0]),
+        scenes::interior_rmse(&s, &r.image.channels[0]),
     );
     eprintln!("kernel {} px: RMSE {before:.4} -> {after:.4}", stage.grid.k);
     assert!(after < 0.8 * before, "{before} -> {after}");

@@ -1,8 +1,8 @@
-//! The hard cases of issue 6 that concern the sensor -> motion -> PSF stages. Each asserts a
+//! The hard cases that concern the sensor -> motion -> PSF stages. Each asserts a
 //! finite result within a stated bound or a clear error; the case number is in the test name
 //! and the README says what each protects against.
 
-mod rig;
+use svdeblur::simulate::fixtures::rig;
 
 use svdeblur::geometry::Affine;
 use svdeblur::io::formats::{parse_calibration, read_psd_csv, Capture};

@@ -2,13 +2,11 @@
 //! configuration table lists every `serve` setting, and the Quick start's test command is the
 //! one `.ci/run` runs.
 
-mod api_support;
-
 use std::process::Command;
 
-use api_support::{small, spawn_app};
+use crate::support::{small, spawn_app};
 
-const README: &str = include_str!("../README.md");
+const README: &str = include_str!("../../README.md");
 
 /// The text between `<!-- name -->` and `<!-- /name -->`, without the code fence.
 fn block(name: &str) -> String {
@@ -61,7 +59,7 @@ fn curl_walkthrough_runs_as_written() {
 
 #[test]
 fn configuration_table_lists_every_serve_setting() {
-    let config = include_str!("../src/service/config.rs");
+    let config = include_str!("../../src/service/config.rs");
     let vars: Vec<&str> = config
         .split("env = \"")
         .skip(1)
@@ -103,6 +101,6 @@ fn quick_start_test_command_is_the_one_ci_runs() {
         commands,
         ["cargo run --release -- demo", "cargo test --locked"]
     );
-    let ci = include_str!("../.ci/run");
+    let ci = include_str!("../../.ci/run");
     assert!(ci.lines().any(|l| l == "cargo test --locked"), "{ci}");
 }

@@ -5,13 +5,11 @@
 //! one capture (or calibration). A scripted server checks downloads: a result cut short or
 //! stalled mid-body is fetched again, and a corrupted one never takes the result's name.
 
-mod api_support;
-
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use api_support::{row_count, small, spawn_app, Fixture};
+use crate::support::{row_count, small, spawn_app, Fixture};
 use reqwest::StatusCode;
 use sha2::Digest;
 use svdeblur::client::{Backoff, CaptureFiles, Client};

@@ -1,12 +1,10 @@
 //! `svdeblur token add`: a token from the environment (as `docker/compose.yaml` passes it),
 //! idempotent for its station, refused for another or when too short; the server accepts it.
 
-mod api_support;
-
 use std::path::Path;
 use std::process::{Command, Output};
 
-use api_support::{binary, spawn_app_in};
+use crate::support::{binary, spawn_app_in};
 use reqwest::StatusCode;
 
 const TOKEN: &str = "0123456789abcdef0123456789abcdef0123456789abcdef";

@@ -1,7 +1,7 @@
 //! `svdeblur psf` end to end through the binary: the files it writes, and the errors it gives
 //! for bad input (non-zero exit, message naming the file, line or PSD).
 
-mod rig;
+use svdeblur::simulate::fixtures::rig;
 
 use std::path::Path;
 use std::process::Command;

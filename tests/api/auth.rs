@@ -1,9 +1,7 @@
 //! Access over real HTTP: bearer tokens per ground station, each station sees only its own
 //! data (another's answers 404), and an open (token-less) server only on loopback.
 
-mod api_support;
-
-use api_support::{assert_problem, create_token, small, spawn_app_in};
+use crate::support::{assert_problem, create_token, small, spawn_app_in};
 use reqwest::StatusCode;
 use serde_json::json;
 use std::time::{Duration, Instant};
@@ -151,7 +149,7 @@ async fn a_running_open_server_closes_when_a_token_is_created() {
 #[test]
 fn an_open_server_refuses_a_non_loopback_address() {
     let dir = tempfile::tempdir().unwrap();
-    let out = std::process::Command::new(api_support::binary())
+    let out = std::process::Command::new(crate::support::binary())
         .args(["serve", "--bind", "0.0.0.0:0", "--data-dir"])
         .arg(dir.path())
         .output()

@@ -2,11 +2,9 @@
 //! a 507 problem, nothing half-written is kept, what was stored before stays intact and usable,
 //! and `/readyz` reports the lack of space. Needs root (it mounts a tmpfs): CI runs as root.
 
-mod api_support;
-
 use std::process::Command;
 
-use api_support::{assert_problem, small, spawn_app_in};
+use crate::support::{assert_problem, small, spawn_app_in};
 use reqwest::StatusCode;
 use serde_json::json;
 

@@ -2,7 +2,7 @@
 //! from rotation, normalised finite PSFs through invalid bursts, and the drift of the direct
 //! and recursive compositions under PSD noise.
 
-mod rig;
+use svdeblur::simulate::fixtures::rig;
 
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};

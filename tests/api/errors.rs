@@ -2,9 +2,7 @@
 //! under the Swagger UI), a method a resource does not take, a bad query or body — get RFC 9457
 //! problems naming what was wrong, like every other 4xx.
 
-mod api_support;
-
-use api_support::{assert_problem, spawn_app};
+use crate::support::{assert_problem, spawn_app};
 use reqwest::{Method, StatusCode};
 
 #[tokio::test]

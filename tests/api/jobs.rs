@@ -1,11 +1,9 @@
 //! Upload -> execute -> poll -> results -> provenance over real HTTP, and the job endpoints
 //! around it: listing, events, dismiss, capture deletion, processes, metrics.
 
-mod api_support;
-
 use std::time::Duration;
 
-use api_support::{assert_problem, small, spawn_app};
+use crate::support::{assert_problem, small, spawn_app};
 use reqwest::StatusCode;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
@@ -273,7 +271,7 @@ async fn a_running_job_stops_when_dismissed() {
     // One worker, and a restoration of many solver steps on a large frame: it would hold the
     // worker for minutes if the dismissal did not stop it.
     let app = spawn_app(&["--workers", "1"]);
-    let f = api_support::fixture(1024, 768, 4000, 40.0);
+    let f = crate::support::fixture(1024, 768, 4000, 40.0);
     let cal_id = app.calibration_id(&f.calibration).await;
     let capture_id = app.capture_id(&f, json!({"calibration_id": cal_id})).await;
     let job_id = app
@@ -503,7 +501,7 @@ async fn a_failed_job_records_a_clear_message_and_the_server_goes_on() {
 async fn higher_priority_jobs_run_first_then_fifo() {
     // Queue with no worker, then restart with one: the claim order is the queue's order.
     let dir = tempfile::tempdir().unwrap();
-    let app = api_support::spawn_app_in(dir.path(), &["--workers", "0"]);
+    let app = crate::support::spawn_app_in(dir.path(), &["--workers", "0"]);
     let f = small();
     let cal = app.calibration_id(&f.calibration).await;
     let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
@@ -524,7 +522,7 @@ async fn higher_priority_jobs_run_first_then_fifo() {
         );
     }
     drop(app);
-    let app = api_support::spawn_app_in(dir.path(), &["--workers", "1"]);
+    let app = crate::support::spawn_app_in(dir.path(), &["--workers", "1"]);
     let mut started = Vec::new();
     for id in &queued {
         let done = app.wait_final(id, WAIT).await;
@@ -577,7 +575,7 @@ async fn retention_deletes_finished_jobs_and_their_blobs() {
 #[tokio::test]
 async fn the_event_stream_follows_a_job_until_it_is_final() {
     let app = spawn_app(&[]);
-    let big = api_support::fixture(1024, 768, 4000, 40.0);
+    let big = crate::support::fixture(1024, 768, 4000, 40.0);
     let cal = app.calibration_id(&big.calibration).await;
     let capture = app.capture_id(&big, json!({"calibration_id": cal})).await;
     let job = app

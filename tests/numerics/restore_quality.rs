@@ -1,10 +1,10 @@
 //! Restoration quality on simulated captures of a natural image (256 x 256 astronaut crop,
 //! exact warp-and-integrate blur, noise sigma 0.005, PSFs from the simulated PSD stream):
-//! interior RMSE (10 % margin) relative to the blurred frame's, against the bounds of issue 4.
+//! interior RMSE (10 % margin) relative to the blurred frame's, against the quality bounds the README states.
 
-mod restore_scene;
+use svdeblur::simulate::fixtures::scenes;
 
-use restore_scene::{edge_rmse, interior_rmse, scene, Motion, Scene, HEAVY, MODERATE};
+use scenes::{edge_rmse, interior_rmse, scene, Motion, Scene, HEAVY, MODERATE};
 use svdeblur::operator::Boundary;
 use svdeblur::pipeline::{restore, Method, PsfStage, RestoreOptions, DEFAULT_LR_PIXEL_TILE};
 use svdeblur::progress::{CancelFlag, NoProgress};

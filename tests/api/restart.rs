@@ -2,17 +2,15 @@
 //! directory, and the job completes with the same result as an uninterrupted run; SIGTERM
 //! re-queues a job that cannot finish within the grace period; accepted uploads survive.
 
-mod api_support;
-
 use std::time::Duration;
 
-use api_support::{fixture, spawn_app_in};
+use crate::support::{fixture, spawn_app_in};
 use serde_json::{json, Value};
 
 const WAIT: Duration = Duration::from_secs(120);
 
 /// Output name -> sha256 of a successful job.
-async fn result_hashes(app: &api_support::TestApp, job: &str) -> Vec<(String, String)> {
+async fn result_hashes(app: &crate::support::TestApp, job: &str) -> Vec<(String, String)> {
     let results = app.get_json(&format!("/jobs/{job}/results")).await;
     let mut out: Vec<(String, String)> = results
         .as_object()

@@ -3,11 +3,9 @@
 //! finished jobs; blob files no row knows (a crash between an output's commit and its record)
 //! are swept at start.
 
-mod api_support;
-
 use std::time::{Duration, SystemTime};
 
-use api_support::{small, spawn_app, spawn_app_in, TestApp};
+use crate::support::{small, spawn_app, spawn_app_in, TestApp};
 use reqwest::{Response, StatusCode};
 use serde_json::{json, Value};
 

@@ -1,11 +1,9 @@
 //! The served API definitions must equal the checked-in files: `/openapi.json` (OpenAPI 3.1) is
 //! `openapi/openapi.json`, `/openapi-3.0.json` (OpenAPI 3.0.3, OGC class `oas30`) is
 //! `openapi/openapi-3.0.json`. When the API changes, regenerate both with
-//! `SVDEBLUR_UPDATE_OPENAPI=1 cargo test --test api_openapi` and commit them. The 3.0 document
+//! `SVDEBLUR_UPDATE_OPENAPI=1 cargo test --test api openapi` and commit them. The 3.0 document
 //! must hold no 3.1-only construct, and both must pass the `openapi-spec-validator` package
 //! (installed by `.ci/run`; required under `CI=true`).
-
-mod api_support;
 
 use std::process::Command;
 
@@ -26,13 +24,13 @@ fn assert_matches_file(served: &Value, path: &str) {
     assert!(
         served == &checked_in,
         "{path} differs from what the server serves; regenerate it with\n    \
-         SVDEBLUR_UPDATE_OPENAPI=1 cargo test --test api_openapi\nand commit the file"
+         SVDEBLUR_UPDATE_OPENAPI=1 cargo test --test api openapi\nand commit the file"
     );
 }
 
 #[tokio::test]
 async fn served_spec_matches_the_checked_in_file() {
-    let app = api_support::spawn_app(&[]);
+    let app = crate::support::spawn_app(&[]);
     let served: Value = app.get_json("/openapi.json").await;
     assert_matches_file(&served, CHECKED_IN);
     // The spec documents every resource, and Swagger UI is served offline.
@@ -53,7 +51,7 @@ async fn served_spec_matches_the_checked_in_file() {
 
 #[tokio::test]
 async fn the_openapi_30_definition_is_served_linked_and_checked_in() {
-    let app = api_support::spawn_app(&[]);
+    let app = crate::support::spawn_app(&[]);
     let landing = app.get_json("/").await;
     let link = landing["links"]
         .as_array()

@@ -1,13 +1,11 @@
 //! `svdeblur client` against a real server on loopback: health, submit (calibration, upload,
 //! job, wait, download), status and fetch, reuse of a stored calibration, and the errors.
 
-mod api_support;
-
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use api_support::{binary, small, spawn_app};
+use crate::support::{binary, small, spawn_app};
 use serde_json::Value;
 
 fn client(args: &[&str]) -> Output {

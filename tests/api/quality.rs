@@ -3,11 +3,9 @@
 //! job status, and refused with a problem naming the input when mixed with explicit choices or
 //! misspelt.
 
-mod api_support;
-
 use std::time::Duration;
 
-use api_support::{assert_problem, small, spawn_app};
+use crate::support::{assert_problem, small, spawn_app};
 use reqwest::StatusCode;
 use serde_json::json;
 use svdeblur::presets::Quality;

@@ -1,0 +1,21 @@
+//! The service over real HTTP, one test binary: each module starts the real `svdeblur serve`
+//! on a loopback port with a fresh data directory (`support::spawn_app`) and talks to it as a
+//! ground station, a generic client or an operator would. The `client` modules run
+//! `svdeblur client` against it; `readme` runs the README's walkthrough as written.
+
+mod support;
+
+mod auth;
+mod callbacks;
+mod cleanup;
+mod client;
+mod client_retry;
+mod disk;
+mod errors;
+mod jobs;
+mod openapi;
+mod quality;
+mod readme;
+mod restart;
+mod token_add;
+mod uploads;

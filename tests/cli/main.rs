@@ -1,0 +1,10 @@
+//! The binary's subcommands as a user runs them, one test binary: `psf`, `restore`, `blur`,
+//! `simulate`, `demo` and `bench accuracy` on files in a temporary folder, checking what they
+//! write and that bad input exits non-zero naming the file, line or field.
+
+mod accuracy;
+mod demo;
+mod psf;
+mod restore;
+mod roundtrip;
+mod simulate;
