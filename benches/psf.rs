@@ -25,6 +25,7 @@ fn measurements() -> Measurements {
             l_mm: None,
             sum_valid_v: None,
             range_v: None,
+            extra: Default::default(),
         })
         .collect();
     let calibration = Calibration::from_record(&CalibrationRecord {
@@ -33,6 +34,7 @@ fn measurements() -> Measurements {
             height: 512,
         },
         psds,
+        extra: Default::default(),
     })
     .unwrap();
     let n = 30_000;
@@ -54,6 +56,7 @@ fn measurements() -> Measurements {
         stream,
         calibration,
         capture: Capture::default(),
+        window_tolerance_s: None,
     }
 }
 

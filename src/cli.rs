@@ -73,7 +73,9 @@ enum BenchCommand {
         /// The reduced sweep (under 2 minutes on 2 cores) instead of the full one.
         #[arg(long)]
         quick: bool,
-        /// Scene files to run instead of examples/scenes/accuracy/{natural,starfield}.toml.
+        /// Scene files to run instead of the built-in reference scenes
+        /// (examples/scenes/accuracy/{natural,starfield}.toml); paths inside a scene file are
+        /// resolved against its folder.
         #[arg(long = "scene")]
         scenes: Vec<PathBuf>,
         /// Output directory.
@@ -232,6 +234,18 @@ pub struct MeasurementArgs {
     /// Capture metadata with the exposure window (JSON); default: the whole stream.
     #[arg(long)]
     pub capture: Option<PathBuf>,
+    /// How far (seconds) the exposure window may overhang the stream's first or last sample,
+    /// for a capture that gives no `window_tolerance_s`; default 1.5 median sample periods.
+    #[arg(long, value_parser = parse_tolerance)]
+    pub window_tolerance_s: Option<f64>,
+}
+
+/// A window tolerance from the command line: finite seconds >= 0.
+pub fn parse_tolerance(text: &str) -> std::result::Result<f64, String> {
+    let v: f64 = text
+        .parse()
+        .map_err(|_| format!("'{text}' is not a number of seconds"))?;
+    crate::sensor::window::check_tolerance(v)
 }
 
 impl MeasurementArgs {
@@ -246,6 +260,7 @@ impl MeasurementArgs {
             stream,
             calibration,
             capture,
+            window_tolerance_s: self.window_tolerance_s,
         })
     }
 }
@@ -532,7 +547,9 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
     let depth = args.depth.unwrap_or(img.depth);
     let started = std::time::Instant::now();
     let report = &mut restored.report;
-    report.clipped_samples = image::write_image(&restored.image, &args.out, depth)?;
+    let written = image::write_image(&restored.image, &args.out, depth)?;
+    report.clipped_samples = written.clipped;
+    report.warnings.extend(written.warnings);
     report.timings.push(pipeline::StageTiming {
         stage: "write".into(),
         seconds: started.elapsed().as_secs_f64(),
@@ -591,7 +608,11 @@ fn run_blur(args: &BlurArgs) -> Result<()> {
         channels,
         ..img.clone()
     };
-    let clipped = image::write_image(&out, &args.out, args.depth.unwrap_or(img.depth))?;
+    let written = image::write_image(&out, &args.out, args.depth.unwrap_or(img.depth))?;
+    let clipped = written.clipped;
+    for w in img.metadata.warnings.iter().chain(&written.warnings) {
+        eprintln!("warning: {w}");
+    }
     eprintln!(
         "blurred {} x {} with a {} x {} grid of {k} x {k} PSFs; {clipped} samples clipped",
         img.width,

@@ -60,20 +60,13 @@ fn side_by_side(panels: &[&Image]) -> Image {
         height,
         channels,
         depth: SampleDepth::U8,
+        metadata: Default::default(),
     }
 }
 
 /// Writes the built-in [`EXAMPLE`] files under `dir`; returns the scene file's path.
 fn write_example(dir: &Path) -> Result<PathBuf> {
-    for (name, bytes) in EXAMPLE {
-        let path = dir.join(name);
-        if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent)
-                .map_err(|e| Error::io(format!("creating {}", parent.display()), e))?;
-        }
-        std::fs::write(&path, bytes)
-            .map_err(|e| Error::io(format!("writing {}", path.display()), e))?;
-    }
+    crate::simulate::examples::write_files(&EXAMPLE, dir)?;
     Ok(dir.join(SCENE))
 }
 

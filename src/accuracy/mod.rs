@@ -1,6 +1,7 @@
 //! `svdeblur bench accuracy`: what accuracy costs in time (the paper's section 8). Simulates the
-//! reference scenes of `examples/scenes/accuracy/` (a natural image and a starfield, exact
-//! warp-and-integrate blur up to about 100 px, read noise and PSD noise), restores each with
+//! reference scenes of `examples/scenes/accuracy/`, built into the binary (a natural image and a
+//! starfield, exact warp-and-integrate blur up to about 100 px, read noise and PSD noise),
+//! restores each with
 //! the PSFs computed from its simulated PSD stream under every configuration of
 //! [`study::configurations`] (the rows of Table 2, then sweeps of grid size, iterations,
 //! lambda, PSF composition and motion model), and writes the results ([`report`]). The quality
@@ -16,26 +17,49 @@ use std::time::Instant;
 use crate::simulate::LoadedScene;
 use crate::Result;
 
-/// The reference scenes, relative to the repository's root (the working directory).
-pub const SCENES: [&str; 2] = [
-    "examples/scenes/accuracy/natural.toml",
-    "examples/scenes/accuracy/starfield.toml",
+/// The reference scenes (paths under `examples/`), built into the binary with the image they
+/// blur, so the benchmark runs from any directory.
+pub const SCENES: [(&str, &[u8]); 2] = [
+    crate::simulate::examples::ACCURACY_NATURAL_SCENE,
+    crate::simulate::examples::ACCURACY_STARFIELD_SCENE,
 ];
 
-/// Runs the benchmark on `scenes` (the reference scenes when empty) and writes into `out`;
-/// prints each result as it comes.
+/// Loads the built-in reference scenes: written with the files they use into a temporary
+/// folder (returned: the scenes read their image from it when simulated), named by their paths
+/// under `examples/`.
+fn reference_scenes() -> Result<(tempfile::TempDir, Vec<LoadedScene>)> {
+    let dir =
+        tempfile::tempdir().map_err(|e| crate::Error::io("creating a temporary folder", e))?;
+    let mut files = SCENES.to_vec();
+    files.push(crate::simulate::examples::ASTRONAUT_GRAY);
+    crate::simulate::examples::write_files(&files, dir.path())?;
+    let loaded = SCENES
+        .iter()
+        .map(|(name, _)| {
+            let mut loaded = LoadedScene::load(&dir.path().join(name))?;
+            loaded.name = format!("examples/{name}");
+            Ok(loaded)
+        })
+        .collect::<Result<_>>()?;
+    Ok((dir, loaded))
+}
+
+/// Runs the benchmark on `scenes` (the built-in reference scenes when empty; a scene file's
+/// relative paths resolve against its folder) and writes into `out`; prints each result as it
+/// comes.
 pub fn run(scenes: &[PathBuf], quick: bool, out: &Path) -> Result<Vec<study::SceneResult>> {
     let started = Instant::now();
     let machine = report::Machine::detect();
-    let paths: Vec<PathBuf> = if scenes.is_empty() {
-        SCENES.iter().map(PathBuf::from).collect()
+    let (_examples, loaded) = if scenes.is_empty() {
+        let (dir, loaded) = reference_scenes()?;
+        (Some(dir), loaded)
     } else {
-        scenes.to_vec()
+        let loaded: Vec<LoadedScene> = scenes
+            .iter()
+            .map(|p| LoadedScene::load(p))
+            .collect::<Result<_>>()?;
+        (None, loaded)
     };
-    let loaded: Vec<LoadedScene> = paths
-        .iter()
-        .map(|p| LoadedScene::load(p))
-        .collect::<Result<_>>()?;
     let configs = study::configurations(quick);
     let mut results = Vec::new();
     for scene in &loaded {
@@ -60,4 +84,33 @@ pub fn run(scenes: &[PathBuf], quick: bool, out: &Path) -> Result<Vec<study::Sce
         started.elapsed().as_secs_f64()
     );
     Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The built-in scenes load from any working directory, with the image they blur.
+    #[test]
+    fn the_reference_scenes_are_built_in() {
+        let (dir, scenes) = reference_scenes().unwrap();
+        let names: Vec<&str> = scenes.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "examples/scenes/accuracy/natural.toml",
+                "examples/scenes/accuracy/starfield.toml"
+            ]
+        );
+        let natural = &scenes[0];
+        let crate::simulate::scene::Source::Image { path } = &natural.scene.source else {
+            panic!("the natural scene blurs an image")
+        };
+        let image = natural.resolve(path);
+        assert!(
+            image.starts_with(dir.path()) && image.exists(),
+            "{}",
+            image.display()
+        );
+    }
 }

@@ -345,7 +345,8 @@ pub fn run_scene(
     let inputs = Measurements {
         stream: sim.stream.clone(),
         calibration: sim.calibration.clone(),
-        capture: sim.capture,
+        capture: sim.capture.clone(),
+        window_tolerance_s: None,
     };
     let cancel = CancelFlag::new();
     let blurred_planes = clamped(&sim.blurred);

@@ -2,7 +2,8 @@
 //! - PSD stream CSV: header `t`, then per PSD `<id>.x`, `<id>.y` (module volts) and optionally
 //!   `<id>.sum`, or raw electrode currents `<id>.i1` .. `<id>.i4` (converted by Eq. 1-2).
 //! - Calibration JSON (see `sensor::calibration`).
-//! - Capture JSON: `{"exposure_start_s", "exposure_end_s"}` in the stream's time base.
+//! - Capture JSON: `{"exposure_start_s", "exposure_end_s", "window_tolerance_s"}` in the
+//!   stream's time base, checked against the stream by `sensor::window`; other fields are kept.
 //! - PSF grid: `psf_grid.npy` (float32, shape (Gy, Gx, k, k)) with `psf_grid.json` beside it.
 //!
 //! Errors name the source, and the line and column (CSV) or field (JSON) that was wrong.
@@ -16,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::psf::PsfGrid;
 use crate::sensor::calibration::CalibrationRecord;
 use crate::sensor::psd::{position_from_currents, sum_from_currents};
+use crate::sensor::window;
 use crate::sensor::{Calibration, PsdChannel, PsdStream};
 use crate::{Error, Result};
 
@@ -28,19 +30,52 @@ struct PsdColumns {
     currents: [Option<usize>; 4],
 }
 
+/// The field separator of a CSV, from its header (the first line that is neither blank nor a
+/// `#` comment): a comma if it has one, else a semicolon, else a tab; with none of them (one
+/// column) a comma.
+fn sniff_delimiter(header: &str) -> u8 {
+    [b',', b';', b'\t']
+        .into_iter()
+        .find(|d| header.as_bytes().contains(d))
+        .unwrap_or(b',')
+}
+
+/// Reads the lines up to and including the header; returns them and the header's separator.
+fn read_header_lines<R: std::io::BufRead>(reader: &mut R, source: &str) -> Result<(Vec<u8>, u8)> {
+    let mut head = Vec::new();
+    loop {
+        let start = head.len();
+        let n = reader
+            .read_until(b'\n', &mut head)
+            .map_err(|e| Error::io(format!("reading {source}"), e))?;
+        let line = String::from_utf8_lossy(&head[start..]);
+        let line = line.trim();
+        if n == 0 || !(line.is_empty() || line.starts_with('#')) {
+            let delimiter = sniff_delimiter(line);
+            return Ok((head, delimiter));
+        }
+    }
+}
+
 /// Reads a PSD stream CSV. Every PSD id must be in `calibration` (whose `L_mm` and `range_v`
 /// convert currents to module volts: `V = X / (L/2) * range_v` with `X` from Eq. 1). Times must
 /// be strictly increasing; a non-numeric or non-finite cell is an error naming its line and column.
+/// Fields are separated by commas, semicolons or tabs (found from the header); with semicolons
+/// or tabs a decimal comma (`0,25`) is read as a decimal point.
 pub fn read_psd_csv<R: Read>(
     reader: R,
     source: &str,
     calibration: &Calibration,
 ) -> Result<PsdStream> {
+    let mut reader = std::io::BufReader::new(reader);
+    let (head, delimiter) = read_header_lines(&mut reader, source)?;
+    let decimal_comma = delimiter != b',';
     let mut csv = csv::ReaderBuilder::new()
+        .delimiter(delimiter)
         .trim(csv::Trim::All)
         .comment(Some(b'#'))
         .flexible(false)
-        .from_reader(reader);
+        .from_reader(std::io::Cursor::new(head).chain(reader));
     let header = csv
         .headers()
         .map_err(|e| Error::input(source, "line 1", format!("cannot read the header: {e}")))?
@@ -198,7 +233,11 @@ pub fn read_psd_csv<R: Read>(
         let line = record.position().map(|p| p.line()).unwrap_or(0);
         let cell = |i: usize| -> Result<f64> {
             let text = &record[i];
-            let v: f64 = text.parse().map_err(|_| {
+            let parsed = match text.parse::<f64>() {
+                Err(_) if decimal_comma && text.contains(',') => text.replacen(',', ".", 1).parse(),
+                r => r,
+            };
+            let v: f64 = parsed.map_err(|_| {
                 Error::input(
                     source,
                     format!("line {line}, column '{}'", &header[i]),
@@ -328,27 +367,76 @@ pub fn calibration_to_json(calibration: &Calibration) -> String {
     serde_json::to_string_pretty(&calibration.to_record()).expect("calibration serialises")
 }
 
-/// Capture metadata: the exposure window in the stream's time base (default: the whole stream).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
+/// Capture metadata: the exposure window in the stream's time base (default: the whole stream),
+/// optionally the window tolerance, and whatever else the camera software records (`extra`:
+/// kept, written back out and echoed, never used).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Capture {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub exposure_start_s: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub exposure_end_s: Option<f64>,
+    /// How far the window may overhang the stream's first or last sample, in seconds
+    /// (default: [`window::DEFAULT_TOLERANCE_PERIODS`] median sample periods).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub window_tolerance_s: Option<f64>,
+    /// Fields this program does not use, as they were given.
+    #[serde(flatten)]
+    pub extra: serde_json::Map<String, serde_json::Value>,
 }
 
+/// The fields of the capture record this program reads.
+pub const CAPTURE_FIELDS: [&str; 3] = ["exposure_start_s", "exposure_end_s", "window_tolerance_s"];
+
 impl Capture {
-    /// The window, with the stream's ends where a bound is not given.
-    pub fn window(&self, stream: &PsdStream) -> Option<[f64; 2]> {
-        if self.exposure_start_s.is_none() && self.exposure_end_s.is_none() {
-            return None;
-        }
-        Some([
-            self.exposure_start_s.unwrap_or(stream.t[0]),
-            self.exposure_end_s.unwrap_or(stream.t[stream.len() - 1]),
-        ])
+    /// The exposure window checked against `stream` by the one rule of [`window::resolve_window`]:
+    /// the capture's own `window_tolerance_s`, else `setting` (the CLI's or the server's), else
+    /// the default. Errors name `source` and the field.
+    pub fn exposure_window(
+        &self,
+        stream: &PsdStream,
+        setting: Option<f64>,
+        source: &str,
+    ) -> Result<window::ResolvedWindow> {
+        window::resolve_window(
+            &stream.t,
+            self.exposure_start_s,
+            self.exposure_end_s,
+            self.window_tolerance_s.or(setting),
+            source,
+        )
     }
+
+    /// One warning per field this program does not use (with a suggestion for a likely typo).
+    pub fn warnings(&self) -> Vec<String> {
+        unused_field_warnings("capture", &self.extra, &CAPTURE_FIELDS)
+    }
+}
+
+/// Warnings for `extra` fields of the record `what`: each is kept as given and not used; one
+/// close to a field of `known` (by edit distance, or a prefix of it) gets a "did you mean".
+pub fn unused_field_warnings(
+    what: &str,
+    extra: &serde_json::Map<String, serde_json::Value>,
+    known: &[&str],
+) -> Vec<String> {
+    extra
+        .keys()
+        .map(|key| {
+            let lower = key.to_ascii_lowercase();
+            let close = known.iter().copied().find(|k| {
+                let k = k.to_ascii_lowercase();
+                strsim::normalized_damerau_levenshtein(&lower, &k) >= 0.75
+                    || (lower.len() >= 4 && k.starts_with(lower.as_str()))
+            });
+            match close {
+                Some(k) => format!(
+                    "{what}: field '{key}' is not used (kept as given); did you mean '{k}'?"
+                ),
+                None => format!("{what}: field '{key}' is not used (kept as given)"),
+            }
+        })
+        .collect()
 }
 
 pub fn parse_capture(text: &str, source: &str) -> Result<Capture> {
@@ -360,6 +448,9 @@ pub fn parse_capture(text: &str, source: &str) -> Result<Capture> {
         if v.is_some_and(|v| !v.is_finite()) {
             return Err(Error::input(source, field, "must be finite"));
         }
+    }
+    if let Some(v) = capture.window_tolerance_s {
+        window::check_tolerance(v).map_err(|m| Error::input(source, "window_tolerance_s", m))?;
     }
     Ok(capture)
 }
@@ -483,4 +574,95 @@ pub fn read_psf_grid(dir: &Path) -> Result<(PsfGrid, PsfGridMeta)> {
         kernels,
     };
     Ok((grid, meta))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sensor::calibration::{CalibrationRecord, ImageSize, PsdRecord};
+
+    fn calibration() -> Calibration {
+        Calibration::from_record(&CalibrationRecord {
+            image: ImageSize {
+                width: 10,
+                height: 10,
+            },
+            psds: vec![PsdRecord {
+                id: "a".into(),
+                scale_px_per_v: Some(2.0),
+                theta_rad: Some(0.0),
+                center_px: Some([5.0, 5.0]),
+                ..Default::default()
+            }],
+            ..Default::default()
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn semicolon_and_tab_separated_streams_read_as_the_comma_separated_one() {
+        let cal = calibration();
+        let comma = "# logger v2\nt,a.x,a.y\n0,0.25,-1.5\n0.001,0.5,-1.25\n";
+        let semicolon = "# logger v2\nt;a.x;a.y\n0;0,25;-1,5\n0,001;0,5;-1,25\n";
+        let tab = "t\ta.x\ta.y\n0\t0.25\t-1.5\n0.001\t0.5\t-1.25\n";
+        let want = read_psd_csv(comma.as_bytes(), "c.csv", &cal).unwrap();
+        assert_eq!(want.t, vec![0.0, 0.001]);
+        assert_eq!(want.channels[0].x, vec![0.25, 0.5]);
+        for text in [semicolon, tab] {
+            assert_eq!(read_psd_csv(text.as_bytes(), "s.csv", &cal).unwrap(), want);
+        }
+        // Errors still name line and column.
+        let bad = "t;a.x;a.y\n0;0,25;-1,5\n0,001;x;-1,25\n";
+        let msg = read_psd_csv(bad.as_bytes(), "s.csv", &cal)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("line 3, column 'a.x'"), "{msg}");
+    }
+
+    #[test]
+    fn extra_capture_fields_are_kept_written_back_and_named_with_suggestions() {
+        let text = r#"{"exposure_start_s": 0.0, "exposure_end": 2.0, "camera_serial": "A-17",
+                       "reference": "frame 12", "gps": {"lat": 47.1, "lon": 8.5}}"#;
+        let capture = parse_capture(text, "capture.json").unwrap();
+        assert_eq!(capture.exposure_start_s, Some(0.0));
+        assert_eq!(capture.exposure_end_s, None);
+        assert_eq!(capture.extra["gps"]["lon"], 8.5);
+        let warnings = capture.warnings();
+        assert_eq!(warnings.len(), 4, "{warnings:?}");
+        let typo = warnings
+            .iter()
+            .find(|w| w.contains("'exposure_end'"))
+            .unwrap();
+        assert!(typo.contains("did you mean 'exposure_end_s'?"), "{typo}");
+        for plain in ["camera_serial", "reference", "gps"] {
+            let w = warnings
+                .iter()
+                .find(|w| w.contains(&format!("'{plain}'")))
+                .unwrap();
+            assert!(!w.contains("did you mean"), "{w}");
+        }
+        let back = parse_capture(&capture_to_json(&capture), "again").unwrap();
+        assert_eq!(back, capture);
+        let msg = parse_capture(r#"{"window_tolerance_s": -1}"#, "c.json")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("c.json: window_tolerance_s"), "{msg}");
+    }
+
+    #[test]
+    fn extra_calibration_fields_are_kept_at_the_top_and_per_psd() {
+        let text = r#"{"image": {"width": 10, "height": 10}, "rig": "B2", "operator": "kim",
+            "psds": [{"id": "a", "scale_px_per_v": 2, "theta_rad": 0, "center_px": [5, 5],
+                      "temperature_c": 21.5, "theta": 0.1}]}"#;
+        let cal = parse_calibration(text, "cal.json").unwrap();
+        assert_eq!(cal.extra["rig"], "B2");
+        assert_eq!(cal.psds[0].extra["temperature_c"], 21.5);
+        let warnings = cal.warnings();
+        assert_eq!(warnings.len(), 4, "{warnings:?}");
+        assert!(warnings
+            .iter()
+            .any(|w| w.contains("psds[id=a]") && w.contains("did you mean 'theta_rad'?")));
+        let back = parse_calibration(&calibration_to_json(&cal), "again").unwrap();
+        assert_eq!(back, cal);
+    }
 }

@@ -1,12 +1,22 @@
-//! Images in and out: PNG (8/16-bit, via the `image` crate) and TIFF (8/16-bit integer and
-//! 32-bit float, via the `tiff` crate, which also covers gray float), gray or RGB (alpha is
-//! dropped). Integer samples are scaled to [0, 1]; float samples are kept as they are. Sizes are
-//! checked from the header before any pixel is decoded (decompression bombs).
+//! Images in and out: PNG (via the `png` crate) and TIFF (via the `tiff` crate) as other tools
+//! write them. Read: TIFF planar or chunky, striped or tiled, uncompressed, LZW, Deflate or
+//! PackBits, little- or big-endian, classic or BigTIFF; PNG of any bit depth and colour type
+//! (palettes and low bit depths expanded); 8/16-bit unsigned integer or 32/64-bit float samples;
+//! gray, gray+alpha, RGB or RGBA (alpha and other extra samples are dropped with a warning that
+//! reaches the report). Integer samples are scaled to [0, 1]; float samples are kept as they
+//! are. Written: gray or RGB, 8/16-bit PNG or TIFF, 32-bit float TIFF. Every failure names the
+//! file and what is unsupported. Sizes are checked from the header before any pixel is decoded
+//! (decompression bombs).
+//!
+//! Each image carries its file's [`Metadata`] (georeferencing, EXIF, XMP, ICC, text; see
+//! `io::metadata`): the readers fill it and the writers write it, so whatever copies an
+//! [`Image`] (a restoration, a blur) keeps it.
 
 use std::io::Cursor;
 
 use serde::{Deserialize, Serialize};
 
+pub use super::metadata::Metadata;
 use crate::{Error, Result};
 
 /// Sample type of a file.
@@ -26,6 +36,8 @@ pub struct Image {
     pub channels: Vec<Vec<f32>>,
     /// Depth of the file it came from (the default output depth).
     pub depth: SampleDepth,
+    /// The file's metadata (empty for an image made here), written with the image.
+    pub metadata: Metadata,
 }
 
 /// Limits checked from the header before decoding.
@@ -48,11 +60,17 @@ impl Image {
     /// A gray image from one plane.
     pub fn gray(width: usize, height: usize, plane: Vec<f32>, depth: SampleDepth) -> Self {
         assert_eq!(plane.len(), width * height);
+        Image::new(width, height, vec![plane], depth)
+    }
+
+    /// An image made here, without metadata.
+    pub fn new(width: usize, height: usize, channels: Vec<Vec<f32>>, depth: SampleDepth) -> Self {
         Image {
             width,
             height,
-            channels: vec![plane],
+            channels,
             depth,
+            metadata: Metadata::default(),
         }
     }
 
@@ -92,11 +110,18 @@ fn check_size(name: &str, w: u32, h: u32, limits: &ImageLimits) -> Result<()> {
 pub fn decode_image(bytes: &[u8], name: &str, limits: &ImageLimits) -> Result<Image> {
     if bytes.starts_with(b"\x89PNG") {
         decode_png(bytes, name, limits)
-    } else if bytes.starts_with(b"II*\0") || bytes.starts_with(b"MM\0*") {
+    } else if is_tiff_signature(bytes) {
         decode_tiff(bytes, name, limits)
     } else {
         Err(img_err(name, "not a PNG or TIFF file"))
     }
+}
+
+/// Classic (`II*\0`, `MM\0*`) or BigTIFF (`II+\0`, `MM\0+`).
+fn is_tiff_signature(bytes: &[u8]) -> bool {
+    [b"II*\0", b"MM\0*", b"II+\0", b"MM\0+"]
+        .iter()
+        .any(|m| bytes.starts_with(*m))
 }
 
 /// Reads an image file.
@@ -106,7 +131,94 @@ pub fn read_image(path: &std::path::Path, limits: &ImageLimits) -> Result<Image>
     decode_image(&bytes, &name, limits)
 }
 
-fn planes_from<T: Copy>(
+/// The warning for samples beyond the colour channels.
+fn dropped_warning(name: &str, what: &str, kept: usize) -> String {
+    format!(
+        "image {name}: {what} dropped; the {} restored",
+        if kept == 1 {
+            "gray channel is"
+        } else {
+            "three colour channels are"
+        }
+    )
+}
+
+// ---------------------------------------------------------------------------------------------
+// PNG
+
+fn png_setup<R: std::io::BufRead + std::io::Seek>(
+    reader: R,
+    name: &str,
+    limits: &ImageLimits,
+) -> Result<png::Reader<R>> {
+    let bad = |e: png::DecodingError| img_err(name, format!("corrupt PNG: {e}"));
+    let mut decoder = png::Decoder::new(reader);
+    decoder.set_transformations(png::Transformations::EXPAND);
+    let reader = decoder.read_info().map_err(bad)?;
+    let info = reader.info();
+    check_size(name, info.width, info.height, limits)?;
+    Ok(reader)
+}
+
+/// Colour channels in a PNG's output colour type, and those kept.
+fn png_channels(color: png::ColorType) -> (usize, usize) {
+    match color {
+        png::ColorType::Grayscale => (1, 1),
+        png::ColorType::GrayscaleAlpha => (2, 1),
+        png::ColorType::Rgb | png::ColorType::Indexed => (3, 3),
+        png::ColorType::Rgba => (4, 3),
+    }
+}
+
+fn decode_png(bytes: &[u8], name: &str, limits: &ImageLimits) -> Result<Image> {
+    let bad = |e: png::DecodingError| img_err(name, format!("corrupt PNG: {e}"));
+    let mut reader = png_setup(Cursor::new(bytes), name, limits)?;
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| img_err(name, "the decoded image does not fit in memory"))?;
+    let mut buf = vec![0u8; size];
+    let out = reader.next_frame(&mut buf).map_err(bad)?;
+    reader.finish().map_err(bad)?;
+    let (width, height) = (out.width as usize, out.height as usize);
+    let (channels_in, keep) = png_channels(out.color_type);
+    let n = width * height;
+    let (channels, depth) = match out.bit_depth {
+        png::BitDepth::Sixteen => {
+            let v: Vec<u16> = buf[..n * channels_in * 2]
+                .chunks_exact(2)
+                .map(|c| u16::from_be_bytes([c[0], c[1]]))
+                .collect();
+            (
+                planes_chunky(&v, channels_in, keep, |x| x as f32 / 65535.0),
+                SampleDepth::U16,
+            )
+        }
+        _ => (
+            planes_chunky(&buf[..n * channels_in], channels_in, keep, |x| {
+                x as f32 / 255.0
+            }),
+            SampleDepth::U8,
+        ),
+    };
+    let mut metadata = super::metadata::read_png(reader.info());
+    if channels_in > keep {
+        let what = if reader.info().trns.is_some() {
+            "transparency (tRNS)"
+        } else {
+            "the alpha channel"
+        };
+        metadata.warnings.push(dropped_warning(name, what, keep));
+    }
+    Ok(Image {
+        width,
+        height,
+        channels,
+        depth,
+        metadata,
+    })
+}
+
+fn planes_chunky<T: Copy>(
     data: &[T],
     channels_in: usize,
     keep: usize,
@@ -123,87 +235,216 @@ fn planes_from<T: Copy>(
         .collect()
 }
 
-fn decode_png(bytes: &[u8], name: &str, limits: &ImageLimits) -> Result<Image> {
-    use image::{DynamicImage, ImageDecoder};
-    let decoder = image::codecs::png::PngDecoder::new(Cursor::new(bytes))
-        .map_err(|e| img_err(name, format!("corrupt PNG: {e}")))?;
-    let (w, h) = decoder.dimensions();
-    check_size(name, w, h, limits)?;
-    let dynamic = DynamicImage::from_decoder(decoder)
-        .map_err(|e| img_err(name, format!("corrupt PNG: {e}")))?;
-    let (width, height) = (w as usize, h as usize);
-    let to8 = |v: u8| v as f32 / 255.0;
-    let to16 = |v: u16| v as f32 / 65535.0;
-    let (channels, depth) = match dynamic {
-        DynamicImage::ImageLuma8(b) => (planes_from(b.as_raw(), 1, 1, to8), SampleDepth::U8),
-        DynamicImage::ImageLumaA8(b) => (planes_from(b.as_raw(), 2, 1, to8), SampleDepth::U8),
-        DynamicImage::ImageRgb8(b) => (planes_from(b.as_raw(), 3, 3, to8), SampleDepth::U8),
-        DynamicImage::ImageRgba8(b) => (planes_from(b.as_raw(), 4, 3, to8), SampleDepth::U8),
-        DynamicImage::ImageLuma16(b) => (planes_from(b.as_raw(), 1, 1, to16), SampleDepth::U16),
-        DynamicImage::ImageLumaA16(b) => (planes_from(b.as_raw(), 2, 1, to16), SampleDepth::U16),
-        DynamicImage::ImageRgb16(b) => (planes_from(b.as_raw(), 3, 3, to16), SampleDepth::U16),
-        DynamicImage::ImageRgba16(b) => (planes_from(b.as_raw(), 4, 3, to16), SampleDepth::U16),
-        other => (
-            planes_from(other.to_rgb32f().as_raw(), 3, 3, |v| v),
-            SampleDepth::F32,
-        ),
+// ---------------------------------------------------------------------------------------------
+// TIFF
+
+/// How a TIFF stores its samples, checked before decoding.
+#[derive(Debug, Clone)]
+struct TiffLayout {
+    samples_per_pixel: usize,
+    /// Colour channels kept (1 gray, 3 RGB).
+    keep: usize,
+    planar: bool,
+    depth: SampleDepth,
+    /// What is dropped (alpha, extra samples), for the warning.
+    dropped: Option<String>,
+    /// How the samples are read when the file does not say (for the report).
+    note: Option<String>,
+}
+
+fn photometric_name(p: u16) -> String {
+    match p {
+        0 => "WhiteIsZero".into(),
+        1 => "BlackIsZero".into(),
+        2 => "RGB".into(),
+        3 => "Palette".into(),
+        4 => "TransparencyMask".into(),
+        5 => "CMYK".into(),
+        6 => "YCbCr".into(),
+        8 => "CIELab".into(),
+        9 => "ICCLab".into(),
+        10 => "ITULab".into(),
+        32844 => "LogL".into(),
+        32845 => "LogLuv".into(),
+        other => format!("{other}"),
+    }
+}
+
+/// Reads and checks the layout fields of the current TIFF image.
+fn tiff_layout<R: std::io::Read + std::io::Seek>(
+    decoder: &mut tiff::decoder::Decoder<R>,
+    name: &str,
+) -> Result<TiffLayout> {
+    use tiff::tags::Tag;
+    let bad = |e: tiff::TiffError| img_err(name, format!("corrupt or unsupported TIFF: {e}"));
+    let unsupported = |what: String| {
+        img_err(
+            name,
+            format!("{what} is not supported (gray or RGB, with or without alpha: 8/16-bit unsigned integer or 32/64-bit float samples)"),
+        )
     };
-    Ok(Image {
-        width,
-        height,
-        channels,
+    let mut ifd = decoder.image_ifd();
+    let spp = ifd
+        .find_tag_unsigned::<u16>(Tag::SamplesPerPixel)
+        .map_err(bad)?
+        .unwrap_or(1) as usize;
+    let photometric = ifd
+        .find_tag_unsigned::<u16>(Tag::PhotometricInterpretation)
+        .map_err(bad)?
+        .ok_or_else(|| img_err(name, "no PhotometricInterpretation field"))?;
+    let bits = ifd
+        .find_tag_unsigned_vec::<u16>(Tag::BitsPerSample)
+        .map_err(bad)?
+        .unwrap_or_else(|| vec![1]);
+    let formats = ifd
+        .find_tag_unsigned_vec::<u16>(Tag::SampleFormat)
+        .map_err(bad)?
+        .unwrap_or_else(|| vec![1]);
+    let extra = ifd
+        .find_tag_unsigned_vec::<u16>(Tag::ExtraSamples)
+        .map_err(bad)?
+        .unwrap_or_default();
+    let planar = ifd
+        .find_tag_unsigned::<u16>(Tag::PlanarConfiguration)
+        .map_err(bad)?
+        .unwrap_or(1)
+        == 2;
+    let alpha = matches!(extra.first(), Some(1 | 2));
+    // GDAL writes three bands of other than 8 bits as BlackIsZero with two unspecified extra
+    // samples: three bands of data, restored as three channels.
+    let bands = photometric == 1 && spp == 3 && !alpha;
+    let keep = match photometric {
+        _ if bands => 3,
+        0 | 1 if spp >= 1 => 1,
+        2 if spp >= 3 => 3,
+        _ => {
+            return Err(unsupported(format!(
+                "{spp} sample{} per pixel with PhotometricInterpretation {}",
+                if spp == 1 { "" } else { "s" },
+                photometric_name(photometric)
+            )))
+        }
+    };
+    if photometric == 0 {
+        return Err(unsupported(
+            "PhotometricInterpretation WhiteIsZero (inverted gray)".into(),
+        ));
+    }
+    let bits0 = bits[0];
+    if bits.iter().any(|&b| b != bits0) {
+        return Err(unsupported(format!("mixed BitsPerSample {bits:?}")));
+    }
+    let format0 = formats[0];
+    if formats.iter().any(|&f| f != format0) {
+        return Err(unsupported(format!("mixed SampleFormat {formats:?}")));
+    }
+    let depth = match (format0, bits0) {
+        (1, 8) => SampleDepth::U8,
+        (1, 16) => SampleDepth::U16,
+        (3, 32) | (3, 64) => SampleDepth::F32,
+        (f, b) => {
+            let kind = match f {
+                1 => "unsigned integer",
+                2 => "signed integer",
+                3 => "float",
+                _ => "untyped",
+            };
+            return Err(unsupported(format!(
+                "{b}-bit {kind} samples (SampleFormat {f})"
+            )));
+        }
+    };
+    let dropped = (spp > keep).then(|| {
+        let others = spp - keep - usize::from(alpha);
+        match (alpha, others) {
+            (true, 0) => "the alpha channel".to_string(),
+            (true, n) => format!("the alpha channel and {n} extra sample(s)"),
+            (false, n) => format!("{n} extra sample(s) per pixel"),
+        }
+    });
+    Ok(TiffLayout {
+        samples_per_pixel: spp,
+        keep,
+        planar,
         depth,
+        dropped,
+        note: bands.then(|| {
+            format!("image {name}: three bands with PhotometricInterpretation BlackIsZero are restored as three channels and written as RGB")
+        }),
     })
 }
 
-fn decode_tiff(bytes: &[u8], name: &str, limits: &ImageLimits) -> Result<Image> {
-    use tiff::decoder::{Decoder, DecodingResult};
-    use tiff::ColorType;
+fn tiff_decoder<R: std::io::Read + std::io::Seek>(
+    reader: R,
+    name: &str,
+    limits: &ImageLimits,
+) -> Result<(tiff::decoder::Decoder<R>, TiffLayout)> {
     let bad = |e: tiff::TiffError| img_err(name, format!("corrupt or unsupported TIFF: {e}"));
-    let mut decoder = Decoder::new(Cursor::new(bytes)).map_err(bad)?;
+    let mut decoder = tiff::decoder::Decoder::new(reader).map_err(bad)?;
     let (w, h) = decoder.dimensions().map_err(bad)?;
     check_size(name, w, h, limits)?;
+    let layout = tiff_layout(&mut decoder, name)?;
     let mut tiff_limits = tiff::decoder::Limits::default();
     tiff_limits.decoding_buffer_size = (limits.max_pixels as usize).saturating_mul(16);
-    let mut decoder = decoder.with_limits(tiff_limits);
-    let (channels_in, keep) = match decoder.colortype().map_err(bad)? {
-        ColorType::Gray(_) => (1, 1),
-        ColorType::GrayA(_) => (2, 1),
-        ColorType::RGB(_) => (3, 3),
-        ColorType::RGBA(_) => (4, 3),
-        other => {
-            return Err(img_err(
-                name,
-                format!("unsupported TIFF colour type {other:?} (gray or RGB only)"),
-            ))
-        }
+    Ok((decoder.with_limits(tiff_limits), layout))
+}
+
+/// The kept planes of decoded samples (chunky: interleaved; planar: one plane after another).
+fn planes_of<T: Copy>(
+    data: &[T],
+    n: usize,
+    layout: &TiffLayout,
+    conv: impl Fn(T) -> f32,
+) -> Vec<Vec<f32>> {
+    if layout.planar {
+        (0..layout.keep)
+            .map(|c| data[c * n..(c + 1) * n].iter().map(|&v| conv(v)).collect())
+            .collect()
+    } else {
+        planes_chunky(
+            &data[..n * layout.samples_per_pixel],
+            layout.samples_per_pixel,
+            layout.keep,
+            conv,
+        )
+    }
+}
+
+fn decode_tiff(bytes: &[u8], name: &str, limits: &ImageLimits) -> Result<Image> {
+    use tiff::decoder::DecodingResult;
+    let bad = |e: tiff::TiffError| img_err(name, format!("corrupt or unsupported TIFF: {e}"));
+    let (mut decoder, layout) = tiff_decoder(Cursor::new(bytes), name, limits)?;
+    let (w, h) = decoder.dimensions().map_err(bad)?;
+    let n = w as usize * h as usize;
+    let mut result = DecodingResult::U8(Vec::new());
+    let planes = decoder.read_image_to_buffer(&mut result).map_err(bad)?;
+    if result.as_buffer(0).as_bytes().len() < planes.complete_len {
+        return Err(img_err(
+            name,
+            "the planar image's bands do not fit the decoding limit",
+        ));
+    }
+    let channels = match &result {
+        DecodingResult::U8(d) => planes_of(d, n, &layout, |v| v as f32 / 255.0),
+        DecodingResult::U16(d) => planes_of(d, n, &layout, |v| v as f32 / 65535.0),
+        DecodingResult::F32(d) => planes_of(d, n, &layout, |v| v),
+        DecodingResult::F64(d) => planes_of(d, n, &layout, |v| v as f32),
+        _ => return Err(img_err(name, "unexpected sample type after decoding")),
     };
-    let (channels, depth) = match decoder.read_image().map_err(bad)? {
-        DecodingResult::U8(d) => (
-            planes_from(&d, channels_in, keep, |v| v as f32 / 255.0),
-            SampleDepth::U8,
-        ),
-        DecodingResult::U16(d) => (
-            planes_from(&d, channels_in, keep, |v| v as f32 / 65535.0),
-            SampleDepth::U16,
-        ),
-        DecodingResult::F32(d) => (planes_from(&d, channels_in, keep, |v| v), SampleDepth::F32),
-        DecodingResult::F64(d) => (
-            planes_from(&d, channels_in, keep, |v| v as f32),
-            SampleDepth::F32,
-        ),
-        _ => {
-            return Err(img_err(
-                name,
-                "unsupported TIFF sample type (8/16-bit unsigned or 32/64-bit float only)",
-            ))
-        }
-    };
+    drop(result);
+    let mut metadata = super::metadata::read_tiff(&mut decoder);
+    if let Some(what) = &layout.dropped {
+        metadata
+            .warnings
+            .push(dropped_warning(name, what, layout.keep));
+    }
+    metadata.warnings.extend(layout.note.clone());
     let image = Image {
         width: w as usize,
         height: h as usize,
         channels,
-        depth,
+        depth: layout.depth,
+        metadata,
     };
     if let Some((c, i)) = first_non_finite(&image) {
         return Err(img_err(
@@ -237,9 +478,10 @@ pub struct ImageInfo {
     pub depth: SampleDepth,
 }
 
-/// Checks a PNG or TIFF completely (header limits, every row or strip decodes, float samples
-/// finite) while holding only one row or strip in memory, so a large upload can be validated
-/// without the memory of its decoded pixels. Errors are those [`decode_image`] would give.
+/// Checks a PNG or TIFF completely (header limits, layout, every row or strip decodes, float
+/// samples finite) while holding only one row or strip in memory, so a large upload can be
+/// validated without the memory of its decoded pixels. Errors are those [`decode_image`] would
+/// give.
 pub fn inspect_image<R: std::io::Read + std::io::Seek>(
     mut reader: R,
     name: &str,
@@ -253,7 +495,7 @@ pub fn inspect_image<R: std::io::Read + std::io::Seek>(
     let magic = &magic[..got];
     if magic.starts_with(b"\x89PNG") {
         inspect_png(std::io::BufReader::new(reader), name, limits)
-    } else if magic.starts_with(b"II*\0") || magic.starts_with(b"MM\0*") {
+    } else if is_tiff_signature(magic) {
         inspect_tiff(reader, name, limits)
     } else {
         Err(img_err(name, "not a PNG or TIFF file"))
@@ -266,20 +508,15 @@ fn inspect_png<R: std::io::BufRead + std::io::Seek>(
     limits: &ImageLimits,
 ) -> Result<ImageInfo> {
     let bad = |e: png::DecodingError| img_err(name, format!("corrupt PNG: {e}"));
-    let mut decoder = png::Decoder::new(reader);
-    decoder.set_transformations(png::Transformations::EXPAND);
-    let mut reader = decoder.read_info().map_err(bad)?;
+    let mut reader = png_setup(reader, name, limits)?;
     let info = reader.info();
-    check_size(name, info.width, info.height, limits)?;
     let (width, height) = (info.width as usize, info.height as usize);
-    let depth = match info.bit_depth {
+    let (color, bit_depth) = reader.output_color_type();
+    let depth = match bit_depth {
         png::BitDepth::Sixteen => SampleDepth::U16,
         _ => SampleDepth::U8,
     };
-    let channels = match info.color_type {
-        png::ColorType::Grayscale | png::ColorType::GrayscaleAlpha => 1,
-        _ => 3,
-    };
+    let channels = png_channels(color).1;
     let mut rows = 0;
     while reader.next_row().map_err(bad)?.is_some() {
         rows += 1;
@@ -303,55 +540,38 @@ fn inspect_tiff<R: std::io::Read + std::io::Seek>(
     name: &str,
     limits: &ImageLimits,
 ) -> Result<ImageInfo> {
-    use tiff::decoder::{ChunkType, Decoder, DecodingResult};
-    use tiff::ColorType;
+    use tiff::decoder::{ChunkType, DecodingResult};
     let bad = |e: tiff::TiffError| img_err(name, format!("corrupt or unsupported TIFF: {e}"));
-    let mut decoder = Decoder::new(reader).map_err(bad)?;
+    let (mut decoder, layout) = tiff_decoder(reader, name, limits)?;
     let (w, h) = decoder.dimensions().map_err(bad)?;
-    check_size(name, w, h, limits)?;
-    let channels = match decoder.colortype().map_err(bad)? {
-        ColorType::Gray(_) | ColorType::GrayA(_) => 1,
-        ColorType::RGB(_) | ColorType::RGBA(_) => 3,
-        other => {
-            return Err(img_err(
-                name,
-                format!("unsupported TIFF colour type {other:?} (gray or RGB only)"),
-            ))
-        }
-    };
     let chunks = match decoder.get_chunk_type() {
         ChunkType::Strip => decoder.strip_count(),
         ChunkType::Tile => decoder.tile_count(),
     }
     .map_err(bad)?;
-    let mut depth = SampleDepth::U8;
     for i in 0..chunks {
-        depth = match decoder.read_chunk(i).map_err(bad)? {
-            DecodingResult::U8(_) => SampleDepth::U8,
-            DecodingResult::U16(_) => SampleDepth::U16,
-            DecodingResult::F32(d) if d.iter().all(|v| v.is_finite()) => SampleDepth::F32,
-            DecodingResult::F64(d) if d.iter().all(|v| v.is_finite()) => SampleDepth::F32,
-            DecodingResult::F32(_) | DecodingResult::F64(_) => {
-                return Err(img_err(
-                    name,
-                    format!("non-finite value in strip or tile {i}"),
-                ))
-            }
-            _ => {
-                return Err(img_err(
-                    name,
-                    "unsupported TIFF sample type (8/16-bit unsigned or 32/64-bit float only)",
-                ))
-            }
+        let finite = match decoder.read_chunk(i).map_err(bad)? {
+            DecodingResult::F32(d) => d.iter().all(|v| v.is_finite()),
+            DecodingResult::F64(d) => d.iter().all(|v| v.is_finite()),
+            _ => true,
         };
+        if !finite {
+            return Err(img_err(
+                name,
+                format!("non-finite value in strip or tile {i}"),
+            ));
+        }
     }
     Ok(ImageInfo {
         width: w as usize,
         height: h as usize,
-        channels,
-        depth,
+        channels: layout.keep,
+        depth: layout.depth,
     })
 }
+
+// ---------------------------------------------------------------------------------------------
+// Writing
 
 /// Whether a path names a TIFF file (by extension); anything else is written as PNG.
 fn is_tiff(path: &std::path::Path) -> bool {
@@ -364,22 +584,31 @@ fn is_tiff(path: &std::path::Path) -> bool {
     )
 }
 
-/// Encodes `image` at `depth`; integer depths clip to [0, 1] and return how many samples were
-/// clipped, so no clipping goes unreported. PNG cannot hold floats: F32 needs a TIFF path.
-pub fn write_image(image: &Image, path: &std::path::Path, depth: SampleDepth) -> Result<usize> {
-    let name = path.display().to_string();
-    let bytes = encode_image(image, is_tiff(path), depth, &name)?;
-    std::fs::write(path, bytes.1).map_err(|e| Error::io(format!("writing {name}"), e))?;
-    Ok(bytes.0)
+/// What writing an image did: samples clipped to [0, 1] at an integer depth, and the metadata
+/// the target format could not hold.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Written {
+    pub clipped: usize,
+    pub warnings: Vec<String>,
 }
 
-/// Interleaves and encodes; returns (clipped samples, file bytes).
+/// Encodes `image` at `depth` with its metadata; integer depths clip to [0, 1] and count the
+/// clipped samples, so no clipping goes unreported. PNG cannot hold floats: F32 needs a TIFF
+/// path.
+pub fn write_image(image: &Image, path: &std::path::Path, depth: SampleDepth) -> Result<Written> {
+    let name = path.display().to_string();
+    let (written, bytes) = encode_image(image, is_tiff(path), depth, &name)?;
+    std::fs::write(path, bytes).map_err(|e| Error::io(format!("writing {name}"), e))?;
+    Ok(written)
+}
+
+/// Interleaves and encodes; returns what was clipped or left out, and the file's bytes.
 pub fn encode_image(
     image: &Image,
     tiff: bool,
     depth: SampleDepth,
     name: &str,
-) -> Result<(usize, Vec<u8>)> {
+) -> Result<(Written, Vec<u8>)> {
     let nch = image.channels.len();
     if nch != 1 && nch != 3 {
         return Err(img_err(
@@ -414,68 +643,64 @@ pub fn encode_image(
     let (w, h) = (image.width as u32, image.height as u32);
     let mut out = Cursor::new(Vec::new());
     let enc_err = |e: String| img_err(name, format!("encoding failed: {e}"));
-    if tiff {
+    let meta = &image.metadata;
+    let warnings = if tiff {
+        use super::metadata::write_tiff_image;
         use tiff::encoder::{colortype, TiffEncoder};
         let mut enc = TiffEncoder::new(&mut out).map_err(|e| enc_err(e.to_string()))?;
         let r = match (depth, nch) {
-            (SampleDepth::U8, 1) => enc.write_image::<colortype::Gray8>(
-                w,
-                h,
-                &quantise(255.0).iter().map(|&v| v as u8).collect::<Vec<_>>(),
-            ),
-            (SampleDepth::U8, _) => enc.write_image::<colortype::RGB8>(
-                w,
-                h,
-                &quantise(255.0).iter().map(|&v| v as u8).collect::<Vec<_>>(),
-            ),
-            (SampleDepth::U16, 1) => enc.write_image::<colortype::Gray16>(
-                w,
-                h,
-                &quantise(65535.0)
-                    .iter()
-                    .map(|&v| v as u16)
-                    .collect::<Vec<_>>(),
-            ),
-            (SampleDepth::U16, _) => enc.write_image::<colortype::RGB16>(
-                w,
-                h,
-                &quantise(65535.0)
-                    .iter()
-                    .map(|&v| v as u16)
-                    .collect::<Vec<_>>(),
-            ),
+            (SampleDepth::U8, 1) => {
+                let d: Vec<u8> = quantise(255.0).iter().map(|&v| v as u8).collect();
+                write_tiff_image::<_, colortype::Gray8, _>(&mut enc, w, h, meta, |i| {
+                    i.write_data(&d)
+                })
+            }
+            (SampleDepth::U8, _) => {
+                let d: Vec<u8> = quantise(255.0).iter().map(|&v| v as u8).collect();
+                write_tiff_image::<_, colortype::RGB8, _>(&mut enc, w, h, meta, |i| {
+                    i.write_data(&d)
+                })
+            }
+            (SampleDepth::U16, 1) => {
+                let d: Vec<u16> = quantise(65535.0).iter().map(|&v| v as u16).collect();
+                write_tiff_image::<_, colortype::Gray16, _>(&mut enc, w, h, meta, |i| {
+                    i.write_data(&d)
+                })
+            }
+            (SampleDepth::U16, _) => {
+                let d: Vec<u16> = quantise(65535.0).iter().map(|&v| v as u16).collect();
+                write_tiff_image::<_, colortype::RGB16, _>(&mut enc, w, h, meta, |i| {
+                    i.write_data(&d)
+                })
+            }
             (SampleDepth::F32, 1) => {
-                enc.write_image::<colortype::Gray32Float>(w, h, &interleaved_f)
+                write_tiff_image::<_, colortype::Gray32Float, _>(&mut enc, w, h, meta, |i| {
+                    i.write_data(&interleaved_f)
+                })
             }
-            (SampleDepth::F32, _) => enc.write_image::<colortype::RGB32Float>(w, h, &interleaved_f),
+            (SampleDepth::F32, _) => {
+                write_tiff_image::<_, colortype::RGB32Float, _>(&mut enc, w, h, meta, |i| {
+                    i.write_data(&interleaved_f)
+                })
+            }
         };
-        r.map_err(|e| enc_err(e.to_string()))?;
+        r.map_err(|e| enc_err(e.to_string()))?
     } else {
-        use image::{ExtendedColorType, ImageEncoder};
-        let enc = image::codecs::png::PngEncoder::new(&mut out);
-        let color = |gray, rgb| if nch == 1 { gray } else { rgb };
-        let r = match depth {
-            SampleDepth::U8 => {
-                let data: Vec<u8> = quantise(255.0).iter().map(|&v| v as u8).collect();
-                enc.write_image(
-                    &data,
-                    w,
-                    h,
-                    color(ExtendedColorType::L8, ExtendedColorType::Rgb8),
-                )
-            }
-            SampleDepth::U16 => {
-                let data: Vec<u8> = quantise(65535.0)
+        let (bit_depth, data) = match depth {
+            SampleDepth::U8 => (
+                png::BitDepth::Eight,
+                quantise(255.0)
                     .iter()
-                    .flat_map(|&v| (v as u16).to_ne_bytes())
-                    .collect();
-                enc.write_image(
-                    &data,
-                    w,
-                    h,
-                    color(ExtendedColorType::L16, ExtendedColorType::Rgb16),
-                )
-            }
+                    .map(|&v| v as u8)
+                    .collect::<Vec<u8>>(),
+            ),
+            SampleDepth::U16 => (
+                png::BitDepth::Sixteen,
+                quantise(65535.0)
+                    .iter()
+                    .flat_map(|&v| (v as u16).to_be_bytes())
+                    .collect(),
+            ),
             SampleDepth::F32 => {
                 return Err(img_err(
                     name,
@@ -483,9 +708,24 @@ pub fn encode_image(
                 ))
             }
         };
-        r.map_err(|e| enc_err(e.to_string()))?;
-    }
-    Ok((clipped, out.into_inner()))
+        let mut info = png::Info::with_size(w, h);
+        info.bit_depth = bit_depth;
+        info.color_type = if nch == 1 {
+            png::ColorType::Grayscale
+        } else {
+            png::ColorType::Rgb
+        };
+        let warnings = super::metadata::fill_png_info(meta, &mut info);
+        let encoder =
+            png::Encoder::with_info(&mut out, info).map_err(|e| enc_err(e.to_string()))?;
+        let mut writer = encoder.write_header().map_err(|e| enc_err(e.to_string()))?;
+        writer
+            .write_image_data(&data)
+            .map_err(|e| enc_err(e.to_string()))?;
+        writer.finish().map_err(|e| enc_err(e.to_string()))?;
+        warnings
+    };
+    Ok((Written { clipped, warnings }, out.into_inner()))
 }
 
 #[cfg(test)]
@@ -501,12 +741,7 @@ mod tests {
                     .collect()
             })
             .collect();
-        Image {
-            width: w,
-            height: h,
-            channels,
-            depth,
-        }
+        Image::new(w, h, channels, depth)
     }
 
     #[test]
@@ -520,8 +755,8 @@ mod tests {
                 (true, SampleDepth::F32, 0.0),
             ] {
                 let img = ramp(nch, depth);
-                let (clipped, bytes) = encode_image(&img, tiff, depth, "t").unwrap();
-                assert_eq!(clipped, 0);
+                let (written, bytes) = encode_image(&img, tiff, depth, "t").unwrap();
+                assert_eq!(written, Written::default());
                 let back = decode_image(&bytes, "t", &ImageLimits::default()).unwrap();
                 assert_eq!((back.width, back.height, back.depth), (7, 5, depth));
                 assert_eq!(back.channels.len(), nch);
@@ -539,19 +774,14 @@ mod tests {
         // Two samples below 0, one above 1, one non-finite, in both channels' worth of RGB.
         let values = [-0.2f32, 0.5, 1.3, f32::NAN, 0.25, -1e-3];
         for nch in [1, 3] {
-            let img = Image {
-                width: 3,
-                height: 2,
-                channels: vec![values.to_vec(); nch],
-                depth: SampleDepth::U16,
-            };
+            let img = Image::new(3, 2, vec![values.to_vec(); nch], SampleDepth::U16);
             for (tiff, depth) in [
                 (false, SampleDepth::U8),
                 (false, SampleDepth::U16),
                 (true, SampleDepth::U16),
             ] {
-                let (clipped, bytes) = encode_image(&img, tiff, depth, "t").unwrap();
-                assert_eq!(clipped, 4 * nch, "{tiff} {depth:?}");
+                let (written, bytes) = encode_image(&img, tiff, depth, "t").unwrap();
+                assert_eq!(written.clipped, 4 * nch, "{tiff} {depth:?}");
                 let back = decode_image(&bytes, "t", &ImageLimits::default()).unwrap();
                 let expected = [0.0, 0.5, 1.0, 0.0, 0.25, 0.0];
                 for (x, y) in back.channels[nch - 1].iter().zip(expected) {
@@ -627,7 +857,10 @@ mod tests {
         hot.channels[0][3] = 1.5;
         hot.channels[0][4] = -0.2;
         assert_eq!(
-            encode_image(&hot, false, SampleDepth::U8, "t").unwrap().0,
+            encode_image(&hot, false, SampleDepth::U8, "t")
+                .unwrap()
+                .0
+                .clipped,
             2
         );
         let mut nan = img;
@@ -640,5 +873,116 @@ mod tests {
             msg.contains("non-finite") && msg.contains("x 1, y 1"),
             "{msg}"
         );
+    }
+
+    /// Reads a `.npy` written by numpy: shape and samples as f64 (integers unscaled).
+    fn npy(path: &std::path::Path) -> (Vec<u64>, Vec<f64>) {
+        let bytes = std::fs::read(path).unwrap();
+        let file = npyz::NpyFile::new(&bytes[..]).unwrap();
+        let shape = file.shape().to_vec();
+        let descr = file.dtype().descr();
+        let values: Vec<f64> = match descr.as_str() {
+            "'|u1'" => file
+                .into_vec::<u8>()
+                .unwrap()
+                .into_iter()
+                .map(f64::from)
+                .collect(),
+            "'<u2'" => file
+                .into_vec::<u16>()
+                .unwrap()
+                .into_iter()
+                .map(f64::from)
+                .collect(),
+            "'<f4'" => file
+                .into_vec::<f32>()
+                .unwrap()
+                .into_iter()
+                .map(f64::from)
+                .collect(),
+            "'<f8'" => file.into_vec::<f64>().unwrap(),
+            other => panic!("{}: dtype {other}", path.display()),
+        };
+        (shape, values)
+    }
+
+    /// Every file `tests/data/make_images.py` wrote with tifffile, rasterio (GDAL) and Pillow,
+    /// one per layout, reads with the pixels numpy wrote beside it; an alpha channel is dropped
+    /// with a warning naming the file; the unsupported layouts are refused naming the file and
+    /// what is unsupported; streaming inspection agrees with decoding.
+    #[test]
+    fn files_other_tools_wrote_read_with_the_values_they_hold() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/images");
+        let text = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+        let manifest: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let limits = ImageLimits::default();
+        let files = manifest["files"].as_array().unwrap();
+        assert!(files.len() >= 20, "{} files", files.len());
+        for f in files {
+            let name = f["file"].as_str().unwrap();
+            let path = dir.join(name);
+            let img = read_image(&path, &limits).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let keep = f["keep"].as_u64().unwrap() as usize;
+            let depth: SampleDepth = serde_json::from_value(f["depth"].clone()).unwrap();
+            assert_eq!((img.width, img.height), (64, 48), "{name}");
+            assert_eq!((img.channels.len(), img.depth), (keep, depth), "{name}");
+            let (shape, values) = npy(&dir.join(f["pixels"].as_str().unwrap()));
+            assert_eq!(&shape[..2], &[48, 64], "{name}");
+            let stride = shape.get(2).copied().unwrap_or(1) as usize;
+            let scale = match name {
+                _ if depth == SampleDepth::F32 => 1.0,
+                _ if depth == SampleDepth::U16 => 65535.0,
+                _ => 255.0,
+            };
+            for (c, plane) in img.channels.iter().enumerate() {
+                for (i, &got) in plane.iter().enumerate() {
+                    let want = values[i * stride + c] / scale;
+                    assert!(
+                        (got as f64 - want).abs() <= 1e-6,
+                        "{name}: channel {c}, pixel ({}, {}): {got} != {want}",
+                        i % 64,
+                        i / 64
+                    );
+                }
+            }
+            let warned = img.metadata.warnings.iter().any(|w| w.contains(name));
+            match f["dropped"].as_str() {
+                Some(what) => assert!(
+                    warned && img.metadata.warnings.iter().any(|w| w.contains(what)),
+                    "{name}: {:?}",
+                    img.metadata.warnings
+                ),
+                None => assert!(
+                    !img.metadata.warnings.iter().any(|w| w.contains("dropped")),
+                    "{name}: {:?}",
+                    img.metadata.warnings
+                ),
+            }
+            let file = std::fs::File::open(&path).unwrap();
+            let info = inspect_image(file, name, &limits).unwrap();
+            assert_eq!(
+                (info.width, info.height, info.channels, info.depth),
+                (64, 48, keep, depth),
+                "{name}"
+            );
+        }
+        for e in manifest["errors"].as_array().unwrap() {
+            let name = e["file"].as_str().unwrap();
+            let path = dir.join(name);
+            let msg = read_image(&path, &limits).unwrap_err().to_string();
+            let streamed = inspect_image(
+                std::fs::File::open(&path).unwrap(),
+                &path.display().to_string(),
+                &limits,
+            )
+            .unwrap_err()
+            .to_string();
+            for m in [&msg, &streamed] {
+                assert!(m.contains(name), "{m}");
+                for w in e["words"].as_array().unwrap() {
+                    assert!(m.contains(w.as_str().unwrap()), "{name}: {m}");
+                }
+            }
+        }
     }
 }

@@ -139,24 +139,21 @@ impl Trajectory {
                 "the stream needs at least two samples".into(),
             ));
         }
-        let (first, last) = (stream.t[0], stream.t[stream.len() - 1]);
-        let window = window.unwrap_or([first, last]);
-        let tol = 1e-9 * (last - first).abs().max(1.0);
-        if window[0] >= window[1]
-            || window[0].is_nan()
-            || window[0] < first - tol
-            || window[1] > last + tol
-        {
-            return Err(Error::input(
-                "capture",
-                "exposure_start_s/exposure_end_s",
-                format!(
-                    "exposure window [{}, {}] s is empty or outside the stream [{first}, {last}] s",
-                    window[0], window[1]
-                ),
-            ));
-        }
-        let window = [window[0].max(first), window[1].min(last)];
+        // Callers resolve the capture's window with its tolerance first (`Capture::
+        // exposure_window`); what arrives here must lie in the stream, by the same rule.
+        let window = match window {
+            Some([s, e]) => {
+                crate::sensor::window::resolve_window(
+                    &stream.t,
+                    Some(s),
+                    Some(e),
+                    Some(0.0),
+                    "capture",
+                )?
+                .window
+            }
+            None => [stream.t[0], stream.t[stream.len() - 1]],
+        };
         let validity = stream.validity(calibration);
         let mut inst = window_instants(stream, calibration, window, &validity.valid);
         let n = inst.t.len();

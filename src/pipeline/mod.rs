@@ -44,6 +44,21 @@ pub struct Measurements {
     pub stream: PsdStream,
     pub calibration: Calibration,
     pub capture: Capture,
+    /// The window tolerance in seconds for a capture that gives none (the CLI's
+    /// `--window-tolerance-s`, the server's setting); `None`: the default rule.
+    pub window_tolerance_s: Option<f64>,
+}
+
+impl Measurements {
+    /// Measurements with the default window tolerance.
+    pub fn new(stream: PsdStream, calibration: Calibration, capture: Capture) -> Self {
+        Measurements {
+            stream,
+            calibration,
+            capture,
+            window_tolerance_s: None,
+        }
+    }
 }
 
 /// The motion and PSF grid of one capture.
@@ -115,14 +130,24 @@ pub fn compute_psf(
         ));
     }
     progress.update(0.0, "motion");
-    let window = inputs.capture.window(&inputs.stream);
-    let trajectory = Trajectory::from_stream(
+    let window =
+        inputs
+            .capture
+            .exposure_window(&inputs.stream, inputs.window_tolerance_s, "capture")?;
+    let mut trajectory = Trajectory::from_stream(
         &inputs.stream,
         &inputs.calibration,
-        window,
+        Some(window.window),
         options.model,
         options.composition,
     )?;
+    // What the inputs said that was clamped or not used comes first: every report that carries
+    // the motion report's warnings (report.json, psf_grid.json, the job provenance) names it.
+    let mut warnings = window.warnings;
+    warnings.extend(inputs.capture.warnings());
+    warnings.extend(inputs.calibration.warnings());
+    warnings.append(&mut trajectory.report.warnings);
+    trajectory.report.warnings = warnings;
     cancel.check()?;
     progress.update(0.5, "psf");
     let dwell = trajectory.dwell_points(width as f64, height as f64, DWELL_TOLERANCE_PX);
@@ -296,6 +321,8 @@ pub fn restore(
         seconds: stage.seconds,
     }];
     let mut warnings = stage.trajectory.report.warnings.clone();
+    // What reading the image left out (an alpha channel, unreadable metadata).
+    warnings.extend(image.metadata.warnings.iter().cloned());
     progress.update(0.0, "operator");
     let started = Instant::now();
     let op = SvConv::new(grid, options.boundary);
@@ -470,11 +497,16 @@ pub fn restore(
         warnings,
     };
     Ok(Restoration {
+        // The input's metadata goes with the restored frame (registered to the exposure start).
         image: crate::io::image::Image {
             width: w,
             height: h,
             channels: planes,
             depth: image.depth,
+            metadata: crate::io::image::Metadata {
+                warnings: Vec::new(),
+                ..image.metadata.clone()
+            },
         },
         report,
     })

@@ -51,5 +51,6 @@ pub fn render(luminance: Option<&[f32]>, grid: &PsfGrid) -> Image {
         height: h,
         channels: vec![r, g, b],
         depth: SampleDepth::U8,
+        metadata: Default::default(),
     }
 }

@@ -3,15 +3,17 @@
 //! readings of an LED imaged at known pixel positions.
 //!
 //! The serde types here are the calibration JSON interchange format; `io::formats` reads and
-//! writes files of it.
+//! writes files of it. Fields this program does not use (at the top level and per PSD) are kept
+//! in `extra`, written back out by [`Calibration::to_record`] and named in the warnings.
 
 use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
 
 use crate::geometry::pointfit::fit_similarity;
 use crate::{Error, Result};
 
 /// Frame size the calibration belongs to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ImageSize {
     pub width: u32,
     pub height: u32,
@@ -25,7 +27,7 @@ pub struct CalibrationPair {
 }
 
 /// One PSD as written in the calibration JSON: Appendix A pairs, or the derived values directly.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct PsdRecord {
     pub id: String,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -43,14 +45,35 @@ pub struct PsdRecord {
     pub sum_valid_v: Option<[f64; 2]>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub range_v: Option<f64>,
+    /// Fields this program does not use, as they were given.
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
 }
 
+/// The fields of a PSD entry this program reads.
+pub const PSD_FIELDS: [&str; 8] = [
+    "id",
+    "pairs",
+    "scale_px_per_v",
+    "theta_rad",
+    "center_px",
+    "L_mm",
+    "sum_valid_v",
+    "range_v",
+];
+
 /// The calibration JSON document.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationRecord {
     pub image: ImageSize,
     pub psds: Vec<PsdRecord>,
+    /// Fields this program does not use, as they were given.
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
 }
+
+/// The top-level fields of the calibration this program reads.
+pub const CALIBRATION_FIELDS: [&str; 2] = ["image", "psds"];
 
 /// Default valid interval of the sum output (prototype: 1-6 V valid of 0-6 V).
 pub const DEFAULT_SUM_VALID_V: [f64; 2] = [1.0, 6.0];
@@ -73,6 +96,9 @@ pub struct PsdCalibration {
     pub range_v: f64,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub pairs: Vec<CalibrationPair>,
+    /// The record's fields this program does not use.
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
 }
 
 impl PsdCalibration {
@@ -100,6 +126,9 @@ impl PsdCalibration {
 pub struct Calibration {
     pub image: ImageSize,
     pub psds: Vec<PsdCalibration>,
+    /// The record's top-level fields this program does not use.
+    #[serde(flatten)]
+    pub extra: Map<String, Value>,
 }
 
 impl Calibration {
@@ -135,6 +164,7 @@ impl Calibration {
         Ok(Calibration {
             image: record.image,
             psds,
+            extra: record.extra.clone(),
         })
     }
 
@@ -154,9 +184,25 @@ impl Calibration {
                     l_mm: Some(p.l_mm),
                     sum_valid_v: Some(p.sum_valid_v),
                     range_v: Some(p.range_v),
+                    extra: p.extra.clone(),
                 })
                 .collect(),
+            extra: self.extra.clone(),
         }
+    }
+
+    /// One warning per field the record gave that this program does not use.
+    pub fn warnings(&self) -> Vec<String> {
+        use crate::io::formats::unused_field_warnings;
+        let mut out = unused_field_warnings("calibration", &self.extra, &CALIBRATION_FIELDS);
+        for p in &self.psds {
+            out.extend(unused_field_warnings(
+                &format!("calibration psds[id={}]", p.id),
+                &p.extra,
+                &PSD_FIELDS,
+            ));
+        }
+        out
     }
 
     /// The calibration of PSD `id`.
@@ -252,6 +298,7 @@ fn derive_psd(p: &PsdRecord) -> Result<PsdCalibration> {
         sum_valid_v,
         range_v,
         pairs: p.pairs.clone(),
+        extra: p.extra.clone(),
     })
 }
 
@@ -307,13 +354,9 @@ mod tests {
             psds: vec![PsdRecord {
                 id: "a".into(),
                 pairs,
-                scale_px_per_v: None,
-                theta_rad: None,
-                center_px: None,
-                l_mm: None,
-                sum_valid_v: None,
-                range_v: None,
+                ..Default::default()
             }],
+            extra: Map::new(),
         }
     }
 
@@ -328,6 +371,7 @@ mod tests {
             sum_valid_v: DEFAULT_SUM_VALID_V,
             range_v: 10.0,
             pairs: vec![],
+            extra: Map::new(),
         };
         let v1 = [-3.0, 1.5];
         let v2 = [4.0, -2.0];

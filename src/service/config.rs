@@ -56,6 +56,10 @@ pub struct ServeArgs {
     #[arg(long, env = "SVDEBLUR_IDEMPOTENCY_SECONDS", default_value_t = 24 * 3600,
         value_parser = clap::value_parser!(u64).range(1..))]
     pub idempotency_seconds: u64,
+    /// How far (seconds) an exposure window may overhang the stream's first or last sample, for
+    /// captures whose `meta` gives no `window_tolerance_s`; default 1.5 median sample periods.
+    #[arg(long, env = "SVDEBLUR_WINDOW_TOLERANCE_S", value_parser = crate::cli::parse_tolerance)]
+    pub window_tolerance_s: Option<f64>,
     /// `/readyz` fails when the data directory's file system has less free space than this.
     #[arg(long, env = "SVDEBLUR_MIN_FREE_BYTES", default_value_t = 256 * 1024 * 1024)]
     pub min_free_bytes: u64,

@@ -45,10 +45,14 @@ const HEARTBEAT: Duration = Duration::from_millis(500);
 /// How often an idle worker looks for jobs queued by another node.
 const IDLE_POLL: Duration = Duration::from_secs(1);
 
-/// The capture metadata as stored: exposure window and free-form tags.
+/// The capture metadata as stored: exposure window (with the fields the client added), free-form
+/// tags, and the server's window tolerance when the capture was accepted (so a job applies the
+/// rule its upload was checked with).
 #[derive(Debug, Clone, Deserialize)]
 pub struct StoredMeta {
     pub capture: Capture,
+    #[serde(default)]
+    pub window_tolerance_s: Option<f64>,
 }
 
 /// Count and total seconds of finished jobs, per process (for metrics).
@@ -513,6 +517,7 @@ fn execute(
         stream,
         calibration,
         capture: meta.capture,
+        window_tolerance_s: meta.window_tolerance_s,
     };
     let load_s = secs(t_load);
     cancel.check()?;
@@ -571,6 +576,11 @@ fn execute(
             "calibration": {"id": calibration_row.id, "sha256": calibration_row.sha256},
             "exposure": measurements.capture,
         },
+        // Fields of the capture metadata and the calibration this program does not use.
+        "extra": {
+            "capture": measurements.capture.extra,
+            "calibration": calibration_extra(&measurements.calibration),
+        },
         "software": {
             "name": env!("CARGO_PKG_NAME"),
             "version": env!("CARGO_PKG_VERSION"),
@@ -590,6 +600,21 @@ fn execute(
         provenance,
         pending,
     })
+}
+
+/// The calibration's unused fields: the top level's, and per PSD id those of its entry.
+fn calibration_extra(calibration: &crate::sensor::Calibration) -> Value {
+    let mut out = calibration.extra.clone();
+    let psds: Map<String, Value> = calibration
+        .psds
+        .iter()
+        .filter(|p| !p.extra.is_empty())
+        .map(|p| (p.id.clone(), Value::Object(p.extra.clone())))
+        .collect();
+    if !psds.is_empty() {
+        out.insert("psds".into(), Value::Object(psds));
+    }
+    Value::Object(out)
 }
 
 /// What [`run_process`] reports for the provenance.
@@ -674,8 +699,9 @@ pub fn run_process(
         cancel,
     )?;
     let t_write = Instant::now();
-    restoration.report.clipped_samples =
-        image::write_image(&restoration.image, &dir.join("restored.tiff"), image.depth)?;
+    let written = image::write_image(&restoration.image, &dir.join("restored.tiff"), image.depth)?;
+    restoration.report.clipped_samples = written.clipped;
+    restoration.report.warnings.extend(written.warnings);
     let solver = serde_json::to_value(&restoration.report).expect("restore report serialises");
     std::fs::write(
         dir.join("report.json"),

@@ -140,6 +140,7 @@ impl Chart {
             height: self.height,
             channels: vec![plane(0), plane(1), plane(2)],
             depth: SampleDepth::U8,
+            metadata: Default::default(),
         }
     }
 }

@@ -182,12 +182,7 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
     } else {
         SampleDepth::U8
     };
-    let as_image = |channels: Vec<Vec<f32>>| Image {
-        width: w,
-        height: h,
-        channels,
-        depth,
-    };
+    let as_image = |channels: Vec<Vec<f32>>| Image::new(w, h, channels, depth);
 
     // PSDs: the same motion at the full sampling rate.
     let n = (exposure * rig.sample_rate_hz).round().max(1.0) as usize;
@@ -247,6 +242,7 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
         capture: Capture {
             exposure_start_s: Some(0.0),
             exposure_end_s: Some(exposure),
+            ..Default::default()
         },
         manifest,
     })
@@ -527,6 +523,7 @@ fn true_calibration(spec: &PsdSpec) -> PsdCalibration {
         sum_valid_v: spec.sum_valid_v,
         range_v: spec.range_v,
         pairs: Vec::new(),
+        extra: Default::default(),
     }
 }
 
@@ -560,6 +557,7 @@ fn measured_calibration(
                 l_mm: Some(spec.l_mm),
                 sum_valid_v: Some(spec.sum_valid_v),
                 range_v: Some(spec.range_v),
+                extra: Default::default(),
             }
         })
         .collect();
@@ -569,6 +567,7 @@ fn measured_calibration(
             height: h as u32,
         },
         psds,
+        extra: Default::default(),
     })
 }
 
@@ -659,7 +658,7 @@ pub fn write_outputs(sim: &Simulation, dir: &Path) -> Result<Manifest> {
         .map_err(|e| Error::io(format!("creating {}", dir.display()), e))?;
     let mut manifest = sim.manifest.clone();
     for (name, img) in [("blurred.png", &sim.blurred), ("truth.png", &sim.truth)] {
-        let clipped = image::write_image(img, &dir.join(name), img.depth)?;
+        let clipped = image::write_image(img, &dir.join(name), img.depth)?.clipped;
         manifest.clipped_samples.insert(name.to_string(), clipped);
     }
     let csv_path = dir.join("psd.csv");

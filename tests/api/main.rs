@@ -7,6 +7,7 @@ mod support;
 
 mod auth;
 mod callbacks;
+mod captures;
 mod cleanup;
 mod client;
 mod client_retry;

@@ -366,8 +366,10 @@ pub fn fixture(width: usize, height: usize, samples: usize, shift_px: f64) -> Fi
                 l_mm: None,
                 sum_valid_v: None,
                 range_v: None,
+                extra: Default::default(),
             })
             .collect(),
+        extra: Default::default(),
     };
     let calibration = serde_json::to_string(&record).unwrap();
     let cal = Calibration::from_record(&record).unwrap();

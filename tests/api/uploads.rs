@@ -300,7 +300,8 @@ async fn every_bad_input_gets_its_problem_and_the_server_keeps_serving() {
     )
     .await;
 
-    // Metadata: exposure window outside the stream, unknown calibration, bad JSON, unknown field.
+    // Metadata: exposure window outside the stream, unknown calibration, bad JSON, a known field
+    // of the wrong type (fields of the station's own are kept: tests/api/captures.rs).
     let b = rejected(
         &app,
         f.parts(json!({"calibration_id": cal_id, "exposure_end_s": 5.0})),
@@ -324,10 +325,10 @@ async fn every_bad_input_gets_its_problem_and_the_server_keeps_serving() {
     rejected(&app, p, StatusCode::UNPROCESSABLE_ENTITY, "meta", &["JSON"]).await;
     rejected(
         &app,
-        f.parts(json!({"calibration_id": cal_id, "exposure": 1})),
+        f.parts(json!({"calibration_id": cal_id, "exposure_start_s": "soon"})),
         StatusCode::UNPROCESSABLE_ENTITY,
         "meta",
-        &["exposure"],
+        &["invalid type"],
     )
     .await;
 

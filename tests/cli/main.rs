@@ -3,6 +3,7 @@
 //! write and that bad input exits non-zero naming the file, line or field.
 
 mod accuracy;
+mod captures;
 mod demo;
 mod psf;
 mod restore;

@@ -16,6 +16,7 @@ fn psf(r: &rig::Rig, stream: PsdStream, options: PsfOptions) -> svdeblur::Result
         stream,
         calibration: r.calibration.clone(),
         capture: Capture::default(),
+        window_tolerance_s: None,
     };
     compute_psf(
         &m,

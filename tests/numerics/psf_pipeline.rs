@@ -22,6 +22,7 @@ fn grid_for(
         stream,
         calibration: r.calibration.clone(),
         capture: Capture::default(),
+        window_tolerance_s: None,
     };
     let stage = compute_psf(
         &m,

@@ -326,6 +326,7 @@ fn outputs_read_back_through_the_shared_readers_and_feed_the_psf_stage() {
         stream,
         calibration,
         capture,
+        window_tolerance_s: None,
     };
     let options = PsfOptions {
         grid: 5,

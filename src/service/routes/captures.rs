@@ -32,7 +32,8 @@ pub struct CaptureUpload {
     /// The PSD stream CSV: `t`, then `<id>.x`, `<id>.y` [, `<id>.sum`] or `<id>.i1`..`<id>.i4`.
     #[schema(value_type = String, format = Binary)]
     pub psd: Vec<u8>,
-    /// JSON: `calibration_id`, optional `exposure_start_s`, `exposure_end_s`, `tags` (object).
+    /// JSON: `calibration_id`, optional `exposure_start_s`, `exposure_end_s`,
+    /// `window_tolerance_s`, `tags` (object); other fields are kept and echoed in provenance.
     #[schema(value_type = Object)]
     pub meta: Value,
 }
@@ -136,31 +137,22 @@ fn check_parts(
     psd_path: &std::path::Path,
     calibration_doc: &str,
     capture: &Capture,
+    window_tolerance_s: Option<f64>,
     limits: &image::ImageLimits,
 ) -> Result<Checked, Problem> {
     let calibration = formats::parse_calibration(calibration_doc, "calibration")?;
     let psd = std::fs::File::open(psd_path).map_err(|e| io_problem("reopening the upload", &e))?;
     let stream = formats::read_psd_csv(std::io::BufReader::new(psd), "psd", &calibration)?;
-    let (first, last) = (stream.t[0], stream.t[stream.len() - 1]);
-    for (field, v) in [
-        ("exposure_start_s", capture.exposure_start_s),
-        ("exposure_end_s", capture.exposure_end_s),
-    ] {
-        if let Some(v) = v.filter(|v| *v < first || *v > last) {
-            return Err(meta_problem(
-                field,
-                format!("meta.{field} = {v} s is outside the stream [{first}, {last}] s"),
-            ));
-        }
-    }
-    if let Some([s, e]) = capture.window(&stream) {
-        if s >= e {
-            return Err(meta_problem(
-                "exposure_end_s",
-                format!("the exposure window [{s}, {e}] s is empty"),
-            ));
-        }
-    }
+    // The window rule of the CLI and the jobs (`sensor::window`), with the server's tolerance
+    // for a capture that gives none.
+    capture
+        .exposure_window(&stream, window_tolerance_s, "meta")
+        .map_err(|e| match e {
+            crate::Error::Input {
+                location, message, ..
+            } => meta_problem(&location, message),
+            other => other.into(),
+        })?;
     // Decoded strip by strip: an upload's pixels are never all in memory at once.
     let file =
         std::fs::File::open(image_path).map_err(|e| io_problem("reopening the upload", &e))?;
@@ -354,9 +346,22 @@ pub async fn create(
             image_blob.path().to_path_buf(),
             psd_blob.path().to_path_buf(),
         );
-        let (name, doc) = (image_name.clone(), calibration.document.clone());
+        let (name, doc, meta) = (
+            image_name.clone(),
+            calibration.document.clone(),
+            capture.clone(),
+        );
+        let tolerance = cfg.window_tolerance_s;
         tokio::task::spawn_blocking(move || {
-            check_parts(&image_path, &name, &psd_path, &doc, &capture, &limits)
+            check_parts(
+                &image_path,
+                &name,
+                &psd_path,
+                &doc,
+                &meta,
+                tolerance,
+                &limits,
+            )
         })
         .await
         .map_err(|e| Problem::internal(format!("validation task: {e}")))??
@@ -383,8 +388,12 @@ pub async fn create(
         height: checked.height as i64,
         channels: checked.channels as i64,
         samples: checked.samples as i64,
-        meta: serde_json::to_string(&json!({"capture": capture, "tags": tags}))
-            .expect("meta serialises"),
+        meta: serde_json::to_string(&json!({
+            "capture": capture,
+            "tags": tags,
+            "window_tolerance_s": cfg.window_tolerance_s,
+        }))
+        .expect("meta serialises"),
         created_at: state.store.now().await?,
     };
     let location = format!("/captures/{}", row.id);
@@ -465,12 +474,18 @@ pub async fn delete(
 mod tests {
     #[test]
     fn stored_meta_reads_what_create_writes() {
-        let capture = crate::io::formats::Capture {
-            exposure_start_s: Some(0.1),
-            exposure_end_s: None,
-        };
-        let text = serde_json::json!({"capture": capture, "tags": {"station": "a"}}).to_string();
+        let capture: crate::io::formats::Capture = serde_json::from_str(
+            r#"{"exposure_start_s": 0.1, "camera_serial": "A-17", "gps": {"lat": 47.1}}"#,
+        )
+        .unwrap();
+        let text = serde_json::json!({"capture": capture, "tags": {"station": "a"}, "window_tolerance_s": 0.002}).to_string();
         let back: crate::service::jobs::StoredMeta = serde_json::from_str(&text).unwrap();
         assert_eq!(back.capture, capture);
+        assert_eq!(back.capture.extra["camera_serial"], "A-17");
+        assert_eq!(back.window_tolerance_s, Some(0.002));
+        // Rows stored before the setting existed read as no setting.
+        let old = serde_json::json!({"capture": {}, "tags": {}}).to_string();
+        let back: crate::service::jobs::StoredMeta = serde_json::from_str(&old).unwrap();
+        assert_eq!(back.window_tolerance_s, None);
     }
 }
