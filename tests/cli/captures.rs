@@ -192,7 +192,7 @@ fn a_window_overhanging_the_stream_by_a_sample_is_clamped_and_reported() {
         "{}",
         stderr(&out)
     );
-    let out = psf(&["--window-tolerance-s", "-1"]);
+    let out = psf(&["--window-tolerance-s=-1"]);
     assert!(!out.status.success());
     assert!(
         stderr(&out).contains("window-tolerance-s"),
@@ -269,7 +269,13 @@ fn restore_keeps_the_metadata_of_tiffs_and_pngs_other_tools_wrote() {
     compare_metadata(&geo, &d.join("restored.tif"));
     let restored = read_image(&d.join("restored.tif"), &ImageLimits::default()).unwrap();
     let input = read_image(&geo, &ImageLimits::default()).unwrap();
-    assert_eq!(restored.metadata.ifd, input.metadata.ifd);
+    // Every input field is in the output with its value (TIFF's required resolution fields are
+    // added where the input had none), and so are the EXIF and GPS directories.
+    for (tag, field) in &input.metadata.ifd.fields {
+        assert_eq!(restored.metadata.ifd.fields.get(tag), Some(field), "tag {tag}");
+    }
+    assert_eq!(restored.metadata.ifd.sub, input.metadata.ifd.sub);
+    assert_eq!(restored.metadata.ifd.sub.len(), 2);
     assert!(
         !report["warnings"].to_string().contains("not kept"),
         "{report}"

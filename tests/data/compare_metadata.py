@@ -25,8 +25,12 @@ def compare_tiff(src, dst, problems):
             problems.append(f"transform {a.transform} != {b.transform}")
         if a.nodata != b.nodata:
             problems.append(f"nodata {a.nodata} != {b.nodata}")
+        # TIFF requires XResolution, YResolution and ResolutionUnit: the writer adds them (1/1,
+        # no unit) when the input has none, which loses nothing.
+        added = {"TIFFTAG_XRESOLUTION", "TIFFTAG_YRESOLUTION", "TIFFTAG_RESOLUTIONUNIT"}
         ta = {k: v for k, v in a.tags().items() if k != "TIFFTAG_SOFTWARE"}
-        tb = {k: v for k, v in b.tags().items() if k != "TIFFTAG_SOFTWARE"}
+        tb = {k: v for k, v in b.tags().items() if k != "TIFFTAG_SOFTWARE"
+              and (k in ta or k not in added)}
         if ta != tb:
             problems.append(f"GDAL tags {ta} != {tb}")
         if a.crs is None:
