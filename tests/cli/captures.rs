@@ -272,7 +272,11 @@ fn restore_keeps_the_metadata_of_tiffs_and_pngs_other_tools_wrote() {
     // Every input field is in the output with its value (TIFF's required resolution fields are
     // added where the input had none), and so are the EXIF and GPS directories.
     for (tag, field) in &input.metadata.ifd.fields {
-        assert_eq!(restored.metadata.ifd.fields.get(tag), Some(field), "tag {tag}");
+        assert_eq!(
+            restored.metadata.ifd.fields.get(tag),
+            Some(field),
+            "tag {tag}"
+        );
     }
     assert_eq!(restored.metadata.ifd.sub, input.metadata.ifd.sub);
     assert_eq!(restored.metadata.ifd.sub.len(), 2);
