@@ -1,18 +1,21 @@
 //! The command line: one subcommand per job the engine does. Each subcommand parses its files
-//! with the shared readers in `io::formats` and calls `pipeline`, so the CLI and the service
-//! give the same results. Errors print the file, line or field and exit non-zero.
+//! with the shared readers in `io::formats`, takes its choices as the service's processes do
+//! (`pipeline::choices`: the same names, presets and bounds) and calls `pipeline`, ending in the
+//! same outputs step, so the CLI and the service give the same results. Errors print the file,
+//! line or field and exit non-zero, before any work when the command line is at fault.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 
 use crate::io::formats::{self, Capture};
 use crate::io::image::{self, ImageLimits, SampleDepth};
-use crate::motion::{Composition, MotionModel};
 use crate::operator::Boundary;
-use crate::pipeline::{self, Measurements, PsfOptions};
-use crate::progress::{CancelFlag, Progress, SubProgress};
+use crate::pipeline::choices::{Choices, Invalid, PsfChoices, RestoreChoices};
+use crate::pipeline::outputs::{self, Destination};
+use crate::pipeline::{self, Measurements};
+use crate::progress::{BarProgress, CancelFlag, SubProgress};
 use crate::{Error, Result};
 
 #[derive(Parser)]
@@ -265,26 +268,9 @@ impl MeasurementArgs {
     }
 }
 
-/// How PSFs are computed.
-#[derive(Args, Clone)]
-pub struct PsfOptionArgs {
-    /// Grid points per side (G x G PSFs, Eq. 9-11).
-    #[arg(long, default_value_t = pipeline::DEFAULT_GRID)]
-    pub grid: usize,
-    #[arg(long, value_enum, default_value_t = MotionModel::Affine)]
-    pub model: MotionModel,
-    #[arg(long, value_enum, default_value_t = Composition::Direct)]
-    pub composition: Composition,
-}
-
-impl PsfOptionArgs {
-    pub fn options(&self) -> PsfOptions {
-        PsfOptions {
-            grid: self.grid,
-            model: self.model,
-            composition: self.composition,
-        }
-    }
+/// A choice the command line cannot use: an error naming its flag.
+fn invalid_flag(e: Invalid) -> Error {
+    Error::input("command line", format!("--{}", e.field), e.message)
 }
 
 #[derive(Args)]
@@ -292,7 +278,7 @@ struct PsfArgs {
     #[command(flatten)]
     measurements: MeasurementArgs,
     #[command(flatten)]
-    psf: PsfOptionArgs,
+    psf: PsfChoices,
     /// Blurred image: sets the frame size check and is the background of the overlay PNG.
     #[arg(long)]
     image: Option<PathBuf>,
@@ -306,40 +292,30 @@ struct RestoreArgs {
     #[command(flatten)]
     measurements: MeasurementArgs,
     #[command(flatten)]
-    psf: PsfOptionArgs,
+    psf: PsfChoices,
     /// Blurred image (PNG or TIFF, gray or RGB, 8/16-bit or float TIFF).
     #[arg(long)]
     image: PathBuf,
-    #[arg(long, value_enum, default_value_t = pipeline::Method::Tv)]
-    method: pipeline::Method,
+    /// Restoration method (default tv).
+    #[arg(long, value_enum)]
+    method: Option<pipeline::Method>,
     /// A measured point of the accuracy-vs-time front (docs/accuracy-vs-time.md): sets the
     /// method, grid and iterations.
     #[arg(long, value_enum, conflicts_with_all = ["method", "grid", "iterations"])]
     quality: Option<crate::presets::Quality>,
-    /// TV: cap on reweighting steps; RL: iterations (default per method).
-    #[arg(long)]
-    iterations: Option<usize>,
-    /// TV weight (default: from the estimated noise level).
-    #[arg(long)]
-    lambda: Option<f64>,
-    /// Domain of the estimate: the frame enlarged by the PSF radius, or the frame itself.
-    #[arg(long, value_enum, default_value_t = Boundary::Enlarged)]
-    boundary: Boundary,
-    /// lr-pixel: 1 = every pixel its own PSF, exactly, over the whole frame; N > 1 = Fig. 11's
-    /// neighbourhoods, N x N pixels sharing one and the PSF of their centre.
-    #[arg(long, default_value_t = pipeline::DEFAULT_LR_PIXEL_TILE)]
-    tile: usize,
-    /// TV: precondition conjugate gradients with the circulant system of the mean PSF.
-    #[arg(long)]
-    precondition: bool,
+    #[command(flatten)]
+    restore: RestoreChoices,
     /// Restored image; the input's depth unless --depth (f32 needs a .tif path).
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, value_enum)]
-    depth: Option<SampleDepth>,
-    /// Report (JSON): stage timings, PSF memory, iterations, residual, clipping, warnings.
+    /// Report (JSON): stage timings, PSF memory, iterations, residual, clipping, warnings,
+    /// the PSF grid's summary and the motion report.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Also write the PSF grid (psf_grid.npy, psf_grid.json) and the overlay
+    /// (psf_overlay.png) into this directory, as `psf` does.
+    #[arg(long)]
+    psf_grid: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -357,49 +333,11 @@ struct BlurArgs {
     depth: Option<SampleDepth>,
 }
 
-/// A progress bar on stderr when it is a terminal, nothing otherwise.
-pub struct BarProgress(indicatif::ProgressBar);
-
-impl BarProgress {
-    pub fn new() -> Self {
-        let bar = indicatif::ProgressBar::with_draw_target(
-            Some(1000),
-            indicatif::ProgressDrawTarget::stderr(),
-        );
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{spinner} {msg:12} [{bar:40}] {percent:>3}% {elapsed}",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        );
-        BarProgress(bar)
-    }
-
-    pub fn finish(&self) {
-        self.0.finish_and_clear();
-    }
-}
-
-impl Default for BarProgress {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl Progress for BarProgress {
-    fn update(&self, fraction: f64, stage: &str) {
-        self.0
-            .set_position((fraction.clamp(0.0, 1.0) * 1000.0) as u64);
-        self.0.set_message(stage.to_string());
-    }
-}
-
-fn create_dir(dir: &Path) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(format!("creating {}", dir.display()), e))
-}
-
 fn run_psf(args: &PsfArgs) -> Result<()> {
+    let options = Choices::for_psf(args.psf)
+        .resolve()
+        .map_err(invalid_flag)?
+        .psf;
     let inputs = args.measurements.load()?;
     let img = match &args.image {
         Some(p) => Some(image::read_image(p, &ImageLimits::default())?),
@@ -413,15 +351,20 @@ fn run_psf(args: &PsfArgs) -> Result<()> {
         ),
     };
     let bar = BarProgress::new();
-    let stage =
-        pipeline::compute_psf(&inputs, w, h, &args.psf.options(), &bar, &CancelFlag::new())?;
+    let stage = pipeline::compute_psf(&inputs, w, h, &options, &bar, &CancelFlag::new())?;
+    let run = outputs::Run {
+        measurements: &inputs,
+        image: img.as_ref(),
+        stage: &stage,
+        restoration: None,
+        depth: None,
+    };
+    let destination = Destination {
+        psf_dir: Some(args.out.clone()),
+        ..Default::default()
+    };
+    outputs::write(run, &destination, &bar)?;
     bar.finish();
-    create_dir(&args.out)?;
-    formats::write_psf_grid(&stage.grid, &args.out, stage.metadata(&inputs.calibration))?;
-    if let Some(img) = &img {
-        let overlay = crate::psf::overlay::render(Some(&img.luminance()), &stage.grid);
-        image::write_image(&overlay, &args.out.join("psf_overlay.png"), SampleDepth::U8)?;
-    }
     let s = stage.summary();
     let report = &stage.trajectory.report;
     eprintln!(
@@ -495,22 +438,16 @@ fn run_simulate(args: &SimulateArgs) -> Result<()> {
 }
 
 fn run_restore(args: &RestoreArgs) -> Result<()> {
+    let choices = Choices {
+        method: args.method,
+        quality: args.quality,
+        psf: args.psf,
+        restore: args.restore,
+    };
+    let resolved = choices.resolve().map_err(invalid_flag)?;
     let inputs = args.measurements.load()?;
     let img = image::read_image(&args.image, &ImageLimits::default())?;
-    let preset = args.quality.map(crate::presets::Quality::preset);
-    let mut psf_options = args.psf.options();
-    let mut options = pipeline::RestoreOptions {
-        method: args.method,
-        iterations: args.iterations,
-        lambda: args.lambda,
-        boundary: args.boundary,
-        tile: args.tile,
-        precondition: args.precondition,
-    };
-    if let Some(p) = &preset {
-        psf_options.grid = p.grid;
-        options.method = p.method;
-        options.iterations = Some(p.iterations);
+    if let Some(p) = &resolved.preset {
         eprintln!(
             "quality {}: {:?} on a {g} x {g} grid, {} iterations; expected about {:.0} s for {} x {} x {} on the reference machine",
             p.quality.as_str(),
@@ -529,7 +466,7 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
         &inputs,
         img.width,
         img.height,
-        &psf_options,
+        &resolved.psf,
         &SubProgress {
             parent: &bar,
             start: 0.0,
@@ -542,29 +479,22 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
         start: 0.05,
         span: 0.95,
     };
-    let mut restored = pipeline::restore(&img, &stage, &options, &sub, &cancel)?;
+    let restored = pipeline::restore(&img, &stage, &resolved.restore, &sub, &cancel)?;
+    let run = outputs::Run {
+        measurements: &inputs,
+        image: Some(&img),
+        stage: &stage,
+        restoration: Some(restored),
+        depth: resolved.depth,
+    };
+    let destination = Destination {
+        psf_dir: args.psf_grid.clone(),
+        restored: Some(args.out.clone()),
+        report: args.report.clone(),
+    };
+    let written = outputs::write(run, &destination, &bar)?;
     bar.finish();
-    let depth = args.depth.unwrap_or(img.depth);
-    let started = std::time::Instant::now();
-    let report = &mut restored.report;
-    let written = image::write_image(&restored.image, &args.out, depth)?;
-    report.clipped_samples = written.clipped;
-    report.warnings.extend(written.warnings);
-    report.timings.push(pipeline::StageTiming {
-        stage: "write".into(),
-        seconds: started.elapsed().as_secs_f64(),
-    });
-    if let Some(path) = &args.report {
-        let mut json = serde_json::to_value(&*report).expect("report serialises");
-        json["psf"] = serde_json::to_value(stage.summary()).expect("summary serialises");
-        json["motion"] =
-            serde_json::to_value(&stage.trajectory.report).expect("motion report serialises");
-        std::fs::write(
-            path,
-            serde_json::to_string_pretty(&json).expect("report serialises"),
-        )
-        .map_err(|e| Error::io(format!("writing {}", path.display()), e))?;
-    }
+    let report = &written.report.expect("a restoration has a report").restore;
     let total: f64 = report.timings.iter().map(|t| t.seconds).sum();
     eprintln!(
         "{:?}: {} iterations, {} operator pairs, residual {:.4}, {} samples clipped, {total:.2} s",

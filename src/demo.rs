@@ -11,10 +11,10 @@ use std::time::Instant;
 use clap::Parser;
 
 use crate::accuracy::metrics::rmse;
-use crate::cli::BarProgress;
 use crate::client::{Backoff, CaptureFiles, Client, Submission};
 use crate::io::formats;
 use crate::io::image::{self, Image, ImageLimits, SampleDepth};
+use crate::progress::BarProgress;
 use crate::service::config::ServeArgs;
 use crate::{Error, Result};
 
@@ -33,10 +33,6 @@ pub const PROCESS: &str = "restore-tv";
 struct DemoServe {
     #[command(flatten)]
     args: ServeArgs,
-}
-
-fn failed(context: &str, e: impl std::fmt::Display) -> Error {
-    Error::io(context, std::io::Error::other(e.to_string()))
 }
 
 /// Panels side by side, as one 8-bit RGB image (gray panels are repeated in each channel).
@@ -95,7 +91,7 @@ pub fn run(out: &Path) -> Result<()> {
         "--data-dir".as_ref(),
         data_dir.as_os_str(),
     ])
-    .map_err(|e| failed("the demo's service settings", e))?
+    .map_err(|e| Error::service("the demo's service settings", e))?
     .args;
     let results = out.join("results");
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -135,9 +131,9 @@ pub fn run(out: &Path) -> Result<()> {
         let _ = stop_tx.send(());
         let stopped = server
             .await
-            .map_err(|e| failed("the in-process service", e))?;
+            .map_err(|e| Error::service("the in-process service", e))?;
         let job = job?;
-        stopped.map_err(|e| failed("the in-process service", format!("{e:#}")))?;
+        stopped.map_err(|e| Error::service("the in-process service", format!("{e:#}")))?;
         Ok::<_, Error>(job)
     })?;
     let restored_s = restore_started.elapsed().as_secs_f64();
@@ -149,7 +145,7 @@ pub fn run(out: &Path) -> Result<()> {
     let truth_lum = sim.truth.luminance();
     let restored_lum = restored.luminance();
     if restored_lum.len() != truth_lum.len() {
-        return Err(failed(
+        return Err(Error::service(
             "the restored image",
             format!(
                 "it is {} x {}, the truth {} x {}",

@@ -31,6 +31,11 @@ pub enum Error {
     /// The job was cancelled through its cancellation flag.
     #[error("cancelled")]
     Cancelled,
+    /// A failure of the service or of talking to it that is not the input's fault: its
+    /// database, its runtime, an HTTP request and its answer. `context` names what was being
+    /// done, `message` what went wrong.
+    #[error("{context}: {message}")]
+    Service { context: String, message: String },
     #[error("{context}: {source}")]
     Io {
         context: String,
@@ -52,6 +57,15 @@ impl Error {
             source_name: source_name.into(),
             location: location.into(),
             message: message.into(),
+        }
+    }
+
+    /// Shorthand for [`Error::Service`]: `context` is what was being done, `failure` what went
+    /// wrong (any error or message).
+    pub fn service(context: impl Into<String>, failure: impl std::fmt::Display) -> Self {
+        Error::Service {
+            context: context.into(),
+            message: failure.to_string(),
         }
     }
 

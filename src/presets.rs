@@ -3,10 +3,11 @@
 //! accuracy` measures (its "Presets" rows) and that lies on the Pareto front of RMSE against
 //! time on the reference natural scene (`docs/accuracy-vs-time.md`; a test checks the committed
 //! results). The expected time scales that measurement with the frame's pixels and channels.
+//! A preset is applied to the choices of a run in one place, `pipeline::choices`.
 
 use serde::{Deserialize, Serialize};
 
-use crate::pipeline::{Method, PsfOptions, RestoreOptions};
+use crate::pipeline::Method;
 
 /// How much accuracy to buy with time.
 #[derive(
@@ -73,23 +74,6 @@ impl Quality {
 }
 
 impl Preset {
-    /// The PSF options: the preset's grid, default model and composition.
-    pub fn psf_options(&self) -> PsfOptions {
-        PsfOptions {
-            grid: self.grid,
-            ..PsfOptions::default()
-        }
-    }
-
-    /// The restoration options: the preset's method and iterations, defaults otherwise.
-    pub fn restore_options(&self) -> RestoreOptions {
-        RestoreOptions {
-            method: self.method,
-            iterations: Some(self.iterations),
-            ..RestoreOptions::default()
-        }
-    }
-
     /// Expected wall time for a `width` x `height` frame of `channels` channels on the
     /// reference machine (time grows linearly with pixels; the channels are restored in turn).
     pub fn expected_seconds(&self, width: usize, height: usize, channels: usize) -> f64 {
@@ -106,7 +90,7 @@ mod tests {
         let [fast, balanced, best] = Quality::ALL.map(Quality::preset);
         assert!(fast.seconds_per_megapixel < balanced.seconds_per_megapixel);
         assert!(balanced.seconds_per_megapixel < best.seconds_per_megapixel);
-        assert_eq!(balanced.psf_options(), PsfOptions::default());
+        assert_eq!(balanced.grid, crate::pipeline::DEFAULT_GRID);
         // Linear in pixels and channels.
         let one = best.expected_seconds(1000, 1000, 1);
         assert!((one - best.seconds_per_megapixel).abs() < 1e-9);

@@ -69,11 +69,8 @@ impl Machine {
     }
 }
 
-fn io_error(path: &Path, e: impl std::fmt::Display) -> Error {
-    Error::io(
-        format!("writing {}", path.display()),
-        std::io::Error::other(e.to_string()),
-    )
+fn io_error(path: &Path, e: impl Into<std::io::Error>) -> Error {
+    Error::io(format!("writing {}", path.display()), e.into())
 }
 
 fn write_csv<T: Serialize>(path: &Path, rows: impl IntoIterator<Item = T>) -> Result<()> {

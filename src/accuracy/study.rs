@@ -1,7 +1,9 @@
 //! The configurations of the accuracy benchmark and their runner: each reference scene is
 //! simulated once (exact warp-and-integrate blur, read noise, PSD noise), then every
 //! configuration computes its PSFs from the simulated PSD stream and restores, timed by stage,
-//! with its peak memory, and is scored against the truth.
+//! with its peak memory, and is scored against the truth. Presets are resolved as for the CLI
+//! and the service (`pipeline::choices`), each restoration's figures come from its report as
+//! the outputs step writes it, and it is scored as its output file holds it.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -12,6 +14,8 @@ use serde::{Deserialize, Serialize};
 use super::metrics::{interior_rmse, psnr, rmse, ssim, PeakMemory};
 use crate::io::image::Image;
 use crate::motion::{Composition, MotionModel};
+use crate::pipeline::choices::Choices;
+use crate::pipeline::outputs::{self, Report};
 use crate::pipeline::{
     self, Measurements, Method, PsfOptions, PsfStage, RestoreOptions, DEFAULT_GRID,
     DEFAULT_LR_ITERATIONS,
@@ -200,12 +204,17 @@ pub fn configurations(quick: bool) -> Vec<Config> {
         }
     }
     for quality in Quality::ALL {
-        let preset = quality.preset();
+        let resolved = Choices {
+            quality: Some(quality),
+            ..Default::default()
+        }
+        .resolve()
+        .expect("a preset alone is valid");
         list.push(Config {
             group: Group::Presets,
             label: format!("preset {}", quality.as_str()),
-            psf: preset.psf_options(),
-            restore: Some(preset.restore_options()),
+            psf: resolved.psf,
+            restore: Some(resolved.restore),
             lambda_factor: 1.0,
         });
     }
@@ -270,13 +279,10 @@ pub struct SceneResult {
     pub psf_cost: PsfCost,
 }
 
-/// Restored planes clamped to [0, 1], as an integer-depth output file holds them.
-fn clamped(image: &Image) -> Vec<Vec<f32>> {
-    image
-        .channels
-        .iter()
-        .map(|c| c.iter().map(|v| v.clamp(0.0, 1.0)).collect())
-        .collect()
+/// The planes of `image` as its output file holds them at the input's `depth` (see
+/// [`outputs::as_written`]).
+fn as_written(image: &Image, depth: crate::io::image::SampleDepth) -> Result<Vec<Vec<f32>>> {
+    Ok(outputs::as_written(image, depth)?.channels)
 }
 
 /// Scores of `planes` against `truth`, averaged over channels.
@@ -349,7 +355,8 @@ pub fn run_scene(
         window_tolerance_s: None,
     };
     let cancel = CancelFlag::new();
-    let blurred_planes = clamped(&sim.blurred);
+    let depth = sim.blurred.depth;
+    let blurred_planes = as_written(&sim.blurred, depth)?;
     let (blurred_interior, ..) = scores(&blurred_planes, &sim.truth);
     let auto_lambda = {
         let z = &sim.blurred.channels[0];
@@ -392,20 +399,14 @@ pub fn run_scene(
                     }
                     let restored =
                         pipeline::restore(&sim.blurred, &stage, &options, &NoProgress, &cancel)?;
-                    let report = &restored.report;
-                    let restore_seconds: f64 = report
-                        .timings
-                        .iter()
-                        .filter(|t| t.stage != "psf")
-                        .map(|t| t.seconds)
-                        .sum();
+                    let report = Report::new(&stage, &restored.report);
                     (
-                        clamped(&restored.image),
+                        as_written(&restored.image, depth)?,
                         stage.seconds,
-                        restore_seconds,
-                        report.psf_memory_bytes,
-                        Some(report.iterations),
-                        report.lambda,
+                        report.restore_seconds(),
+                        report.restore.psf_memory_bytes,
+                        Some(report.restore.iterations),
+                        report.restore.lambda,
                     )
                 }
             };

@@ -61,10 +61,6 @@ struct Answer {
     text: String,
 }
 
-fn failed(context: impl Into<String>, detail: impl std::fmt::Display) -> Error {
-    Error::io(context, std::io::Error::other(detail.to_string()))
-}
-
 /// The files of one capture to upload.
 #[derive(Debug, Clone)]
 pub struct CaptureFiles {
@@ -111,7 +107,7 @@ impl Client {
             .connect_timeout(CONNECT_TIMEOUT)
             .read_timeout(backoff.timeout)
             .build()
-            .map_err(|e| failed("building the HTTP client", e))?;
+            .map_err(|e| Error::service("building the HTTP client", e))?;
         Ok(Client {
             http,
             base,
@@ -159,11 +155,11 @@ impl Client {
                     Err(Failure::Link(problem)) => problem,
                     Err(Failure::Final(e)) => return Err(e),
                 },
-                Err(e) if e.is_builder() => return Err(failed(what, e)),
+                Err(e) if e.is_builder() => return Err(Error::service(what, e)),
                 Err(e) => self.link_problem(&e),
             };
             if attempt >= attempts {
-                return Err(failed(
+                return Err(Error::service(
                     what,
                     format!("{problem} (gave up after {attempts} attempts)"),
                 ));
@@ -197,20 +193,20 @@ impl Client {
                 .ok()
                 .and_then(|v| v["detail"].as_str().map(str::to_string))
                 .unwrap_or(text);
-            return Err(failed(
+            return Err(Error::service(
                 what,
                 format!("the server answered {status}: {detail}"),
             ));
         }
         serde_json::from_str(&text)
-            .map_err(|e| failed(what, format!("the response is not JSON: {e}")))
+            .map_err(|e| Error::service(what, format!("the response is not JSON: {e}")))
     }
 
     fn id_of(what: &str, body: &Value, field: &str) -> Result<String> {
         body[field]
             .as_str()
             .map(str::to_string)
-            .ok_or_else(|| failed(what, format!("the response has no '{field}': {body}")))
+            .ok_or_else(|| Error::service(what, format!("the response has no '{field}': {body}")))
     }
 
     /// `GET /healthz`: Ok when the service answers 200.
@@ -358,7 +354,7 @@ impl Client {
             match state {
                 "successful" => return Ok(status),
                 "failed" | "dismissed" => {
-                    return Err(failed(
+                    return Err(Error::service(
                         format!("job {job}"),
                         format!(
                             "{state}: {}",
@@ -382,7 +378,7 @@ impl Client {
             .await?;
         let results = Self::expect_json(&what, r, StatusCode::OK)?;
         let Value::Object(results) = results else {
-            return Err(failed(&what, "the response is not an object"));
+            return Err(Error::service(&what, "the response is not an object"));
         };
         std::fs::create_dir_all(out)
             .map_err(|e| Error::io(format!("creating {}", out.display()), e))?;
@@ -392,11 +388,14 @@ impl Client {
                 continue;
             }
             if name.contains(['/', '\\']) || name.starts_with('.') {
-                return Err(failed(&what, format!("refusing the result name '{name}'")));
+                return Err(Error::service(
+                    &what,
+                    format!("refusing the result name '{name}'"),
+                ));
             }
             let href = link["href"]
                 .as_str()
-                .ok_or_else(|| failed(&what, format!("result '{name}' has no href")))?;
+                .ok_or_else(|| Error::service(&what, format!("result '{name}' has no href")))?;
             let dest = out.join(name);
             self.download(href, link["sha256"].as_str(), &dest).await?;
             written.push(dest);
@@ -424,7 +423,7 @@ impl Client {
             || self.http.get(self.url(href)),
             async |r: Response| {
                 if r.status() != StatusCode::OK {
-                    return Err(Failure::Final(failed(
+                    return Err(Failure::Final(Error::service(
                         &what,
                         format!("the server answered {}", r.status()),
                     )));

@@ -1,6 +1,11 @@
 //! One job end to end: inputs -> motion -> PSF grid (-> operator -> solver -> outputs), with
 //! progress and cancellation. The CLI, the service and the benchmarks all call this module, so
-//! a result does not depend on how it was asked for.
+//! a result does not depend on how it was asked for: [`choices`] turns what a caller chose
+//! (flags, execute inputs, a preset) into the options, [`compute_psf`] and [`restore`] compute,
+//! and [`outputs`] writes the files, the report and the provenance.
+
+pub mod choices;
+pub mod outputs;
 
 use std::time::Instant;
 

@@ -14,8 +14,8 @@ use axum::http::{header, StatusCode};
 use rand::Rng;
 use sha2::{Digest, Sha256};
 
-use super::app::AppState;
 use super::problem::Problem;
+use super::state::AppState;
 use super::store::{Store, StoreError};
 
 /// How long an open server trusts its last look at the token table.

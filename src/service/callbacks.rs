@@ -118,15 +118,6 @@ impl Subscriber {
             failed_uri: optional("failedUri")?,
         })
     }
-
-    /// The stored form of a job's subscriber; `None` when the row has none or it is unreadable
-    /// (logged: a bad row must not fail the job).
-    pub fn from_row(job: &str, stored: Option<&str>) -> Option<Self> {
-        let text = stored?;
-        serde_json::from_str(text)
-            .inspect_err(|e| tracing::error!(%job, "stored subscriber unreadable: {e}"))
-            .ok()
-    }
 }
 
 /// Which notification of a job.
@@ -230,10 +221,8 @@ mod tests {
         )
         .unwrap();
         assert_eq!(s.in_progress_uri, None);
-        let stored = serde_json::to_string(&s).unwrap();
-        assert_eq!(Subscriber::from_row("j", Some(&stored)), Some(s));
-        assert_eq!(Subscriber::from_row("j", None), None);
-        assert_eq!(Subscriber::from_row("j", Some("not json")), None);
+        let stored = crate::service::store::codec::encode_subscriber(&s);
+        assert_eq!(serde_json::from_str::<Subscriber>(&stored).unwrap(), s);
     }
 
     #[test]

@@ -1,24 +1,38 @@
 //! The restoration service (`svdeblur serve`): an HTTP API in the style of OGC API - Processes
-//! Part 1, a durable SQLite job queue, a worker pool computing on a bounded rayon pool, a
-//! content-addressed blob store and provenance for every result.
+//! Part 1, a durable job queue, a worker pool computing on a bounded rayon pool, a
+//! content-addressed blob store and provenance for every result. `docs/architecture.md` walks
+//! through it.
 //!
-//! Layout: `app` (state, router, life cycle), `routes` (handlers), `processes` (what can be
-//! run and its inputs), `jobs` (workers and the dispatch into `pipeline`), `callbacks` (OGC
-//! subscriber notifications), `store` (the database interface; every SQL statement is in its
-//! SQLite implementation), `blobs` (files), `auth` (station tokens), `problem` (RFC 9457),
-//! `config` (flags), `openapi` (the API definition, and its OpenAPI 3.0 form in `oas30`).
+//! Rooms, each owning one thing, from the HTTP layer down:
+//! - `routes` (one module per resource with its `router()`; `routes::router` assembles them),
+//!   `auth` (station tokens), `openapi` (the API definition), `problem` (RFC 9457 errors);
+//! - `app` (the server's life: start, sweeps, shutdown) and `state` (what handlers reach);
+//! - `worker` (claiming, leases, heartbeats, cancellation, shutdown of jobs), `run` (one job's
+//!   inputs, the dispatch into `pipeline`, its provenance), `callbacks` (OGC subscriber
+//!   notifications);
+//! - `documents` (statusInfo and results, for routes and workers), `processes` (what can be
+//!   run, its inputs and outputs), `provenance` (a job's provenance document);
+//! - `blobs` (the files, their lock, commit and garbage collection: the invariant that no row
+//!   points at a deleted file), `store` (the database interface, typed rows, their codec; all
+//!   SQL is in its SQLite implementation), `config` (flags).
+//!
+//! Nothing below the HTTP layer imports `routes`.
 
 pub mod app;
 pub mod auth;
 pub mod blobs;
 pub mod callbacks;
 pub mod config;
-pub mod jobs;
+pub mod documents;
 pub mod openapi;
 pub mod problem;
 pub mod processes;
+pub mod provenance;
 pub mod routes;
+pub mod run;
+pub mod state;
 pub mod store;
+pub mod worker;
 
 use std::path::Path;
 
@@ -33,10 +47,6 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .map_err(|e| Error::io("starting the async runtime", e))
 }
 
-fn failed(context: &str, e: impl std::fmt::Display) -> Error {
-    Error::io(context, std::io::Error::other(e.to_string()))
-}
-
 /// `svdeblur serve`: logs to stderr (`RUST_LOG`, default info), serves until SIGINT/SIGTERM.
 pub fn serve_command(args: config::ServeArgs) -> Result<()> {
     let _ = tracing_subscriber::fmt()
@@ -49,7 +59,7 @@ pub fn serve_command(args: config::ServeArgs) -> Result<()> {
         .try_init();
     runtime()?
         .block_on(app::serve(args))
-        .map_err(|e| failed("serve", format!("{e:#}")))
+        .map_err(|e| Error::service("serve", format!("{e:#}")))
 }
 
 /// Shortest token `svdeblur token add` accepts (a hex-encoded 128-bit secret).
@@ -88,12 +98,12 @@ pub fn add_token(data_dir: &Path, station: &str, token: &str) -> Result<()> {
     runtime()?.block_on(async {
         let store = store::SqliteStore::open(&db)
             .await
-            .map_err(|e| failed("opening the database", e))?;
+            .map_err(|e| Error::service("opening the database", e))?;
         let hash = auth::token_hash(token);
         let existing = store
             .station_for_token(&hash)
             .await
-            .map_err(|e| failed("reading the tokens", e))?;
+            .map_err(|e| Error::service("reading the tokens", e))?;
         let result = match existing {
             Some(s) if s == station => Ok(()),
             Some(_) => Err(Error::input(
@@ -104,9 +114,73 @@ pub fn add_token(data_dir: &Path, station: &str, token: &str) -> Result<()> {
             None => store
                 .insert_token(&hash, station)
                 .await
-                .map_err(|e| failed("storing the token", e)),
+                .map_err(|e| Error::service("storing the token", e)),
         };
         store.close().await;
         result
     })
+}
+
+#[cfg(test)]
+mod tests {
+    /// The layers: only the HTTP layer (`routes`, and `app`, `openapi` which assemble and
+    /// describe it) names `routes`; workers, runs, documents, blobs and the store never do.
+    #[test]
+    fn nothing_below_the_http_layer_imports_routes() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/service");
+        let mut files = Vec::new();
+        let mut dirs = vec![root.clone()];
+        while let Some(dir) = dirs.pop() {
+            for entry in std::fs::read_dir(&dir).expect("source directory") {
+                let path = entry.expect("directory entry").path();
+                if path.is_dir() {
+                    if path.file_name() != Some("routes".as_ref()) {
+                        dirs.push(path);
+                    }
+                } else if path.extension() == Some("rs".as_ref()) {
+                    files.push(path);
+                }
+            }
+        }
+        let http = ["app.rs", "openapi.rs", "mod.rs"];
+        let below: Vec<_> = files
+            .iter()
+            .filter(|f| {
+                f.parent() != Some(root.as_path())
+                    || !http.contains(&f.file_name().unwrap().to_str().unwrap())
+            })
+            .collect();
+        assert!(below.iter().any(|f| f.ends_with("worker.rs")));
+        assert!(below.iter().any(|f| f.ends_with("store/sqlite.rs")));
+        for f in below {
+            let text = std::fs::read_to_string(f).expect("source file");
+            assert!(
+                !text.contains("routes::") && !text.contains("routes;"),
+                "{} imports routes: only the HTTP layer may",
+                f.display()
+            );
+        }
+    }
+
+    /// Each module of the service starts with a doc comment saying what it owns.
+    #[test]
+    fn every_module_says_what_it_owns() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/service");
+        let mut dirs = vec![root];
+        while let Some(dir) = dirs.pop() {
+            for entry in std::fs::read_dir(&dir).expect("source directory") {
+                let path = entry.expect("directory entry").path();
+                if path.is_dir() {
+                    dirs.push(path);
+                } else if path.extension() == Some("rs".as_ref()) {
+                    let text = std::fs::read_to_string(&path).expect("source file");
+                    assert!(
+                        text.starts_with("//!"),
+                        "{} has no module doc",
+                        path.display()
+                    );
+                }
+            }
+        }
+    }
 }

@@ -169,6 +169,9 @@ impl From<Error> for Problem {
             Error::Cancelled => {
                 Problem::new(StatusCode::CONFLICT, "cancelled", "the job was dismissed")
             }
+            Error::Service { context, message } => {
+                Problem::internal(format!("{context}: {message}"))
+            }
             Error::Io { context, source } => io_problem(&context, &source),
         }
     }

@@ -1,22 +1,30 @@
-//! The OGC processes the service offers and their inputs: `psf` (motion and PSF grid) and the
-//! restorations `restore-tv`, `restore-lr`, `restore-lr-pixel`. One table of inputs serves both
-//! the process descriptions (`GET /processes/{id}`) and the validation of an execute request, so
-//! what is described is what is accepted.
+//! The OGC processes the service offers, what they take and what they give: `psf` (motion and
+//! PSF grid) and the restorations `restore-tv`, `restore-lr`, `restore-lr-pixel`.
+//!
+//! A process's inputs are groups of typed fields: the capture, the PSF choices and, for the
+//! restorations, the restoration choices ([`PsfChoices`], [`RestoreChoices`]: the flags of
+//! `svdeblur restore`, under the same names), the earlier nested `options` form of those, and
+//! for `restore-tv` the quality preset. The same types give the schemas of the process
+//! descriptions (`GET /processes/{id}`) and of the OpenAPI document and read an execute
+//! request, so what is described is what is accepted, and no input or enum name is written
+//! twice; [`Choices::resolve`] applies the preset and the bounds, as for the CLI.
 
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Map, Value};
+use utoipa::openapi::schema::{ObjectBuilder, Schema};
+use utoipa::openapi::RefOr;
+use utoipa::{PartialSchema, ToSchema};
 
 use super::problem::Problem;
-use crate::motion::{Composition, MotionModel};
-use crate::operator::Boundary;
-use crate::pipeline::{Method, PsfOptions, RestoreOptions, DEFAULT_GRID};
+use crate::io::image::SampleDepth;
+use crate::pipeline::choices::{Choices, Invalid, PsfChoices, RestoreChoices};
+use crate::pipeline::outputs::{self, OutputFile};
+use crate::pipeline::{Method, PsfOptions, RestoreOptions};
 use crate::presets::Quality;
 
-/// Largest PSF grid per side a job may ask for.
-pub const MAX_GRID: usize = 64;
-
 /// A process the service runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum ProcessId {
     Psf,
     RestoreTv,
@@ -85,47 +93,19 @@ impl ProcessId {
         }
     }
 
-    /// The outputs: name, media type, title.
-    pub fn outputs(self) -> &'static [(&'static str, &'static str, &'static str)] {
-        const PSF: &[(&str, &str, &str)] = &[
-            (
-                "psf_grid.npy",
-                "application/x-npy",
-                "PSF kernels, float32 (Gy, Gx, k, k)",
-            ),
-            (
-                "psf_grid.json",
-                "application/json",
-                "grid geometry, motion report and calibration",
-            ),
-            (
-                "psf_overlay.png",
-                "image/png",
-                "the grid PSFs drawn over the blurred image",
-            ),
+    /// The output files, as the outputs step names them.
+    pub fn outputs(self) -> &'static [OutputFile] {
+        const PSF: &[OutputFile] = &[
+            outputs::PSF_GRID_NPY,
+            outputs::PSF_GRID_JSON,
+            outputs::PSF_OVERLAY,
         ];
-        const RESTORE: &[(&str, &str, &str)] = &[
-            ("restored.tiff", "image/tiff", "the restored image"),
-            (
-                "psf_grid.npy",
-                "application/x-npy",
-                "PSF kernels, float32 (Gy, Gx, k, k)",
-            ),
-            (
-                "psf_grid.json",
-                "application/json",
-                "grid geometry, motion report and calibration",
-            ),
-            (
-                "psf_overlay.png",
-                "image/png",
-                "the grid PSFs drawn over the blurred image",
-            ),
-            (
-                "report.json",
-                "application/json",
-                "solver report: iterations, residuals, timings",
-            ),
+        const RESTORE: &[OutputFile] = &[
+            outputs::RESTORED,
+            outputs::PSF_GRID_NPY,
+            outputs::PSF_GRID_JSON,
+            outputs::PSF_OVERLAY,
+            outputs::REPORT,
         ];
         if self.is_restoration() {
             RESTORE
@@ -133,91 +113,136 @@ impl ProcessId {
             PSF
         }
     }
-}
 
-/// One input of a process: name, title, JSON schema.
-fn input_table(process: ProcessId) -> Vec<(&'static str, &'static str, Value)> {
-    let mut inputs = vec![
-        (
-            "capture",
-            "Id of the capture (POST /captures) to process",
-            json!({"type": "string"}),
-        ),
-        (
-            "grid",
-            "PSF grid points per side (G x G PSFs, Eq. 9-11)",
-            json!({"type": "integer", "minimum": 1, "maximum": MAX_GRID, "default": DEFAULT_GRID}),
-        ),
-        (
-            "model",
-            "Per-instant motion model (section 4)",
-            json!({"type": "string", "enum": ["affine", "rigid", "similarity"], "default": "affine"}),
-        ),
-        (
-            "composition",
-            "direct: fit each instant against exposure start; recursive: compose consecutive fits",
-            json!({"type": "string", "enum": ["direct", "recursive"], "default": "direct"}),
-        ),
-    ];
-    if process == ProcessId::RestoreTv {
+    /// The groups of inputs the process takes, each as its schema.
+    fn input_groups(self) -> Vec<RefOr<Schema>> {
+        let mut groups = vec![CaptureInput::schema(), PsfChoices::schema()];
+        if self.is_restoration() {
+            groups.push(RestoreChoices::schema());
+            groups.push(OptionsInput::schema());
+        }
         // The presets are TV configurations: the front of `bench accuracy` is TV throughout.
-        inputs.push((
-            "quality",
-            "Quality preset, a measured point of the accuracy-vs-time front (docs/accuracy-vs-time.md): sets grid and iterations; the job status states its expected time",
-            json!({"type": "string", "enum": Quality::ALL.map(Quality::as_str)}),
-        ));
+        if self == ProcessId::RestoreTv {
+            groups.push(QualityInput::schema());
+        }
+        groups
     }
-    if process.is_restoration() {
-        inputs.push((
-            "options",
-            "Solver options of the restoration (iterations, regularisation weight, ...)",
-            json!({"type": "object"}),
-        ));
-    }
-    inputs
 }
 
-/// Validated inputs of a job, as stored in its row.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// The capture every process works on.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+struct CaptureInput {
+    /// Id of the capture (POST /captures) to process.
+    capture: String,
+}
+
+/// The quality preset input of `restore-tv`.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+struct QualityInput {
+    /// Quality preset, a measured point of the accuracy-vs-time front
+    /// (docs/accuracy-vs-time.md): sets grid and iterations; the job status states its
+    /// expected time.
+    #[serde(default)]
+    #[schema(inline)]
+    quality: Option<Quality>,
+}
+
+/// The restoration choices nested under `options`, as earlier clients send them.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+struct OptionsInput {
+    /// The restoration's inputs nested in one object, as earlier clients send them; each may
+    /// be given here or as an input of its own, not both.
+    #[serde(default)]
+    #[schema(inline)]
+    options: Option<RestoreChoices>,
+}
+
+/// Validated inputs of a job, as stored in its row (see `store::codec`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct JobInputs {
     pub capture: String,
     pub psf: PsfOptions,
-    /// Solver options of a restoration (passed on to the restoration stage).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub restore: Option<Map<String, Value>>,
+    /// The restoration's options (restorations only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub restore: Option<RestoreOptions>,
+    /// The restored image's depth; `None`: the input's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub depth: Option<SampleDepth>,
     /// The preset that chose the grid and iterations.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub quality: Option<Quality>,
     /// The preset's expected wall time for the capture's frame (see [`crate::presets`]).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub expected_seconds: Option<f64>,
 }
 
-fn input_problem(name: &str, detail: impl Into<String>) -> Problem {
-    Problem::bad_request("invalid-input", detail).at("inputs", name)
+fn input_problem(location: &str, detail: impl Into<String>) -> Problem {
+    Problem::bad_request("invalid-input", detail).at("inputs", location)
 }
 
-fn enum_input<T: serde::de::DeserializeOwned>(
-    name: &str,
-    v: &Value,
-    allowed: &str,
+/// The property names of an object schema (empty for anything else).
+fn property_names(schema: &RefOr<Schema>) -> Vec<String> {
+    match schema {
+        RefOr::T(Schema::Object(o)) => o.properties.keys().cloned().collect(),
+        _ => Vec::new(),
+    }
+}
+
+/// Reads the group `T` from the inputs among `names`, naming the input that is wrong.
+fn read_group<T: DeserializeOwned + PartialSchema>(
+    inputs: &Map<String, Value>,
+    prefix: &str,
 ) -> Result<T, Problem> {
-    serde_json::from_value(v.clone()).map_err(|_| {
-        input_problem(
-            name,
-            format!("inputs.{name} must be one of {allowed}, not {v}"),
-        )
+    let names = property_names(&T::schema());
+    let given: Map<String, Value> = inputs
+        .iter()
+        .filter(|(k, _)| names.contains(k))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    serde_path_to_error::deserialize(Value::Object(given)).map_err(|e| {
+        let path = e.path().to_string();
+        let at = match (prefix, path.as_str()) {
+            (_, ".") => prefix.trim_end_matches('.').to_string(),
+            (p, path) => format!("{p}{path}"),
+        };
+        let named = if at.is_empty() {
+            "inputs".to_string()
+        } else {
+            format!("inputs.{at}")
+        };
+        input_problem(&at, format!("{named}: {}", e.inner()))
     })
 }
 
-/// Checks an execute request's `inputs` against the process's table.
+/// The problem for a choice `resolve` refused; `nested` choices came from `options`.
+fn invalid_problem(e: Invalid, nested: &[String]) -> Problem {
+    let at = if nested.iter().any(|n| n == e.field) {
+        format!("options.{}", e.field)
+    } else {
+        e.field.to_string()
+    };
+    input_problem(&at, format!("inputs.{at} {}", e.message))
+}
+
+/// The given fields of a group (what serialises: choices left out are absent).
+fn given_fields(value: &impl Serialize) -> Map<String, Value> {
+    match serde_json::to_value(value) {
+        Ok(Value::Object(m)) => m,
+        _ => Map::new(),
+    }
+}
+
+/// Checks an execute request's `inputs` against the process and resolves them.
 pub fn parse_inputs(process: ProcessId, inputs: &Map<String, Value>) -> Result<JobInputs, Problem> {
-    let table = input_table(process);
-    if let Some(unknown) = inputs
-        .keys()
-        .find(|k| !table.iter().any(|(n, _, _)| n == k))
-    {
-        let known: Vec<&str> = table.iter().map(|(n, _, _)| *n).collect();
+    let known: Vec<String> = process
+        .input_groups()
+        .iter()
+        .flat_map(property_names)
+        .collect();
+    if let Some(unknown) = inputs.keys().find(|k| !known.contains(k)) {
         return Err(input_problem(
             unknown,
             format!(
@@ -227,128 +252,74 @@ pub fn parse_inputs(process: ProcessId, inputs: &Map<String, Value>) -> Result<J
         ));
     }
     let capture = match inputs.get("capture") {
-        Some(Value::String(s)) if !s.is_empty() => s.clone(),
-        Some(other) => {
-            return Err(input_problem(
-                "capture",
-                format!("inputs.capture must be a capture id string, not {other}"),
-            ))
-        }
         None => return Err(input_problem("capture", "inputs.capture is required")),
+        Some(_) => read_group::<CaptureInput>(inputs, "")?.capture,
     };
-    let mut psf = PsfOptions::default();
-    if let Some(v) = inputs.get("grid") {
-        psf.grid = v
-            .as_u64()
-            .filter(|g| (1..=MAX_GRID as u64).contains(g))
-            .ok_or_else(|| {
-                input_problem(
-                    "grid",
-                    format!("inputs.grid must be an integer in 1..={MAX_GRID}, not {v}"),
-                )
-            })? as usize;
+    if capture.is_empty() {
+        return Err(input_problem(
+            "capture",
+            "inputs.capture must be a capture id, not empty",
+        ));
     }
-    if let Some(v) = inputs.get("model") {
-        psf.model = enum_input::<MotionModel>("model", v, "affine, rigid, similarity")?;
-    }
-    if let Some(v) = inputs.get("composition") {
-        psf.composition = enum_input::<Composition>("composition", v, "direct, recursive")?;
-    }
-    let restore = match inputs.get("options") {
-        None => process.is_restoration().then(Map::new),
-        Some(Value::Object(o)) => Some(o.clone()),
-        Some(other) => {
-            return Err(input_problem(
-                "options",
-                format!("inputs.options must be an object, not {other}"),
-            ))
+    let psf: PsfChoices = read_group(inputs, "")?;
+    let mut choices = Choices::for_psf(psf);
+    let mut nested = Vec::new();
+    if process.is_restoration() {
+        let mut restore: RestoreChoices = read_group(inputs, "")?;
+        let options: OptionsInput = read_group(inputs, "")?;
+        if let Some(options) = options.options {
+            let mut merged = given_fields(&restore);
+            for (name, value) in given_fields(&options) {
+                if merged.contains_key(&name) {
+                    return Err(input_problem(
+                        &format!("options.{name}"),
+                        format!("give inputs.{name} or inputs.options.{name}, not both"),
+                    ));
+                }
+                merged.insert(name.clone(), value);
+                nested.push(name);
+            }
+            restore = serde_json::from_value(Value::Object(merged))
+                .expect("choices read back from their own fields");
         }
-    };
-    let mut restore = restore;
-    let quality = match inputs.get("quality") {
-        None => None,
-        Some(v) => Some(enum_input::<Quality>("quality", v, "fast, balanced, best")?),
-    };
-    if let Some(q) = quality {
-        let preset = q.preset();
-        if inputs.contains_key("grid") {
-            return Err(input_problem(
-                "grid",
-                "inputs.quality chooses the grid: give inputs.grid or inputs.quality, not both",
-            ));
-        }
-        let options = restore.get_or_insert_with(Map::new);
-        if options.contains_key("iterations") {
-            return Err(input_problem(
-                "options.iterations",
-                "inputs.quality chooses the iterations: give inputs.options.iterations or inputs.quality, not both",
-            ));
-        }
-        psf.grid = preset.grid;
-        options.insert("iterations".into(), preset.iterations.into());
+        choices.method = process.method();
+        choices.restore = restore;
     }
-    if let Some(options) = &restore {
-        restore_options(process, options)?;
+    if process == ProcessId::RestoreTv {
+        choices.quality = read_group::<QualityInput>(inputs, "")?.quality;
     }
+    let resolved = choices.resolve().map_err(|e| invalid_problem(e, &nested))?;
     Ok(JobInputs {
         capture,
-        psf,
-        restore,
-        quality,
+        psf: resolved.psf,
+        restore: process.is_restoration().then_some(resolved.restore),
+        depth: resolved.depth,
+        quality: choices.quality,
         expected_seconds: None,
     })
 }
 
-/// The `options` input of a restoration process.
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RestoreInputs {
-    iterations: Option<usize>,
-    lambda: Option<f64>,
-    boundary: Option<Boundary>,
-    tile: Option<usize>,
-}
-
-/// The solver options of restoration `process` from its `options` input, validated.
-pub fn restore_options(
-    process: ProcessId,
-    options: &Map<String, Value>,
-) -> Result<RestoreOptions, Problem> {
-    let given: RestoreInputs = serde_json::from_value(Value::Object(options.clone())).map_err(|e| {
-        input_problem(
-            "options",
-            format!("inputs.options: {e} (known: iterations, lambda, boundary enlarged|frame, tile)"),
-        )
-    })?;
-    if given.iterations == Some(0) {
-        return Err(input_problem(
-            "options.iterations",
-            "inputs.options.iterations must be at least 1",
+/// The inputs any process takes, in one object (the `inputs` of the OpenAPI document's execute
+/// request); which process takes which is in its description.
+pub fn all_inputs_schema() -> RefOr<Schema> {
+    let mut object = ObjectBuilder::new()
+        .description(Some(
+            "Input name -> value; the inputs of each process are in GET /processes/{id}.",
+        ))
+        .additional_properties(Some(
+            utoipa::openapi::schema::AdditionalProperties::FreeForm(false),
         ));
-    }
-    if given.tile == Some(0) {
-        return Err(input_problem(
-            "options.tile",
-            "inputs.options.tile must be at least 1",
-        ));
-    }
-    if let Some(l) = given.lambda {
-        if !(l.is_finite() && l >= 0.0) {
-            return Err(input_problem(
-                "options.lambda",
-                format!("inputs.options.lambda must be finite and non-negative, not {l}"),
-            ));
+    for group in ProcessId::RestoreTv.input_groups() {
+        if let RefOr::T(Schema::Object(o)) = group {
+            for (name, schema) in o.properties {
+                object = object.property(name, schema);
+            }
+            for name in o.required {
+                object = object.required(name);
+            }
         }
     }
-    let defaults = RestoreOptions::default();
-    Ok(RestoreOptions {
-        method: process.method().unwrap_or_default(),
-        iterations: given.iterations,
-        lambda: given.lambda,
-        boundary: given.boundary.unwrap_or(defaults.boundary),
-        tile: given.tile.unwrap_or(defaults.tile),
-        ..defaults
-    })
+    object.into()
 }
 
 /// The summary in `GET /processes`.
@@ -366,26 +337,76 @@ pub fn summary(process: ProcessId) -> Value {
     })
 }
 
+/// An input's schema as a process description gives it: the type alone (its description is
+/// the input's title, its optionality `minOccurs`).
+fn input_schema(mut schema: Value) -> Value {
+    let Some(obj) = schema.as_object_mut() else {
+        return schema;
+    };
+    obj.remove("description");
+    // `T | null` of an optional field: the input is optional by `minOccurs` instead.
+    if let Some(Value::Array(types)) = obj.get("type") {
+        let types: Vec<Value> = types.iter().filter(|t| *t != "null").cloned().collect();
+        if types.len() == 1 {
+            obj.insert("type".into(), types[0].clone());
+        }
+    }
+    if let Some(Value::Array(alternatives)) = obj.get("oneOf") {
+        let rest: Vec<Value> = alternatives
+            .iter()
+            .filter(|a| a.get("type").is_none_or(|t| t != "null"))
+            .cloned()
+            .collect();
+        if let [only] = rest.as_slice() {
+            let only = only.clone();
+            obj.remove("oneOf");
+            if let Value::Object(inner) = only {
+                for (k, v) in inner {
+                    obj.entry(k).or_insert(v);
+                }
+            }
+        }
+    }
+    if let Some(Value::Object(properties)) = obj.get_mut("properties") {
+        for (_, p) in properties.iter_mut() {
+            *p = input_schema(p.take());
+        }
+    }
+    schema
+}
+
 /// The full description in `GET /processes/{id}`.
 pub fn description(process: ProcessId) -> Value {
     let mut d = summary(process);
-    let inputs: Map<String, Value> = input_table(process)
-        .into_iter()
-        .map(|(name, title, schema)| {
-            let min = if name == "capture" { 1 } else { 0 };
-            (
-                name.to_string(),
-                json!({"title": title, "schema": schema, "minOccurs": min, "maxOccurs": 1}),
-            )
-        })
-        .collect();
+    let mut inputs = Map::new();
+    for group in process.input_groups() {
+        let group = serde_json::to_value(group).expect("schemas serialise");
+        let required: Vec<&str> = group["required"]
+            .as_array()
+            .map(|r| r.iter().filter_map(Value::as_str).collect())
+            .unwrap_or_default();
+        let Some(properties) = group["properties"].as_object() else {
+            continue;
+        };
+        for (name, schema) in properties {
+            let title = schema["description"]
+                .as_str()
+                .unwrap_or_default()
+                .to_string();
+            let min = usize::from(required.contains(&name.as_str()));
+            inputs.insert(
+                name.clone(),
+                json!({"title": title, "schema": input_schema(schema.clone()), "minOccurs": min, "maxOccurs": 1}),
+            );
+        }
+    }
     let outputs: Map<String, Value> = process
         .outputs()
         .iter()
-        .map(|(name, media, title)| {
+        .map(|f| {
             (
-                name.to_string(),
-                json!({"title": title, "schema": {"type": "string", "contentMediaType": media}}),
+                f.name.to_string(),
+                json!({"title": f.title, "schema": {"type": "string", "contentMediaType": f.media_type}}),
             )
         })
         .collect();
@@ -394,4 +415,187 @@ pub fn description(process: ProcessId) -> Value {
     obj.insert("inputs".into(), inputs.into());
     obj.insert("outputs".into(), outputs.into());
     d
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(process: ProcessId, inputs: Value) -> Result<JobInputs, Problem> {
+        parse_inputs(process, inputs.as_object().unwrap())
+    }
+
+    /// Every restoration flag of `svdeblur restore` is an input of the restorations, under its
+    /// name and with its meaning.
+    #[test]
+    fn every_restore_flag_is_an_input_of_the_same_name() {
+        let cli = <crate::cli::Cli as clap::CommandFactory>::command();
+        let restore = cli.find_subcommand("restore").unwrap();
+        let flags: Vec<String> = restore
+            .get_arguments()
+            .filter_map(|a| a.get_long().map(str::to_string))
+            .collect();
+        let tv = description(ProcessId::RestoreTv);
+        let inputs = tv["inputs"].as_object().unwrap();
+        // The files and the method are the capture and the process here.
+        for flag in flags {
+            if [
+                "image",
+                "psd",
+                "calibration",
+                "capture",
+                "out",
+                "report",
+                "psf-grid",
+                "method",
+                "help",
+            ]
+            .contains(&flag.as_str())
+            {
+                continue;
+            }
+            assert!(
+                inputs.contains_key(&flag),
+                "--{flag} is no input of restore-tv"
+            );
+        }
+        let job = parse(
+            ProcessId::RestoreTv,
+            json!({"capture": "c", "grid": 7, "model": "rigid", "composition": "recursive",
+                   "iterations": 3, "lambda": 0.01, "boundary": "frame", "tile": 4,
+                   "precondition": true, "depth": "f32"}),
+        )
+        .unwrap();
+        let restore = job.restore.unwrap();
+        assert_eq!(job.psf.grid, 7);
+        assert_eq!(restore.iterations, Some(3));
+        assert_eq!(restore.boundary, crate::operator::Boundary::Frame);
+        assert!(restore.precondition);
+        assert_eq!(job.depth, Some(SampleDepth::F32));
+    }
+
+    #[test]
+    fn the_nested_options_of_earlier_clients_are_read_too() {
+        let job = parse(
+            ProcessId::RestoreLr,
+            json!({"capture": "c", "options": {"iterations": 5, "tile": 2}}),
+        )
+        .unwrap();
+        let restore = job.restore.unwrap();
+        assert_eq!((restore.method, restore.iterations), (Method::Lr, Some(5)));
+        for (inputs, location) in [
+            (
+                json!({"capture": "c", "iterations": 2, "options": {"iterations": 3}}),
+                "options.iterations",
+            ),
+            (
+                json!({"capture": "c", "options": {"iterations": 0}}),
+                "options.iterations",
+            ),
+            (
+                json!({"capture": "c", "options": {"sharpness": 3}}),
+                "options.sharpness",
+            ),
+            (
+                json!({"capture": "c", "options": {"lambda": "big"}}),
+                "options.lambda",
+            ),
+        ] {
+            let p = parse(ProcessId::RestoreTv, inputs.clone()).unwrap_err();
+            assert_eq!(
+                p.location.as_deref(),
+                Some(location),
+                "{inputs}: {}",
+                p.detail
+            );
+        }
+    }
+
+    #[test]
+    fn bad_inputs_are_named() {
+        for (process, inputs, location) in [
+            (ProcessId::Psf, json!({}), "capture"),
+            (ProcessId::Psf, json!({"capture": 3}), "capture"),
+            (ProcessId::Psf, json!({"capture": "c", "grid": 0}), "grid"),
+            (ProcessId::Psf, json!({"capture": "c", "grid": 65}), "grid"),
+            (ProcessId::Psf, json!({"capture": "c", "grid": "x"}), "grid"),
+            (
+                ProcessId::Psf,
+                json!({"capture": "c", "model": "rubber"}),
+                "model",
+            ),
+            (
+                ProcessId::Psf,
+                json!({"capture": "c", "iterations": 3}),
+                "iterations",
+            ),
+            (
+                ProcessId::RestoreLr,
+                json!({"capture": "c", "quality": "fast"}),
+                "quality",
+            ),
+            (
+                ProcessId::RestoreTv,
+                json!({"capture": "c", "quality": "fastest"}),
+                "quality",
+            ),
+            (
+                ProcessId::RestoreTv,
+                json!({"capture": "c", "quality": "fast", "grid": 5}),
+                "grid",
+            ),
+            (
+                ProcessId::RestoreTv,
+                json!({"capture": "c", "lambda": -1.0}),
+                "lambda",
+            ),
+            (
+                ProcessId::RestoreTv,
+                json!({"capture": "c", "depth": "u12"}),
+                "depth",
+            ),
+        ] {
+            let p = parse(process, inputs.clone()).unwrap_err();
+            assert_eq!(p.status, 400);
+            assert_eq!(
+                p.location.as_deref(),
+                Some(location),
+                "{inputs}: {}",
+                p.detail
+            );
+        }
+        // Enum values are listed from the types.
+        let p = parse(ProcessId::Psf, json!({"capture": "c", "model": "rubber"})).unwrap_err();
+        assert!(p.detail.contains("`similarity`"), "{}", p.detail);
+    }
+
+    #[test]
+    fn descriptions_come_from_the_input_types() {
+        let psf = description(ProcessId::Psf);
+        let inputs = psf["inputs"].as_object().unwrap();
+        let names: Vec<&str> = inputs.keys().map(String::as_str).collect();
+        assert_eq!(names, ["capture", "composition", "grid", "model"]);
+        assert_eq!(inputs["capture"]["minOccurs"], 1);
+        assert_eq!(inputs["grid"]["minOccurs"], 0);
+        assert_eq!(inputs["grid"]["schema"]["type"], "integer");
+        assert_eq!(
+            inputs["grid"]["schema"]["default"],
+            crate::pipeline::DEFAULT_GRID
+        );
+        let models: Vec<Value> = <crate::motion::MotionModel as clap::ValueEnum>::value_variants()
+            .iter()
+            .map(|m| serde_json::to_value(m).unwrap())
+            .collect();
+        assert_eq!(inputs["model"]["schema"]["enum"], Value::from(models));
+        assert!(inputs["model"]["title"]
+            .as_str()
+            .unwrap()
+            .contains("motion model"));
+        let tv = description(ProcessId::RestoreTv);
+        assert_eq!(tv["inputs"]["quality"]["schema"]["type"], "string");
+        assert!(tv["inputs"]["options"]["schema"]["properties"]["iterations"].is_object());
+        assert!(description(ProcessId::RestoreLr)["inputs"]
+            .get("quality")
+            .is_none());
+    }
 }

@@ -418,7 +418,7 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
     for (options, names) in [
         (json!({"iterations": 0}), "options.iterations"),
         (json!({"lambda": -1.0}), "options.lambda"),
-        (json!({"sharpness": 3}), "options"),
+        (json!({"sharpness": 3}), "options.sharpness"),
     ] {
         let body = assert_problem(
             app.execute(

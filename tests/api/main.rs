@@ -18,5 +18,6 @@ mod openapi;
 mod quality;
 mod readme;
 mod restart;
+mod same_outputs;
 mod token_add;
 mod uploads;

@@ -1,9 +1,10 @@
-//! The served API definitions must equal the checked-in files: `/openapi.json` (OpenAPI 3.1) is
-//! `openapi/openapi.json`, `/openapi-3.0.json` (OpenAPI 3.0.3, OGC class `oas30`) is
-//! `openapi/openapi-3.0.json`. When the API changes, regenerate both with
-//! `SVDEBLUR_UPDATE_OPENAPI=1 cargo test --test api openapi` and commit them. The 3.0 document
-//! must hold no 3.1-only construct, and both must pass the `openapi-spec-validator` package
-//! (installed by `.ci/run`; required under `CI=true`).
+//! The served API definitions must equal the checked-in files: `/openapi.json` (OpenAPI 3.1,
+//! generated from the code) is `openapi/openapi.json`; `/openapi-3.0.json` (OpenAPI 3.0.3, OGC
+//! class `oas30`) serves `openapi/openapi-3.0.json` as built into the binary, and that file must
+//! be what the converter makes of the 3.1 document now. When the API changes, regenerate both
+//! with `SVDEBLUR_UPDATE_OPENAPI=1 cargo test --test api openapi` and commit them. The 3.0
+//! document must hold no 3.1-only construct, and both must pass the `openapi-spec-validator`
+//! package (installed by `.ci/run`; required under `CI=true`).
 
 use std::process::Command;
 
@@ -13,17 +14,21 @@ use serde_json::Value;
 const CHECKED_IN: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.json");
 const CHECKED_IN_30: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi-3.0.json");
 
-/// Fails when `served` differs from the file at `path` (after rewriting it when asked to).
-fn assert_matches_file(served: &Value, path: &str) {
-    if std::env::var_os("SVDEBLUR_UPDATE_OPENAPI").is_some() {
-        let text = serde_json::to_string_pretty(served).unwrap() + "\n";
+fn updating() -> bool {
+    std::env::var_os("SVDEBLUR_UPDATE_OPENAPI").is_some()
+}
+
+/// Fails when `current` differs from the file at `path` (after rewriting it when asked to).
+fn assert_matches_file(current: &Value, path: &str) {
+    if updating() {
+        let text = serde_json::to_string_pretty(current).unwrap() + "\n";
         std::fs::write(path, text).unwrap();
     }
     let text = std::fs::read_to_string(path).unwrap_or_default();
     let checked_in: Value = serde_json::from_str(&text).unwrap_or(Value::Null);
     assert!(
-        served == &checked_in,
-        "{path} differs from what the server serves; regenerate it with\n    \
+        current == &checked_in,
+        "{path} differs from the code's API definition; regenerate it with\n    \
          SVDEBLUR_UPDATE_OPENAPI=1 cargo test --test api openapi\nand commit the file"
     );
 }
@@ -33,6 +38,10 @@ async fn served_spec_matches_the_checked_in_file() {
     let app = crate::support::spawn_app(&[]);
     let served: Value = app.get_json("/openapi.json").await;
     assert_matches_file(&served, CHECKED_IN);
+    assert_eq!(
+        served,
+        serde_json::to_value(svdeblur::service::openapi::document()).unwrap()
+    );
     // The spec documents every resource, and Swagger UI is served offline.
     for path in [
         "/captures",
@@ -67,8 +76,19 @@ async fn the_openapi_30_definition_is_served_linked_and_checked_in() {
         r.headers()["content-type"],
         "application/vnd.oai.openapi+json;version=3.0"
     );
-    let served: Value = r.json().await.unwrap();
-    assert_matches_file(&served, CHECKED_IN_30);
+    let served = r.text().await.unwrap();
+    // The committed file is the 3.1 document as converted now ...
+    let converted = svdeblur::service::openapi::convert_to_30().expect("a 3.0 form exists");
+    assert_matches_file(&converted, CHECKED_IN_30);
+    // ... and is served as is (the server built before a regeneration serves the old file).
+    if !updating() {
+        assert_eq!(
+            served,
+            std::fs::read_to_string(CHECKED_IN_30).unwrap(),
+            "the served 3.0 definition is not the committed file"
+        );
+    }
+    let served: Value = serde_json::from_str(&served).unwrap();
     assert_eq!(served["openapi"], "3.0.3");
     let mut found = Vec::new();
     only_30_constructs(&served, "", Place::Other, &mut found);

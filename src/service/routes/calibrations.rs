@@ -5,19 +5,31 @@
 
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
-use axum::extract::State;
+use axum::extract::{DefaultBodyLimit, State};
 use axum::http::HeaderMap;
 use axum::response::Response;
+use axum::routing;
+use axum::Router;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
-use super::{body_bytes, created_or_replay, idempotency_key, replay_or_conflict, Link};
+use super::{body_bytes, created_or_replay, idempotency_key, replay_or_conflict};
 use crate::io::formats;
-use crate::service::app::AppState;
 use crate::service::auth::Station;
+use crate::service::config::ServeArgs;
+use crate::service::documents::Link;
 use crate::service::problem::{Json, Path, Problem};
+use crate::service::state::AppState;
 use crate::service::store::{CalibrationRow, Created, Inserted};
+
+/// The calibration routes (bodies up to `--max-json-bytes`).
+pub fn router(config: &ServeArgs) -> Router<AppState> {
+    let json_limit = DefaultBodyLimit::max(config.max_json_bytes as usize);
+    Router::new()
+        .route("/calibrations", routing::post(create).layer(json_limit))
+        .route("/calibrations/{id}", routing::get(self::get))
+}
 
 /// A stored calibration.
 #[derive(Debug, Serialize, ToSchema)]

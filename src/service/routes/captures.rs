@@ -1,27 +1,41 @@
 //! `POST /captures` (multipart `image`, `psd`, `meta`), `GET /captures/{id}` and
 //! `DELETE /captures/{id}`. Parts stream to temporary files (hashed as they arrive, never held in
 //! memory), are validated with the shared readers (`io::formats`, `io::image`; the image is
-//! decoded strip by strip, one upload at a time, after its header passed the limits), then fsynced into
-//! the blob store and committed with the capture row before the 201 is sent. A retried upload
-//! with the same `Idempotency-Key` gets the first response back.
+//! decoded strip by strip, one upload at a time, after its header passed the limits), then
+//! committed into the blob store with the capture row ([`Blobs::commit`]) before the 201 is
+//! sent. A retried upload with the same `Idempotency-Key` gets the first response back.
+//!
+//! [`Blobs::commit`]: crate::service::blobs::Blobs::commit
 
 use axum::extract::multipart::{Field, MultipartError, MultipartRejection};
-use axum::extract::{Multipart, State};
+use axum::extract::{DefaultBodyLimit, Multipart, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::Response;
+use axum::routing;
+use axum::Router;
 use serde::Serialize;
 use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
-use super::{created_or_replay, idempotency_key, replay_or_conflict, Link};
+use super::{created_or_replay, idempotency_key, replay_or_conflict};
 use crate::io::formats::{self, Capture};
 use crate::io::image;
-use crate::service::app::{collect_blobs, AppState};
 use crate::service::auth::Station;
 use crate::service::blobs::BlobWriter;
+use crate::service::config::ServeArgs;
+use crate::service::documents::Link;
 use crate::service::problem::{io_problem, Json, Path, Problem};
-use crate::service::store::{BlobRef, CaptureDeletion, CaptureRow, Created, Inserted};
+use crate::service::state::AppState;
+use crate::service::store::{BlobRef, CaptureDeletion, CaptureMeta, CaptureRow, Created, Inserted};
+
+/// The capture routes (upload bodies up to `--max-body-bytes`).
+pub fn router(config: &ServeArgs) -> Router<AppState> {
+    let upload_limit = DefaultBodyLimit::max(config.max_body_bytes as usize);
+    Router::new()
+        .route("/captures", routing::post(create).layer(upload_limit))
+        .route("/captures/{id}", routing::get(self::get).delete(delete))
+}
 
 /// The parts of a capture upload (for the API description).
 #[derive(ToSchema)]
@@ -57,14 +71,13 @@ pub struct CaptureInfo {
 }
 
 fn info(row: &CaptureRow) -> CaptureInfo {
-    let meta: Value = serde_json::from_str(&row.meta).expect("stored metadata is JSON");
     CaptureInfo {
         id: row.id.clone(),
         calibration_id: row.calibration_id.clone(),
         image: json!({"sha256": row.image_sha256, "name": row.image_name, "width": row.width, "height": row.height}),
         psd: json!({"sha256": row.psd_sha256, "samples": row.samples}),
-        exposure: meta["capture"].clone(),
-        tags: meta["tags"].clone(),
+        exposure: serde_json::to_value(&row.meta.capture).expect("a window serialises"),
+        tags: Value::Object(row.meta.tags.clone()),
         created: row.created_at.clone(),
         links: vec![
             Link::new(
@@ -102,6 +115,7 @@ async fn stream_part(
 ) -> Result<BlobWriter, Problem> {
     let mut w = state
         .blobs
+        .files()
         .writer()
         .map_err(|e| io_problem("creating an upload file", &e))?;
     while let Some(chunk) = field
@@ -388,34 +402,35 @@ pub async fn create(
         height: checked.height as i64,
         channels: checked.channels as i64,
         samples: checked.samples as i64,
-        meta: serde_json::to_string(&json!({
-            "capture": capture,
-            "tags": tags,
-            "window_tolerance_s": cfg.window_tolerance_s,
-        }))
-        .expect("meta serialises"),
+        meta: CaptureMeta {
+            capture,
+            tags,
+            window_tolerance_s: cfg.window_tolerance_s,
+        },
         created_at: state.store.now().await?,
     };
     let location = format!("/captures/{}", row.id);
     let body = serde_json::to_string(&info(&row)).expect("capture info serialises");
-    // Blobs become visible and referenced under the retention sweep's lock, so a sweep cannot
-    // delete a blob between its commit and the row that refers to it.
-    let _blobs = state.blob_lock.read().await;
-    let blobs = state.blobs.clone();
-    tokio::task::spawn_blocking(move || {
-        blobs.commit(image_blob)?;
-        blobs.commit(psd_blob)
-    })
-    .await
-    .map_err(|e| Problem::internal(format!("storing task: {e}")))?
-    .map_err(|e| io_problem("storing the upload", &e))?;
     let created = Created {
         location: &location,
         body: &body,
     };
+    // The blobs become visible with the row that refers to them (see `Blobs::commit`).
+    let pending = vec![image_blob, psd_blob];
     let inserted = state
-        .store
-        .insert_capture(&row, &refs, key.as_ref(), created)
+        .blobs
+        .commit(pending, |committed| async {
+            let inserted = match committed {
+                Ok(()) => state
+                    .store
+                    .insert_capture(&row, &refs, key.as_ref(), created)
+                    .await
+                    .map_err(Problem::from),
+                Err(e) => Err(io_problem("storing the upload", &e)),
+            };
+            let recorded = matches!(inserted, Ok(Inserted::New(())));
+            (inserted, recorded)
+        })
         .await?;
     if matches!(inserted, Inserted::New(())) {
         tracing::info!(capture = %row.id, station = %station, "capture stored");
@@ -457,7 +472,7 @@ pub async fn delete(
 ) -> Result<StatusCode, Problem> {
     match state.store.delete_capture(&station, &id).await? {
         CaptureDeletion::Deleted => {
-            collect_blobs(&state).await;
+            state.blobs.collect().await;
             Ok(StatusCode::NO_CONTENT)
         }
         CaptureDeletion::NotFound => Err(Problem::not_found("capture", &id)),
@@ -466,26 +481,5 @@ pub async fn delete(
             "capture-in-use",
             format!("capture '{id}' is used by {n} unfinished job(s); dismiss them first"),
         )),
-    }
-}
-
-/// Keeps `jobs::StoredMeta` (what jobs read) in step with what `create` writes.
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn stored_meta_reads_what_create_writes() {
-        let capture: crate::io::formats::Capture = serde_json::from_str(
-            r#"{"exposure_start_s": 0.1, "camera_serial": "A-17", "gps": {"lat": 47.1}}"#,
-        )
-        .unwrap();
-        let text = serde_json::json!({"capture": capture, "tags": {"station": "a"}, "window_tolerance_s": 0.002}).to_string();
-        let back: crate::service::jobs::StoredMeta = serde_json::from_str(&text).unwrap();
-        assert_eq!(back.capture, capture);
-        assert_eq!(back.capture.extra["camera_serial"], "A-17");
-        assert_eq!(back.window_tolerance_s, Some(0.002));
-        // Rows stored before the setting existed read as no setting.
-        let old = serde_json::json!({"capture": {}, "tags": {}}).to_string();
-        let back: crate::service::jobs::StoredMeta = serde_json::from_str(&old).unwrap();
-        assert_eq!(back.window_tolerance_s, None);
     }
 }

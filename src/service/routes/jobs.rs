@@ -11,22 +11,35 @@ use axum::extract::State;
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
+use axum::routing;
+use axum::Router;
 use futures_util::Stream;
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Map, Value};
+use serde_json::Value;
 use tokio::io::AsyncReadExt;
 use utoipa::{IntoParams, ToSchema};
 
-use super::{percent, Link, StatusInfo};
-use crate::service::app::{collect_blobs, AppState};
 use crate::service::auth::Station;
+use crate::service::documents::{percent, results_document, Link, StatusInfo};
 use crate::service::problem::{io_problem, Json, Path, Problem, Query};
-use crate::service::store::{JobRow, JobStatus, ResultRow};
+use crate::service::state::AppState;
+use crate::service::store::{JobRow, JobStatus};
 
 /// How often the event stream looks at the job.
 const EVENT_POLL: Duration = Duration::from_millis(250);
 /// Seconds a client should wait before polling an unfinished job again.
 const RETRY_AFTER_S: &str = "1";
+
+/// The job routes.
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/jobs", routing::get(list))
+        .route("/jobs/{id}", routing::get(self::get).delete(dismiss))
+        .route("/jobs/{id}/results", routing::get(results))
+        .route("/jobs/{id}/results/{name}", routing::get(result_file))
+        .route("/jobs/{id}/provenance", routing::get(provenance))
+        .route("/jobs/{id}/events", routing::get(events))
+}
 
 /// A page of jobs.
 #[derive(Debug, Serialize, ToSchema)]
@@ -224,30 +237,7 @@ pub async fn results(
         return Err(no_results(&job));
     }
     let results = state.store.job_results(&id).await?;
-    results_document(&job, &results)
-        .map(Json)
-        .map_err(|e| Problem::internal(format!("stored provenance: {e}")))
-}
-
-/// The results document of a successful job: output name -> link (href, type, sha256, size),
-/// and `provenance` inline. Also what the `successUri` callback receives.
-pub fn results_document(job: &JobRow, results: &[ResultRow]) -> Result<Value, serde_json::Error> {
-    let id = &job.id;
-    let mut doc = Map::new();
-    for r in results {
-        doc.insert(
-            r.name.clone(),
-            json!({"href": format!("/jobs/{id}/results/{}", r.name), "type": r.media_type, "sha256": r.sha256, "size": r.size}),
-        );
-    }
-    let provenance: Value = job
-        .provenance
-        .as_deref()
-        .map(serde_json::from_str)
-        .transpose()?
-        .unwrap_or(Value::Null);
-    doc.insert("provenance".into(), json!({"href": format!("/jobs/{id}/provenance"), "type": "application/json", "value": provenance}));
-    Ok(Value::Object(doc))
+    Ok(Json(results_document(&job, &results)))
 }
 
 /// One output file.
@@ -313,9 +303,7 @@ pub async fn provenance(
 ) -> Result<Response, Problem> {
     let job = job_or_404(&state, &station, &id).await?;
     match (job.status, &job.provenance) {
-        (JobStatus::Successful, Some(p)) => {
-            Ok(([(header::CONTENT_TYPE, "application/json")], p.clone()).into_response())
-        }
+        (JobStatus::Successful, Some(p)) => Ok(Json(p.clone()).into_response()),
         _ => Err(no_results(&job)),
     }
 }
@@ -336,7 +324,7 @@ pub async fn dismiss(
         .await?
         .ok_or_else(|| Problem::not_found("job", &id))?;
     state.workers.cancel(&id);
-    collect_blobs(&state).await;
+    state.blobs.collect().await;
     tracing::info!(job = %id, "job dismissed");
     Ok(Json(StatusInfo::from(&job)))
 }

@@ -1,6 +1,8 @@
-//! The HTTP handlers, one module per resource, and the response documents they share
-//! (links, OGC `statusInfo`). Handlers validate, call the [`Store`](super::store::Store) and the
-//! workers, and answer problems for every error.
+//! The HTTP layer: one module per resource, each exporting its handlers and its `router()`,
+//! [`router`] assembling them with the middleware, and the request helpers they share
+//! (idempotency keys, bodies). Handlers validate, call the [`Store`](super::store::Store), the
+//! blob store and the workers, answer with the [`documents`](super::documents) and turn every
+//! error into a problem. Nothing below this layer imports it.
 
 pub mod calibrations;
 pub mod captures;
@@ -10,128 +12,49 @@ pub mod processes;
 
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
-use axum::http::{header, HeaderMap, StatusCode};
+use axum::extract::Request;
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
-use serde::Serialize;
-use utoipa::ToSchema;
+use axum::Router;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::trace::TraceLayer;
 
-use super::problem::Problem;
-use super::store::{IdempotencyKey, Inserted, JobRow, JobStatus, StoredResponse};
+use super::problem::{panic_response, problem_errors, Problem};
+use super::state::AppState;
+use super::store::{IdempotencyKey, Inserted, StoredResponse};
 
-/// A link (OGC API Common).
-#[derive(Debug, Clone, Serialize, ToSchema)]
-pub struct Link {
-    pub href: String,
-    pub rel: String,
-    #[serde(rename = "type", skip_serializing_if = "Option::is_none")]
-    pub media_type: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub title: Option<String>,
+/// Every route of the service, with the middleware: problem bodies for bare errors, no reuse
+/// of a connection whose request body was refused, panics as 500 problems, request tracing.
+pub fn router(state: AppState) -> Router {
+    let config = state.config.clone();
+    Router::new()
+        .merge(ops::router())
+        .merge(calibrations::router(&config))
+        .merge(captures::router(&config))
+        .merge(processes::router(&config))
+        .merge(jobs::router())
+        .merge(super::openapi::router())
+        .layer(axum::middleware::from_fn(problem_errors))
+        .layer(axum::middleware::from_fn(close_after_refused_body))
+        .layer(CatchPanicLayer::custom(panic_response))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
 }
 
-impl Link {
-    pub fn new(href: impl Into<String>, rel: &str, media_type: Option<&str>) -> Self {
-        Link {
-            href: href.into(),
-            rel: rel.to_string(),
-            media_type: media_type.map(str::to_string),
-            title: None,
-        }
+/// An error answered before the request body was read whole (a refused upload) leaves the
+/// connection unusable: tell the client not to reuse it.
+async fn close_after_refused_body(request: Request, next: Next) -> Response {
+    let has_body = request.headers().contains_key(header::CONTENT_LENGTH)
+        || request.headers().contains_key(header::TRANSFER_ENCODING);
+    let mut response = next.run(request).await;
+    let status = response.status();
+    if has_body && (status.is_client_error() || status.is_server_error()) {
+        response
+            .headers_mut()
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
     }
-}
-
-/// OGC API - Processes `statusInfo`.
-#[derive(Debug, Clone, Serialize, ToSchema)]
-pub struct StatusInfo {
-    #[serde(rename = "processID")]
-    pub process_id: String,
-    /// Always "process".
-    #[serde(rename = "type")]
-    pub kind: String,
-    #[serde(rename = "jobID")]
-    pub job_id: String,
-    pub status: JobStatus,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub message: Option<String>,
-    /// Percent done, 0-100.
-    pub progress: u8,
-    /// What the job is doing (extension).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub stage: Option<String>,
-    pub priority: i64,
-    pub attempts: i64,
-    pub created: String,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub started: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub finished: Option<String>,
-    pub updated: String,
-    /// The quality preset the job runs (extension; restore-tv's `quality` input).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub quality: Option<crate::presets::Quality>,
-    /// The preset's expected wall time in seconds for the capture's frame on the reference
-    /// machine of docs/accuracy-vs-time.md (extension).
-    #[serde(rename = "expectedSeconds", skip_serializing_if = "Option::is_none")]
-    pub expected_seconds: Option<f64>,
-    pub links: Vec<Link>,
-}
-
-/// A job's progress fraction as the whole percent `statusInfo` reports.
-pub fn percent(progress: f64) -> u8 {
-    (progress.clamp(0.0, 1.0) * 100.0).round() as u8
-}
-
-impl From<&JobRow> for StatusInfo {
-    fn from(j: &JobRow) -> Self {
-        let base = format!("/jobs/{}", j.id);
-        // Rows are written by `execute` from validated inputs; an old row without the fields
-        // simply has no preset.
-        let preset: Option<crate::service::processes::JobInputs> =
-            serde_json::from_str(&j.inputs).ok();
-        let expected = preset
-            .as_ref()
-            .and_then(|i| Some((i.quality?, i.expected_seconds?)));
-        let mut links = vec![
-            Link::new(&base, "self", Some("application/json")),
-            Link::new(
-                format!("{base}/events"),
-                "monitor",
-                Some("text/event-stream"),
-            ),
-        ];
-        if j.status == JobStatus::Successful {
-            links.push(Link::new(
-                format!("{base}/results"),
-                "http://www.opengis.net/def/rel/ogc/1.0/results",
-                Some("application/json"),
-            ));
-        }
-        StatusInfo {
-            process_id: j.process.clone(),
-            kind: "process".into(),
-            job_id: j.id.clone(),
-            status: j.status,
-            message: j.message.clone().or_else(|| {
-                expected.map(|(q, secs)| {
-                    format!(
-                        "quality {}: expected about {secs:.2} s on the reference machine",
-                        q.as_str()
-                    )
-                })
-            }),
-            progress: percent(j.progress),
-            stage: j.stage.clone(),
-            priority: j.priority,
-            attempts: j.attempts,
-            created: j.created_at.clone(),
-            started: j.started_at.clone(),
-            finished: j.finished_at.clone(),
-            updated: j.updated_at.clone(),
-            quality: expected.map(|e| e.0),
-            expected_seconds: expected.map(|e| e.1),
-            links,
-        }
-    }
+    response
 }
 
 /// The `Idempotency-Key` header of a request, if any, for `scope`; `fingerprint` identifies

@@ -8,13 +8,26 @@ use std::path::Path;
 use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::Router;
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use super::Link;
-use crate::service::app::AppState;
+use crate::service::documents::Link;
+use crate::service::openapi::{OAS30_MEDIA_TYPE, OAS30_PATH};
 use crate::service::problem::{Json, Problem};
+use crate::service::state::AppState;
 use crate::service::store::JobStatus;
+
+/// The landing page, conformance and operational routes.
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/", get(landing))
+        .route("/conformance", get(conformance))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+}
 
 /// The OGC API landing page.
 #[derive(Debug, Serialize, ToSchema)]
@@ -49,7 +62,7 @@ pub async fn landing() -> Json<LandingPage> {
         links: vec![
             Link::new("/", "self", Some("application/json")),
             Link::new("/openapi.json", "service-desc", Some("application/vnd.oai.openapi+json;version=3.1")),
-            Link::new(super::super::openapi::OAS30_PATH, "service-desc", Some(super::super::openapi::OAS30_MEDIA_TYPE)),
+            Link::new(OAS30_PATH, "service-desc", Some(OAS30_MEDIA_TYPE)),
             Link::new("/swagger-ui/", "service-doc", Some("text/html")),
             Link::new("/conformance", &rel("conformance"), Some("application/json")),
             Link::new("/processes", &rel("processes"), Some("application/json")),

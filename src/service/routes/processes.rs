@@ -3,21 +3,37 @@
 //! `subscriber`, queues a job and answers 201 with `Location: /jobs/{jobId}` and its
 //! `statusInfo` (execution is always asynchronous).
 
-use axum::extract::State;
+use axum::extract::{DefaultBodyLimit, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
+use axum::routing;
+use axum::Router;
 use serde::Deserialize;
 use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
-use super::{idempotency_key, replay_or_conflict, Link, StatusInfo};
-use crate::service::app::AppState;
+use super::{idempotency_key, replay_or_conflict};
 use crate::service::auth::Station;
 use crate::service::callbacks::Subscriber;
+use crate::service::config::ServeArgs;
+use crate::service::documents::{Link, StatusInfo};
 use crate::service::problem::{Json, Path, Problem};
 use crate::service::processes::{self, ProcessId};
-use crate::service::store::{Inserted, JobRow, NewJob};
+use crate::service::state::AppState;
+use crate::service::store::{codec, Inserted, JobRow, NewJob};
+
+/// The process routes (execute request bodies up to `--max-json-bytes`).
+pub fn router(config: &ServeArgs) -> Router<AppState> {
+    let json_limit = DefaultBodyLimit::max(config.max_json_bytes as usize);
+    Router::new()
+        .route("/processes", routing::get(list))
+        .route("/processes/{id}", routing::get(self::get))
+        .route(
+            "/processes/{id}/execution",
+            routing::post(execute).layer(json_limit),
+        )
+}
 
 /// An OGC process list or description.
 #[derive(ToSchema)]
@@ -28,8 +44,9 @@ pub struct ProcessDocument(pub Value);
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ExecuteRequest {
-    /// Input name -> value, e.g. `{"capture": "<id>", "grid": 15}`.
-    #[schema(value_type = Object)]
+    /// Input name -> value, e.g. `{"capture": "<id>", "grid": 15}`; each process takes some of
+    /// these (its description lists which).
+    #[schema(schema_with = processes::all_inputs_schema)]
     pub inputs: Map<String, Value>,
     /// Ignored: every output is returned by reference.
     #[serde(default)]
@@ -95,17 +112,20 @@ pub async fn execute(
 ) -> Result<Response, Problem> {
     let process = process_or_404(&id)?;
     let mut inputs = processes::parse_inputs(process, &request.inputs)?;
-    let stored_inputs = serde_json::to_string(&inputs).expect("inputs serialise");
     let subscriber = request
         .subscriber
         .as_ref()
         .map(Subscriber::parse)
-        .transpose()?
-        .map(|s| serde_json::to_string(&s).expect("subscriber serialises"));
+        .transpose()?;
+    // The request as validated: a retry with the same inputs, however spelt, is the same.
     // (A request without a subscriber keeps the fingerprint it had before callbacks existed.)
-    let mut request_text = format!("{id}:{}:{stored_inputs}", request.priority);
+    let mut request_text = format!(
+        "{id}:{}:{}",
+        request.priority,
+        codec::encode_inputs(&inputs)
+    );
     if let Some(s) = &subscriber {
-        request_text.push_str(&format!(":{s}"));
+        request_text.push_str(&format!(":{}", codec::encode_subscriber(s)));
     }
     let fingerprint = hex::encode(Sha256::digest(request_text));
     let key = idempotency_key(&headers, "execution", fingerprint)?;
@@ -127,9 +147,9 @@ pub async fn execute(
     let job = NewJob {
         id: uuid::Uuid::new_v4().to_string(),
         station,
-        process: id.clone(),
-        inputs: serde_json::to_string(&inputs).expect("inputs serialise"),
+        process,
         capture_id: inputs.capture.clone(),
+        inputs,
         priority: request.priority,
         subscriber,
     };
@@ -144,7 +164,7 @@ pub async fn execute(
         Inserted::New(response) => response,
     };
     state.workers.wake();
-    tracing::info!(job = %job.id, process = %job.process, "job queued");
+    tracing::info!(job = %job.id, process = %job.process.id(), "job queued");
     let mut response = (
         StatusCode::CREATED,
         [

@@ -7,9 +7,12 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use super::{
-    BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
-    JobRow, JobStatus, NewJob, Outcome, ResultRow, Store, StoreError,
+    BlobRef, CalibrationRow, CaptureDeletion, CaptureMeta, CaptureRow, Created, IdempotencyKey,
+    Inserted, JobRow, JobStatus, NewJob, Outcome, ResultRow, Store, StoreError,
 };
+use crate::pipeline::PsfOptions;
+use crate::service::callbacks::Subscriber;
+use crate::service::processes::{JobInputs, ProcessId};
 
 const STATION: &str = "ground-1";
 const LEASE: Duration = Duration::from_secs(60);
@@ -56,7 +59,7 @@ fn capture_row(id: &str, calibration: &str, now: &str) -> CaptureRow {
         height: 3,
         channels: 1,
         samples: 10,
-        meta: "{}".into(),
+        meta: CaptureMeta::default(),
         created_at: now.into(),
     }
 }
@@ -79,11 +82,22 @@ fn new_job(capture: &str, id: &str, priority: i64) -> NewJob {
     NewJob {
         id: id.into(),
         station: STATION.into(),
-        process: "psf".into(),
-        inputs: "{}".into(),
+        process: ProcessId::Psf,
+        inputs: JobInputs {
+            capture: capture.into(),
+            psf: PsfOptions::default(),
+            restore: None,
+            depth: None,
+            quality: None,
+            expected_seconds: None,
+        },
         capture_id: capture.into(),
         priority,
-        subscriber: Some(r#"{"successUri":"http://127.0.0.1:9/ok"}"#.into()),
+        subscriber: Some(Subscriber {
+            success_uri: "http://127.0.0.1:9/ok".into(),
+            in_progress_uri: None,
+            failed_uri: None,
+        }),
     }
 }
 
@@ -339,7 +353,7 @@ pub async fn records_follow_their_resources(store: Arc<dyn Store>) {
     };
     let success = Outcome::Successful {
         results: vec![result.clone()],
-        provenance: "{}".into(),
+        provenance: serde_json::json!({}),
     };
     assert_eq!(claim(store, "w", LEASE).await.unwrap().id, "j-kept");
     assert!(store.finish_job("j-kept", "w", &success).await.unwrap());
@@ -354,7 +368,11 @@ pub async fn records_follow_their_resources(store: Arc<dyn Store>) {
     );
     let job = store.job(STATION, "j-kept").await.unwrap().unwrap();
     assert_eq!((job.status, job.capture_id), (JobStatus::Successful, None));
-    assert_eq!(job.provenance.as_deref(), Some("{}"));
+    assert_eq!(job.provenance, Some(serde_json::json!({})));
+    assert_eq!(
+        (job.process, &job.inputs),
+        (ProcessId::Psf, &new_job("cap-k", "j-kept", 0).inputs)
+    );
     assert_eq!(
         store.job_results("j-kept").await.unwrap(),
         std::slice::from_ref(&result)

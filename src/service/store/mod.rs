@@ -1,9 +1,12 @@
-//! The service's only door to its database: the [`Store`] trait, the rows it speaks in and
-//! [`StoreError`]. Handlers and workers hold an `Arc<dyn Store>` and never see SQL, so a
-//! PostgreSQL backend (several API and worker nodes; the claim becomes
-//! `FOR UPDATE SKIP LOCKED`) is one more implementation beside [`SqliteStore`], checked by the
-//! same [`contract`] tests, without touching them.
+//! The service's only door to its database: the [`Store`] trait, the typed rows it speaks in
+//! and [`StoreError`]. Handlers and workers hold an `Arc<dyn Store>` and never see SQL or a
+//! stored string: a job's process, inputs and subscriber and a capture's metadata are typed
+//! here and turned into their stored text, and back, by [`codec`] alone. So a PostgreSQL
+//! backend (several API and worker nodes; the claim becomes `FOR UPDATE SKIP LOCKED`) is one
+//! more implementation beside [`SqliteStore`] that keeps its SQL in its own file of `store/`,
+//! calls the same codec and is checked by the same [`contract`] tests, without touching them.
 
+pub mod codec;
 mod sqlite;
 
 #[cfg(test)]
@@ -16,6 +19,10 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 pub use sqlite::SqliteStore;
+
+use super::callbacks::Subscriber;
+use super::processes::{JobInputs, ProcessId};
+use crate::io::formats::Capture;
 
 /// The state of a job (OGC API - Processes `statusCode`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
@@ -112,16 +119,31 @@ pub struct CaptureRow {
     /// Colour channels of the image (1 gray, 3 RGB).
     pub channels: i64,
     pub samples: i64,
-    pub meta: String,
+    pub meta: CaptureMeta,
     pub created_at: String,
+}
+
+/// What a capture upload's `meta` part holds besides the calibration id.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CaptureMeta {
+    /// The exposure window (read by `io::formats`).
+    #[serde(default)]
+    pub capture: Capture,
+    /// The station's own tags, kept as given.
+    #[serde(default)]
+    pub tags: serde_json::Map<String, serde_json::Value>,
+    /// The server's window tolerance when the capture was accepted, so a job applies the rule
+    /// its upload was checked with (`None`: no setting, or a row from before it existed).
+    #[serde(default)]
+    pub window_tolerance_s: Option<f64>,
 }
 
 #[derive(Debug, Clone)]
 pub struct JobRow {
     pub id: String,
     pub station: String,
-    pub process: String,
-    pub inputs: String,
+    pub process: ProcessId,
+    pub inputs: JobInputs,
     /// `None` once the capture was deleted (a finished job outlives it).
     pub capture_id: Option<String>,
     pub priority: i64,
@@ -130,9 +152,11 @@ pub struct JobRow {
     pub stage: Option<String>,
     pub message: Option<String>,
     pub attempts: i64,
-    pub provenance: Option<String>,
-    /// The OGC callback URIs given at execution, JSON (see `callbacks::Subscriber`).
-    pub subscriber: Option<String>,
+    /// The provenance document of a successful job, as it was written (rows written by an
+    /// earlier version keep their form: the document is served, never rebuilt).
+    pub provenance: Option<serde_json::Value>,
+    /// The OGC callback URIs given at execution.
+    pub subscriber: Option<Subscriber>,
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
@@ -194,12 +218,12 @@ pub enum Inserted<T = ()> {
 pub struct NewJob {
     pub id: String,
     pub station: String,
-    pub process: String,
-    pub inputs: String,
+    pub process: ProcessId,
+    pub inputs: JobInputs,
     pub capture_id: String,
     pub priority: i64,
-    /// The OGC callback URIs, JSON.
-    pub subscriber: Option<String>,
+    /// The OGC callback URIs.
+    pub subscriber: Option<Subscriber>,
 }
 
 /// What `DELETE /captures/{id}` found.
@@ -216,7 +240,8 @@ pub enum CaptureDeletion {
 pub enum Outcome {
     Successful {
         results: Vec<ResultRow>,
-        provenance: String,
+        /// The provenance document (`provenance::JobProvenance`).
+        provenance: serde_json::Value,
     },
     Failed {
         message: String,
@@ -304,8 +329,8 @@ pub trait Store: Send + Sync {
 
     async fn job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError>;
 
-    /// A station's jobs, newest first, in one of `status` and of one of `process` (an empty
-    /// list is any).
+    /// A station's jobs, newest first, in one of `status` and of one of `process` (process ids,
+    /// known or not; an empty list is any).
     async fn list_jobs(
         &self,
         station: &str,
@@ -320,7 +345,9 @@ pub trait Store: Send + Sync {
 
     /// Takes the next job for `worker`: highest priority, then oldest; also a running one whose
     /// worker stopped heartbeating `lease` ago (at-least-once). Exclusive: two concurrent
-    /// claims never return the same job.
+    /// claims never return the same job. A job whose row cannot be decoded (written by another
+    /// version, or damaged) is never returned: it is failed with the reason, and the claim
+    /// goes on to the next.
     async fn claim_job(&self, worker: &str, lease: Duration) -> Result<Option<JobRow>, StoreError>;
 
     /// Records progress and renews the lease; `false` when the job is no longer this worker's
@@ -394,7 +421,7 @@ mod tests {
         let mut files = Vec::new();
         walk(&root, &mut files);
         assert!(files.iter().any(|f| f.ends_with("routes/jobs.rs")));
-        assert!(files.iter().any(|f| f.ends_with("service/jobs.rs")));
+        assert!(files.iter().any(|f| f.ends_with("service/worker.rs")));
         for f in files {
             let text = std::fs::read_to_string(&f).expect("source file");
             assert!(

@@ -1,5 +1,5 @@
 //! [`SqliteStore`]: the [`Store`] of one service node, a SQLite file. Every SQL statement of
-//! the service is in this file.
+//! the service is in this file; typed row fields are stored and read through [`codec`].
 //!
 //! SQLite runs in WAL mode with `synchronous = FULL`: a committed upload or job survives kill -9
 //! and power loss, and readers (job polling) never wait for the writer. The job claim is one
@@ -14,6 +14,7 @@ use sqlx::sqlite::{
 };
 use sqlx::{FromRow, Row};
 
+use super::codec::{self, RawJob};
 use super::{
     BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
     JobResponse, JobRow, JobStatus, NewJob, Outcome, ResultRow, Store, StoreError, StoredResponse,
@@ -79,20 +80,6 @@ from_columns!(CalibrationRow {
     document,
     created_at
 });
-from_columns!(CaptureRow {
-    id,
-    station,
-    calibration_id,
-    image_sha256,
-    image_name,
-    psd_sha256,
-    width,
-    height,
-    channels,
-    samples,
-    meta,
-    created_at,
-});
 from_columns!(ResultRow {
     name,
     sha256,
@@ -106,19 +93,41 @@ from_columns!(StoredResponse {
     body
 });
 
-impl<'r> FromRow<'r, SqliteRow> for JobRow {
+impl<'r> FromRow<'r, SqliteRow> for CaptureRow {
     fn from_row(row: &'r SqliteRow) -> sqlx::Result<Self> {
-        let status: String = row.try_get("status")?;
-        Ok(JobRow {
+        let id: String = row.try_get("id")?;
+        let meta: String = row.try_get("meta")?;
+        let meta = codec::decode_meta(&id, &meta).map_err(|e| sqlx::Error::Decode(e.into()))?;
+        Ok(CaptureRow {
+            id,
+            station: row.try_get("station")?,
+            calibration_id: row.try_get("calibration_id")?,
+            image_sha256: row.try_get("image_sha256")?,
+            image_name: row.try_get("image_name")?,
+            psd_sha256: row.try_get("psd_sha256")?,
+            width: row.try_get("width")?,
+            height: row.try_get("height")?,
+            channels: row.try_get("channels")?,
+            samples: row.try_get("samples")?,
+            meta,
+            created_at: row.try_get("created_at")?,
+        })
+    }
+}
+
+/// A job row as stored; [`codec::decode_job`] types it.
+struct Raw(RawJob);
+
+impl<'r> FromRow<'r, SqliteRow> for Raw {
+    fn from_row(row: &'r SqliteRow) -> sqlx::Result<Self> {
+        Ok(Raw(RawJob {
             id: row.try_get("id")?,
             station: row.try_get("station")?,
             process: row.try_get("process")?,
             inputs: row.try_get("inputs")?,
             capture_id: row.try_get("capture_id")?,
             priority: row.try_get("priority")?,
-            status: status
-                .parse::<JobStatus>()
-                .map_err(|e: String| sqlx::Error::Decode(e.into()))?,
+            status: row.try_get("status")?,
             progress: row.try_get("progress")?,
             stage: row.try_get("stage")?,
             message: row.try_get("message")?,
@@ -129,8 +138,18 @@ impl<'r> FromRow<'r, SqliteRow> for JobRow {
             started_at: row.try_get("started_at")?,
             finished_at: row.try_get("finished_at")?,
             updated_at: row.try_get("updated_at")?,
-        })
+        }))
     }
+}
+
+impl Raw {
+    fn decode(self) -> Result<JobRow, StoreError> {
+        codec::decode_job(self.0)
+    }
+}
+
+fn decode_all(rows: Vec<Raw>) -> Result<Vec<JobRow>, StoreError> {
+    rows.into_iter().map(Raw::decode).collect()
 }
 
 /// The unexpired response recorded for one key of a station and endpoint; the fourth parameter
@@ -419,7 +438,7 @@ impl Store for SqliteStore {
         .bind(row.height)
         .bind(row.channels)
         .bind(row.samples)
-        .bind(&row.meta)
+        .bind(codec::encode_meta(&row.meta))
         .bind(&row.created_at)
         .execute(&mut *tx)
         .await?;
@@ -482,7 +501,7 @@ impl Store for SqliteStore {
         let mut tx = self.pool.begin().await?;
         // The capture is checked by the insert itself, under the write lock: a deletion racing
         // the request either happened before (no row: unknown capture) or waits for the job.
-        let row: Option<JobRow> = sqlx::query_as(&format!(
+        let row: Option<Raw> = sqlx::query_as(&format!(
             "INSERT INTO jobs (id, station, process, inputs, capture_id, priority, subscriber, \
              status, created_at, updated_at) SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, 'accepted', {NOW}, {NOW} \
              WHERE EXISTS (SELECT 1 FROM captures WHERE id = ?5 AND station = ?2) \
@@ -490,17 +509,18 @@ impl Store for SqliteStore {
         ))
         .bind(&job.id)
         .bind(&job.station)
-        .bind(&job.process)
-        .bind(&job.inputs)
+        .bind(codec::encode_process(job.process))
+        .bind(codec::encode_inputs(&job.inputs))
         .bind(&job.capture_id)
         .bind(job.priority)
-        .bind(&job.subscriber)
+        .bind(job.subscriber.as_ref().map(codec::encode_subscriber))
         .fetch_optional(&mut *tx)
         .await?;
         let Some(row) = row else {
             tx.rollback().await?;
             return Err(StoreError::UnknownCapture(job.capture_id.clone()));
         };
+        let row = row.decode()?;
         let (location, body) = respond(&row);
         let response = Created {
             location: &location,
@@ -518,13 +538,14 @@ impl Store for SqliteStore {
     }
 
     async fn job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError> {
-        Ok(sqlx::query_as(&format!(
+        let row: Option<Raw> = sqlx::query_as(&format!(
             "SELECT {JOB_COLUMNS} FROM jobs WHERE id = ? AND station = ?"
         ))
         .bind(id)
         .bind(station)
         .fetch_optional(&self.pool)
-        .await?)
+        .await?;
+        row.map(Raw::decode).transpose()
     }
 
     async fn list_jobs(
@@ -539,7 +560,7 @@ impl Store for SqliteStore {
         let any_of = |names: Vec<&str>| {
             (!names.is_empty()).then(|| serde_json::Value::from(names).to_string())
         };
-        Ok(sqlx::query_as(&format!(
+        let rows: Vec<Raw> = sqlx::query_as(&format!(
             "SELECT {JOB_COLUMNS} FROM jobs WHERE station = ?1 \
              AND (?2 IS NULL OR status IN (SELECT value FROM json_each(?2))) \
              AND (?3 IS NULL OR process IN (SELECT value FROM json_each(?3))) \
@@ -551,7 +572,8 @@ impl Store for SqliteStore {
         .bind(limit)
         .bind(offset)
         .fetch_all(&self.pool)
-        .await?)
+        .await?;
+        decode_all(rows)
     }
 
     async fn job_results(&self, id: &str) -> Result<Vec<ResultRow>, StoreError> {
@@ -564,19 +586,33 @@ impl Store for SqliteStore {
     }
 
     async fn claim_job(&self, worker: &str, lease: Duration) -> Result<Option<JobRow>, StoreError> {
-        let now = now_ms();
-        Ok(sqlx::query_as(&format!(
-            "UPDATE jobs SET status = 'running', worker = ?, heartbeat_ms = ?, attempts = attempts + 1, \
-             progress = 0, stage = 'claimed', message = NULL, started_at = {NOW}, updated_at = {NOW} \
-             WHERE seq = (SELECT seq FROM jobs WHERE status = 'accepted' \
-                 OR (status = 'running' AND heartbeat_ms < ?) ORDER BY priority DESC, seq LIMIT 1) \
-             RETURNING {JOB_COLUMNS}"
-        ))
-        .bind(worker)
-        .bind(now)
-        .bind(now - lease.as_millis() as i64)
-        .fetch_optional(&self.pool)
-        .await?)
+        loop {
+            let now = now_ms();
+            let raw: Option<Raw> = sqlx::query_as(&format!(
+                "UPDATE jobs SET status = 'running', worker = ?, heartbeat_ms = ?, attempts = attempts + 1, \
+                 progress = 0, stage = 'claimed', message = NULL, started_at = {NOW}, updated_at = {NOW} \
+                 WHERE seq = (SELECT seq FROM jobs WHERE status = 'accepted' \
+                     OR (status = 'running' AND heartbeat_ms < ?) ORDER BY priority DESC, seq LIMIT 1) \
+                 RETURNING {JOB_COLUMNS}"
+            ))
+            .bind(worker)
+            .bind(now)
+            .bind(now - lease.as_millis() as i64)
+            .fetch_optional(&self.pool)
+            .await?;
+            let Some(Raw(raw)) = raw else { return Ok(None) };
+            let id = raw.id.clone();
+            match codec::decode_job(raw) {
+                Ok(row) => return Ok(Some(row)),
+                Err(e) => {
+                    tracing::error!(job = %id, "{e}: the job is failed");
+                    let failed = Outcome::Failed {
+                        message: e.to_string(),
+                    };
+                    self.finish_job(&id, worker, &failed).await?;
+                }
+            }
+        }
     }
 
     async fn heartbeat(
@@ -608,9 +644,12 @@ impl Store for SqliteStore {
     ) -> Result<bool, StoreError> {
         let mut tx = self.pool.begin().await?;
         let (status, message, provenance, progress) = match outcome {
-            Outcome::Successful { provenance, .. } => {
-                ("successful", None, Some(provenance.as_str()), 1.0)
-            }
+            Outcome::Successful { provenance, .. } => (
+                "successful",
+                None,
+                Some(codec::encode_provenance(provenance)),
+                1.0,
+            ),
             Outcome::Failed { message } => ("failed", Some(message.as_str()), None, 0.0),
         };
         let done = sqlx::query(&format!(
@@ -693,12 +732,12 @@ impl Store for SqliteStore {
             .execute(&mut *tx)
             .await?;
         Self::forget_keys(&mut tx, "?", id).await?;
-        let row = sqlx::query_as(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = ?"))
+        let row: Raw = sqlx::query_as(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = ?"))
             .bind(id)
             .fetch_one(&mut *tx)
             .await?;
         tx.commit().await?;
-        Ok(Some(row))
+        row.decode().map(Some)
     }
 
     async fn job_counts(&self) -> Result<Vec<(String, i64)>, StoreError> {
@@ -878,6 +917,40 @@ mod tests {
                 .await
                 .unwrap();
         assert_eq!(target.as_deref(), Some("j"));
+    }
+
+    /// A queued job whose row this version cannot read is failed by the claim, with the reason,
+    /// and the next job is claimed instead.
+    #[tokio::test]
+    async fn an_unreadable_job_is_failed_not_claimed() {
+        let (_dir, store) = fresh().await;
+        let capture = contract::seed_capture(store.as_ref(), "cap").await;
+        contract::queue(store.as_ref(), &capture, "good", 0).await;
+        let sqlite = SqliteStore::open(&_dir.path().join("svdeblur.db"))
+            .await
+            .unwrap();
+        sqlx::query(
+            "INSERT INTO jobs (id, station, process, inputs, capture_id, priority, status, \
+             created_at, updated_at) VALUES ('bad', 'ground-1', 'sharpen', '{}', ?, 5, \
+             'accepted', 't', 't')",
+        )
+        .bind(&capture)
+        .execute(&sqlite.pool)
+        .await
+        .unwrap();
+        let claimed = store
+            .claim_job("w", Duration::from_secs(60))
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(claimed.id, "good");
+        let (status, message): (String, Option<String>) =
+            sqlx::query_as("SELECT status, message FROM jobs WHERE id = 'bad'")
+                .fetch_one(&sqlite.pool)
+                .await
+                .unwrap();
+        assert_eq!(status, "failed");
+        assert!(message.unwrap().contains("unknown process 'sharpen'"));
     }
 
     #[test]

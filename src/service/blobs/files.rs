@@ -1,10 +1,9 @@
-//! The content-addressed blob store: every uploaded part and every job output is a file named by
-//! its SHA-256 under `blobs/sha256/ab/abcdef...`. Uploads stream into a temporary file in
-//! `tmp/` (same file system) while they are hashed and counted; the file is fsynced, renamed into
-//! place and the directory fsynced, so a blob is either whole or absent. Identical content is
-//! stored once, which also makes re-run jobs idempotent. Files no database row knows (a crash
-//! between a commit and its row) are found by age with [`BlobStore::files_older_than`] and
-//! swept by the service.
+//! The content-addressed files of the blob store: every uploaded part and every job output is a
+//! file named by its SHA-256 under `blobs/sha256/ab/abcdef...`. Uploads stream into a temporary
+//! file in `tmp/` (same file system) while they are hashed and counted; the file is fsynced,
+//! renamed into place and the directory fsynced, so a blob is either whole or absent. Identical
+//! content is stored once, which also makes re-run jobs idempotent. Putting a file in place and
+//! deleting one are for [`super::Blobs`] alone, which does both under the blob lock.
 
 use std::fs::File;
 use std::io::{Read, Write};
@@ -16,7 +15,7 @@ use tempfile::NamedTempFile;
 
 /// Where blobs and temporary files live.
 #[derive(Debug, Clone)]
-pub struct BlobStore {
+pub struct BlobFiles {
     root: PathBuf,
     tmp: PathBuf,
 }
@@ -39,7 +38,7 @@ fn fsync_dir(dir: &Path) -> std::io::Result<()> {
     File::open(dir)?.sync_all()
 }
 
-impl BlobStore {
+impl BlobFiles {
     /// Creates `data_dir/blobs/sha256` and `data_dir/tmp` (emptying stale temporary files).
     pub fn open(data_dir: &Path) -> std::io::Result<Self> {
         let root = data_dir.join("blobs").join("sha256");
@@ -49,7 +48,7 @@ impl BlobStore {
             std::fs::remove_dir_all(&tmp)?;
         }
         std::fs::create_dir_all(&tmp)?;
-        Ok(BlobStore { root, tmp })
+        Ok(BlobFiles { root, tmp })
     }
 
     /// The file of blob `sha256` (which must be a hash this store produced).
@@ -73,7 +72,7 @@ impl BlobStore {
     }
 
     /// Moves a pending blob into place (durably); content already stored is kept as it is.
-    pub fn commit(&self, pending: PendingBlob) -> std::io::Result<()> {
+    pub(super) fn commit(&self, pending: PendingBlob) -> std::io::Result<()> {
         let target = self.path(&pending.sha256);
         let dir = target.parent().expect("blob paths have a parent");
         std::fs::create_dir_all(dir)?;
@@ -102,7 +101,7 @@ impl BlobStore {
     }
 
     /// The hashes of the blob files last modified more than `age` ago.
-    pub fn files_older_than(&self, age: Duration) -> std::io::Result<Vec<String>> {
+    pub(super) fn files_older_than(&self, age: Duration) -> std::io::Result<Vec<String>> {
         let cutoff = SystemTime::now() - age;
         let mut out = Vec::new();
         for dir in std::fs::read_dir(&self.root)? {
@@ -125,7 +124,7 @@ impl BlobStore {
     }
 
     /// Deletes a blob's file (after the store forgot it).
-    pub fn remove(&self, sha256: &str) -> std::io::Result<()> {
+    pub(super) fn remove(&self, sha256: &str) -> std::io::Result<()> {
         match std::fs::remove_file(self.path(sha256)) {
             Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
             _ => Ok(()),

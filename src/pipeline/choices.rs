@@ -1,0 +1,371 @@
+//! What a caller chooses for one run, in the one vocabulary `svdeblur psf` / `svdeblur restore`
+//! (flags) and the service's processes (execute inputs) share: [`PsfChoices`] and
+//! [`RestoreChoices`] derive the clap flags, the serde inputs and the OpenAPI schemas from the
+//! same fields, so a name, a meaning, an enum value or a default cannot differ between the two.
+//! [`Choices::resolve`] is the one place a quality preset meets explicit choices and every bound
+//! is enforced, for the CLI and the service alike.
+
+use clap::ValueEnum;
+use serde::{Deserialize, Serialize};
+use utoipa::openapi::schema::{ObjectBuilder, Schema, Type};
+use utoipa::openapi::RefOr;
+
+use super::{Method, PsfOptions, RestoreOptions, DEFAULT_GRID, DEFAULT_LR_PIXEL_TILE};
+use crate::io::image::SampleDepth;
+use crate::motion::{Composition, MotionModel};
+use crate::operator::Boundary;
+use crate::presets::{Preset, Quality};
+
+/// Largest PSF grid per side anyone may ask for (a grid of G x G kernels is held in memory).
+pub const MAX_GRID: usize = 64;
+
+fn default_grid() -> usize {
+    DEFAULT_GRID
+}
+
+fn default_tile() -> usize {
+    DEFAULT_LR_PIXEL_TILE
+}
+
+/// How the motion and the PSF grid are computed (`psf` and `restore` flags, every process's
+/// inputs). Absent choices take the defaults of `PsfOptions`.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, clap::Args, utoipa::ToSchema,
+)]
+#[serde(deny_unknown_fields)]
+pub struct PsfChoices {
+    /// PSF grid points per side, G x G PSFs (Eq. 9-11); default 15.
+    #[arg(long)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1, maximum = 64, default = default_grid)]
+    pub grid: Option<usize>,
+    /// Per-instant motion model (section 4); default affine.
+    #[arg(long, value_enum)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(inline, default = MotionModel::default)]
+    pub model: Option<MotionModel>,
+    /// direct: fit each instant against exposure start; recursive: compose consecutive fits
+    /// (the paper); default direct.
+    #[arg(long, value_enum)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(inline, default = Composition::default)]
+    pub composition: Option<Composition>,
+}
+
+/// How a restoration runs (`restore` flags, the restoration processes' inputs). Absent choices
+/// take the defaults of `RestoreOptions`.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, clap::Args, utoipa::ToSchema,
+)]
+#[serde(deny_unknown_fields)]
+pub struct RestoreChoices {
+    /// TV: cap on reweighting steps; RL: iterations (default 6 for TV, 30 for RL).
+    #[arg(long)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1)]
+    pub iterations: Option<usize>,
+    /// TV weight (default: from the estimated noise level).
+    #[arg(long)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0)]
+    pub lambda: Option<f64>,
+    /// Domain of the estimate: the frame enlarged by the PSF radius, or the frame itself;
+    /// default enlarged.
+    #[arg(long, value_enum)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(inline, default = Boundary::default)]
+    pub boundary: Option<Boundary>,
+    /// lr-pixel: 1 = every pixel its own PSF, exactly, over the whole frame; N > 1 = Fig. 11's
+    /// neighbourhoods, N x N pixels sharing one and the PSF of their centre; default 1.
+    #[arg(long)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1, default = default_tile)]
+    pub tile: Option<usize>,
+    /// TV: precondition conjugate gradients with the circulant system of the mean PSF.
+    #[arg(long)]
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub precondition: bool,
+    /// Sample depth of the restored image; default the input's (f32 needs a TIFF file).
+    #[arg(long, value_enum)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(inline)]
+    pub depth: Option<SampleDepth>,
+}
+
+/// Everything chosen for one run: the method (`--method`, or the process), a preset, and the
+/// PSF and restoration choices.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Choices {
+    /// `None`: the preset's, or TV.
+    pub method: Option<Method>,
+    pub quality: Option<Quality>,
+    pub psf: PsfChoices,
+    pub restore: RestoreChoices,
+}
+
+/// A choice that cannot be used: `field` is its name (flag without `--`, input name), `message`
+/// says why, to follow the name.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Invalid {
+    pub field: &'static str,
+    pub message: String,
+}
+
+/// The options a run uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Resolved {
+    pub psf: PsfOptions,
+    pub restore: RestoreOptions,
+    /// The restored image's depth; `None`: the input's.
+    pub depth: Option<SampleDepth>,
+    /// The preset that chose the method, the grid and the iterations.
+    pub preset: Option<Preset>,
+}
+
+fn invalid(field: &'static str, message: impl Into<String>) -> Invalid {
+    Invalid {
+        field,
+        message: message.into(),
+    }
+}
+
+impl Choices {
+    /// The PSF choices alone (`svdeblur psf`, the `psf` process).
+    pub fn for_psf(psf: PsfChoices) -> Self {
+        Choices {
+            psf,
+            ..Default::default()
+        }
+    }
+
+    /// Applies the preset, checks every bound and fills in the defaults. A preset chooses the
+    /// method, the grid and the iterations: choosing one of them too is refused, naming it
+    /// (the preset's own method may be named).
+    pub fn resolve(&self) -> Result<Resolved, Invalid> {
+        let preset = self.quality.map(Quality::preset);
+        let (psf, restore) = (self.psf, self.restore);
+        if let Some(p) = &preset {
+            let q = p.quality.as_str();
+            if self.method.is_some_and(|m| m != p.method) {
+                return Err(invalid(
+                    "method",
+                    format!("is chosen by quality {q}: give the method or the quality, not both"),
+                ));
+            }
+            if psf.grid.is_some() {
+                return Err(invalid(
+                    "grid",
+                    format!("is chosen by quality {q}: give the grid or the quality, not both"),
+                ));
+            }
+            if restore.iterations.is_some() {
+                return Err(invalid(
+                    "iterations",
+                    format!(
+                        "are chosen by quality {q}: give the iterations or the quality, not both"
+                    ),
+                ));
+            }
+        }
+        let grid = preset.map(|p| p.grid).or(psf.grid).unwrap_or(DEFAULT_GRID);
+        if !(1..=MAX_GRID).contains(&grid) {
+            return Err(invalid(
+                "grid",
+                format!("must be in 1..={MAX_GRID}, not {grid}"),
+            ));
+        }
+        let iterations = preset.map(|p| p.iterations).or(restore.iterations);
+        if iterations == Some(0) {
+            return Err(invalid("iterations", "must be at least 1"));
+        }
+        if restore.tile == Some(0) {
+            return Err(invalid("tile", "must be at least 1"));
+        }
+        if let Some(l) = restore.lambda {
+            if !(l.is_finite() && l >= 0.0) {
+                return Err(invalid(
+                    "lambda",
+                    format!("must be finite and non-negative, not {l}"),
+                ));
+            }
+        }
+        let psf_defaults = PsfOptions::default();
+        let defaults = RestoreOptions::default();
+        Ok(Resolved {
+            psf: PsfOptions {
+                grid,
+                model: psf.model.unwrap_or(psf_defaults.model),
+                composition: psf.composition.unwrap_or(psf_defaults.composition),
+            },
+            restore: RestoreOptions {
+                method: preset.map(|p| p.method).or(self.method).unwrap_or_default(),
+                iterations,
+                lambda: restore.lambda,
+                boundary: restore.boundary.unwrap_or(defaults.boundary),
+                tile: restore.tile.unwrap_or(defaults.tile),
+                precondition: restore.precondition,
+            },
+            depth: restore.depth,
+            preset,
+        })
+    }
+}
+
+/// The schema of a choice enum: a string of one of its serde names, listed from its clap
+/// variants, so neither the names nor their list is written twice.
+fn value_enum_schema<T: ValueEnum + Serialize>() -> RefOr<Schema> {
+    let names: Vec<serde_json::Value> = T::value_variants()
+        .iter()
+        .map(|v| serde_json::to_value(v).expect("a unit variant serialises"))
+        .collect();
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .enum_values(Some(names))
+        .into()
+}
+
+/// The enums of the choices, described by [`value_enum_schema`] (they are defined in their own
+/// modules, which need not know about the API description).
+macro_rules! value_enum_schemas {
+    ($($t:ty),* $(,)?) => {$(
+        impl utoipa::PartialSchema for $t {
+            fn schema() -> RefOr<Schema> {
+                value_enum_schema::<$t>()
+            }
+        }
+        impl utoipa::ToSchema for $t {}
+    )*};
+}
+
+value_enum_schemas!(MotionModel, Composition, Boundary, SampleDepth);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names<T: ValueEnum + Serialize>() -> (Vec<String>, Vec<String>) {
+        let serde = T::value_variants()
+            .iter()
+            .map(|v| {
+                serde_json::to_value(v)
+                    .unwrap()
+                    .as_str()
+                    .unwrap()
+                    .to_string()
+            })
+            .collect();
+        let clap = T::value_variants()
+            .iter()
+            .map(|v| v.to_possible_value().unwrap().get_name().to_string())
+            .collect();
+        (serde, clap)
+    }
+
+    /// A flag value of the CLI is the same word as the service's input value.
+    #[test]
+    fn flag_values_and_input_values_are_the_same_words() {
+        for (serde, clap) in [
+            names::<MotionModel>(),
+            names::<Composition>(),
+            names::<Boundary>(),
+            names::<SampleDepth>(),
+            names::<Method>(),
+            names::<Quality>(),
+        ] {
+            assert_eq!(serde, clap);
+        }
+    }
+
+    #[test]
+    fn a_preset_chooses_method_grid_and_iterations_and_nothing_else() {
+        let fast = Quality::Fast.preset();
+        let chosen = Choices {
+            quality: Some(Quality::Fast),
+            restore: RestoreChoices {
+                lambda: Some(0.01),
+                precondition: true,
+                ..Default::default()
+            },
+            ..Default::default()
+        }
+        .resolve()
+        .unwrap();
+        assert_eq!(chosen.psf.grid, fast.grid);
+        assert_eq!(chosen.restore.method, fast.method);
+        assert_eq!(chosen.restore.iterations, Some(fast.iterations));
+        assert_eq!(chosen.restore.lambda, Some(0.01));
+        assert!(chosen.restore.precondition);
+        assert_eq!(chosen.preset, Some(fast));
+        // The balanced preset is the default configuration with its iterations spelt out.
+        let balanced = Choices {
+            quality: Some(Quality::Balanced),
+            ..Default::default()
+        }
+        .resolve()
+        .unwrap();
+        assert_eq!(balanced.psf, PsfOptions::default());
+    }
+
+    #[test]
+    fn conflicts_and_bounds_name_the_choice() {
+        let with = |f: fn(&mut Choices)| {
+            let mut c = Choices::default();
+            f(&mut c);
+            c.resolve().unwrap_err().field
+        };
+        assert_eq!(
+            with(|c| {
+                c.quality = Some(Quality::Best);
+                c.psf.grid = Some(5);
+            }),
+            "grid"
+        );
+        assert_eq!(
+            with(|c| {
+                c.quality = Some(Quality::Best);
+                c.restore.iterations = Some(5);
+            }),
+            "iterations"
+        );
+        assert_eq!(
+            with(|c| {
+                c.quality = Some(Quality::Best);
+                c.method = Some(Method::Lr);
+            }),
+            "method"
+        );
+        assert_eq!(with(|c| c.psf.grid = Some(0)), "grid");
+        assert_eq!(with(|c| c.psf.grid = Some(MAX_GRID + 1)), "grid");
+        assert_eq!(with(|c| c.restore.iterations = Some(0)), "iterations");
+        assert_eq!(with(|c| c.restore.tile = Some(0)), "tile");
+        assert_eq!(with(|c| c.restore.lambda = Some(-1.0)), "lambda");
+        assert_eq!(with(|c| c.restore.lambda = Some(f64::NAN)), "lambda");
+        // The preset's own method may be named.
+        let tv = Choices {
+            quality: Some(Quality::Fast),
+            method: Some(Method::Tv),
+            ..Default::default()
+        };
+        assert!(tv.resolve().is_ok());
+    }
+
+    /// The schemas state the bounds `resolve` enforces and the defaults it fills in.
+    #[test]
+    fn the_schemas_state_the_bounds_and_defaults() {
+        use utoipa::PartialSchema;
+        let psf = serde_json::to_value(PsfChoices::schema()).unwrap();
+        let grid = &psf["properties"]["grid"];
+        assert_eq!(grid["maximum"], MAX_GRID, "{grid}");
+        assert_eq!(grid["default"], DEFAULT_GRID, "{grid}");
+        let restore = serde_json::to_value(RestoreChoices::schema()).unwrap();
+        assert_eq!(
+            restore["properties"]["tile"]["default"],
+            DEFAULT_LR_PIXEL_TILE
+        );
+        let text = psf.to_string();
+        assert!(
+            text.contains(r#""enum":["affine","rigid","similarity"]"#),
+            "{text}"
+        );
+    }
+}
