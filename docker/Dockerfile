@@ -11,7 +11,8 @@ COPY Cargo.toml Cargo.lock build.rs ./
 COPY src ./src
 COPY migrations ./migrations
 COPY benches ./benches
-# The demo's scene, built into the binary.
+# The OpenAPI 3.0 definition, served as committed; the demo's scene; both built into the binary.
+COPY openapi/openapi-3.0.json ./openapi/
 COPY examples/scenes/natural_image.toml ./examples/scenes/
 COPY examples/images/astronaut_gray.png ./examples/images/
 RUN cargo build --release --locked --bin svdeblur \
