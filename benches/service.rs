@@ -6,18 +6,24 @@
 //! - upload memory: a 20 MP 16-bit TIFF with a 3 x 30,000-sample stream; target: the server's
 //!   peak resident memory grows by less than 100 MB.
 
-// The HTTP tests' harness (start the real server on a loopback port, act as a station); the
-// benchmark uses only part of it.
-#[allow(dead_code)]
-#[path = "../tests/api/support.rs"]
-mod support;
-
+use std::path::Path;
 use std::time::{Duration, Instant};
 
-use serde_json::json;
-use support::{fixture, spawn_app};
+use serde_json::{json, Map};
+use svdeblur::client::{Backoff, CaptureFiles, Client};
 use svdeblur::io::formats;
 use svdeblur::io::image::{encode_image, Image, SampleDepth};
+use svdeblur::service::local::LocalServer;
+use svdeblur::simulate::fixtures::scenes;
+
+/// The server under test, started from the binary cargo built for this benchmark.
+fn server(args: &[&str]) -> LocalServer {
+    LocalServer::start(Path::new(env!("CARGO_BIN_EXE_svdeblur")), args).expect("server starts")
+}
+
+fn client(server: &LocalServer) -> Client {
+    Client::new(&server.address, None, Backoff::default()).expect("client")
+}
 
 /// A field of /proc/PID/status in kB.
 fn status_kb(pid: u32, field: &str) -> u64 {
@@ -30,28 +36,49 @@ fn status_kb(pid: u32, field: &str) -> u64 {
 }
 
 async fn polling_latency_while_every_worker_is_busy() {
-    let app = spawn_app(&["--workers", "2"]);
-    let f = fixture(512, 512, 4000, 40.0);
-    let cal = app.calibration_id(&f.calibration).await;
-    let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+    let app = server(&["--workers", "2"]);
+    let station = client(&app);
+    // A 512 x 512 capture blurred by exact warp-and-integrate motion, as a station's files.
+    let dir = tempfile::tempdir().unwrap();
+    let scene = scenes::scene(512, scenes::HEAVY, 0.01, 1);
+    scenes::write_capture_files(&scene, dir.path()).unwrap();
+    let cal = station
+        .calibration(dir.path().join("cal.json").to_str().unwrap())
+        .await
+        .unwrap();
+    let files = CaptureFiles {
+        image: dir.path().join("blurred.png"),
+        psd: dir.path().join("psd.csv"),
+        capture: None,
+    };
+    let capture = station.upload(&files, &cal).await.unwrap();
     let mut jobs = Vec::new();
-    for _ in 0..8 {
+    // Different iteration counts: the same request would be answered with the same job.
+    for i in 0..8 {
+        let mut inputs = Map::new();
+        inputs.insert("iterations".into(), json!(12 + i));
         jobs.push(
-            app.job_id(
-                "restore-tv",
-                json!({"capture": capture, "options": {"iterations": 12}}),
-            )
-            .await,
+            station
+                .execute("restore-tv", &capture, inputs)
+                .await
+                .unwrap(),
         );
     }
-    app.wait_status(&jobs[1], "running", Duration::from_secs(60))
-        .await;
-    let url = app.url(&format!("/jobs/{}", jobs[0]));
+    let start = Instant::now();
+    while station.status(&jobs[1]).await.unwrap()["status"] != "running" {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "second job never ran"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let http = reqwest::Client::new();
+    let url = format!("{}/jobs/{}", app.address, jobs[0]);
     let mut tick = tokio::time::interval(Duration::from_millis(5));
     let mut handles = Vec::new();
     for _ in 0..1000 {
         tick.tick().await;
-        let (client, url) = (app.client.clone(), url.clone());
+        let (client, url) = (http.clone(), url.clone());
         handles.push(tokio::spawn(async move {
             let t = Instant::now();
             let r = client.get(&url).send().await.unwrap();
@@ -66,10 +93,15 @@ async fn polling_latency_while_every_worker_is_busy() {
     }
     lat.sort();
     let p = |q: f64| lat[((lat.len() as f64 * q) as usize).min(lat.len() - 1)];
-    let busy = app.get_json("/jobs?status=running").await["jobs"]
-        .as_array()
+    let running: serde_json::Value = http
+        .get(format!("{}/jobs?status=running", app.address))
+        .send()
+        .await
         .unwrap()
-        .len();
+        .json()
+        .await
+        .unwrap();
+    let busy = running["jobs"].as_array().unwrap().len();
     eprintln!(
         "GET /jobs/{{id}} at 200/s, {busy} jobs running: p50 {:?}, p99 {:?}, max {:?}",
         p(0.5),
@@ -81,9 +113,7 @@ async fn polling_latency_while_every_worker_is_busy() {
 
 async fn upload_memory_of_a_20_mp_16_bit_tiff() {
     let (w, h) = (5472usize, 3648usize);
-    let small = fixture(w, h, 2, 0.0);
-    // The calibration of a full frame, a 30,000-sample stream of it, and a 16-bit TIFF.
-    let cal = formats::parse_calibration(&small.calibration, "cal").unwrap();
+    let cal = scenes::calibration(w, h);
     let t: Vec<f64> = (0..30_000).map(|j| j as f64 / 15_000.0).collect();
     let motion: Vec<_> = t
         .iter()
@@ -109,30 +139,26 @@ async fn upload_memory_of_a_20_mp_16_bit_tiff() {
         csv.len() as f64 / 1e6
     );
 
-    let app = spawn_app(&[]);
-    let cal_id = app.calibration_id(&small.calibration).await;
+    let dir = tempfile::tempdir().unwrap();
+    let files = CaptureFiles {
+        image: dir.path().join("big.tiff"),
+        psd: dir.path().join("stream.csv"),
+        capture: None,
+    };
+    std::fs::write(&files.image, tiff).unwrap();
+    std::fs::write(&files.psd, csv).unwrap();
+    let cal_path = dir.path().join("cal.json");
+    std::fs::write(&cal_path, formats::calibration_to_json(&cal)).unwrap();
+
+    let app = server(&[]);
+    let station = client(&app);
+    let cal_id = station
+        .calibration(cal_path.to_str().unwrap())
+        .await
+        .unwrap();
     let before = status_kb(app.pid(), "VmRSS:");
     let t0 = Instant::now();
-    let r = app
-        .upload(
-            vec![
-                ("image", "big.tiff", tiff),
-                ("psd", "stream.csv", csv),
-                (
-                    "meta",
-                    "meta.json",
-                    json!({"calibration_id": cal_id}).to_string().into_bytes(),
-                ),
-            ],
-            None,
-        )
-        .await;
-    assert_eq!(
-        r.status(),
-        reqwest::StatusCode::CREATED,
-        "{}",
-        r.text().await.unwrap()
-    );
+    station.upload(&files, &cal_id).await.unwrap();
     let peak = status_kb(app.pid(), "VmHWM:");
     let grew_mb = (peak.saturating_sub(before)) as f64 / 1024.0;
     eprintln!(

@@ -14,7 +14,8 @@
 //!   run, its inputs and outputs), `provenance` (a job's provenance document);
 //! - `blobs` (the files, their lock, commit and garbage collection: the invariant that no row
 //!   points at a deleted file), `store` (the database interface, typed rows, their codec; all
-//!   SQL is in its SQLite implementation), `config` (flags).
+//!   SQL is in its SQLite implementation), `config` (flags);
+//! - `local` (the server as a child process on a loopback port, for the tests and benchmarks).
 //!
 //! Nothing below the HTTP layer imports `routes`.
 
@@ -24,6 +25,7 @@ pub mod blobs;
 pub mod callbacks;
 pub mod config;
 pub mod documents;
+pub mod local;
 pub mod openapi;
 pub mod problem;
 pub mod processes;

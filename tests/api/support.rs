@@ -1,11 +1,11 @@
 //! Helpers for the black-box HTTP tests (zero2prod's `spawn_app` style): start the real
-//! `svdeblur serve` binary on 127.0.0.1 port 0 with a fresh data directory, and talk to it over
+//! `svdeblur serve` binary on 127.0.0.1 port 0 with a fresh data directory
+//! (`service::local::LocalServer`, which the service benchmark uses too), and talk to it over
 //! HTTP with methods that read like a ground station's actions. Test data is made here with the
 //! crate's own writers and the exact simulator (`simulate::render`).
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use reqwest::multipart::{Form, Part};
@@ -16,6 +16,7 @@ use svdeblur::io::formats;
 use svdeblur::io::image::{encode_image, Image, SampleDepth};
 use svdeblur::sensor::calibration::{CalibrationRecord, ImageSize, PsdRecord};
 use svdeblur::sensor::Calibration;
+use svdeblur::service::local::LocalServer;
 use svdeblur::simulate::render::{psd_stream, warp_integrate, Canvas};
 
 /// A running server process and a client for it.
@@ -24,9 +25,7 @@ pub struct TestApp {
     pub client: reqwest::Client,
     pub data_dir: PathBuf,
     pub token: Option<String>,
-    child: Child,
-    /// Keeps the directory alive when the app made it.
-    _dir: Option<tempfile::TempDir>,
+    server: LocalServer,
 }
 
 /// The svdeblur binary under test.
@@ -34,50 +33,24 @@ pub fn binary() -> &'static str {
     env!("CARGO_BIN_EXE_svdeblur")
 }
 
+fn test_app(server: LocalServer) -> TestApp {
+    TestApp {
+        address: server.address.clone(),
+        client: reqwest::Client::new(),
+        data_dir: server.data_dir.clone(),
+        token: None,
+        server,
+    }
+}
+
 /// Starts `svdeblur serve` on a fresh data directory.
 pub fn spawn_app(extra: &[&str]) -> TestApp {
-    let dir = tempfile::tempdir().expect("temp dir");
-    let mut app = spawn_app_in(dir.path(), extra);
-    app._dir = Some(dir);
-    app
+    test_app(LocalServer::start(Path::new(binary()), extra).expect("server starts"))
 }
 
 /// Starts `svdeblur serve` on `data_dir` (which may hold a previous run's data).
 pub fn spawn_app_in(data_dir: &Path, extra: &[&str]) -> TestApp {
-    let log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(data_dir.join("server.log"))
-        .expect("log file");
-    let mut child = Command::new(binary())
-        .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
-        .arg(data_dir)
-        .args(extra)
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::from(log))
-        .spawn()
-        .expect("server starts");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().expect("stdout"))
-        .read_line(&mut line)
-        .expect("server prints its address");
-    let address = line
-        .trim()
-        .strip_prefix("listening on ")
-        .unwrap_or_else(|| {
-            let log = std::fs::read_to_string(data_dir.join("server.log")).unwrap_or_default();
-            panic!("server did not start: {line:?}\n{log}")
-        })
-        .to_string();
-    TestApp {
-        address,
-        client: reqwest::Client::new(),
-        data_dir: data_dir.to_path_buf(),
-        token: None,
-        child,
-        _dir: None,
-    }
+    test_app(LocalServer::start_in(Path::new(binary()), data_dir, extra).expect("server starts"))
 }
 
 /// `svdeblur token create --station NAME --data-dir D`: the printed token.
@@ -95,13 +68,6 @@ pub fn create_token(data_dir: &Path, station: &str) -> String {
     let token = String::from_utf8(out.stdout).unwrap().trim().to_string();
     assert!(token.starts_with("svd_") && token.len() > 60, "{token}");
     token
-}
-
-impl Drop for TestApp {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
 }
 
 impl TestApp {
@@ -255,25 +221,16 @@ impl TestApp {
 
     /// SIGKILL (kill -9): nothing is flushed or cleaned up.
     pub fn kill9(&mut self) {
-        self.child.kill().expect("kill");
-        self.child.wait().expect("wait");
+        self.server.kill().expect("kill");
     }
 
     /// SIGTERM and wait for the process to exit; returns whether it exited successfully.
     pub fn terminate(&mut self) -> bool {
-        // SAFETY: sending a signal to our own child process.
-        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-        self.child.wait().expect("wait").success()
-    }
-
-    /// The server's process id (the service benchmark reads its memory in /proc).
-    #[allow(dead_code)]
-    pub fn pid(&self) -> u32 {
-        self.child.id()
+        self.server.terminate().expect("terminate")
     }
 
     pub fn log(&self) -> String {
-        std::fs::read_to_string(self.data_dir.join("server.log")).unwrap_or_default()
+        self.server.log()
     }
 }
 
