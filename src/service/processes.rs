@@ -437,13 +437,15 @@ mod tests {
             .collect();
         let tv = description(ProcessId::RestoreTv);
         let inputs = tv["inputs"].as_object().unwrap();
-        // The files and the method are the capture and the process here.
+        // The files and the method are the capture and the process here; the window tolerance
+        // belongs to the capture too (its upload's `meta.window_tolerance_s`).
         for flag in flags {
             if [
                 "image",
                 "psd",
                 "calibration",
                 "capture",
+                "window-tolerance-s",
                 "out",
                 "report",
                 "psf-grid",
