@@ -4,9 +4,11 @@
 //! (Applied Optics, 2012). Modules follow the data flow:
 //! `sensor` (PSD samples, validity, calibration) -> `motion` (per-instant fit, trajectory)
 //! -> `psf` (rasterise, grid, interpolation) -> `operator` -> `restore` -> `service`.
-//! `io` holds the interchange formats shared by the CLI, the simulator and the service.
+//! `io` holds the interchange formats shared by the CLI, the simulator and the service; `charts`
+//! draws the plots of the tracking study and the accuracy benchmark.
 
 pub mod accuracy;
+pub mod charts;
 pub mod cli;
 pub mod client;
 pub mod demo;

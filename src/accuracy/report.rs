@@ -10,8 +10,8 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::study::{Group, Row, SceneResult};
+use crate::charts::{Chart, Panel, Rgb, BLACK, BLUE, GREEN, ORANGE, RED};
 use crate::io::image::{write_image, SampleDepth};
-use crate::simulate::plot::{Chart, Panel, Rgb, BLACK, BLUE, GREEN, ORANGE, RED};
 use crate::{Error, Result};
 
 /// The machine a run was measured on.

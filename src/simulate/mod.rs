@@ -8,7 +8,6 @@ pub mod effects;
 pub mod examples;
 pub mod fixtures;
 pub mod motion;
-pub mod plot;
 pub mod render;
 pub mod run;
 pub mod scene;

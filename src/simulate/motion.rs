@@ -3,11 +3,11 @@
 //! vibration, jolt) about a centre, or from a trajectory file of affine maps. Every term is zero
 //! at `t = 0`, so `M(0) = I` as the rest of the crate expects.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::scene::{LoadedScene, MotionSpec};
+use super::scene::LoadedScene;
 use crate::geometry::Affine;
 use crate::{Error, Result};
 
@@ -133,6 +133,25 @@ impl<V: TermValue> Term<V> {
         }
         Ok(())
     }
+}
+
+/// Image motion over the exposure: profiles summed per component, or a trajectory file.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionSpec {
+    /// Centre of rotation and scaling; default the frame centre.
+    #[serde(default)]
+    pub center_px: Option<[f64; 2]>,
+    #[serde(default)]
+    pub translation: Vec<Term<[f64; 2]>>,
+    #[serde(default)]
+    pub rotation_deg: Vec<Term<f64>>,
+    /// Relative scale change: the scale is `1 + sum of terms`.
+    #[serde(default)]
+    pub scale: Vec<Term<f64>>,
+    /// CSV `t,a,b,c,d,e,f` of Eq. (6) maps; excludes the profiles.
+    #[serde(default)]
+    pub trajectory: Option<PathBuf>,
 }
 
 fn sum_at<V: TermValue>(terms: &[Term<V>], t: f64) -> V {

@@ -8,7 +8,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::motion::Term;
+use super::motion::MotionSpec;
+use super::starfield::FluxDistribution;
 use crate::sensor::calibration::{DEFAULT_L_MM, DEFAULT_RANGE_V, DEFAULT_SUM_VALID_V};
 use crate::{Error, Result};
 
@@ -59,26 +60,6 @@ pub enum Source {
         flux: FluxDistribution,
         /// Standard deviation of the optical spot in pixels.
         spot_sigma_px: f64,
-    },
-}
-
-/// Distribution of star fluxes (integrated intensity, full-scale units times pixels).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(tag = "distribution", rename_all = "snake_case", deny_unknown_fields)]
-pub enum FluxDistribution {
-    Uniform {
-        min: f64,
-        max: f64,
-    },
-    LogUniform {
-        min: f64,
-        max: f64,
-    },
-    /// `N(> F) ∝ F^-index` between `min` and `max`.
-    PowerLaw {
-        min: f64,
-        max: f64,
-        index: f64,
     },
 }
 
@@ -187,25 +168,6 @@ impl PsdSpec {
 /// Integrated intensity of a Gaussian spot of peak `peak` and width `sigma`.
 pub fn gaussian_flux(peak: f64, sigma: f64) -> f64 {
     peak * std::f64::consts::TAU * sigma * sigma
-}
-
-/// Image motion over the exposure: profiles summed per component, or a trajectory file.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct MotionSpec {
-    /// Centre of rotation and scaling; default the frame centre.
-    #[serde(default)]
-    pub center_px: Option<[f64; 2]>,
-    #[serde(default)]
-    pub translation: Vec<Term<[f64; 2]>>,
-    #[serde(default)]
-    pub rotation_deg: Vec<Term<f64>>,
-    /// Relative scale change: the scale is `1 + sum of terms`.
-    #[serde(default)]
-    pub scale: Vec<Term<f64>>,
-    /// CSV `t,a,b,c,d,e,f` of Eq. (6) maps; excludes the profiles.
-    #[serde(default)]
-    pub trajectory: Option<PathBuf>,
 }
 
 /// The effects, each absent unless named.
@@ -495,17 +457,7 @@ impl Scene {
                 if !spot_width(*spot_sigma_px) {
                     return bad("source.spot_sigma_px".into(), SPOT_WIDTH_RULE.into());
                 }
-                let (min, max, index) = match flux {
-                    FluxDistribution::Uniform { min, max } => (*min, *max, None),
-                    FluxDistribution::LogUniform { min, max } => (*min, *max, None),
-                    FluxDistribution::PowerLaw { min, max, index } => (*min, *max, Some(*index)),
-                };
-                if !(positive(min) && max.is_finite() && min <= max) {
-                    return bad("source.flux".into(), "needs 0 < min <= max, finite".into());
-                }
-                if index.is_some_and(|a| !positive(a)) {
-                    return bad("source.flux.index".into(), "must be positive".into());
-                }
+                flux.validate(name)?;
             }
         }
         self.motion.validate(name)?;

@@ -4,9 +4,31 @@
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 use super::render::Canvas;
-use super::scene::{gaussian_flux, FluxDistribution};
+use super::scene::gaussian_flux;
+use crate::{Error, Result};
+
+/// Distribution of star fluxes (integrated intensity, full-scale units times pixels).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "distribution", rename_all = "snake_case", deny_unknown_fields)]
+pub enum FluxDistribution {
+    Uniform {
+        min: f64,
+        max: f64,
+    },
+    LogUniform {
+        min: f64,
+        max: f64,
+    },
+    /// `N(> F) ∝ F^-index` between `min` and `max`.
+    PowerLaw {
+        min: f64,
+        max: f64,
+        index: f64,
+    },
+}
 
 /// One star: frame position (may lie in the margin) and integrated flux.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -16,6 +38,28 @@ pub struct Star {
 }
 
 impl FluxDistribution {
+    /// Checks the bounds (`0 < min <= max`, finite) and the index (positive); errors name the
+    /// scene file `name` and the field.
+    pub fn validate(&self, name: &str) -> Result<()> {
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        let (min, max, index) = match *self {
+            FluxDistribution::Uniform { min, max } => (min, max, None),
+            FluxDistribution::LogUniform { min, max } => (min, max, None),
+            FluxDistribution::PowerLaw { min, max, index } => (min, max, Some(index)),
+        };
+        if !(positive(min) && max.is_finite() && min <= max) {
+            return Err(Error::input(
+                name,
+                "source.flux",
+                "needs 0 < min <= max, finite",
+            ));
+        }
+        if index.is_some_and(|a| !positive(a)) {
+            return Err(Error::input(name, "source.flux.index", "must be positive"));
+        }
+        Ok(())
+    }
+
     /// Inverse-CDF draw from `u` in `[0, 1)`.
     fn quantile(&self, u: f64) -> f64 {
         match *self {

@@ -11,8 +11,8 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::effects::{sensor_centroid, SensorSpot};
-use super::plot::{Chart, Panel, BLACK, BLUE, GREEN, ORANGE, RED};
 use super::scene::gaussian_flux;
+use crate::charts::{Chart, Panel, BLACK, BLUE, GREEN, ORANGE, RED};
 use crate::io::image::{self, SampleDepth};
 use crate::{Error, Result};
 

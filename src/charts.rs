@@ -1,6 +1,8 @@
-//! A small line-chart rasteriser for the study plots: panels with axes, ticks, labels (a built-in
-//! 5 x 7 bitmap font, upper case), polylines and a legend, rendered to an RGB [`Image`] that the
-//! shared image writer saves as PNG. It needs no font files and no plotting dependency.
+//! A small line-chart rasteriser for the crate's plots, the simulator's tracking study
+//! (`simulate::study`, Fig. 4-5) and the accuracy benchmark's chart (`accuracy::report`): panels
+//! with axes, ticks, labels (a built-in 5 x 7 bitmap font, upper case), polylines and a legend,
+//! rendered to an RGB [`Image`] that the shared image writer saves as PNG. It needs no font files
+//! and no plotting dependency.
 
 use crate::io::image::{Image, SampleDepth};
 
