@@ -4,13 +4,21 @@
 
 use rayon::prelude::*;
 
-use super::LinearOperator;
+use super::{Domain, LinearOperator};
 
 /// Forward differences on a `width` x `height` image.
 #[derive(Debug, Clone, Copy)]
 pub struct Gradient {
     pub width: usize,
     pub height: usize,
+}
+
+impl Gradient {
+    /// The gradient over a blur operator's domain (the estimate's image).
+    pub fn on(domain: &Domain) -> Self {
+        let (width, height) = domain.size();
+        Gradient { width, height }
+    }
 }
 
 impl LinearOperator for Gradient {

@@ -1,15 +1,22 @@
 //! Linear operators the solvers work with: the one [`LinearOperator`] trait (apply and adjoint),
 //! the spatially-variant blur `H` of Eq. (15) with its adjoint Eq. (19) over the PSF grid
 //! (`sv_conv`), `H` of Eq. (5) with every pixel's own PSF from the dwell points (`pixel_psf`),
-//! the [`Domain`] of the estimate both use, the image gradient of the TV term (`gradient`), and
-//! the [`dot_test`] every operator is checked with.
+//! the [`Domain`] of the estimate both use, `H` with one PSF everywhere (`conv`, one
+//! neighbourhood of pixel-by-pixel Richardson-Lucy), the image gradient of the TV term
+//! (`gradient`), operators composed from operators (`compose`: the normal operator `A* W A` and
+//! sums, from which solvers build their systems for any `H`), and the [`dot_test`] every
+//! operator is checked with.
 
+pub mod compose;
+pub mod conv;
 pub mod domain;
 mod fft;
 pub mod gradient;
 pub mod pixel_psf;
 pub mod sv_conv;
 
+pub use compose::{Gram, Sum};
+pub use conv::Convolution;
 pub use domain::{Boundary, Domain};
 pub use fft::fast_len;
 pub(crate) use fft::{Fft2, Planner, Work};
@@ -27,6 +34,22 @@ pub trait LinearOperator: Sync {
     fn apply(&self, x: &[f32], y: &mut [f32]);
     /// `x = A* y` (`x` is overwritten).
     fn adjoint(&self, y: &[f32], x: &mut [f32]);
+}
+
+/// A reference to an operator is the operator (so compositions can hold either).
+impl<T: LinearOperator + ?Sized> LinearOperator for &T {
+    fn domain_len(&self) -> usize {
+        (**self).domain_len()
+    }
+    fn range_len(&self) -> usize {
+        (**self).range_len()
+    }
+    fn apply(&self, x: &[f32], y: &mut [f32]) {
+        (**self).apply(x, y)
+    }
+    fn adjoint(&self, y: &[f32], x: &mut [f32]) {
+        (**self).adjoint(y, x)
+    }
 }
 
 /// Dot product accumulated in f64.
