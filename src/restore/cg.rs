@@ -1,6 +1,7 @@
-//! Preconditioned conjugate gradients for the symmetric positive definite systems of the TV
-//! scheme, Eq. (8). Vectors are f32; inner products accumulate in f64. A breakdown or a
-//! non-finite value is an [`Error::Numerics`] naming the caller's stage and the iteration.
+//! Preconditioned conjugate gradients for symmetric positive definite operators, such as the
+//! systems of the TV scheme, Eq. (8). Vectors are f32; inner products accumulate in f64; the
+//! vectors can live in the caller's [`CgWork`] across runs. A breakdown or a non-finite value is
+//! an [`Error::Numerics`] naming the caller's stage and the iteration.
 
 use rayon::prelude::*;
 
@@ -28,6 +29,27 @@ fn axpy(y: &mut [f32], a: f64, x: &[f32]) {
     y.par_iter_mut().zip(x).for_each(|(y, &x)| *y += a * x);
 }
 
+/// The vectors of one CG run (residual, preconditioned residual, direction, `A p`), owned by the
+/// caller so that a solver running CG once per outer step allocates them once.
+pub struct CgWork {
+    r: Vec<f32>,
+    z: Vec<f32>,
+    p: Vec<f32>,
+    q: Vec<f32>,
+}
+
+impl CgWork {
+    /// Work for systems of `n` unknowns.
+    pub fn new(n: usize) -> Self {
+        CgWork {
+            r: vec![0.0; n],
+            z: vec![0.0; n],
+            p: vec![0.0; n],
+            q: vec![0.0; n],
+        }
+    }
+}
+
 /// Solves `A x = b` from the initial `x` (warm start), with preconditioner `M ~ A^-1` if
 /// given. `A` (and `M`) must be symmetric positive definite; only `apply` is used. `stage`
 /// names the caller in errors.
@@ -40,6 +62,21 @@ pub fn pcg(
     stage: &str,
     cancel: &CancelFlag,
 ) -> Result<CgReport> {
+    let mut work = CgWork::new(b.len());
+    pcg_with(a, m, b, x, options, stage, cancel, &mut work)
+}
+
+/// [`pcg`] in the caller's `work` (resized to `b.len()` if needed).
+pub fn pcg_with(
+    a: &dyn LinearOperator,
+    m: Option<&dyn LinearOperator>,
+    b: &[f32],
+    x: &mut [f32],
+    options: &CgOptions,
+    stage: &str,
+    cancel: &CancelFlag,
+    work: &mut CgWork,
+) -> Result<CgReport> {
     let n = b.len();
     let b_norm = dot(b, b).sqrt();
     if b_norm == 0.0 {
@@ -49,19 +86,20 @@ pub fn pcg(
             rel_residual: 0.0,
         });
     }
-    let mut r = vec![0.0f32; n];
-    a.apply(x, &mut r);
+    let CgWork { r, z, p, q } = work;
+    for v in [&mut *r, &mut *z, &mut *p, &mut *q] {
+        v.resize(n, 0.0);
+    }
+    a.apply(x, r);
     r.par_iter_mut().zip(b).for_each(|(r, &b)| *r = b - *r);
-    let precondition = |r: &[f32], z: &mut Vec<f32>| match m {
+    let precondition = |r: &[f32], z: &mut [f32]| match m {
         Some(m) => m.apply(r, z),
         None => z.copy_from_slice(r),
     };
-    let mut z = vec![0.0f32; n];
-    precondition(&r, &mut z);
-    let mut p = z.clone();
-    let mut rz = dot(&r, &z);
-    let mut q = vec![0.0f32; n];
-    let mut rel = dot(&r, &r).sqrt() / b_norm;
+    precondition(r, z);
+    p.copy_from_slice(z);
+    let mut rz = dot(r, z);
+    let mut rel = dot(r, r).sqrt() / b_norm;
     if !rel.is_finite() {
         return Err(Error::Numerics(format!(
             "{stage}: conjugate gradients started from a non-finite right-hand side or estimate"
@@ -70,8 +108,8 @@ pub fn pcg(
     let mut it = 0;
     while it < options.max_iter && rel > options.rel_tol {
         cancel.check()?;
-        a.apply(&p, &mut q);
-        let pq = dot(&p, &q);
+        a.apply(p, q);
+        let pq = dot(p, q);
         if !(pq.is_finite() && rz.is_finite()) {
             return Err(Error::Numerics(format!(
                 "{stage}: conjugate gradients produced a non-finite value at iteration {}",
@@ -83,21 +121,21 @@ pub fn pcg(
             break;
         }
         let alpha = rz / pq;
-        axpy(x, alpha, &p);
-        axpy(&mut r, -alpha, &q);
+        axpy(x, alpha, p);
+        axpy(r, -alpha, q);
         it += 1;
-        rel = dot(&r, &r).sqrt() / b_norm;
+        rel = dot(r, r).sqrt() / b_norm;
         if !rel.is_finite() {
             return Err(Error::Numerics(format!(
                 "{stage}: conjugate gradients residual is non-finite at iteration {it}"
             )));
         }
-        precondition(&r, &mut z);
-        let rz_new = dot(&r, &z);
+        precondition(r, z);
+        let rz_new = dot(r, z);
         let beta = (rz_new / rz) as f32;
         rz = rz_new;
         p.par_iter_mut()
-            .zip(&z)
+            .zip(&*z)
             .for_each(|(p, &z)| *p = z + beta * *p);
     }
     Ok(CgReport {
@@ -178,6 +216,27 @@ mod tests {
         let mut x = truth.clone();
         let rep = pcg(&a, None, &b, &mut x, &opts, "test", &CancelFlag::new()).unwrap();
         assert!(rep.iterations <= 1, "{rep:?}");
+        // Work reused from another run (stale values, another size) changes nothing.
+        let mut work = CgWork::new(7);
+        let mut other = vec![0.0; 7];
+        let small = Tridiag { n: 7, c: 2.0 };
+        pcg_with(
+            &small,
+            None,
+            &[1.0; 7],
+            &mut other,
+            &opts,
+            "t",
+            &CancelFlag::new(),
+            &mut work,
+        )
+        .unwrap();
+        let (mut fresh, mut reused) = (vec![0.0; 200], vec![0.0; 200]);
+        let cancel = CancelFlag::new();
+        let a_rep = pcg(&a, None, &b, &mut fresh, &opts, "t", &cancel).unwrap();
+        let b_rep = pcg_with(&a, None, &b, &mut reused, &opts, "t", &cancel, &mut work).unwrap();
+        assert_eq!(a_rep, b_rep);
+        assert_eq!(fresh, reused);
     }
 
     #[test]
