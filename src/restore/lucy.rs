@@ -5,21 +5,23 @@
 //!   exactly ([`PixelPsf`](crate::operator::PixelPsf), Eq. 5 from the dwell points), which is
 //!   what pixel-by-pixel RL runs by default;
 //! - [`lucy_pixelwise`], Fig. 11: a pixel's own PSF rasterised from the motion, a neighbourhood
-//!   deconvolved space-invariantly with it, the centre kept. `tile` pixels share one
-//!   neighbourhood and the PSF of their centre (`tile = 1` is Fig. 11 exactly, at one
-//!   neighbourhood deconvolution per pixel; larger tiles trade PSF resolution for time).
+//!   deconvolved space-invariantly with it ([`Convolution`]), the centre kept. `tile` pixels
+//!   share one neighbourhood and the PSF of their centre (`tile = 1` is Fig. 11 exactly, at one
+//!   neighbourhood deconvolution per pixel; larger tiles trade PSF resolution for time). The
+//!   neighbourhoods' transforms come from one planner per run: most neighbourhoods have one size.
 //!
 //! Safe everywhere: the data are clamped to be non-negative, a ratio whose denominator is not
 //! positive leaves the pixel unchanged, as do margin pixels that hardly reach the frame, and
 //! any non-finite value is an [`Error::Numerics`].
 
+use std::sync::Mutex;
+
 use rayon::prelude::*;
 
 use crate::motion::DwellPoint;
-use crate::operator::{Boundary, LinearOperator, SvConv};
+use crate::operator::{Boundary, ConvPath, Convolution, LinearOperator, Planner};
 use crate::progress::{CancelFlag, Progress};
 use crate::psf::raster::{kernel_radius, rasterize};
-use crate::psf::PsfGrid;
 use crate::{Error, Result};
 
 use super::Solution;
@@ -103,6 +105,7 @@ pub fn lucy_pixelwise(
     let k = 2 * r + 1;
     let (tx, ty) = (width.div_ceil(tile), height.div_ceil(tile));
     let done = std::sync::atomic::AtomicUsize::new(0);
+    let planner = Mutex::new(Planner::default());
     let tiles: Vec<(usize, usize)> = (0..ty).flat_map(|j| (0..tx).map(move |i| (i, j))).collect();
     let blocks = tiles
         .par_iter()
@@ -120,27 +123,32 @@ pub fn lucy_pixelwise(
                 y0 as f64 + (bh - 1) as f64 / 2.0,
             ];
             rasterize(dwell, centre, k, &mut kernel);
-            let grid = PsfGrid {
-                width: nw,
-                height: nh,
-                grid_x: vec![(nw - 1) as f64 / 2.0],
-                grid_y: vec![(nh - 1) as f64 / 2.0],
+            let h = Convolution::with_plan(
+                &kernel,
                 k,
-                kernels: kernel,
-            };
-            let h = SvConv::new(&grid, Boundary::Enlarged);
+                nw,
+                nh,
+                Boundary::Enlarged,
+                ConvPath::Auto,
+                |nx, ny| {
+                    planner
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .plan(nx, ny)
+                },
+            );
             let local: Vec<f32> = (ny0..ny1)
                 .flat_map(|y| z[y * width + nx0..y * width + nx1].iter().copied())
                 .collect();
             let sol = lucy(
                 &h,
                 &local,
-                h.extend(&local),
+                h.domain().extend(&local),
                 iterations,
                 &crate::progress::NoProgress,
                 cancel,
             )?;
-            let u = h.crop(&sol.u);
+            let u = h.domain().crop(&sol.u);
             let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             progress.update(n as f64 / tiles.len() as f64, "lucy-pixel");
             Ok((0..bh)
@@ -173,6 +181,7 @@ mod tests {
     use crate::geometry::Affine;
     use crate::operator::SvConv;
     use crate::progress::NoProgress;
+    use crate::psf::PsfGrid;
 
     fn star_field(w: usize, h: usize) -> Vec<f32> {
         let mut u = vec![0.01f32; w * h];
@@ -309,5 +318,57 @@ mod tests {
         let centre = 18 * w + 20;
         assert!((pix.u[centre] - whole[centre]).abs() < 0.05 * whole[centre].abs().max(0.05));
         assert!(pix.u.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn pixelwise_lucy_converges_to_the_known_answer() {
+        // An invertible blur (centre weight 0.8, a tenth one pixel right and one down) of a
+        // smooth positive scene on the enlarged domain, noise-free, through every pixel's own
+        // PSF: each neighbourhood's model is exact (the PSF's reach is its margin), so the kept
+        // blocks approach the scene itself.
+        let (w, h) = (40, 32);
+        let dwell = [(0.8, 0.0, 0.0), (0.1, 1.0, 0.0), (0.1, 0.0, 1.0)]
+            .map(|(weight, dx, dy)| DwellPoint {
+                weight,
+                transform: Affine::translation(dx, dy),
+            })
+            .to_vec();
+        let op = crate::operator::PixelPsf::new(&dwell, w, h, Boundary::Enlarged);
+        let domain = *op.domain();
+        let (dw, dh) = domain.size();
+        let truth: Vec<f32> = (0..dw * dh)
+            .map(|i| {
+                let (x, y) = ((i % dw) as f32, (i / dw) as f32);
+                0.2 + 0.3 * (x / 5.0).sin().powi(2) + 0.3 * (y / 7.0).cos().powi(2)
+            })
+            .collect();
+        let mut z = vec![0.0; w * h];
+        op.apply(&truth, &mut z);
+        let truth = domain.crop(&truth);
+        let sol =
+            lucy_pixelwise(&dwell, &z, w, h, 8, 300, &NoProgress, &CancelFlag::new()).unwrap();
+        // Within the frame grown inwards by the PSF's reach: a frame-edge neighbourhood's
+        // margin outside the frame is seen by few observed pixels, and RL leaves it near its
+        // start.
+        let m = 2 * domain.pad;
+        let inner = |v: &[f32]| -> Vec<f32> {
+            (m..h - m)
+                .flat_map(|y| v[y * w + m..y * w + w - m].iter().copied())
+                .collect()
+        };
+        let (before, after) = (rmse(&z, &truth), rmse(&sol.u, &truth));
+        let (inner_before, inner_after) = (
+            rmse(&inner(&z), &inner(&truth)),
+            rmse(&inner(&sol.u), &inner(&truth)),
+        );
+        eprintln!(
+            "pixel-wise RL after 300 iterations: frame {before:.5} -> {after:.5}, inside \
+             {inner_before:.5} -> {inner_after:.5}"
+        );
+        assert!(after < 0.2 * before, "{before} -> {after}");
+        assert!(
+            inner_after < 0.01 * inner_before,
+            "{inner_before} -> {inner_after}"
+        );
     }
 }
