@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use criterion::measurement::WallTime;
 use criterion::{criterion_group, criterion_main, BenchmarkGroup, Criterion};
-use svdeblur::operator::pixel_psf::DWELL_TOLERANCE_PX;
+use svdeblur::operator::pixel_psf::PIXEL_PSF_DWELL_TOLERANCE_PX;
 use svdeblur::operator::{Boundary, ConvPath, LinearOperator, PixelPsf, SvConv};
 use svdeblur::psf::grid::grid_positions;
 use svdeblur::psf::PsfGrid;
@@ -84,7 +84,7 @@ fn bench_pixel_psf(c: &mut Criterion) {
     let dwell = &s
         .measured
         .trajectory
-        .dwell_points(512.0, 512.0, DWELL_TOLERANCE_PX);
+        .dwell_points(512.0, 512.0, PIXEL_PSF_DWELL_TOLERANCE_PX);
     let op = PixelPsf::new(dwell, 512, 512, Boundary::Enlarged);
     let mut group = c.benchmark_group(format!("pixel_psf_512_heavy_{}dwell", dwell.len()));
     group.sample_size(10);

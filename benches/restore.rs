@@ -10,7 +10,7 @@ use svdeblur::simulate::fixtures::scenes;
 use std::time::Instant;
 
 use scenes::{interior_rmse, scene, HEAVY_512};
-use svdeblur::operator::pixel_psf::DWELL_TOLERANCE_PX;
+use svdeblur::operator::pixel_psf::PIXEL_PSF_DWELL_TOLERANCE_PX;
 use svdeblur::operator::{Boundary, LinearOperator, SvConv};
 use svdeblur::pipeline::{restore, Method, RestoreOptions};
 use svdeblur::progress::{CancelFlag, NoProgress};
@@ -37,13 +37,13 @@ fn main() {
     let summary = s.measured.summary();
     println!(
         "max blur extent {:.1} px, kernels {k} x {k}, PSF memory {:.1} MB, {} dwell points \
-         ({} at the {DWELL_TOLERANCE_PX} px of the per-pixel operator)",
+         ({} at the {PIXEL_PSF_DWELL_TOLERANCE_PX} px of the per-pixel operator)",
         summary.max_extent_px,
         summary.memory_bytes as f64 / 1e6,
         s.measured.dwell.len(),
         s.measured
             .trajectory
-            .dwell_points(512.0, 512.0, DWELL_TOLERANCE_PX)
+            .dwell_points(512.0, 512.0, PIXEL_PSF_DWELL_TOLERANCE_PX)
             .len(),
         k = summary.k
     );

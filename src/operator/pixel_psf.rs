@@ -26,13 +26,14 @@ use crate::geometry::Affine;
 use crate::motion::DwellPoint;
 use crate::psf::kernel_radius;
 
-/// Dwell tolerance (px) for this operator in pixel-by-pixel RL, coarser than the PSF grid's
-/// 0.25 px because the cost is linear in the dwell points. On the 512 x 512 heavy-blur benchmark
+/// Dwell tolerance (px) of the path this operator is built from in pixel-by-pixel RL, coarser
+/// than the PSF grid's ([`GRID_DWELL_TOLERANCE_PX`](crate::pipeline::GRID_DWELL_TOLERANCE_PX),
+/// 0.25 px) because the cost is linear in the dwell points. On the 512 x 512 heavy-blur benchmark
 /// (30 RL iterations): 393 points at 0.25 px, 15.7 s, RMSE ratio 0.2149; 178 at 0.5 px, 7.6 s,
 /// 0.2149; 87 at 1 px, 4.3 s, 0.2148; 43 at 2 px, 2.0 s, 0.2159. Merged points keep the
 /// dwell-weighted mean of their maps, so a 1 px spread only redistributes light within the
 /// bilinear splat's own reach.
-pub const DWELL_TOLERANCE_PX: f64 = 1.0;
+pub const PIXEL_PSF_DWELL_TOLERANCE_PX: f64 = 1.0;
 
 /// Source rows per band of the forward scatter.
 const BAND_ROWS: usize = 32;
@@ -119,6 +120,16 @@ impl PixelPsf {
     /// The domain of the estimate `u` around the frame.
     pub fn domain(&self) -> &Domain {
         &self.domain
+    }
+
+    /// Bytes held by the dwell points and the scatter buffers.
+    pub fn memory_bytes(&self) -> usize {
+        let buffers: usize = self
+            .buffers
+            .lock()
+            .map(|b| b.iter().map(|v| v.len() * 4).sum())
+            .unwrap_or(0);
+        std::mem::size_of_val(self.points.as_slice()) + buffers
     }
 
     /// Calls `f(sx, index, weights)` for every pixel of domain row `sy` and dwell point `p`:

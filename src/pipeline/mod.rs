@@ -12,18 +12,24 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::io::formats::Capture;
+use crate::io::image::Image;
 use crate::motion::{Composition, DwellPoint, MotionModel, MotionReport, Trajectory};
-use crate::progress::{CancelFlag, Progress};
+use crate::operator::pixel_psf::PIXEL_PSF_DWELL_TOLERANCE_PX;
+use crate::operator::{Boundary, Domain, Gradient, LinearOperator, PixelPsf, SvConv};
+use crate::progress::{CancelFlag, Progress, SubProgress};
 use crate::psf::grid::GridSummary;
 use crate::psf::PsfGrid;
+use crate::restore::tv::{self, MeanPsfCirculant, StepPreconditioner, TvOptions};
+use crate::restore::{self, lucy, Solution};
 use crate::sensor::{Calibration, PsdStream};
 use crate::{Error, Result};
 
 /// Default grid size: the paper's 15 x 15 (more did not help).
 pub const DEFAULT_GRID: usize = 15;
 
-/// Largest spread of one dwell point, in pixels, anywhere on the frame.
-pub const DWELL_TOLERANCE_PX: f64 = 0.25;
+/// Dwell tolerance of the PSF grid: the largest spread of one dwell point, in pixels, anywhere
+/// on the frame, of the path the grid's PSFs are rasterised from.
+pub const GRID_DWELL_TOLERANCE_PX: f64 = 0.25;
 
 /// How the PSFs are computed.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -155,7 +161,7 @@ pub fn compute_psf(
     trajectory.report.warnings = warnings;
     cancel.check()?;
     progress.update(0.5, "psf");
-    let dwell = trajectory.dwell_points(width as f64, height as f64, DWELL_TOLERANCE_PX);
+    let dwell = trajectory.dwell_points(width as f64, height as f64, GRID_DWELL_TOLERANCE_PX);
     let grid = PsfGrid::from_dwell(&dwell, width, height, options.grid, options.grid);
     progress.update(1.0, "psf");
     Ok(PsfStage {
@@ -167,7 +173,8 @@ pub fn compute_psf(
 }
 
 // ---------------------------------------------------------------------------------------------
-// Restoration stage (section 7): the SV operator over the PSF grid, then TV or Richardson-Lucy.
+// Restoration stage (section 7): the blur operator (over the PSF grid, or every pixel's own PSF),
+// then TV or Richardson-Lucy on it.
 
 /// Restoration algorithm (section 7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -198,12 +205,13 @@ pub struct RestoreOptions {
     pub iterations: Option<usize>,
     /// TV weight; default from the estimated noise level ([`lambda_from_noise`]).
     pub lambda: Option<f64>,
-    pub boundary: crate::operator::Boundary,
+    pub boundary: Boundary,
     /// Block size of pixel-wise RL ([`DEFAULT_LR_PIXEL_TILE`]: 1 is the exact per-pixel
     /// operator, N > 1 Fig. 11's neighbourhoods of N x N blocks).
     pub tile: usize,
     /// TV: precondition each Eq. (8) solve with the circulant system of the grid's mean PSF
-    /// (its price and gain are measured in docs/accuracy-vs-time.md).
+    /// ([`MeanPsfCirculant`]). Opt-in: it costs accuracy on the natural reference scene and gains
+    /// a little on the starfield (docs/accuracy-vs-time.md, group "TV solver").
     pub precondition: bool,
 }
 
@@ -213,7 +221,7 @@ impl Default for RestoreOptions {
             method: Method::Tv,
             iterations: None,
             lambda: None,
-            boundary: crate::operator::Boundary::Enlarged,
+            boundary: Boundary::Enlarged,
             tile: DEFAULT_LR_PIXEL_TILE,
             precondition: false,
         }
@@ -239,7 +247,7 @@ pub struct StageTiming {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RestoreReport {
     pub method: Method,
-    pub boundary: crate::operator::Boundary,
+    pub boundary: Boundary,
     pub width: usize,
     pub height: usize,
     pub channels: usize,
@@ -263,7 +271,8 @@ pub struct RestoreReport {
     /// channels); above the CG tolerance when CG stopped at its iteration cap.
     pub cg_residual: Option<f64>,
     pub psf_memory_bytes: usize,
-    /// Precomputed spectra and buffers of the operator.
+    /// Precomputed spectra and buffers of the solver's operator (the PSF grid's, or every
+    /// pixel's own PSF for pixel-wise RL with blocks of 1).
     pub operator_memory_bytes: usize,
     /// Restored samples outside [0, 1] (clipped when written at an integer depth).
     pub out_of_range_samples: usize,
@@ -276,24 +285,106 @@ pub struct RestoreReport {
 /// A restored frame (same size, channels and depth as the input) and its report.
 #[derive(Debug, Clone)]
 pub struct Restoration {
-    pub image: crate::io::image::Image,
+    pub image: Image,
     pub report: RestoreReport,
 }
 
 /// Restores `image` (gray or RGB; the channels share the PSFs) with the PSF stage of the same
-/// capture.
+/// capture: validate, build the operator, then per channel estimate the noise and set the
+/// solver's parameters, solve and score the residual, and assemble the report.
 pub fn restore(
-    image: &crate::io::image::Image,
+    image: &Image,
     stage: &PsfStage,
     options: &RestoreOptions,
     progress: &dyn Progress,
     cancel: &CancelFlag,
 ) -> Result<Restoration> {
-    use crate::operator::{LinearOperator, SvConv};
-    use crate::progress::SubProgress;
-    use crate::restore::{self, lucy, tv};
+    let (kind, solver) = dispatch(options);
+    validate(image, &stage.grid, options, solver)?;
+    let mut timings = vec![StageTiming {
+        stage: "psf".into(),
+        seconds: stage.seconds,
+    }];
+    progress.update(0.0, "operator");
+    let started = Instant::now();
+    let model = Model::build(kind, stage, options.boundary);
+    let mut preconditioner = (solver == Solver::Tv && options.precondition)
+        .then(|| MeanPsfCirculant::new(&stage.grid, model.domain()));
+    timings.push(StageTiming {
+        stage: "operator".into(),
+        seconds: started.elapsed().as_secs_f64(),
+    });
+    cancel.check()?;
 
-    let grid = &stage.grid;
+    let nch = image.channels.len();
+    let mut solving = std::time::Duration::ZERO;
+    let mut channels = Vec::with_capacity(nch);
+    for (c, z) in image.channels.iter().enumerate() {
+        let sub = SubProgress {
+            parent: progress,
+            start: c as f64 / nch as f64,
+            span: 1.0 / nch as f64,
+        };
+        let started = Instant::now();
+        let noise_sigma = restore::noise_sigma(z, image.width, image.height);
+        let parameters = Parameters::of(solver, z, noise_sigma, options);
+        let pre = preconditioner
+            .as_mut()
+            .map(|p| p as &mut dyn StepPreconditioner);
+        let solution = solve(&model, &parameters, stage, z, pre, &sub, cancel)?;
+        restore::check_finite(&solution.u, "restoration")?;
+        solving += started.elapsed();
+        let residual = score_residual(&model, &solution.u, z);
+        channels.push(ChannelResult {
+            noise_sigma,
+            lambda: parameters.lambda(),
+            solution,
+            residual,
+        });
+    }
+    timings.push(StageTiming {
+        stage: format!("{:?}", options.method).to_lowercase(),
+        seconds: solving.as_secs_f64(),
+    });
+    progress.update(1.0, "done");
+    Ok(assemble(
+        image, stage, options, solver, &model, channels, timings,
+    ))
+}
+
+/// Which forward model a solver runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ModelKind {
+    /// Eq. (15) over the PSF grid ([`SvConv`]).
+    Grid,
+    /// Eq. (5) with every pixel's own PSF from the dwell points ([`PixelPsf`]).
+    Pixel,
+}
+
+/// The solvers of section 7.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Solver {
+    /// Reweighted TV, Eq. (7)-(8) ([`tv::restore_tv`]).
+    Tv,
+    /// Richardson-Lucy over the operator, Eq. (20) ([`lucy::lucy`]).
+    Lucy,
+    /// Fig. 11's neighbourhoods ([`lucy::lucy_pixelwise`]); the grid scores its residual.
+    LucyPixelwise,
+}
+
+/// The forward model and the solver of each method, one line per method.
+fn dispatch(options: &RestoreOptions) -> (ModelKind, Solver) {
+    match options.method {
+        Method::Tv => (ModelKind::Grid, Solver::Tv),
+        Method::Lr => (ModelKind::Grid, Solver::Lucy),
+        Method::LrPixel if options.tile <= 1 => (ModelKind::Pixel, Solver::Lucy),
+        Method::LrPixel => (ModelKind::Grid, Solver::LucyPixelwise),
+    }
+}
+
+/// Refuses what no solver can use, before any work: an image that does not match the PSFs, a
+/// channel of the wrong length, a non-finite sample, a TV weight that is not finite and >= 0.
+fn validate(image: &Image, grid: &PsfGrid, options: &RestoreOptions, solver: Solver) -> Result<()> {
     let (w, h) = (image.width, image.height);
     if (grid.width, grid.height) != (w, h) {
         return Err(Error::input(
@@ -321,153 +412,194 @@ pub fn restore(
             ));
         }
     }
-    let mut timings = vec![StageTiming {
-        stage: "psf".into(),
-        seconds: stage.seconds,
-    }];
-    let mut warnings = stage.trajectory.report.warnings.clone();
-    // What reading the image left out (an alpha channel, unreadable metadata).
-    warnings.extend(image.metadata.warnings.iter().cloned());
-    progress.update(0.0, "operator");
-    let started = Instant::now();
-    let op = SvConv::new(grid, options.boundary);
-    timings.push(StageTiming {
-        stage: "operator".into(),
-        seconds: started.elapsed().as_secs_f64(),
-    });
-    cancel.check()?;
+    if solver == Solver::Tv && options.lambda.is_some_and(|l| !(l.is_finite() && l >= 0.0)) {
+        return Err(Error::input("options", "lambda", "must be finite and >= 0"));
+    }
+    Ok(())
+}
 
-    let started = Instant::now();
-    let nch = image.channels.len();
-    let noise_sigma: Vec<f64> = image
-        .channels
-        .iter()
-        .map(|c| restore::noise_sigma(c, w, h))
-        .collect();
-    let mut report_lambda = None;
-    let mut planes = Vec::with_capacity(nch);
-    let mut domains = Vec::with_capacity(nch);
-    let (mut iterations, mut cg_iterations, mut pairs, mut change) = (0, 0, 0, 0.0f64);
-    let mut cg_residual: Option<f64> = None;
-    // Pixel RL with every pixel's own PSF, exactly: Eq. (20) over Eq. (5) from the dwell
-    // points, merged to the operator's coarser tolerance. It also scores the residual below.
-    let pixel_op = (options.method == Method::LrPixel && options.tile <= 1).then(|| {
-        use crate::operator::pixel_psf::DWELL_TOLERANCE_PX;
-        let dwell = stage
-            .trajectory
-            .dwell_points(w as f64, h as f64, DWELL_TOLERANCE_PX);
-        let bytes = std::mem::size_of_val(dwell.as_slice());
-        (
-            crate::operator::pixel_psf::PixelPsf::new(&dwell, w, h, options.boundary),
-            bytes,
-        )
-    });
-    // What the solver's PSFs occupy: the grid, or the dwell points of the per-pixel operator.
-    let psf_memory = pixel_op
-        .as_ref()
-        .map_or(grid.memory_bytes(), |(_, bytes)| *bytes);
-    for (c, z) in image.channels.iter().enumerate() {
-        let sub = SubProgress {
-            parent: progress,
-            start: c as f64 / nch as f64,
-            span: 1.0 / nch as f64,
-        };
-        let sol = match options.method {
-            Method::Tv => {
-                let scale = restore::full_scale(z);
-                let lambda = options
-                    .lambda
-                    .unwrap_or_else(|| lambda_from_noise(noise_sigma[c], scale));
-                if !(lambda.is_finite() && lambda >= 0.0) {
-                    return Err(Error::input("options", "lambda", "must be finite and >= 0"));
+/// The forward model `H` the solver runs on and its residual is scored against.
+enum Model {
+    Grid(SvConv),
+    /// With the bytes of the dwell points it holds (its PSFs).
+    Pixel {
+        op: PixelPsf,
+        dwell_bytes: usize,
+    },
+}
+
+impl Model {
+    fn build(kind: ModelKind, stage: &PsfStage, boundary: Boundary) -> Self {
+        let grid = &stage.grid;
+        match kind {
+            ModelKind::Grid => Model::Grid(SvConv::new(grid, boundary)),
+            ModelKind::Pixel => {
+                // The path merged to the per-pixel operator's coarser tolerance.
+                let (w, h) = (grid.width, grid.height);
+                let dwell =
+                    stage
+                        .trajectory
+                        .dwell_points(w as f64, h as f64, PIXEL_PSF_DWELL_TOLERANCE_PX);
+                Model::Pixel {
+                    op: PixelPsf::new(&dwell, w, h, boundary),
+                    dwell_bytes: std::mem::size_of_val(dwell.as_slice()),
                 }
-                report_lambda = Some(lambda);
-                let defaults = tv::TvOptions::default();
-                let tv_options = tv::TvOptions {
-                    lambda,
+            }
+        }
+    }
+
+    fn operator(&self) -> &dyn LinearOperator {
+        match self {
+            Model::Grid(op) => op,
+            Model::Pixel { op, .. } => op,
+        }
+    }
+
+    fn domain(&self) -> &Domain {
+        match self {
+            Model::Grid(op) => op.domain(),
+            Model::Pixel { op, .. } => op.domain(),
+        }
+    }
+
+    /// What the solver's PSFs occupy: the grid's kernels, or the per-pixel operator's dwell
+    /// points.
+    fn psf_memory_bytes(&self, grid: &PsfGrid) -> usize {
+        match self {
+            Model::Grid(_) => grid.memory_bytes(),
+            Model::Pixel { dwell_bytes, .. } => *dwell_bytes,
+        }
+    }
+
+    fn memory_bytes(&self) -> usize {
+        match self {
+            Model::Grid(op) => op.memory_bytes(),
+            Model::Pixel { op, .. } => op.memory_bytes(),
+        }
+    }
+}
+
+/// A channel's solver and what it runs with.
+enum Parameters {
+    Tv(TvOptions),
+    Lucy { iterations: usize },
+    LucyPixelwise { iterations: usize, tile: usize },
+}
+
+impl Parameters {
+    /// The parameters of `solver` for channel `z` of noise level `noise_sigma`: the defaults,
+    /// what the options set, and for TV the weight from the noise level unless given and the
+    /// smoothing of `|grad u|` in the channel's units.
+    fn of(solver: Solver, z: &[f32], noise_sigma: f64, options: &RestoreOptions) -> Self {
+        let iterations = options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS);
+        match solver {
+            Solver::Tv => {
+                let scale = restore::full_scale(z);
+                let defaults = TvOptions::default();
+                Parameters::Tv(TvOptions {
+                    lambda: options
+                        .lambda
+                        .unwrap_or_else(|| lambda_from_noise(noise_sigma, scale)),
                     // The smoothing of |grad u| is in image units: a multiple of full scale.
                     epsilon: defaults.epsilon * scale,
                     max_outer: options.iterations.unwrap_or(defaults.max_outer),
-                    precondition: options.precondition,
                     ..defaults
-                };
-                tv::restore_tv(&op, grid, z, op.extend(z), &tv_options, &sub, cancel)?
+                })
             }
-            Method::Lr => lucy::lucy(
-                &op,
-                z,
-                op.extend(z),
-                options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS),
-                &sub,
-                cancel,
-            )?,
-            Method::LrPixel if pixel_op.is_some() => {
-                let (pixel, _) = pixel_op.as_ref().expect("checked by the guard");
-                let mut sol = lucy::lucy(
-                    pixel,
-                    z,
-                    pixel.domain().extend(z),
-                    options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS),
-                    &sub,
-                    cancel,
-                )?;
-                // Both domains come from the same PSF radius; re-extend should they not.
-                if pixel.domain() != op.domain() {
-                    sol.u = op.extend(&pixel.domain().crop(&sol.u));
-                }
-                sol
-            }
-            Method::LrPixel => {
-                // Fig. 11's neighbourhoods, one per block of `tile` x `tile` pixels.
-                let mut sol = lucy::lucy_pixelwise(
-                    &stage.dwell,
-                    z,
-                    w,
-                    h,
-                    options.tile,
-                    options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS),
-                    &sub,
-                    cancel,
-                )?;
-                // Onto the operator's domain, for the residual below.
-                sol.u = op.extend(&sol.u);
-                sol
-            }
-        };
-        restore::check_finite(&sol.u, "restoration")?;
-        iterations = sol.iterations;
-        cg_iterations += sol.inner_iterations;
-        pairs += sol.operator_pairs;
-        if let Some(r) = sol.cg_residual {
-            cg_residual = Some(cg_residual.map_or(r, |m| m.max(r)));
+            Solver::Lucy => Parameters::Lucy { iterations },
+            Solver::LucyPixelwise => Parameters::LucyPixelwise {
+                iterations,
+                tile: options.tile,
+            },
         }
-        if sol.rel_change.is_finite() {
-            change = change.max(sol.rel_change);
-        }
-        planes.push(op.crop(&sol.u));
-        domains.push(sol.u);
     }
-    timings.push(StageTiming {
-        stage: format!("{:?}", options.method).to_lowercase(),
-        seconds: started.elapsed().as_secs_f64(),
-    });
 
-    let (mut res2, mut z2) = (0.0f64, 0.0f64);
-    let mut hu = vec![0.0f32; op.range_len()];
-    for (u, z) in domains.iter().zip(&image.channels) {
-        // Against the model the solver used.
-        match &pixel_op {
-            Some((pixel, _)) if pixel.domain() == op.domain() => pixel.apply(u, &mut hu),
-            Some((pixel, _)) => pixel.apply(&pixel.domain().extend(&op.crop(u)), &mut hu),
-            None => op.apply(u, &mut hu),
+    /// The TV weight (None for RL).
+    fn lambda(&self) -> Option<f64> {
+        match self {
+            Parameters::Tv(o) => Some(o.lambda),
+            _ => None,
         }
-        res2 += hu
-            .iter()
-            .zip(z)
-            .map(|(a, b)| ((a - b) as f64).powi(2))
-            .sum::<f64>();
-        z2 += crate::operator::dot(z, z);
     }
+}
+
+/// Solves for channel `z`; the estimate is on the model's domain.
+fn solve(
+    model: &Model,
+    parameters: &Parameters,
+    stage: &PsfStage,
+    z: &[f32],
+    preconditioner: Option<&mut dyn StepPreconditioner>,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<Solution> {
+    let (h, domain) = (model.operator(), model.domain());
+    match *parameters {
+        Parameters::Tv(ref tv_options) => tv::restore_tv(
+            h,
+            &Gradient::on(domain),
+            z,
+            domain.extend(z),
+            tv_options,
+            preconditioner,
+            progress,
+            cancel,
+        ),
+        Parameters::Lucy { iterations } => {
+            lucy::lucy(h, z, domain.extend(z), iterations, progress, cancel)
+        }
+        Parameters::LucyPixelwise { iterations, tile } => {
+            let (w, h) = (domain.width, domain.height);
+            let mut sol =
+                lucy::lucy_pixelwise(&stage.dwell, z, w, h, tile, iterations, progress, cancel)?;
+            // From the frame onto the model's domain, for the residual.
+            sol.u = domain.extend(&sol.u);
+            Ok(sol)
+        }
+    }
+}
+
+/// `(||z - H u||^2, ||z||^2)` of channel `z` and its estimate `u`, against the model the solver
+/// used.
+fn score_residual(model: &Model, u: &[f32], z: &[f32]) -> (f64, f64) {
+    let h = model.operator();
+    let mut hu = vec![0.0f32; h.range_len()];
+    h.apply(u, &mut hu);
+    let res2 = hu
+        .iter()
+        .zip(z)
+        .map(|(a, b)| ((a - b) as f64).powi(2))
+        .sum::<f64>();
+    (res2, crate::operator::dot(z, z))
+}
+
+/// One channel's restoration.
+struct ChannelResult {
+    noise_sigma: f64,
+    lambda: Option<f64>,
+    solution: Solution,
+    /// `(||z - H u||^2, ||z||^2)`.
+    residual: (f64, f64),
+}
+
+/// The restored frame and its report from the channels' results.
+fn assemble(
+    image: &Image,
+    stage: &PsfStage,
+    options: &RestoreOptions,
+    solver: Solver,
+    model: &Model,
+    channels: Vec<ChannelResult>,
+    timings: Vec<StageTiming>,
+) -> Restoration {
+    let (w, h, nch) = (image.width, image.height, channels.len());
+    let mut warnings = stage.trajectory.report.warnings.clone();
+    // What reading the image left out (an alpha channel, unreadable metadata).
+    warnings.extend(image.metadata.warnings.iter().cloned());
+    let planes: Vec<Vec<f32>> = channels
+        .iter()
+        .map(|c| model.domain().crop(&c.solution.u))
+        .collect();
     let out_of_range = planes
         .iter()
         .flatten()
@@ -478,32 +610,42 @@ pub fn restore(
             "{out_of_range} restored samples fall outside [0, 1] and are clipped at integer depths"
         ));
     }
-    progress.update(1.0, "done");
+    let (res2, z2) = channels
+        .iter()
+        .fold((0.0, 0.0), |(r, z), c| (r + c.residual.0, z + c.residual.1));
+    let last = channels.last().expect("validated: at least one channel");
     let report = RestoreReport {
         method: options.method,
         boundary: options.boundary,
         width: w,
         height: h,
         channels: nch,
-        lambda: report_lambda,
-        preconditioned: options.method == Method::Tv && options.precondition,
-        noise_sigma,
-        iterations,
-        cg_iterations,
-        operator_pairs: pairs,
-        final_change: change,
+        lambda: last.lambda,
+        preconditioned: solver == Solver::Tv && options.precondition,
+        noise_sigma: channels.iter().map(|c| c.noise_sigma).collect(),
+        iterations: last.solution.iterations,
+        cg_iterations: channels.iter().map(|c| c.solution.inner_iterations).sum(),
+        operator_pairs: channels.iter().map(|c| c.solution.operator_pairs).sum(),
+        final_change: channels
+            .iter()
+            .map(|c| c.solution.rel_change)
+            .filter(|v| v.is_finite())
+            .fold(0.0, f64::max),
         final_residual: (res2 / z2.max(f64::MIN_POSITIVE)).sqrt(),
-        cg_residual,
-        psf_memory_bytes: psf_memory,
-        operator_memory_bytes: op.memory_bytes(),
+        cg_residual: channels
+            .iter()
+            .filter_map(|c| c.solution.cg_residual)
+            .reduce(f64::max),
+        psf_memory_bytes: model.psf_memory_bytes(&stage.grid),
+        operator_memory_bytes: model.memory_bytes(),
         out_of_range_samples: out_of_range,
         clipped_samples: 0,
         timings,
         warnings,
     };
-    Ok(Restoration {
+    Restoration {
         // The input's metadata goes with the restored frame (registered to the exposure start).
-        image: crate::io::image::Image {
+        image: Image {
             width: w,
             height: h,
             channels: planes,
@@ -514,5 +656,5 @@ pub fn restore(
             },
         },
         report,
-    })
+    }
 }

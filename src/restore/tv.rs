@@ -1,19 +1,26 @@
 //! Total-variation restoration, Eq. (7): `min_u 1/2 ||z - H u||^2 + lambda sum |grad u|`, by
-//! the reweighted quadratic scheme of Eq. (8). `|grad u|` is smoothed to
+//! the reweighted quadratic scheme of Eq. (8), for any blur operator `H` (the PSF grid's
+//! [`SvConv`](crate::operator::SvConv) or every pixel's own PSF,
+//! [`PixelPsf`](crate::operator::PixelPsf)). `|grad u|` is smoothed to
 //! `sqrt(|grad u|^2 + eps^2)`; each outer step fixes the weights `1 / sqrt(|grad u_k|^2 + eps^2)`
-//! from the current estimate and solves
-//! `(H* H + lambda D* W D) u = H* z` by conjugate gradients, warm-started from the current
-//! estimate; optionally preconditioned by the same system with the grid's mean PSF and a typical
-//! weight, which is circulant and inverted by FFT. Stops when the estimate changes by less than
-//! `tol` (relative) between outer steps, or at the step cap.
+//! from the current estimate and solves `(H* H + lambda D* W D) u = H* z` by conjugate
+//! gradients, warm-started from the current estimate. The system is composed from `H` and the
+//! gradient `D` ([`step_system`]: `Sum(Gram(H), lambda, Gram(D, W))`). A preconditioner, if the
+//! caller passes one ([`StepPreconditioner`]), is told each step's typical weight; the circulant
+//! system of the grid's mean PSF ([`MeanPsfCirculant`]) is the one the pipeline offers. Stops
+//! when the estimate changes by less than `tol` (relative) between outer steps, or at the step
+//! cap.
 
 use std::sync::Mutex;
 
-use crate::operator::{dot, fast_len, Fft2, Gradient, LinearOperator, Planner, SvConv, Work};
+use crate::operator::{
+    dot, fast_len, Domain, Fft2, Gradient, Gram, LinearOperator, Planner, Sum, Work,
+};
 use crate::progress::{CancelFlag, Progress};
 use crate::psf::PsfGrid;
 use crate::Result;
 
+use super::cg::{pcg_with, CgOptions, CgWork};
 use super::{check_finite, Solution};
 
 /// Parameters of the TV solver.
@@ -29,8 +36,6 @@ pub struct TvOptions {
     pub cg_tol: f64,
     /// Relative change of the estimate below which the reweighting stops.
     pub tol: f64,
-    /// Use the circulant mean-PSF preconditioner.
-    pub precondition: bool,
 }
 
 impl Default for TvOptions {
@@ -42,57 +47,39 @@ impl Default for TvOptions {
             cg_iterations: 4,
             cg_tol: 1e-3,
             tol: 2e-3,
-            // Opt-in: the mean-PSF circulant preconditioner costs accuracy on the natural
-            // reference scene and gains a little on the starfield (docs/accuracy-vs-time.md,
-            // group "TV solver").
-            precondition: false,
         }
     }
 }
 
-/// The quadratic system of one step of Eq. (8): `H* H + lambda D* W D`.
-struct System<'a> {
-    h: &'a SvConv,
-    grad: Gradient,
-    lambda: f32,
-    weights: Vec<f32>,
-    scratch: Mutex<(Vec<f32>, Vec<f32>, Vec<f32>)>,
+/// The quadratic system of one step of Eq. (8), `H* H + lambda D* W D`, with `W`'s diagonal
+/// (one weight per pixel, shared by the x and y differences) in `system.b`.
+pub type StepSystem<'a> = Sum<Gram<'a>, Gram<'a>>;
+
+/// [`StepSystem`] from `h` and the gradient `d` on its domain, with the weights all 1 (set them
+/// with `system.b.weights_mut()`).
+pub fn step_system<'a>(h: &'a dyn LinearOperator, d: &'a Gradient, lambda: f32) -> StepSystem<'a> {
+    assert_eq!(
+        d.domain_len(),
+        h.domain_len(),
+        "tv: the gradient must be on the blur's domain"
+    );
+    Sum::new(
+        Gram::new(h),
+        lambda,
+        Gram::weighted(d, vec![1.0; d.domain_len()]),
+    )
 }
 
-impl LinearOperator for System<'_> {
-    fn domain_len(&self) -> usize {
-        self.h.domain_len()
-    }
-
-    fn range_len(&self) -> usize {
-        self.h.domain_len()
-    }
-
-    fn apply(&self, x: &[f32], y: &mut [f32]) {
-        let mut guard = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
-        let (hx, g, dtg) = &mut *guard;
-        self.h.apply(x, hx);
-        self.h.adjoint(hx, y);
-        self.grad.apply(x, g);
-        let (gx, gy) = g.split_at_mut(self.weights.len());
-        for ((x, y), &w) in gx.iter_mut().zip(gy.iter_mut()).zip(&self.weights) {
-            *x *= w;
-            *y *= w;
-        }
-        self.grad.adjoint(g, dtg);
-        for (y, &d) in y.iter_mut().zip(dtg.iter()) {
-            *y += self.lambda * d;
-        }
-    }
-
-    fn adjoint(&self, y: &[f32], x: &mut [f32]) {
-        self.apply(y, x)
-    }
+/// A preconditioner `M ~ (H* H + lambda D* W D)^-1` of the steps of Eq. (8) (symmetric positive
+/// definite), told before each step's CG solve the weight `lambda w` of a typical pixel.
+pub trait StepPreconditioner: LinearOperator {
+    fn set_weight(&mut self, lambda_w: f64);
 }
 
-/// `(|F h_mean|^2 + lambda w_mean |F D|^2)^-1` on an FFT grid covering the domain, applied by
-/// zero-padding, filtering and cropping (symmetric positive definite).
-struct Circulant {
+/// `(|F h_mean|^2 + lambda w |F D|^2)^-1` on an FFT grid covering the domain, applied by
+/// zero-padding, filtering and cropping (symmetric positive definite): the step system with the
+/// PSF grid's mean PSF everywhere and one typical weight, which is circulant.
+pub struct MeanPsfCirculant {
     fft: std::sync::Arc<Fft2>,
     width: usize,
     height: usize,
@@ -103,8 +90,9 @@ struct Circulant {
     work: Mutex<Work>,
 }
 
-impl Circulant {
-    fn new(grid: &PsfGrid, width: usize, height: usize) -> Self {
+impl MeanPsfCirculant {
+    /// The preconditioner for estimates on `domain` from the mean of `grid`'s PSFs.
+    pub fn new(grid: &PsfGrid, domain: &Domain) -> Self {
         let k = grid.k;
         let n = grid.gx() * grid.gy();
         let mut mean = vec![0.0f32; k * k];
@@ -113,6 +101,7 @@ impl Circulant {
                 .zip(kern)
                 .for_each(|(m, &v)| *m += v / n as f32);
         }
+        let (width, height) = domain.size();
         let fft = Planner::default().plan(fast_len(width), fast_len(height));
         let (nx, ny) = (fft.nx, fft.ny);
         let mut work = Work::default();
@@ -127,7 +116,7 @@ impl Circulant {
             }
         }
         let inverse = vec![0.0; h2.len()];
-        Circulant {
+        MeanPsfCirculant {
             fft,
             width,
             height,
@@ -137,8 +126,10 @@ impl Circulant {
             work: Mutex::new(work),
         }
     }
+}
 
-    /// Sets the regularisation weight `lambda * w_mean` of the approximated system.
+impl StepPreconditioner for MeanPsfCirculant {
+    /// Sets the regularisation weight `lambda * w_typical` of the approximated system.
     fn set_weight(&mut self, reg: f64) {
         let scale = 1.0 / (self.fft.nx * self.fft.ny) as f64;
         for ((inv, &h2), &d2) in self.inverse.iter_mut().zip(&self.h2).zip(&self.d2) {
@@ -148,7 +139,7 @@ impl Circulant {
     }
 }
 
-impl LinearOperator for Circulant {
+impl LinearOperator for MeanPsfCirculant {
     fn domain_len(&self) -> usize {
         self.width * self.height
     }
@@ -197,33 +188,32 @@ fn irls_weights(grad: &Gradient, u: &[f32], eps: f64, g: &mut [f32], w: &mut [f3
     1.0 / (sum2 / n as f64 + eps * eps).sqrt()
 }
 
-/// Restores one channel `z` (frame) with operator `h`, from the start `u0` (domain).
+/// Restores one channel `z` (frame) with the blur `h` from the start `u0` (on `h`'s domain,
+/// which `grad` is the gradient over), preconditioned by `preconditioner` if given.
 pub fn restore_tv(
-    h: &SvConv,
-    grid: &PsfGrid,
+    h: &dyn LinearOperator,
+    grad: &Gradient,
     z: &[f32],
     u0: Vec<f32>,
     options: &TvOptions,
+    mut preconditioner: Option<&mut dyn StepPreconditioner>,
     progress: &dyn Progress,
     cancel: &CancelFlag,
 ) -> Result<Solution> {
-    let (dw, dh) = h.domain_size();
-    let n = dw * dh;
-    let grad = Gradient {
-        width: dw,
-        height: dh,
-    };
+    let n = h.domain_len();
+    assert_eq!(u0.len(), n, "tv: the start must be on the blur's domain");
+    if let Some(p) = preconditioner.as_deref() {
+        assert_eq!(p.domain_len(), n, "tv: the preconditioner's domain");
+    }
     let mut rhs = vec![0.0f32; n];
     h.adjoint(z, &mut rhs);
     check_finite(&rhs, "tv: H* z")?;
-    let mut system = System {
-        h,
-        grad,
-        lambda: options.lambda as f32,
-        weights: vec![0.0; n],
-        scratch: Mutex::new((vec![0.0; h.range_len()], vec![0.0; 2 * n], vec![0.0; n])),
+    let mut system = step_system(h, grad, options.lambda as f32);
+    let mut cg_work = CgWork::new(n);
+    let cg_options = CgOptions {
+        max_iter: options.cg_iterations,
+        rel_tol: options.cg_tol,
     };
-    let mut pre = options.precondition.then(|| Circulant::new(grid, dw, dh));
     let mut u = u0;
     let mut g = vec![0.0f32; 2 * n];
     let mut previous = u.clone();
@@ -231,23 +221,22 @@ pub fn restore_tv(
     for outer in 0..options.max_outer {
         cancel.check()?;
         progress.update(outer as f64 / options.max_outer as f64, "tv");
-        let typical_w = irls_weights(&grad, &u, options.epsilon, &mut g, &mut system.weights);
-        if let Some(p) = pre.as_mut() {
+        let typical_w = irls_weights(grad, &u, options.epsilon, &mut g, system.b.weights_mut());
+        if let Some(p) = preconditioner.as_deref_mut() {
             p.set_weight(options.lambda * typical_w);
         }
-        let cg = super::cg::pcg(
+        let stage = format!("tv step {}", outer + 1);
+        let cg = pcg_with(
             &system,
-            pre.as_ref().map(|p| p as &dyn LinearOperator),
+            preconditioner.as_deref().map(|p| p as &dyn LinearOperator),
             &rhs,
             &mut u,
-            &super::cg::CgOptions {
-                max_iter: options.cg_iterations,
-                rel_tol: options.cg_tol,
-            },
-            &format!("tv step {}", outer + 1),
+            &cg_options,
+            &stage,
             cancel,
+            &mut cg_work,
         )?;
-        check_finite(&u, &format!("tv step {}", outer + 1))?;
+        check_finite(&u, &stage)?;
         solution.iterations = outer + 1;
         solution.inner_iterations += cg.iterations;
         solution.cg_residual = Some(cg.rel_residual);
@@ -272,7 +261,9 @@ pub fn restore_tv(
 mod tests {
     use super::*;
     use crate::accuracy::metrics::rmse;
-    use crate::operator::{dot_test, Boundary};
+    use crate::geometry::Affine;
+    use crate::motion::DwellPoint;
+    use crate::operator::{dot_test, Boundary, PixelPsf, SvConv};
     use crate::progress::NoProgress;
 
     fn box_grid(w: usize, h: usize, k: usize) -> PsfGrid {
@@ -287,26 +278,92 @@ mod tests {
         }
     }
 
+    /// A curved, rotating path of `n` equal dwell points on a `w` x `h` frame.
+    fn curved_path(w: usize, h: usize, n: usize) -> Vec<DwellPoint> {
+        let centre = [w as f64 / 2.0, h as f64 / 2.0];
+        (0..n)
+            .map(|i| {
+                let s = i as f64 / n as f64;
+                DwellPoint {
+                    weight: 1.0 / n as f64,
+                    transform: Affine::similarity_about(
+                        centre,
+                        0.06 * s,
+                        1.0,
+                        [4.0 * s + 0.5 * (6.0 * s).sin(), -1.5 * s * s],
+                    ),
+                }
+            })
+            .collect()
+    }
+
     #[test]
-    fn system_and_preconditioner_are_self_adjoint() {
-        let grid = box_grid(30, 20, 5);
-        let h = SvConv::new(&grid, Boundary::Enlarged);
-        let (dw, dh) = h.domain_size();
-        let n = dw * dh;
-        let system = System {
-            h: &h,
-            grad: Gradient {
-                width: dw,
-                height: dh,
-            },
-            lambda: 0.1,
-            weights: (0..n).map(|i| 1.0 + (i % 7) as f32).collect(),
-            scratch: Mutex::new((vec![0.0; 600], vec![0.0; 2 * n], vec![0.0; n])),
-        };
-        assert!(dot_test(&system, 1) < 1e-5);
-        let mut c = Circulant::new(&grid, dw, dh);
+    fn step_system_and_preconditioner_are_self_adjoint() {
+        // The composed system H* H + lambda D* W D passes the dot test on the PSF grid's
+        // operator and on every pixel's own PSF, on both boundaries, with uneven weights.
+        let (w, h) = (30, 20);
+        let grid = box_grid(w, h, 5);
+        let dwell = curved_path(w, h, 9);
+        for boundary in [Boundary::Enlarged, Boundary::Frame] {
+            let grid_op = SvConv::new(&grid, boundary);
+            let pixel_op = PixelPsf::new(&dwell, w, h, boundary);
+            let ops: [(&dyn LinearOperator, Domain); 2] = [
+                (&grid_op, *grid_op.domain()),
+                (&pixel_op, *pixel_op.domain()),
+            ];
+            for (i, (op, domain)) in ops.into_iter().enumerate() {
+                let grad = Gradient::on(&domain);
+                let mut system = step_system(op, &grad, 0.1);
+                system
+                    .b
+                    .weights_mut()
+                    .iter_mut()
+                    .enumerate()
+                    .for_each(|(j, v)| *v = 1.0 + (j % 7) as f32);
+                let err = dot_test(&system, 1 + i as u64);
+                assert!(err < 1e-5, "{boundary:?} operator {i}: {err}");
+            }
+        }
+        let op = SvConv::new(&grid, Boundary::Enlarged);
+        let mut c = MeanPsfCirculant::new(&grid, op.domain());
         c.set_weight(0.1);
         assert!(dot_test(&c, 2) < 1e-5);
+    }
+
+    #[test]
+    fn step_system_is_the_normal_operator_of_the_tv_step() {
+        // (H* H + lambda D* W D) x against its terms applied one by one.
+        let (w, h) = (24, 18);
+        let dwell = curved_path(w, h, 7);
+        let op = PixelPsf::new(&dwell, w, h, Boundary::Enlarged);
+        let grad = Gradient::on(op.domain());
+        let n = op.domain_len();
+        let weights: Vec<f32> = (0..n).map(|j| 0.5 + (j % 3) as f32).collect();
+        let mut system = step_system(&op, &grad, 0.2);
+        system.b.weights_mut().copy_from_slice(&weights);
+        let x: Vec<f32> = (0..n).map(|j| ((j * 37) % 11) as f32 / 11.0).collect();
+        let mut got = vec![0.0; n];
+        system.apply(&x, &mut got);
+        let mut hx = vec![0.0; op.range_len()];
+        op.apply(&x, &mut hx);
+        let mut expect = vec![0.0; n];
+        op.adjoint(&hx, &mut expect);
+        let mut g = vec![0.0; 2 * n];
+        grad.apply(&x, &mut g);
+        for (j, v) in g.iter_mut().enumerate() {
+            *v *= weights[j % n];
+        }
+        let mut dtg = vec![0.0; n];
+        grad.adjoint(&g, &mut dtg);
+        for (e, d) in expect.iter_mut().zip(&dtg) {
+            *e += 0.2 * d;
+        }
+        let worst = got
+            .iter()
+            .zip(&expect)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(worst < 1e-6, "{worst}");
     }
 
     /// A blocky `w` x `h` scene: TV's favourite known answer.
@@ -376,10 +433,11 @@ mod tests {
             };
             last = restore_tv(
                 &op,
-                &grid,
+                &Gradient::on(op.domain()),
                 &z,
                 op.extend(&z),
                 &o,
+                None,
                 &NoProgress,
                 &CancelFlag::new(),
             )
@@ -412,7 +470,8 @@ mod tests {
     #[test]
     fn piecewise_constant_scene_is_recovered() {
         // A blocky scene blurred by the model itself, without noise: TV with a small lambda
-        // must come close to it (known answer), far closer than the blurred frame.
+        // must come close to it (known answer), far closer than the blurred frame, with and
+        // without the circulant preconditioner.
         let (w, h_) = (48, 40);
         let grid = box_grid(w, h_, 5);
         let op = SvConv::new(&grid, Boundary::Frame);
@@ -426,17 +485,63 @@ mod tests {
             tol: 1e-4,
             ..TvOptions::default()
         };
+        let mut circulant = MeanPsfCirculant::new(&grid, op.domain());
+        let preconditioners: [Option<&mut dyn StepPreconditioner>; 2] =
+            [None, Some(&mut circulant)];
+        for (i, pre) in preconditioners.into_iter().enumerate() {
+            let sol = restore_tv(
+                &op,
+                &Gradient::on(op.domain()),
+                &z,
+                z.clone(),
+                &options,
+                pre,
+                &NoProgress,
+                &CancelFlag::new(),
+            )
+            .unwrap();
+            let (before, after) = (rmse(&z, &truth), rmse(&sol.u, &truth));
+            eprintln!("preconditioner {i}: blurred {before:.4}, TV {after:.4}");
+            assert!(after < 0.25 * before, "{i}: {before} -> {after}");
+        }
+    }
+
+    #[test]
+    fn every_pixels_own_psf_recovers_the_scene_on_the_enlarged_domain() {
+        // TV over PixelPsf: the blocky scene on the enlarged domain (light from the margin
+        // enters the frame), blurred by the operator itself; the frame comes back from the
+        // domain's crop, far closer than the blurred frame.
+        let (w, h_) = (48, 40);
+        let dwell = curved_path(w, h_, 9);
+        let op = PixelPsf::new(&dwell, w, h_, Boundary::Enlarged);
+        let domain = *op.domain();
+        let truth = domain.extend(&blocks(w, h_));
+        let mut z = vec![0.0; w * h_];
+        op.apply(&truth, &mut z);
+        let options = TvOptions {
+            lambda: 1e-4,
+            max_outer: 30,
+            cg_iterations: 30,
+            tol: 1e-4,
+            ..TvOptions::default()
+        };
         let sol = restore_tv(
             &op,
-            &grid,
+            &Gradient::on(&domain),
             &z,
-            z.clone(),
+            domain.extend(&z),
             &options,
+            None,
             &NoProgress,
             &CancelFlag::new(),
         )
         .unwrap();
-        let (before, after) = (rmse(&z, &truth), rmse(&sol.u, &truth));
+        let truth_frame = domain.crop(&truth);
+        let (before, after) = (
+            rmse(&z, &truth_frame),
+            rmse(&domain.crop(&sol.u), &truth_frame),
+        );
+        eprintln!("blurred {before:.4}, TV on every pixel's PSF {after:.4}");
         assert!(after < 0.25 * before, "{before} -> {after}");
     }
 }

@@ -15,7 +15,9 @@ use svdeblur::geometry::Affine;
 use svdeblur::io::formats;
 use svdeblur::io::image::{read_image, write_image, Image, ImageLimits, SampleDepth};
 use svdeblur::motion::Trajectory;
-use svdeblur::pipeline::{restore, Method, PsfStage, Restoration, RestoreOptions};
+use svdeblur::pipeline::{
+    restore, Method, PsfStage, Restoration, RestoreOptions, GRID_DWELL_TOLERANCE_PX,
+};
 use svdeblur::progress::{CancelFlag, NoProgress};
 use svdeblur::psf::PsfGrid;
 
@@ -26,7 +28,7 @@ fn stage_of(w: usize, h: usize, grid: usize, motion: impl Fn(f64) -> Affine) -> 
     let t: Vec<f64> = (0..=200).map(|j| j as f64 / 200.0).collect();
     let maps = t.iter().map(|&s| motion(s)).collect();
     let trajectory = Trajectory::from_transforms(t, maps);
-    let dwell = trajectory.dwell_points(w as f64, h as f64, 0.25);
+    let dwell = trajectory.dwell_points(w as f64, h as f64, GRID_DWELL_TOLERANCE_PX);
     let grid = PsfGrid::from_dwell(&dwell, w, h, grid, grid);
     PsfStage {
         trajectory,

@@ -157,3 +157,61 @@ fn rgb_progress_and_cancellation() {
         );
     }
 }
+
+#[test]
+fn tv_on_every_pixels_own_psf_lands_at_least_as_well_as_on_the_grid() {
+    // The same TV solver over two operators of one capture: the PSF grid's (Eq. 15) and every
+    // pixel's own PSF from the dwell points (Eq. 5, no interpolation between grid PSFs, the path
+    // merged to the operator's 1 px), each on its own enlarged domain, cropped by it. Judged on
+    // exact warp-and-integrate blur of a small frame whose PSFs vary strongly (heavy blur and
+    // rotation on 128 x 128: extents up to about 42 px).
+    use svdeblur::operator::pixel_psf::PIXEL_PSF_DWELL_TOLERANCE_PX;
+    use svdeblur::operator::{Gradient, LinearOperator, PixelPsf, SvConv};
+    use svdeblur::pipeline::lambda_from_noise;
+    use svdeblur::restore::tv::{restore_tv, TvOptions};
+    use svdeblur::restore::{full_scale, noise_sigma};
+
+    let s = scene(128, HEAVY, SIGMA, 1);
+    let z = &s.blurred.channels[0];
+    let (w, h) = (s.width, s.height);
+    let scale = full_scale(z);
+    let defaults = TvOptions::default();
+    let options = TvOptions {
+        lambda: lambda_from_noise(noise_sigma(z, w, h), scale),
+        epsilon: defaults.epsilon * scale,
+        ..defaults
+    };
+    let blurred = interior_rmse(&s, z);
+    let tv = |op: &dyn LinearOperator, domain: &svdeblur::operator::Domain| {
+        let sol = restore_tv(
+            op,
+            &Gradient::on(domain),
+            z,
+            domain.extend(z),
+            &options,
+            None,
+            &NoProgress,
+            &CancelFlag::new(),
+        )
+        .unwrap();
+        let frame = domain.crop(&sol.u);
+        assert!(frame.iter().all(|v| v.is_finite()));
+        interior_rmse(&s, &frame) / blurred
+    };
+    for (name, stage) in [("measured", &s.measured), ("reference", &s.reference)] {
+        let grid_op = SvConv::new(&stage.grid, Boundary::Enlarged);
+        let dwell = stage
+            .trajectory
+            .dwell_points(w as f64, h as f64, PIXEL_PSF_DWELL_TOLERANCE_PX);
+        let pixel_op = PixelPsf::new(&dwell, w, h, Boundary::Enlarged);
+        let on_grid = tv(&grid_op, grid_op.domain());
+        let on_pixels = tv(&pixel_op, pixel_op.domain());
+        eprintln!(
+            "{name} PSFs, max extent {:.1} px: TV interior RMSE ratio on the grid {on_grid:.4}, \
+             on every pixel's PSF {on_pixels:.4}",
+            stage.summary().max_extent_px
+        );
+        assert!(on_grid < 0.6, "{name}: {on_grid}");
+        assert!(on_pixels <= on_grid, "{name}: {on_pixels} vs {on_grid}");
+    }
+}
