@@ -351,7 +351,12 @@ fn run_psf(args: &PsfArgs) -> Result<()> {
         ),
     };
     let bar = BarProgress::new();
-    let stage = pipeline::compute_psf(&inputs, w, h, &options, &bar, &CancelFlag::new())?;
+    let stage = match &img {
+        Some(img) => {
+            pipeline::compute_psf_with_image(&inputs, img, &options, &bar, &CancelFlag::new())?
+        }
+        None => pipeline::compute_psf(&inputs, w, h, &options, &bar, &CancelFlag::new())?,
+    };
     let run = outputs::Run {
         measurements: &inputs,
         image: img.as_ref(),
@@ -384,6 +389,15 @@ fn run_psf(args: &PsfArgs) -> Result<()> {
         report.fits,
         report.interpolated
     );
+    for (id, b) in &report.background {
+        if let Some(f) = b.fraction {
+            eprintln!(
+                "PSD '{id}': background {:.1} % of the feature's light, compensated: {:?}",
+                100.0 * f,
+                b.method
+            );
+        }
+    }
     for w in &report.warnings {
         eprintln!("warning: {w}");
     }
@@ -396,8 +410,14 @@ fn run_simulate(args: &SimulateArgs) -> Result<()> {
         study.write(out)?;
         for r in &study.levels {
             eprintln!(
-                "background {:>4.1} %: rms error {:7.2} um, max {:7.2} um, scale {:.4} (formula {:.4})",
-                r.background_pct, r.rms_error_um, r.max_error_um, r.mean_scale, r.predicted_scale
+                "background {:>4.1} %: rms error {:7.2} um, max {:7.2} um, scale {:.4} (formula {:.4}); compensated from the sum: rms {:.2} um, max {:.2} um",
+                r.background_pct,
+                r.rms_error_um,
+                r.max_error_um,
+                r.mean_scale,
+                r.predicted_scale,
+                r.rms_error_compensated_um,
+                r.max_error_compensated_um
             );
         }
         return Ok(());
@@ -462,10 +482,9 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
     }
     let bar = BarProgress::new();
     let cancel = CancelFlag::new();
-    let stage = pipeline::compute_psf(
+    let stage = pipeline::compute_psf_with_image(
         &inputs,
-        img.width,
-        img.height,
+        &img,
         &resolved.psf,
         &SubProgress {
             parent: &bar,

@@ -1,6 +1,7 @@
 //! The interchange formats, one reader and one writer each:
 //! - PSD stream CSV: header `t`, then per PSD `<id>.x`, `<id>.y` (module volts) and optionally
-//!   `<id>.sum`, or raw electrode currents `<id>.i1` .. `<id>.i4` (converted by Eq. 1-2).
+//!   `<id>.sum`, or raw electrode currents `<id>.i1` .. `<id>.i4` (converted by Eq. 1-2); the
+//!   tiles of a PSD array as `<id>.<u>.<v>.x` etc., each with its sum.
 //! - Calibration JSON (see `sensor::calibration`).
 //! - Capture JSON: `{"exposure_start_s", "exposure_end_s", "window_tolerance_s"}` in the
 //!   stream's time base, checked against the stream by `sensor::window`; other fields are kept.
@@ -81,24 +82,26 @@ pub fn read_psd_csv<R: Read>(
         .map_err(|e| Error::input(source, "line 1", format!("cannot read the header: {e}")))?
         .clone();
     let mut t_col = None;
-    let mut psds: BTreeMap<String, PsdColumns> = BTreeMap::new();
-    let mut order: Vec<String> = Vec::new();
+    // Keyed by PSD id and tile (`<id>.<u>.<v>.<field>` for the tiles of an array).
+    let mut psds: BTreeMap<(String, Option<[usize; 2]>), PsdColumns> = BTreeMap::new();
+    let mut order: Vec<(String, Option<[usize; 2]>)> = Vec::new();
     for (i, name) in header.iter().enumerate() {
         if name == "t" {
             t_col = Some(i);
             continue;
         }
-        let Some((id, field)) = name.rsplit_once('.') else {
+        let Some((prefix, field)) = name.rsplit_once('.') else {
             return Err(Error::input(
                 source,
                 "line 1",
                 format!("column '{name}' is neither 't' nor '<psd id>.<field>'"),
             ));
         };
-        if !psds.contains_key(id) {
-            order.push(id.to_string());
+        let key = split_tile(prefix, calibration);
+        if !psds.contains_key(&key) {
+            order.push(key.clone());
         }
-        let cols = psds.entry(id.to_string()).or_default();
+        let cols = psds.entry(key).or_default();
         let slot = match field {
             "x" => &mut cols.x,
             "y" => &mut cols.y,
@@ -131,11 +134,12 @@ pub fn read_psd_csv<R: Read>(
             "no PSD columns (expected <id>.x and <id>.y)",
         ));
     }
-    let unknown: Vec<&str> = order
-        .iter()
-        .filter(|id| calibration.psd(id).is_none())
-        .map(String::as_str)
-        .collect();
+    let mut unknown: Vec<&str> = Vec::new();
+    for (id, _) in &order {
+        if calibration.psd(id).is_none() && !unknown.contains(&id.as_str()) {
+            unknown.push(id);
+        }
+    }
     if !unknown.is_empty() {
         let known: Vec<&str> = calibration.psds.iter().map(|p| p.id.as_str()).collect();
         return Err(Error::input(
@@ -144,6 +148,7 @@ pub fn read_psd_csv<R: Read>(
             format!("PSD ids {unknown:?} are not in the calibration (which has {known:?})"),
         ));
     }
+    check_array_columns(&order, &psds, calibration, source)?;
     enum Kind {
         Volts {
             x: usize,
@@ -157,8 +162,9 @@ pub fn read_psd_csv<R: Read>(
         },
     }
     let mut kinds = Vec::with_capacity(order.len());
-    for id in &order {
-        let c = &psds[id];
+    for key in &order {
+        let c = &psds[key];
+        let id = column_prefix(key);
         let has_currents = c.currents.iter().any(Option::is_some);
         let kind = match (c.x, c.y, has_currents) {
             (Some(x), Some(y), false) => Kind::Volts { x, y, sum: c.sum },
@@ -170,7 +176,7 @@ pub fn read_psd_csv<R: Read>(
                         format!("PSD '{id}': currents need all of {id}.i1 .. {id}.i4"),
                     ));
                 };
-                let cal = calibration.psd(id).expect("checked above");
+                let cal = calibration.psd(&key.0).expect("checked above");
                 Kind::Currents {
                     i: [i[0], i[1], i[2], i[3]],
                     half_l: cal.l_mm / 2.0,
@@ -207,8 +213,9 @@ pub fn read_psd_csv<R: Read>(
     let mut channels: Vec<PsdChannel> = order
         .iter()
         .zip(&kinds)
-        .map(|(id, k)| PsdChannel {
+        .map(|((id, tile), k)| PsdChannel {
             id: id.clone(),
+            tile: *tile,
             x: Vec::new(),
             y: Vec::new(),
             sum: match k {
@@ -303,16 +310,96 @@ pub fn read_psd_csv_file(path: &Path, calibration: &Calibration) -> Result<PsdSt
     read_psd_csv(std::io::BufReader::new(file), &name, calibration)
 }
 
+/// The PSD id and tile of a column prefix: `<id>` for a PSD, `<id>.<u>.<v>` for tile (u, v)
+/// of an array in the calibration (u, v from 1).
+fn split_tile(prefix: &str, calibration: &Calibration) -> (String, Option<[usize; 2]>) {
+    if calibration.psd(prefix).is_none() {
+        if let Some((rest, v)) = prefix.rsplit_once('.') {
+            if let Some((id, u)) = rest.rsplit_once('.') {
+                if let (Ok(u), Ok(v), Some(cal)) =
+                    (u.parse(), v.parse(), calibration.psd(id))
+                {
+                    if cal.is_array() {
+                        return (id.to_string(), Some([u, v]));
+                    }
+                }
+            }
+        }
+    }
+    (prefix.to_string(), None)
+}
+
+/// The column prefix of a PSD or tile.
+fn column_prefix((id, tile): &(String, Option<[usize; 2]>)) -> String {
+    match tile {
+        None => id.clone(),
+        Some([u, v]) => format!("{id}.{u}.{v}"),
+    }
+}
+
+/// An array's columns: every tile `<id>.<u>.<v>` of its `u x v` once, each with a sum (Eq. 21
+/// weights the tiles by their sums); no columns of the array without a tile.
+fn check_array_columns(
+    order: &[(String, Option<[usize; 2]>)],
+    psds: &BTreeMap<(String, Option<[usize; 2]>), PsdColumns>,
+    calibration: &Calibration,
+    source: &str,
+) -> Result<()> {
+    let err = |m: String| Err(Error::input(source, "line 1", m));
+    for cal in calibration.psds.iter().filter(|c| c.is_array()) {
+        let id = &cal.id;
+        let [nu, nv] = cal.tiles;
+        let mine: Vec<&Option<[usize; 2]>> = order
+            .iter()
+            .filter(|(i, _)| i == id)
+            .map(|(_, t)| t)
+            .collect();
+        if mine.is_empty() {
+            continue;
+        }
+        if mine.iter().any(|t| t.is_none()) {
+            return err(format!(
+                "PSD '{id}' is an array of {nu} x {nv} tiles: its columns are {id}.<u>.<v>.x, .y and .sum (or .i1..i4) per tile, u in 1..={nu}, v in 1..={nv}"
+            ));
+        }
+        for &[u, v] in mine.iter().copied().flatten() {
+            if !(1..=nu).contains(&u) || !(1..=nv).contains(&v) {
+                return err(format!(
+                    "columns '{id}.{u}.{v}.*': tile ({u}, {v}) is outside the {nu} x {nv} array '{id}'"
+                ));
+            }
+            let c = &psds[&(id.clone(), Some([u, v]))];
+            if c.sum.is_none() && c.currents.iter().all(Option::is_none) {
+                return err(format!(
+                    "tile '{id}.{u}.{v}' has no '{id}.{u}.{v}.sum' column: Eq. (21) weights each tile by its sum"
+                ));
+            }
+        }
+        let missing: Vec<String> = (1..=nv)
+            .flat_map(|v| (1..=nu).map(move |u| [u, v]))
+            .filter(|t| !mine.contains(&&Some(*t)))
+            .map(|[u, v]| format!("{id}.{u}.{v}"))
+            .collect();
+        if !missing.is_empty() {
+            return err(format!(
+                "array '{id}' ({nu} x {nv} tiles) has no columns for tiles {missing:?}"
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Writes a stream as voltage columns (`t`, `<id>.x`, `<id>.y`, `<id>.sum` where known).
 pub fn write_psd_csv<W: Write>(stream: &PsdStream, writer: W) -> Result<()> {
     let io_err = |e: std::io::Error| Error::io("writing PSD CSV", e);
     let mut w = std::io::BufWriter::new(writer);
     let mut header = vec!["t".to_string()];
     for ch in &stream.channels {
-        header.push(format!("{}.x", ch.id));
-        header.push(format!("{}.y", ch.id));
+        let prefix = column_prefix(&(ch.id.clone(), ch.tile));
+        header.push(format!("{prefix}.x"));
+        header.push(format!("{prefix}.y"));
         if ch.sum.is_some() {
-            header.push(format!("{}.sum", ch.id));
+            header.push(format!("{prefix}.sum"));
         }
     }
     writeln!(w, "{}", header.join(",")).map_err(io_err)?;

@@ -7,4 +7,4 @@ pub mod trajectory;
 
 pub use crate::geometry::Affine;
 pub use fit::{FitKind, MotionModel};
-pub use trajectory::{Composition, DwellPoint, MotionReport, Trajectory};
+pub use trajectory::{Composition, DwellPoint, MotionReport, SensorOptions, Trajectory};

@@ -2,6 +2,11 @@
 //! exposure start to its position at `t` (so `M(t_start) = I`, which registers the restored image
 //! to the scene at exposure start).
 //!
+//! The PSD positions come from the sensors' tracks (`sensor::readings`: PSD arrays aggregated
+//! by Eq. 21, background compensated by `sensor::background`), mapped to pixels by Eq. (A1)
+//! and, when the calibration has a radial distortion model, undistorted: `M(t)` is affine in
+//! undistorted coordinates, and the PSF rasteriser maps it back through the lens.
+//!
 //! Two compositions (section 4): `direct` fits every instant against the exposure-start PSD
 //! positions and does not accumulate drift; `recursive` is the paper's, fitting consecutive
 //! samples and composing the step transforms. Instants no PSD can fit are interpolated.
@@ -14,8 +19,9 @@ use serde::{Deserialize, Serialize};
 
 use super::fit::{fit_instant, FitKind, MotionModel};
 use crate::geometry::Affine;
+use crate::sensor::background::{self, BackgroundMode, FrameView};
 use crate::sensor::stream::ValidityReport;
-use crate::sensor::{Calibration, PsdStream};
+use crate::sensor::{Calibration, PsdBackground, PsdStream, RadialDistortion, Readings};
 use crate::{Error, Result};
 
 /// How per-instant transforms are obtained from the PSD positions.
@@ -38,6 +44,8 @@ pub struct MotionReport {
     pub window_s: [f64; 2],
     pub instants: usize,
     pub validity: ValidityReport,
+    /// PSD id -> the background light estimated on it and how it was compensated.
+    pub background: BTreeMap<String, PsdBackground>,
     /// Instants fitted with each model (fallbacks show as the simpler kinds).
     pub fits: BTreeMap<FitKind, usize>,
     /// Instants where the affine layout was too ill-conditioned and a two-point model was used.
@@ -50,12 +58,25 @@ pub struct MotionReport {
     pub warnings: Vec<String>,
 }
 
-/// The motion of one exposure: times (window start first) and `M(t)` at each.
+/// The motion of one exposure: times (window start first) and `M(t)` at each, in undistorted
+/// coordinates when `distortion` is given (a pixel `p` of the image then moves to
+/// `D(M(t)(U(p)))`).
 #[derive(Debug, Clone)]
 pub struct Trajectory {
     pub t: Vec<f64>,
     pub transforms: Vec<Affine>,
     pub report: MotionReport,
+    /// The lens's radial distortion the maps are seen through.
+    pub distortion: Option<RadialDistortion>,
+}
+
+/// What the motion estimate takes from the sensors beyond the stream and the calibration.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SensorOptions<'a> {
+    /// Background compensation (`sensor::background`).
+    pub background: BackgroundMode,
+    /// The blurred frame, for background measured in the image.
+    pub frame: Option<FrameView<'a>>,
 }
 
 /// One point of the compressed path: a share of the exposure (weights sum to 1) spent at the
@@ -74,12 +95,11 @@ struct Instants {
 }
 
 fn window_instants(
-    stream: &PsdStream,
+    readings: &Readings,
     calibration: &Calibration,
     window: [f64; 2],
-    valid: &[Vec<bool>],
 ) -> Instants {
-    let t = &stream.t;
+    let t = &readings.t;
     let [t0, t1] = window;
     // Samples strictly inside, plus the window ends interpolated between their neighbours.
     let first_inside = t.partition_point(|&s| s <= t0);
@@ -87,38 +107,38 @@ fn window_instants(
     let mut times = vec![t0];
     times.extend_from_slice(&t[first_inside..last_inside]);
     times.push(t1);
-    let at = |c: usize, tq: f64| -> Option<[f64; 2]> {
-        let ch = &stream.channels[c];
-        let cal = calibration
-            .psd(&ch.id)
-            .expect("channels match the calibration");
-        let hi = t.partition_point(|&s| s < tq).min(t.len() - 1);
-        if t[hi] == tq {
-            return valid[c][hi].then(|| cal.to_px(ch.x[hi], ch.y[hi]));
-        }
-        let lo = hi.checked_sub(1)?;
-        if !(valid[c][lo] && valid[c][hi]) {
-            return None;
-        }
-        let w = (tq - t[lo]) / (t[hi] - t[lo]);
-        let vx = ch.x[lo] + w * (ch.x[hi] - ch.x[lo]);
-        let vy = ch.y[lo] + w * (ch.y[hi] - ch.y[lo]);
-        Some(cal.to_px(vx, vy))
-    };
-    let pos = (0..stream.channels.len())
-        .map(|c| {
+    let lens = calibration.distortion;
+    let pos = readings
+        .tracks
+        .iter()
+        .map(|track| {
+            let cal = calibration
+                .psd(&track.id)
+                .expect("tracks match the calibration");
+            let to_px = |vx: f64, vy: f64| {
+                let p = cal.to_px(vx, vy);
+                lens.map_or(p, |d| d.undistort(p))
+            };
+            let at = |tq: f64| -> Option<[f64; 2]> {
+                let hi = t.partition_point(|&s| s < tq).min(t.len() - 1);
+                if t[hi] == tq {
+                    return track.valid[hi].then(|| to_px(track.x[hi], track.y[hi]));
+                }
+                let lo = hi.checked_sub(1)?;
+                if !(track.valid[lo] && track.valid[hi]) {
+                    return None;
+                }
+                let w = (tq - t[lo]) / (t[hi] - t[lo]);
+                let vx = track.x[lo] + w * (track.x[hi] - track.x[lo]);
+                let vy = track.y[lo] + w * (track.y[hi] - track.y[lo]);
+                Some(to_px(vx, vy))
+            };
             let mut col = Vec::with_capacity(times.len());
-            col.push(at(c, t0));
+            col.push(at(t0));
             for j in first_inside..last_inside {
-                col.push(valid[c][j].then(|| {
-                    let ch = &stream.channels[c];
-                    calibration
-                        .psd(&ch.id)
-                        .expect("checked")
-                        .to_px(ch.x[j], ch.y[j])
-                }));
+                col.push(track.valid[j].then(|| to_px(track.x[j], track.y[j])));
             }
-            col.push(at(c, t1));
+            col.push(at(t1));
             col
         })
         .collect();
@@ -126,13 +146,34 @@ fn window_instants(
 }
 
 impl Trajectory {
-    /// Estimates `M(t)` over `window` (default: the whole stream).
+    /// Estimates `M(t)` over `window` (default: the whole stream), with the default
+    /// [`SensorOptions`] (background compensation `auto`, no image).
     pub fn from_stream(
         stream: &PsdStream,
         calibration: &Calibration,
         window: Option<[f64; 2]>,
         model: MotionModel,
         composition: Composition,
+    ) -> Result<Self> {
+        Self::from_sensors(
+            stream,
+            calibration,
+            window,
+            model,
+            composition,
+            SensorOptions::default(),
+        )
+    }
+
+    /// Estimates `M(t)` over `window` (default: the whole stream) from the sensors' tracks:
+    /// arrays aggregated, background compensated as `sensors` says, positions undistorted.
+    pub fn from_sensors(
+        stream: &PsdStream,
+        calibration: &Calibration,
+        window: Option<[f64; 2]>,
+        model: MotionModel,
+        composition: Composition,
+        sensors: SensorOptions<'_>,
     ) -> Result<Self> {
         if stream.len() < 2 {
             return Err(Error::Motion(
@@ -154,18 +195,27 @@ impl Trajectory {
             }
             None => [stream.t[0], stream.t[stream.len() - 1]],
         };
-        let validity = stream.validity(calibration);
-        let mut inst = window_instants(stream, calibration, window, &validity.valid);
+        let mut readings = Readings::aggregate(stream, calibration);
+        let background = background::compensate(
+            &mut readings,
+            calibration,
+            window,
+            sensors.background,
+            sensors.frame,
+        )?;
+        let mut inst = window_instants(&readings, calibration, window);
         let n = inst.t.len();
         let mut report = MotionReport {
             model: Some(model),
             composition: Some(composition),
             window_s: window,
             instants: n,
-            validity: validity.report,
+            validity: readings.validity.clone(),
+            background,
+            warnings: readings.warnings.clone(),
             ..Default::default()
         };
-        let ids: Vec<&str> = stream.channels.iter().map(|c| c.id.as_str()).collect();
+        let ids: Vec<&str> = readings.tracks.iter().map(|c| c.id.as_str()).collect();
         let frame = (
             calibration.image.width as f64,
             calibration.image.height as f64,
@@ -189,6 +239,7 @@ impl Trajectory {
             t: inst.t,
             transforms,
             report,
+            distortion: calibration.distortion,
         })
     }
 
@@ -203,6 +254,7 @@ impl Trajectory {
             t,
             transforms,
             report,
+            distortion: None,
         }
     }
 

@@ -15,6 +15,7 @@ use crate::io::image::SampleDepth;
 use crate::motion::{Composition, MotionModel};
 use crate::operator::Boundary;
 use crate::presets::{Preset, Quality};
+use crate::sensor::BackgroundMode;
 
 /// Largest PSF grid per side anyone may ask for (a grid of G x G kernels is held in memory).
 pub const MAX_GRID: usize = 64;
@@ -50,6 +51,13 @@ pub struct PsfChoices {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(inline, default = Composition::default)]
     pub composition: Option<Composition>,
+    /// Background light on the PSDs: compensated from the sum (the calibration's
+    /// feature_sum_v), from the image around each PSD (active_area_px; needs the image), auto
+    /// (whichever the calibration allows) or none; default auto.
+    #[arg(long, value_enum)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(inline, default = BackgroundMode::default)]
+    pub background: Option<BackgroundMode>,
 }
 
 /// How a restoration runs (`restore` flags, the restoration processes' inputs). Absent choices
@@ -196,6 +204,7 @@ impl Choices {
                 grid,
                 model: psf.model.unwrap_or(psf_defaults.model),
                 composition: psf.composition.unwrap_or(psf_defaults.composition),
+                background: psf.background.unwrap_or(psf_defaults.background),
             },
             restore: RestoreOptions {
                 method: preset.map(|p| p.method).or(self.method).unwrap_or_default(),
@@ -237,7 +246,7 @@ macro_rules! value_enum_schemas {
     )*};
 }
 
-value_enum_schemas!(MotionModel, Composition, Boundary, SampleDepth);
+value_enum_schemas!(MotionModel, Composition, BackgroundMode, Boundary, SampleDepth);
 
 #[cfg(test)]
 mod tests {
@@ -267,6 +276,7 @@ mod tests {
         for (serde, clap) in [
             names::<MotionModel>(),
             names::<Composition>(),
+            names::<BackgroundMode>(),
             names::<Boundary>(),
             names::<SampleDepth>(),
             names::<Method>(),

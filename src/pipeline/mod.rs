@@ -13,7 +13,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::io::formats::Capture;
 use crate::io::image::Image;
-use crate::motion::{Composition, DwellPoint, MotionModel, MotionReport, Trajectory};
+use crate::motion::{
+    Composition, DwellPoint, MotionModel, MotionReport, SensorOptions, Trajectory,
+};
 use crate::operator::pixel_psf::PIXEL_PSF_DWELL_TOLERANCE_PX;
 use crate::operator::{Boundary, Domain, Gradient, LinearOperator, PixelPsf, SvConv};
 use crate::progress::{CancelFlag, Progress, SubProgress};
@@ -21,6 +23,7 @@ use crate::psf::grid::GridSummary;
 use crate::psf::PsfGrid;
 use crate::restore::tv::{self, MeanPsfCirculant, StepPreconditioner, TvOptions};
 use crate::restore::{self, lucy, Solution};
+use crate::sensor::background::{BackgroundMode, FrameView};
 use crate::sensor::{Calibration, PsdStream};
 use crate::{Error, Result};
 
@@ -37,6 +40,9 @@ pub struct PsfOptions {
     pub grid: usize,
     pub model: MotionModel,
     pub composition: Composition,
+    /// Background compensation of the PSD readings (`sensor::background`).
+    #[serde(default)]
+    pub background: BackgroundMode,
 }
 
 impl Default for PsfOptions {
@@ -45,6 +51,7 @@ impl Default for PsfOptions {
             grid: DEFAULT_GRID,
             model: MotionModel::Affine,
             composition: Composition::Direct,
+            background: BackgroundMode::Auto,
         }
     }
 }
@@ -112,11 +119,55 @@ impl PsfStage {
 }
 
 /// Motion and PSF grid for a `width` x `height` frame (section 4 and 6). The frame must match the
-/// calibration's image size.
+/// calibration's image size. Without the image, background can be compensated from the sum only
+/// (see [`compute_psf_with_image`]).
 pub fn compute_psf(
     inputs: &Measurements,
     width: usize,
     height: usize,
+    options: &PsfOptions,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<PsfStage> {
+    psf_stage(inputs, width, height, None, options, progress, cancel)
+}
+
+/// [`compute_psf`] for the blurred `image` of the capture, which also serves background
+/// measured in the image around the PSDs (`background` `image`, or `auto` without a
+/// feature-only sum in the calibration).
+pub fn compute_psf_with_image(
+    inputs: &Measurements,
+    image: &crate::io::image::Image,
+    options: &PsfOptions,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<PsfStage> {
+    let wants_image = match options.background {
+        BackgroundMode::Image => true,
+        BackgroundMode::Auto => inputs
+            .calibration
+            .psds
+            .iter()
+            .any(|p| p.feature_sum_v.is_none() && p.active_area_px.is_some()),
+        BackgroundMode::Sum | BackgroundMode::None => false,
+    };
+    let luma = wants_image.then(|| image.luminance());
+    psf_stage(
+        inputs,
+        image.width,
+        image.height,
+        luma.as_deref(),
+        options,
+        progress,
+        cancel,
+    )
+}
+
+fn psf_stage(
+    inputs: &Measurements,
+    width: usize,
+    height: usize,
+    luma: Option<&[f32]>,
     options: &PsfOptions,
     progress: &dyn Progress,
     cancel: &CancelFlag,
@@ -145,12 +196,20 @@ pub fn compute_psf(
         inputs
             .capture
             .exposure_window(&inputs.stream, inputs.window_tolerance_s, "capture")?;
-    let mut trajectory = Trajectory::from_stream(
+    let mut trajectory = Trajectory::from_sensors(
         &inputs.stream,
         &inputs.calibration,
         Some(window.window),
         options.model,
         options.composition,
+        SensorOptions {
+            background: options.background,
+            frame: luma.map(|luma| FrameView {
+                luma,
+                width,
+                height,
+            }),
+        },
     )?;
     // What the inputs said that was clamped or not used comes first: every report that carries
     // the motion report's warnings (report.json, psf_grid.json, the job provenance) names it.
@@ -162,7 +221,14 @@ pub fn compute_psf(
     cancel.check()?;
     progress.update(0.5, "psf");
     let dwell = trajectory.dwell_points(width as f64, height as f64, GRID_DWELL_TOLERANCE_PX);
-    let grid = PsfGrid::from_dwell(&dwell, width, height, options.grid, options.grid);
+    let grid = PsfGrid::from_dwell_through(
+        &dwell,
+        trajectory.distortion.as_ref(),
+        width,
+        height,
+        options.grid,
+        options.grid,
+    );
     progress.update(1.0, "psf");
     Ok(PsfStage {
         trajectory,
@@ -300,7 +366,7 @@ pub fn restore(
     cancel: &CancelFlag,
 ) -> Result<Restoration> {
     let (kind, solver) = dispatch(options);
-    validate(image, &stage.grid, options, solver)?;
+    validate(image, stage, options, solver)?;
     let mut timings = vec![StageTiming {
         stage: "psf".into(),
         seconds: stage.seconds,
@@ -383,8 +449,15 @@ fn dispatch(options: &RestoreOptions) -> (ModelKind, Solver) {
 }
 
 /// Refuses what no solver can use, before any work: an image that does not match the PSFs, a
-/// channel of the wrong length, a non-finite sample, a TV weight that is not finite and >= 0.
-fn validate(image: &Image, grid: &PsfGrid, options: &RestoreOptions, solver: Solver) -> Result<()> {
+/// channel of the wrong length, a non-finite sample, a TV weight that is not finite and >= 0,
+/// lr-pixel on a calibration with radial distortion.
+fn validate(
+    image: &Image,
+    stage: &PsfStage,
+    options: &RestoreOptions,
+    solver: Solver,
+) -> Result<()> {
+    let grid = &stage.grid;
     let (w, h) = (image.width, image.height);
     if (grid.width, grid.height) != (w, h) {
         return Err(Error::input(
@@ -414,6 +487,13 @@ fn validate(image: &Image, grid: &PsfGrid, options: &RestoreOptions, solver: Sol
     }
     if solver == Solver::Tv && options.lambda.is_some_and(|l| !(l.is_finite() && l >= 0.0)) {
         return Err(Error::input("options", "lambda", "must be finite and >= 0"));
+    }
+    if options.method == Method::LrPixel && stage.trajectory.distortion.is_some() {
+        return Err(Error::input(
+            "options",
+            "method",
+            "lr-pixel builds every pixel's PSF from the affine maps without the calibration's radial distortion; use tv or lr, whose PSF grid is mapped through it",
+        ));
     }
     Ok(())
 }

@@ -5,8 +5,9 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::raster::{kernel_radius, rasterize};
+use super::raster::{kernel_radius_through, rasterize_through};
 use crate::motion::DwellPoint;
+use crate::sensor::RadialDistortion;
 
 /// Kernels at grid points; all share one odd size `k` (zero displacement at `k/2`).
 #[derive(Debug, Clone, PartialEq)]
@@ -63,16 +64,29 @@ impl PsfGrid {
         gx: usize,
         gy: usize,
     ) -> Self {
+        Self::from_dwell_through(dwell, None, width, height, gx, gy)
+    }
+
+    /// [`Self::from_dwell`] through `lens`: each grid point's PSF is its path
+    /// `D(M(t)(U(p))) - p` (`raster::rasterize_through`).
+    pub fn from_dwell_through(
+        dwell: &[DwellPoint],
+        lens: Option<&RadialDistortion>,
+        width: usize,
+        height: usize,
+        gx: usize,
+        gy: usize,
+    ) -> Self {
         let grid_x = grid_positions(gx.clamp(1, width.max(1)), width);
         let grid_y = grid_positions(gy.clamp(1, height.max(1)), height);
-        let k = 2 * kernel_radius(dwell, width as f64, height as f64) + 1;
+        let k = 2 * kernel_radius_through(dwell, lens, width as f64, height as f64) + 1;
         let mut kernels = vec![0.0f32; grid_x.len() * grid_y.len() * k * k];
         let nx = grid_x.len();
         kernels
             .par_chunks_mut(k * k)
             .enumerate()
             .for_each(|(i, out)| {
-                rasterize(dwell, [grid_x[i % nx], grid_y[i / nx]], k, out);
+                rasterize_through(dwell, lens, [grid_x[i % nx], grid_y[i / nx]], k, out);
             });
         PsfGrid {
             width,

@@ -6,4 +6,4 @@ pub mod overlay;
 pub mod raster;
 
 pub use grid::PsfGrid;
-pub use raster::{kernel_radius, rasterize};
+pub use raster::{kernel_radius, kernel_radius_through, rasterize, rasterize_through};

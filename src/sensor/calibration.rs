@@ -3,12 +3,17 @@
 //! readings of an LED imaged at known pixel positions.
 //!
 //! The serde types here are the calibration JSON interchange format; `io::formats` reads and
-//! writes files of it. Fields this program does not use (at the top level and per PSD) are kept
-//! in `extra`, written back out by [`Calibration::to_record`] and named in the warnings.
+//! writes files of it. Beside Eq. (A1) a PSD may record what background compensation needs
+//! (`feature_sum_v`, the sum output with the tracking feature alone; `active_area_px`, its
+//! footprint on the image), and whether it is an array of `tiles` (Eq. 21); the calibration
+//! may carry a radial distortion model of the lens (`distortion`, see `sensor::distortion`).
+//! Fields this program does not use (at the top level and per PSD) are kept in `extra`,
+//! written back out by [`Calibration::to_record`] and named in the warnings.
 
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
+use super::distortion::RadialDistortion;
 use crate::geometry::pointfit::fit_similarity;
 use crate::{Error, Result};
 
@@ -45,13 +50,24 @@ pub struct PsdRecord {
     pub sum_valid_v: Option<[f64; 2]>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub range_v: Option<f64>,
+    /// Sum output with the tracking feature alone on the sensor (room dark), volts: the
+    /// reference background compensation compares the capture's sum with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub feature_sum_v: Option<f64>,
+    /// Side of the square active area (of one tile, for an array) in image pixels: the
+    /// footprint around which background is measured in the image.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub active_area_px: Option<f64>,
+    /// An array of `[u, v]` tiles (u along the sensor's x axis), aggregated by Eq. (21).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tiles: Option<[usize; 2]>,
     /// Fields this program does not use, as they were given.
     #[serde(flatten)]
     pub extra: Map<String, Value>,
 }
 
 /// The fields of a PSD entry this program reads.
-pub const PSD_FIELDS: [&str; 8] = [
+pub const PSD_FIELDS: [&str; 11] = [
     "id",
     "pairs",
     "scale_px_per_v",
@@ -60,6 +76,9 @@ pub const PSD_FIELDS: [&str; 8] = [
     "L_mm",
     "sum_valid_v",
     "range_v",
+    "feature_sum_v",
+    "active_area_px",
+    "tiles",
 ];
 
 /// The calibration JSON document.
@@ -67,13 +86,16 @@ pub const PSD_FIELDS: [&str; 8] = [
 pub struct CalibrationRecord {
     pub image: ImageSize,
     pub psds: Vec<PsdRecord>,
+    /// Radial lens distortion measured in advance (absent: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distortion: Option<RadialDistortion>,
     /// Fields this program does not use, as they were given.
     #[serde(flatten)]
     pub extra: Map<String, Value>,
 }
 
 /// The top-level fields of the calibration this program reads.
-pub const CALIBRATION_FIELDS: [&str; 2] = ["image", "psds"];
+pub const CALIBRATION_FIELDS: [&str; 3] = ["image", "psds", "distortion"];
 
 /// Default valid interval of the sum output (prototype: 1-6 V valid of 0-6 V).
 pub const DEFAULT_SUM_VALID_V: [f64; 2] = [1.0, 6.0];
@@ -81,6 +103,8 @@ pub const DEFAULT_SUM_VALID_V: [f64; 2] = [1.0, 6.0];
 pub const DEFAULT_RANGE_V: f64 = 10.0;
 /// Default electrode spacing (prototype: 4 mm x 4 mm active area).
 pub const DEFAULT_L_MM: f64 = 4.0;
+/// Most tiles one PSD array may have.
+pub const MAX_TILES: usize = 256;
 
 /// A PSD's derived calibration.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -96,6 +120,12 @@ pub struct PsdCalibration {
     pub range_v: f64,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub pairs: Vec<CalibrationPair>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub feature_sum_v: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub active_area_px: Option<f64>,
+    /// `[u, v]` tiles; `[1, 1]` for a single PSD.
+    pub tiles: [usize; 2],
     /// The record's fields this program does not use.
     #[serde(flatten)]
     pub extra: Map<String, Value>,
@@ -112,6 +142,21 @@ impl PsdCalibration {
         ]
     }
 
+    /// Whether this PSD is an array of more than one tile.
+    pub fn is_array(&self) -> bool {
+        self.tiles != [1, 1]
+    }
+
+    /// Half-range of the position (volts from the centre to the outer edge) along x and y: the
+    /// module's range for a single PSD, `tiles x range_v` for an array (each tile's output spans
+    /// `2 range_v` over its side, so Eq. 21's tile offset `L` is `2 range_v` in volts).
+    pub fn half_range_v(&self) -> [f64; 2] {
+        [
+            self.tiles[0] as f64 * self.range_v,
+            self.tiles[1] as f64 * self.range_v,
+        ]
+    }
+
     /// Inverse of [`Self::to_px`]: the voltage a PSD reads for a spot at pixel `p`.
     pub fn to_volts(&self, p: [f64; 2]) -> [f64; 2] {
         let (s, c) = self.theta_rad.sin_cos();
@@ -121,11 +166,13 @@ impl PsdCalibration {
     }
 }
 
-/// The rig's calibration: frame size and one entry per PSD.
+/// The rig's calibration: frame size, one entry per PSD, and the lens's radial distortion.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Calibration {
     pub image: ImageSize,
     pub psds: Vec<PsdCalibration>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub distortion: Option<RadialDistortion>,
     /// The record's top-level fields this program does not use.
     #[serde(flatten)]
     pub extra: Map<String, Value>,
@@ -161,9 +208,18 @@ impl Calibration {
             }
             psds.push(derive_psd(p)?);
         }
+        if let Some(d) = &record.distortion {
+            d.check(
+                record.image.width as f64,
+                record.image.height as f64,
+                "calibration",
+                "distortion",
+            )?;
+        }
         Ok(Calibration {
             image: record.image,
             psds,
+            distortion: record.distortion,
             extra: record.extra.clone(),
         })
     }
@@ -184,9 +240,13 @@ impl Calibration {
                     l_mm: Some(p.l_mm),
                     sum_valid_v: Some(p.sum_valid_v),
                     range_v: Some(p.range_v),
+                    feature_sum_v: p.feature_sum_v,
+                    active_area_px: p.active_area_px,
+                    tiles: p.is_array().then_some(p.tiles),
                     extra: p.extra.clone(),
                 })
                 .collect(),
+            distortion: self.distortion,
             extra: self.extra.clone(),
         }
     }
@@ -244,6 +304,28 @@ fn derive_psd(p: &PsdRecord) -> Result<PsdCalibration> {
             format!("L_mm must be positive and finite, got {l_mm}"),
         ));
     }
+    for (field, v) in [
+        ("feature_sum_v", p.feature_sum_v),
+        ("active_area_px", p.active_area_px),
+    ] {
+        if let Some(v) = v {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(calib_err(
+                    id,
+                    format!("{field} must be positive and finite, got {v}"),
+                ));
+            }
+        }
+    }
+    let tiles = p.tiles.unwrap_or([1, 1]);
+    if tiles[0] == 0 || tiles[1] == 0 || tiles[0].saturating_mul(tiles[1]) > MAX_TILES {
+        return Err(calib_err(
+            id,
+            format!(
+                "tiles must be [u, v] with at least one tile each way and at most {MAX_TILES} in all, got {tiles:?}"
+            ),
+        ));
+    }
     let direct = match (p.scale_px_per_v, p.theta_rad, p.center_px) {
         (Some(s), Some(t), Some(c)) => {
             if !(s.is_finite() && s > 0.0 && t.is_finite() && c.iter().all(|v| v.is_finite())) {
@@ -298,6 +380,9 @@ fn derive_psd(p: &PsdRecord) -> Result<PsdCalibration> {
         sum_valid_v,
         range_v,
         pairs: p.pairs.clone(),
+        feature_sum_v: p.feature_sum_v,
+        active_area_px: p.active_area_px,
+        tiles,
         extra: p.extra.clone(),
     })
 }
@@ -356,6 +441,7 @@ mod tests {
                 pairs,
                 ..Default::default()
             }],
+            distortion: None,
             extra: Map::new(),
         }
     }
@@ -371,6 +457,9 @@ mod tests {
             sum_valid_v: DEFAULT_SUM_VALID_V,
             range_v: 10.0,
             pairs: vec![],
+            feature_sum_v: None,
+            active_area_px: None,
+            tiles: [1, 1],
             extra: Map::new(),
         };
         let v1 = [-3.0, 1.5];

@@ -27,6 +27,12 @@ pub enum InvalidReason {
     NearEdge,
     /// A value computed from the sample is NaN or infinite (e.g. zero electrode currents).
     NonFinite,
+    /// A tile of a PSD array is beyond its sum range or pinned at its position range while
+    /// carrying light: its share of Eq. (21) cannot be trusted.
+    TileSaturated,
+    /// With the background estimated and removed, the feature's own share of the sum is below
+    /// the valid range: the feature has left the sensor though the background keeps the sum up.
+    FeatureLost,
 }
 
 /// Fraction of the position range next to each edge in which readings are rejected.

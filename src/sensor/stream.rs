@@ -1,18 +1,22 @@
-//! A PSD sample stream: timestamps and, per PSD, position voltages (and optionally the sum
-//! output), with the validity of every sample. Raw electrode currents are converted to module
-//! voltages when the stream is read (`io::formats`), so everything downstream sees volts.
+//! A PSD sample stream: timestamps and, per PSD (per tile for a PSD array), position voltages
+//! (and optionally the sum output), with the validity of every sample. Raw electrode currents
+//! are converted to module voltages when the stream is read (`io::formats`), so everything
+//! downstream sees volts; `readings` turns the channels into one track per sensor.
 
 use std::collections::BTreeMap;
 
 use serde::Serialize;
 
 use super::calibration::Calibration;
-use super::psd::{classify, InvalidReason};
+use super::psd::InvalidReason;
+use super::readings::Readings;
 
-/// One PSD's samples, aligned with [`PsdStream::t`].
+/// One PSD's samples (or one tile's, for a PSD array), aligned with [`PsdStream::t`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct PsdChannel {
     pub id: String,
+    /// The tile `[u, v]` (from 1) of array `id`; `None` for a single PSD.
+    pub tile: Option<[usize; 2]>,
     pub x: Vec<f64>,
     pub y: Vec<f64>,
     pub sum: Option<Vec<f64>>,
@@ -25,10 +29,12 @@ pub struct PsdStream {
     pub channels: Vec<PsdChannel>,
 }
 
-/// Per-sample validity of every channel, and counts of each rejection reason.
+
+/// Per-sample validity of every sensor (in the order of [`Readings::aggregate`]), and counts of
+/// each rejection reason.
 #[derive(Debug, Clone)]
 pub struct Validity {
-    /// `valid[c][j]`: sample `j` of channel `c` is usable.
+    /// `valid[c][j]`: sample `j` of sensor `c` is usable.
     pub valid: Vec<Vec<bool>>,
     pub report: ValidityReport,
 }
@@ -58,35 +64,13 @@ impl PsdStream {
         self.t.is_empty()
     }
 
-    /// Classifies every sample with its PSD's calibration limits (section 2). Channels whose id is
-    /// not in the calibration are rejected by the reader, so every channel has limits here.
+    /// Classifies every sample with its PSD's calibration limits (section 2; arrays by Eq. 21's
+    /// rules, see [`Readings::aggregate`]).
     pub fn validity(&self, calibration: &Calibration) -> Validity {
-        let mut report = ValidityReport {
-            samples: self.len(),
-            ..Default::default()
-        };
-        let valid = self
-            .channels
-            .iter()
-            .map(|ch| {
-                let cal = calibration
-                    .psd(&ch.id)
-                    .expect("stream channels are checked against the calibration when read");
-                let counts = report.invalid.entry(ch.id.clone()).or_default();
-                (0..self.len())
-                    .map(|j| {
-                        let sum = ch.sum.as_ref().map(|s| s[j]);
-                        match classify(ch.x[j], ch.y[j], sum, cal.range_v, cal.sum_valid_v) {
-                            None => true,
-                            Some(reason) => {
-                                *counts.entry(reason).or_default() += 1;
-                                false
-                            }
-                        }
-                    })
-                    .collect()
-            })
-            .collect();
-        Validity { valid, report }
+        let r = Readings::aggregate(self, calibration);
+        Validity {
+            valid: r.tracks.into_iter().map(|t| t.valid).collect(),
+            report: r.validity,
+        }
     }
 }

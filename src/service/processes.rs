@@ -464,12 +464,13 @@ mod tests {
         let job = parse(
             ProcessId::RestoreTv,
             json!({"capture": "c", "grid": 7, "model": "rigid", "composition": "recursive",
-                   "iterations": 3, "lambda": 0.01, "boundary": "frame", "tile": 4,
+                   "background": "sum", "iterations": 3, "lambda": 0.01, "boundary": "frame", "tile": 4,
                    "precondition": true, "depth": "f32"}),
         )
         .unwrap();
         let restore = job.restore.unwrap();
         assert_eq!(job.psf.grid, 7);
+        assert_eq!(job.psf.background, Some(crate::sensor::BackgroundMode::Sum));
         assert_eq!(restore.iterations, Some(3));
         assert_eq!(restore.boundary, crate::operator::Boundary::Frame);
         assert!(restore.precondition);
@@ -576,7 +577,7 @@ mod tests {
         let psf = description(ProcessId::Psf);
         let inputs = psf["inputs"].as_object().unwrap();
         let names: Vec<&str> = inputs.keys().map(String::as_str).collect();
-        assert_eq!(names, ["capture", "composition", "grid", "model"]);
+        assert_eq!(names, ["background", "capture", "composition", "grid", "model"]);
         assert_eq!(inputs["capture"]["minOccurs"], 1);
         assert_eq!(inputs["grid"]["minOccurs"], 0);
         assert_eq!(inputs["grid"]["schema"]["type"], "integer");

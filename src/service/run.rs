@@ -160,10 +160,9 @@ pub fn dispatch(
     } else {
         0.9
     };
-    let stage = pipeline::compute_psf(
+    let stage = pipeline::compute_psf_with_image(
         measurements,
-        image.width,
-        image.height,
+        image,
         &inputs.psf,
         &SubProgress {
             parent: progress,

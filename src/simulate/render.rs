@@ -5,7 +5,7 @@
 use rayon::prelude::*;
 
 use crate::geometry::Affine;
-use crate::sensor::{Calibration, PsdChannel, PsdStream};
+use crate::sensor::{Calibration, PsdChannel, PsdStream, RadialDistortion};
 
 /// A scene larger than the frame: `data` is `width x height`, and frame pixel `(0, 0)` sits at
 /// canvas pixel `(margin, margin)`, so light can enter the frame from outside it.
@@ -89,6 +89,20 @@ impl Canvas {
     }
 }
 
+impl Canvas {
+    /// The frame at exposure start seen through `lens`: frame pixel `p` shows the canvas at the
+    /// undistorted position `U(p)` (bilinear).
+    pub fn frame_through(&self, lens: &RadialDistortion, width: usize, height: usize) -> Vec<f32> {
+        (0..height)
+            .flat_map(|y| (0..width).map(move |x| (x, y)))
+            .map(|(x, y)| {
+                let q = lens.undistort([x as f64, y as f64]);
+                self.sample(q[0], q[1])
+            })
+            .collect()
+    }
+}
+
 /// Standard normal cumulative distribution, from the complementary error function of
 /// Numerical Recipes (`erfcc`, fractional error below 1.2e-7).
 pub fn normal_cdf(x: f64) -> f64 {
@@ -141,6 +155,39 @@ pub fn warp_integrate(
     out
 }
 
+/// [`warp_integrate`] through `lens`: frame pixel `p` sees at `t` the canvas point
+/// `M_t^{-1}(U(p))`, `U` undoing the lens's distortion. Without a lens, [`warp_integrate`].
+pub fn warp_integrate_through(
+    canvas: &Canvas,
+    transforms: &[Affine],
+    lens: Option<&RadialDistortion>,
+    width: usize,
+    height: usize,
+) -> Vec<f32> {
+    let Some(lens) = lens else {
+        return warp_integrate(canvas, transforms, width, height);
+    };
+    let inverses: Vec<Affine> = transforms
+        .iter()
+        .map(|m| m.inverse().expect("simulated motion maps are invertible"))
+        .collect();
+    let norm = 1.0 / inverses.len().max(1) as f32;
+    let mut out = vec![0.0f32; width * height];
+    out.par_chunks_mut(width).enumerate().for_each(|(y, row)| {
+        let undistorted: Vec<[f64; 2]> = (0..width)
+            .map(|x| lens.undistort([x as f64, y as f64]))
+            .collect();
+        for inv in &inverses {
+            for (v, &q) in row.iter_mut().zip(&undistorted) {
+                let s = inv.apply(q);
+                *v += canvas.sample(s[0], s[1]);
+            }
+        }
+        row.iter_mut().for_each(|v| *v *= norm);
+    });
+    out
+}
+
 /// The noise-free PSD stream of features at exposure-start pixel positions `features` (one per
 /// calibrated PSD, in calibration order), moving with `transforms` at times `t`: each reading
 /// is the feature's pixel position mapped to volts by the inverse of Eq. (A1). `sum_v` is the
@@ -166,6 +213,7 @@ pub fn psd_stream(
                 .unzip();
             PsdChannel {
                 id: cal.id.clone(),
+                tile: None,
                 x,
                 y,
                 sum: Some(vec![sum_v; t.len()]),

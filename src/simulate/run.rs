@@ -1,8 +1,14 @@
 //! One simulation end to end: scene -> canvas (source, tracking features, crossing features) ->
 //! exact blurred frame over the declared time steps -> camera effects; the same motion at the
-//! full PSD rate -> PSD readings (centroid of the light on each sensor) -> PSD effects; the
-//! Appendix A calibration pairs; and a manifest of what was applied. Outputs are written with
-//! the shared `io` writers, so `svdeblur psf` and `svdeblur restore` read them as they are.
+//! full PSD rate -> PSD readings (centroid of the light on each sensor, or on each tile of a PSD
+//! array) -> PSD effects; the Appendix A calibration pairs; and a manifest of what was applied.
+//! Outputs are written with the shared `io` writers, so `svdeblur psf` and `svdeblur restore`
+//! read them as they are.
+//!
+//! With `[rig.distortion]` the canvas holds the scene in undistorted coordinates, where the
+//! motion acts; camera and PSD plate see it through the lens: frame pixel `p` shows the canvas
+//! at `U(p)` (`U` undoing the distortion `D`), and a feature that started at `q` is on the PSD
+//! plate at `D(M(t)(U(q)))`.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -13,7 +19,7 @@ use serde::Serialize;
 
 use super::effects::{self, SensorSpot};
 use super::motion::Motion;
-use super::render::{warp_integrate, Canvas};
+use super::render::{warp_integrate_through, Canvas};
 use super::scene::{gaussian_flux, LoadedScene, PsdSpec, Source};
 use super::starfield::{draw_stars, render_stars};
 use crate::geometry::Affine;
@@ -21,7 +27,9 @@ use crate::io::formats::{self, Capture};
 use crate::io::image::{self, Image, ImageLimits, SampleDepth};
 use crate::sensor::calibration::{CalibrationPair, CalibrationRecord, PsdRecord};
 use crate::sensor::stream::ValidityReport;
-use crate::sensor::{Calibration, ImageSize, PsdCalibration, PsdChannel, PsdStream};
+use crate::sensor::{
+    Calibration, ImageSize, PsdCalibration, PsdChannel, PsdStream, RadialDistortion,
+};
 use crate::{Error, Result};
 
 /// Random streams, one per consumer, so naming one effect never changes another's draws.
@@ -74,6 +82,9 @@ pub struct Manifest {
     pub effects: Vec<AppliedEffect>,
     pub blur_extent: BlurExtent,
     pub psds: Vec<PsdTruth>,
+    /// The lens's radial distortion (`[rig.distortion]`) and its largest shift at the corners.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub distortion: Option<DistortionTruth>,
     pub validity: ValidityReport,
     /// Samples outside [0, 1] clipped when each image was written (filled by `write_outputs`).
     pub clipped_samples: BTreeMap<String, usize>,
@@ -102,6 +113,13 @@ pub struct BlurExtent {
     pub mean_px: f64,
 }
 
+/// The simulated lens.
+#[derive(Debug, Clone, Serialize)]
+pub struct DistortionTruth {
+    pub model: RadialDistortion,
+    pub corner_shift_px: f64,
+}
+
 /// The true sensor model of a PSD, for comparison with what is estimated downstream.
 #[derive(Debug, Clone, Serialize)]
 pub struct PsdTruth {
@@ -109,16 +127,21 @@ pub struct PsdTruth {
     pub center_px: [f64; 2],
     pub scale_px_per_v: f64,
     pub theta_rad: f64,
+    /// Side of the active area (of one tile, for an array).
     pub active_area_px: f64,
+    /// `[u, v]` tiles of an array.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tiles: Option<[usize; 2]>,
     pub feature_flux: f64,
     /// Background power on the active area over the feature's power (background effect only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub background_fraction: Option<f64>,
 }
 
-/// A crossing feature resolved against its PSD (index into `rig.psds`).
+/// A crossing feature resolved against its PSD (index into `rig.sensors()`).
 struct CrossingFeature {
     psd: usize,
+    /// Exposure-start position, undistorted.
     pos: [f64; 2],
     peak: f64,
     sigma: f64,
@@ -130,6 +153,9 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
     let rig = &scene.rig;
     let (w, h) = (rig.width, rig.height);
     let fx = &scene.effects;
+    let sensors = rig.sensors();
+    let lens = rig.distortion.as_ref();
+    let undistort = |p: [f64; 2]| lens.map_or(p, |d| d.undistort(p));
     let motion = Motion::from_scene(loaded)?;
     let exposure = rig.exposure_s;
     let steps = scene.time_steps;
@@ -155,19 +181,18 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
         .crossing
         .iter()
         .map(|c| {
-            let psd = rig
-                .psds
+            let psd = sensors
                 .iter()
                 .position(|p| p.id == c.psd)
                 .expect("validated");
-            let spec = &rig.psds[psd];
+            let spec = &sensors[psd];
             let (peak, sigma) = c.spot(spec);
             CrossingFeature {
                 psd,
-                pos: [
+                pos: undistort([
                     spec.position_px[0] + c.offset_px[0],
                     spec.position_px[1] + c.offset_px[1],
-                ],
+                ]),
                 peak,
                 sigma,
             }
@@ -188,11 +213,11 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
     let n = (exposure * rig.sample_rate_hz).round().max(1.0) as usize;
     let t: Vec<f64> = (0..=n).map(|j| j as f64 * exposure / n as f64).collect();
     let maps: Vec<Affine> = t.iter().map(|&s| motion.at(s)).collect();
-    let true_cals: Vec<PsdCalibration> = rig.psds.iter().map(true_calibration).collect();
-    let channels = psd_channels(loaded, &crossings, &true_cals, &maps);
+    let true_cals: Vec<PsdCalibration> = sensors.iter().map(true_calibration).collect();
+    let channels = psd_channels(loaded, &crossings, &true_cals, &t, &maps);
     let stream = PsdStream { t, channels };
 
-    let calibration = measured_calibration(rig.psds.as_slice(), &true_cals, w, h)?;
+    let calibration = measured_calibration(&sensors, &true_cals, rig.distortion, w, h)?;
     let validity = stream.validity(&calibration).report;
     let manifest = Manifest {
         scene: loaded.name.clone(),
@@ -213,24 +238,30 @@ pub fn simulate(loaded: &LoadedScene) -> Result<Simulation> {
             "profiles"
         },
         effects: applied_effects(loaded),
-        blur_extent: blur_extent(&step_maps, motion.at(exposure), w, h),
-        psds: rig
-            .psds
+        blur_extent: blur_extent(&step_maps, motion.at(exposure), lens, w, h),
+        psds: sensors
             .iter()
             .zip(&true_cals)
             .map(|(spec, cal)| {
                 let area = spec.area_and_scale().0;
+                let tiles = (spec.tiles[0] * spec.tiles[1]) as f64;
                 PsdTruth {
                     id: spec.id.clone(),
                     center_px: cal.center_px,
                     scale_px_per_v: cal.scale_px_per_v,
                     theta_rad: cal.theta_rad,
                     active_area_px: area,
+                    tiles: cal.is_array().then_some(cal.tiles),
                     feature_flux: spec.feature_flux(),
-                    background_fraction: background.map(|b| b * area * area / spec.feature_flux()),
+                    background_fraction: background
+                        .map(|b| b * area * area * tiles / spec.feature_flux()),
                 }
             })
             .collect(),
+        distortion: lens.map(|d| DistortionTruth {
+            model: *d,
+            corner_shift_px: d.corner_shift_px(w as f64, h as f64),
+        }),
         validity,
         clipped_samples: BTreeMap::new(),
     };
@@ -259,7 +290,7 @@ fn canvas_margin(
     let rig = &scene.rig;
     let (w, h) = (rig.width, rig.height);
     let widest = rig
-        .psds
+        .sensors()
         .iter()
         .map(|p| p.feature_sigma_px)
         .chain(crossings.iter().map(|c| c.sigma))
@@ -276,7 +307,11 @@ fn canvas_margin(
                 .filter_map(Affine::inverse)
                 .map(|inv| inv.max_distance_on_rect(&Affine::IDENTITY, w as f64, h as f64))
                 .fold(0.0, f64::max);
-            (reach + 5.0 * widest + 2.0).ceil() as usize
+            // The lens moves the frame's edge in the canvas by up to its corner shift.
+            let lens = rig
+                .distortion
+                .map_or(0.0, |d| d.corner_shift_px(w as f64, h as f64));
+            (reach + lens + 5.0 * widest + 2.0).ceil() as usize
         }
     };
     let side = |len: usize| len.saturating_add(margin.saturating_mul(2));
@@ -320,9 +355,11 @@ fn scene_canvases(
             vec![canvas]
         }
     };
+    let lens = rig.distortion.as_ref();
     for canvas in &mut canvases {
-        for p in &rig.psds {
-            canvas.add_gaussian_spot(p.position_px, p.feature_peak, p.feature_sigma_px);
+        for p in &rig.sensors() {
+            let at = lens.map_or(p.position_px, |d| d.undistort(p.position_px));
+            canvas.add_gaussian_spot(at, p.feature_peak, p.feature_sigma_px);
         }
         for c in crossings {
             canvas.add_gaussian_spot(c.pos, c.peak, c.sigma);
@@ -342,10 +379,17 @@ fn camera(
     let scene = &loaded.scene;
     let (rig, fx) = (&scene.rig, &scene.effects);
     let (w, h) = (rig.width, rig.height);
-    let mut truth: Vec<Vec<f32>> = canvases.iter().map(|c| c.frame(w, h)).collect();
+    let lens = rig.distortion.as_ref();
+    let mut truth: Vec<Vec<f32>> = canvases
+        .iter()
+        .map(|c| match lens {
+            None => c.frame(w, h),
+            Some(d) => c.frame_through(d, w, h),
+        })
+        .collect();
     let mut blurred: Vec<Vec<f32>> = canvases
         .iter()
-        .map(|c| warp_integrate(c, step_maps, w, h))
+        .map(|c| warp_integrate_through(c, step_maps, lens, w, h))
         .collect();
     if let Some(level) = fx.background.as_ref().map(|b| b.level) {
         for plane in truth.iter_mut().chain(blurred.iter_mut()) {
@@ -379,72 +423,115 @@ fn camera(
 }
 
 /// The PSD outputs at each sample map: the centroid of the light on each sensor (its feature,
-/// crossing features, background), then PSD noise, quantisation and the output range clamp.
+/// crossing features, background), on each tile for an array; then saturated tiles, PSD
+/// noise, quantisation and the output range clamp. Channels are in sensor order, an array's
+/// tiles row by row.
 fn psd_channels(
     loaded: &LoadedScene,
     crossings: &[CrossingFeature],
     true_cals: &[PsdCalibration],
+    t: &[f64],
     maps: &[Affine],
 ) -> Vec<PsdChannel> {
     let scene = &loaded.scene;
     let (rig, fx) = (&scene.rig, &scene.effects);
+    let sensors = rig.sensors();
+    let lens = rig.distortion.as_ref();
     let background = fx.background.as_ref().map_or(0.0, |b| b.level);
     let leaves = |id: &str| {
         fx.spot_leaves_area
             .as_ref()
             .is_some_and(|s| s.psds.as_ref().is_none_or(|l| l.iter().any(|p| p == id)))
     };
-    let mut channels: Vec<PsdChannel> = rig
-        .psds
-        .iter()
-        .zip(true_cals)
-        .enumerate()
-        .map(|(k, (spec, cal))| {
-            let (area, scale) = spec.area_and_scale();
-            let flux = spec.feature_flux();
-            let clip = leaves(&spec.id);
-            let to_sensor = |p: [f64; 2]| {
-                let v = cal.to_volts(p);
-                [v[0] * scale, v[1] * scale]
-            };
-            let mine: Vec<_> = crossings
-                .iter()
-                .filter(|c| c.psd == k)
-                .map(|c| (c.pos, gaussian_flux(c.peak, c.sigma), c.sigma))
-                .collect();
-            let mut spots = Vec::with_capacity(1 + mine.len());
-            let (mut x, mut y, mut sum) = (
-                Vec::with_capacity(maps.len()),
-                Vec::with_capacity(maps.len()),
-                Vec::with_capacity(maps.len()),
-            );
-            for m in maps {
-                spots.clear();
-                spots.push(SensorSpot {
-                    pos: to_sensor(m.apply(spec.position_px)),
-                    flux,
-                    sigma: spec.feature_sigma_px,
-                    clipped: clip,
-                });
-                spots.extend(mine.iter().map(|&(pos, f, sigma)| SensorSpot {
-                    pos: to_sensor(m.apply(pos)),
-                    flux: f,
-                    sigma,
-                    clipped: true,
-                }));
-                let (mass, c) = effects::sensor_centroid(&spots, area / 2.0, background);
-                x.push(c[0] / scale);
-                y.push(c[1] / scale);
-                sum.push(spec.sum_v * mass / flux);
-            }
-            PsdChannel {
+    let mut channels: Vec<PsdChannel> = Vec::new();
+    for (k, (spec, cal)) in sensors.iter().zip(true_cals).enumerate() {
+        let (area, scale) = spec.area_and_scale();
+        let flux = spec.feature_flux();
+        let [nu, nv] = spec.tiles;
+        let array = spec.tiles != [1, 1];
+        // An array's tiles always clip: that is what Eq. (21) undoes.
+        let clip = array || leaves(&spec.id);
+        // Where a point that started at (undistorted) `q` is on the plate at `m`, in sensor pixels.
+        let to_sensor = |m: &Affine, q: [f64; 2]| {
+            let p = m.apply(q);
+            let v = cal.to_volts(lens.map_or(p, |d| d.distort(p)));
+            [v[0] * scale, v[1] * scale]
+        };
+        let feature = lens.map_or(spec.position_px, |d| d.undistort(spec.position_px));
+        let mine: Vec<_> = crossings
+            .iter()
+            .filter(|c| c.psd == k)
+            .map(|c| (c.pos, gaussian_flux(c.peak, c.sigma), c.sigma))
+            .collect();
+        let tile_centres: Vec<[usize; 2]> = (1..=nv)
+            .flat_map(|v| (1..=nu).map(move |u| [u, v]))
+            .collect();
+        let first = channels.len();
+        for &tile in &tile_centres {
+            channels.push(PsdChannel {
                 id: spec.id.clone(),
-                x,
-                y,
-                sum: Some(sum),
+                tile: array.then_some(tile),
+                x: Vec::with_capacity(maps.len()),
+                y: Vec::with_capacity(maps.len()),
+                sum: Some(Vec::with_capacity(maps.len())),
+            });
+        }
+        let mut spots = Vec::with_capacity(1 + mine.len());
+        for m in maps {
+            spots.clear();
+            spots.push(SensorSpot {
+                pos: to_sensor(m, feature),
+                flux,
+                sigma: spec.feature_sigma_px,
+                clipped: clip,
+            });
+            spots.extend(mine.iter().map(|&(pos, f, sigma)| SensorSpot {
+                pos: to_sensor(m, pos),
+                flux: f,
+                sigma,
+                clipped: true,
+            }));
+            for (i, &[u, v]) in tile_centres.iter().enumerate() {
+                let centre = [
+                    area * (u as f64 - (nu as f64 + 1.0) / 2.0),
+                    area * (v as f64 - (nv as f64 + 1.0) / 2.0),
+                ];
+                let local: Vec<SensorSpot> = spots
+                    .iter()
+                    .map(|s| SensorSpot {
+                        pos: [s.pos[0] - centre[0], s.pos[1] - centre[1]],
+                        ..*s
+                    })
+                    .collect();
+                let (mass, c) = effects::sensor_centroid(&local, area / 2.0, background);
+                let ch = &mut channels[first + i];
+                ch.x.push(c[0] / scale);
+                ch.y.push(c[1] / scale);
+                ch.sum.as_mut().expect("simulated").push(spec.sum_v * mass / flux);
             }
-        })
-        .collect();
+        }
+        for sat in fx.saturated_tile.iter().filter(|s| s.psd == spec.id) {
+            let i = tile_centres
+                .iter()
+                .position(|&tile| tile == sat.tile)
+                .expect("validated");
+            let ch = &mut channels[first + i];
+            let end = sat.end_s.unwrap_or(rig.exposure_s);
+            for (j, &tj) in t.iter().enumerate() {
+                if (sat.start_s..=end).contains(&tj) {
+                    ch.x[j] = spec.range_v;
+                    ch.y[j] = spec.range_v;
+                    ch.sum.as_mut().expect("simulated")[j] = SATURATED_SUM * spec.sum_valid_v[1];
+                }
+            }
+        }
+    }
+    let spec_of = |ch: &PsdChannel| {
+        sensors
+            .iter()
+            .find(|s| s.id == ch.id)
+            .expect("channels come from the sensors")
+    };
     if let Some(noise) = &fx.psd_noise {
         let mut r = rng(scene.seed, STREAM_PSD);
         for ch in &mut channels {
@@ -455,22 +542,25 @@ fn psd_channels(
         }
     }
     if let Some(bits) = fx.quantisation.as_ref().and_then(|q| q.psd_bits) {
-        for (ch, spec) in channels.iter_mut().zip(&rig.psds) {
-            let step = 2.0 * spec.range_v / (1u64 << bits) as f64;
+        for ch in channels.iter_mut() {
+            let step = 2.0 * spec_of(ch).range_v / (1u64 << bits) as f64;
             effects::quantise_volts(&mut ch.x, step);
             effects::quantise_volts(&mut ch.y, step);
             effects::quantise_volts(ch.sum.as_mut().expect("simulated"), step);
         }
     }
     // The module's position output saturates at its range.
-    for (ch, spec) in channels.iter_mut().zip(&rig.psds) {
-        let r = spec.range_v;
+    for ch in channels.iter_mut() {
+        let r = spec_of(ch).range_v;
         ch.x.iter_mut()
             .chain(ch.y.iter_mut())
             .for_each(|v| *v = v.clamp(-r, r));
     }
     channels
 }
+
+/// A saturated tile's sum output, as a multiple of the top of its valid range.
+const SATURATED_SUM: f64 = 1.25;
 
 /// The image source on one canvas per channel: centred on the frame, mirrored past its edges.
 fn image_canvases(path: &Path, w: usize, h: usize, margin: usize) -> Result<Vec<Canvas>> {
@@ -514,25 +604,32 @@ fn image_canvases(path: &Path, w: usize, h: usize, margin: usize) -> Result<Vec<
 
 /// The true Eq. (A1) model of a PSD.
 fn true_calibration(spec: &PsdSpec) -> PsdCalibration {
+    let (area, scale) = spec.area_and_scale();
     PsdCalibration {
         id: spec.id.clone(),
-        scale_px_per_v: spec.area_and_scale().1,
+        scale_px_per_v: scale,
         theta_rad: spec.mounting_angle_deg.to_radians(),
         center_px: spec.position_px,
         l_mm: spec.l_mm,
         sum_valid_v: spec.sum_valid_v,
         range_v: spec.range_v,
         pairs: Vec::new(),
+        feature_sum_v: Some(spec.sum_v),
+        active_area_px: Some(area),
+        tiles: spec.tiles,
         extra: Default::default(),
     }
 }
 
 /// Appendix A as a rig measures it: with the rig still and the room dark, an LED is imaged at
 /// two places on each sensor (a quarter of the active area either side of the centre), and the
-/// PSD voltage and the LED's pixel centroid are recorded at each.
+/// PSD voltage and the LED's pixel centroid are recorded at each; the sum with the feature
+/// alone on the sensor (`feature_sum_v`), the active area's side in image pixels (one tile's,
+/// for an array) and the tiles; and the lens model measured in advance.
 fn measured_calibration(
     specs: &[PsdSpec],
     truths: &[PsdCalibration],
+    distortion: Option<RadialDistortion>,
     w: usize,
     h: usize,
 ) -> Result<Calibration> {
@@ -557,6 +654,9 @@ fn measured_calibration(
                 l_mm: Some(spec.l_mm),
                 sum_valid_v: Some(spec.sum_valid_v),
                 range_v: Some(spec.range_v),
+                feature_sum_v: cal.feature_sum_v,
+                active_area_px: cal.active_area_px,
+                tiles: cal.is_array().then_some(cal.tiles),
                 extra: Default::default(),
             }
         })
@@ -567,6 +667,7 @@ fn measured_calibration(
             height: h as u32,
         },
         psds,
+        distortion,
         extra: Default::default(),
     })
 }
@@ -596,6 +697,9 @@ fn applied_effects(loaded: &LoadedScene) -> Vec<AppliedEffect> {
     if let Some(e) = &fx.spot_leaves_area {
         push("spot_leaves_area", value(e), None);
     }
+    if !fx.saturated_tile.is_empty() {
+        push("saturated_tile", value(&fx.saturated_tile), None);
+    }
     if let Some(e) = &fx.photon_noise {
         push("photon_noise", value(e), Some(STREAM_PHOTON));
     }
@@ -615,8 +719,15 @@ fn applied_effects(loaded: &LoadedScene) -> Vec<AppliedEffect> {
 }
 
 /// Blur extent over a grid of frame points: the bounding-box diagonal of each point's path
-/// through the time-step maps and the exposure's end (`M(0) = I` is its start).
-fn blur_extent(maps: &[Affine], end: Affine, w: usize, h: usize) -> BlurExtent {
+/// through the time-step maps and the exposure's end (`M(0) = I` is its start), through the
+/// lens when there is one.
+fn blur_extent(
+    maps: &[Affine],
+    end: Affine,
+    lens: Option<&RadialDistortion>,
+    w: usize,
+    h: usize,
+) -> BlurExtent {
     let axis = |len: usize| -> Vec<f64> {
         (0..EXTENT_GRID)
             .map(|i| i as f64 * (len - 1) as f64 / (EXTENT_GRID - 1) as f64)
@@ -629,8 +740,10 @@ fn blur_extent(maps: &[Affine], end: Affine, w: usize, h: usize) -> BlurExtent {
             gx.iter()
                 .map(|&x| {
                     let (mut lo, mut hi) = ([x, y], [x, y]);
+                    let start = lens.map_or([x, y], |d| d.undistort([x, y]));
                     for m in maps.iter().chain([&end]) {
-                        let q = m.apply([x, y]);
+                        let q = m.apply(start);
+                        let q = lens.map_or(q, |d| d.distort(q));
                         lo = [lo[0].min(q[0]), lo[1].min(q[1])];
                         hi = [hi[0].max(q[0]), hi[1].max(q[1])];
                     }

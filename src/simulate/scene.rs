@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 
 use super::motion::MotionSpec;
 use super::starfield::FluxDistribution;
-use crate::sensor::calibration::{DEFAULT_L_MM, DEFAULT_RANGE_V, DEFAULT_SUM_VALID_V};
+use crate::sensor::calibration::{DEFAULT_L_MM, DEFAULT_RANGE_V, DEFAULT_SUM_VALID_V, MAX_TILES};
+use crate::sensor::RadialDistortion;
 use crate::{Error, Result};
 
 /// A parsed and validated scene, with the folder its relative paths are resolved against.
@@ -76,8 +77,25 @@ pub struct Rig {
     /// Camera bit depth: 8 writes 8-bit PNGs, more writes 16-bit PNGs.
     #[serde(default = "default_bit_depth")]
     pub bit_depth: u8,
-    #[serde(rename = "psd")]
+    #[serde(rename = "psd", default)]
     pub psds: Vec<PsdSpec>,
+    /// Arrays of PSD tiles, each tracking one feature by Eq. (21); absent unless named.
+    #[serde(rename = "psd_array", default)]
+    pub psd_arrays: Vec<PsdArraySpec>,
+    /// Radial distortion of the lens in front of camera and PSD plate; absent unless named.
+    #[serde(default)]
+    pub distortion: Option<RadialDistortion>,
+}
+
+impl Rig {
+    /// Every sensor: the single PSDs, then the arrays (as a `PsdSpec` with their `tiles`).
+    pub fn sensors(&self) -> Vec<PsdSpec> {
+        self.psds
+            .iter()
+            .cloned()
+            .chain(self.psd_arrays.iter().map(PsdArraySpec::sensor))
+            .collect()
+    }
 }
 
 fn default_exposure() -> f64 {
@@ -121,6 +139,63 @@ pub struct PsdSpec {
     pub feature_peak: f64,
     #[serde(default = "default_feature_sigma")]
     pub feature_sigma_px: f64,
+    /// `[u, v]` tiles of an array (`[[rig.psd_array]]`); `[1, 1]` for a single PSD.
+    #[serde(skip, default = "one_tile")]
+    pub tiles: [usize; 2],
+}
+
+fn one_tile() -> [usize; 2] {
+    [1, 1]
+}
+
+/// An array of `tiles = [u, v]` abutting PSD tiles centred on `position_px`, tracking the
+/// feature imaged there (Eq. 21). The fields are those of a PSD, per tile: `active_area_px`
+/// and `scale_px_per_v` are one tile's, `sum_v` is the sum of the whole feature on one tile.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PsdArraySpec {
+    pub id: String,
+    /// Frame pixel of the array's centre; the tracking feature starts there.
+    pub position_px: [f64; 2],
+    pub tiles: [usize; 2],
+    #[serde(default)]
+    pub active_area_px: Option<f64>,
+    #[serde(default)]
+    pub scale_px_per_v: Option<f64>,
+    #[serde(default)]
+    pub mounting_angle_deg: f64,
+    #[serde(rename = "L_mm", default = "default_l_mm")]
+    pub l_mm: f64,
+    #[serde(default = "default_range")]
+    pub range_v: f64,
+    #[serde(default = "default_sum_valid")]
+    pub sum_valid_v: [f64; 2],
+    #[serde(default = "default_sum")]
+    pub sum_v: f64,
+    #[serde(default = "default_feature_peak")]
+    pub feature_peak: f64,
+    #[serde(default = "default_feature_sigma")]
+    pub feature_sigma_px: f64,
+}
+
+impl PsdArraySpec {
+    /// The array as a sensor of the rig.
+    pub fn sensor(&self) -> PsdSpec {
+        PsdSpec {
+            id: self.id.clone(),
+            position_px: self.position_px,
+            active_area_px: self.active_area_px,
+            scale_px_per_v: self.scale_px_per_v,
+            mounting_angle_deg: self.mounting_angle_deg,
+            l_mm: self.l_mm,
+            range_v: self.range_v,
+            sum_valid_v: self.sum_valid_v,
+            sum_v: self.sum_v,
+            feature_peak: self.feature_peak,
+            feature_sigma_px: self.feature_sigma_px,
+            tiles: self.tiles,
+        }
+    }
 }
 
 fn default_l_mm() -> f64 {
@@ -190,6 +265,24 @@ pub struct Effects {
     pub saturation: Option<Saturation>,
     #[serde(default)]
     pub quantisation: Option<Quantisation>,
+    #[serde(default)]
+    pub saturated_tile: Vec<SaturatedTile>,
+}
+
+/// A tile of a PSD array blinded over an interval (a glint, a bright source): its sum output
+/// sits above its valid range and its position outputs at the range.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SaturatedTile {
+    /// The array's id.
+    pub psd: String,
+    /// `[u, v]`, from 1.
+    pub tile: [usize; 2],
+    #[serde(default)]
+    pub start_s: f64,
+    /// Default: the end of the exposure.
+    #[serde(default)]
+    pub end_s: Option<f64>,
 }
 
 /// Uniform background light over image and PSD plate.
@@ -386,22 +479,34 @@ impl Scene {
         if !(1..=16).contains(&rig.bit_depth) {
             return bad("rig.bit_depth".into(), "must be between 1 and 16".into());
         }
-        if rig.psds.is_empty() {
+        if rig.psds.is_empty() && rig.psd_arrays.is_empty() {
             return bad(
                 "rig.psd".into(),
-                "at least one [[rig.psd]] is needed".into(),
+                "at least one [[rig.psd]] or [[rig.psd_array]] is needed".into(),
             );
         }
-        for (i, p) in rig.psds.iter().enumerate() {
-            let f = |field: &str| format!("rig.psd[{i}].{field}");
+        let sensors = rig.sensors();
+        let field_names: Vec<String> = (0..rig.psds.len())
+            .map(|i| format!("rig.psd[{i}]"))
+            .chain((0..rig.psd_arrays.len()).map(|i| format!("rig.psd_array[{i}]")))
+            .collect();
+        for (i, (p, prefix)) in sensors.iter().zip(&field_names).enumerate() {
+            let f = |field: &str| format!("{prefix}.{field}");
             if p.id.is_empty() || p.id.contains([',', '.']) {
                 return bad(f("id"), "must be non-empty, without ',' or '.'".into());
             }
-            if rig.psds[..i].iter().any(|q| q.id == p.id) {
+            if sensors[..i].iter().any(|q| q.id == p.id) {
                 return bad(f("id"), format!("'{}' is listed twice", p.id));
             }
             if !p.position_px.iter().all(|v| v.is_finite()) {
                 return bad(f("position_px"), "must be finite".into());
+            }
+            let [nu, nv] = p.tiles;
+            if nu == 0 || nv == 0 || nu.saturating_mul(nv) > MAX_TILES {
+                return bad(
+                    f("tiles"),
+                    format!("needs at least one tile each way and at most {MAX_TILES} in all"),
+                );
             }
             for (field, v) in [
                 ("active_area_px", p.active_area_px),
@@ -440,6 +545,9 @@ impl Scene {
             {
                 return bad(f("sum_valid_v"), "must be an increasing interval".into());
             }
+        }
+        if let Some(d) = &rig.distortion {
+            d.check(rig.width as f64, rig.height as f64, name, "rig.distortion")?;
         }
         match &self.source {
             Source::Image { path } if path.as_os_str().is_empty() => {
@@ -492,7 +600,7 @@ impl Scene {
                 );
             }
         }
-        let known = |id: &str| rig.psds.iter().any(|p| p.id == id);
+        let known = |id: &str| sensors.iter().any(|p| p.id == id);
         if let Some(s) = &e.spot_leaves_area {
             for (i, id) in s.psds.iter().flatten().enumerate() {
                 if !known(id) {
@@ -516,6 +624,26 @@ impl Scene {
             }
             if c.sigma_px.is_some_and(|v| !spot_width(v)) {
                 return bad(f("sigma_px"), SPOT_WIDTH_RULE.into());
+            }
+        }
+        for (i, t) in e.saturated_tile.iter().enumerate() {
+            let f = |field: &str| format!("effects.saturated_tile[{i}].{field}");
+            let Some(array) = sensors.iter().find(|p| p.id == t.psd) else {
+                return bad(f("psd"), format!("no PSD '{}' in the rig", t.psd));
+            };
+            let [nu, nv] = array.tiles;
+            if array.tiles == [1, 1] {
+                return bad(f("psd"), format!("'{}' is not a [[rig.psd_array]]", t.psd));
+            }
+            if !(1..=nu).contains(&t.tile[0]) || !(1..=nv).contains(&t.tile[1]) {
+                return bad(
+                    f("tile"),
+                    format!("{:?} is outside the {nu} x {nv} array '{}'", t.tile, t.psd),
+                );
+            }
+            let end = t.end_s.unwrap_or(rig.exposure_s);
+            if !(t.start_s.is_finite() && end.is_finite() && t.start_s < end) {
+                return bad(f("start_s"), "needs finite start_s < end_s".into());
             }
         }
         if let Some(s) = &e.saturation {

@@ -3,17 +3,24 @@
 //! the light on the sensor. The reading is the centroid of spot plus background (the simulator's
 //! own sensor model, `effects::sensor_centroid`), so it is pulled toward the sensor centre by
 //! the factor `1 / (1 + f)`, `f` the background power on the active area over the spot power.
-//! Fig. 4: tracking error against `f` from 0 to 10 %; Fig. 5: the skewed paths.
+//! Fig. 4: tracking error against `f` from 0 to 30 % (the paper goes to 10 %), uncompensated
+//! and compensated from the sum output (`sensor::background`, the pipeline's own functions,
+//! with the sum of the spot alone as the calibration records it); Fig. 5: the skewed paths.
+//! The PSD outputs carry the prototype's noise (0.15 um on each position output, 0.1 % of the
+//! spot's sum on the sum output; seeded), which is what limits the compensated curve.
 
 use std::fmt::Write as _;
 use std::path::Path;
 
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use super::effects::{sensor_centroid, SensorSpot};
+use super::effects::{gaussian_noise, sensor_centroid, SensorSpot};
 use super::scene::gaussian_flux;
 use crate::charts::{Chart, Panel, BLACK, BLUE, GREEN, ORANGE, RED};
 use crate::io::image::{self, SampleDepth};
+use crate::sensor::background::{background_sum, compensate_sample};
 use crate::{Error, Result};
 
 /// Sensor side in micrometres (prototype: 4 mm x 4 mm).
@@ -24,13 +31,23 @@ const SIDE_PX: f64 = 450.0;
 const SPOT_SIGMA_PX: f64 = 3.0;
 /// Samples of the path (one second at 1 kHz).
 const SAMPLES: usize = 1000;
-/// Background levels of Fig. 4, in percent of the spot power.
-const LEVELS_PCT: [f64; 21] = [
-    0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0, 5.5, 6.0, 6.5, 7.0, 7.5, 8.0, 8.5, 9.0,
-    9.5, 10.0,
-];
-/// Levels whose paths Fig. 5 shows, percent.
-const PATH_LEVELS_PCT: [f64; 3] = [0.0, 5.0, 10.0];
+/// Position noise of the prototype (100-200 nm), micrometres per axis.
+const POSITION_NOISE_UM: f64 = 0.15;
+/// Sum output of the spot alone, volts, and its noise.
+const SPOT_SUM_V: f64 = 4.0;
+const SUM_NOISE_V: f64 = 0.004;
+/// Seed of the noise.
+const SEED: u64 = 45;
+/// Levels of Fig. 4, in percent of the spot power: the paper's 0-10 % in 0.5 % steps, then
+/// to 30 % in 1 % steps.
+fn levels_pct() -> Vec<f64> {
+    (0..=20)
+        .map(|i| i as f64 * 0.5)
+        .chain((11..=30).map(f64::from))
+        .collect()
+}
+/// Levels whose paths Fig. 5 shows, percent; the last is also shown compensated.
+const PATH_LEVELS_PCT: [f64; 3] = [0.0, 10.0, 30.0];
 
 /// One row of Fig. 4.
 #[derive(Debug, Clone, Copy, Serialize)]
@@ -42,6 +59,11 @@ pub struct LevelResult {
     pub mean_scale: f64,
     /// The centroid formula's prediction of that ratio, `1 / (1 + f)`.
     pub predicted_scale: f64,
+    /// After compensation from the sum.
+    pub rms_error_compensated_um: f64,
+    pub max_error_compensated_um: f64,
+    /// The background the sum shows, percent of the spot power.
+    pub estimated_pct: f64,
 }
 
 /// The study's results.
@@ -50,8 +72,8 @@ pub struct TrackingStudy {
     pub levels: Vec<LevelResult>,
     /// True path, micrometres from the sensor centre.
     pub truth_um: Vec<[f64; 2]>,
-    /// Measured paths at [`PATH_LEVELS_PCT`].
-    pub paths_um: Vec<(f64, Vec<[f64; 2]>)>,
+    /// Measured paths at [`PATH_LEVELS_PCT`], then the last one compensated (its label).
+    pub paths_um: Vec<(String, Vec<[f64; 2]>)>,
 }
 
 /// The spot's true path: a two-axis platform vibration over a large part of the sensor.
@@ -68,21 +90,54 @@ fn true_path_px() -> Vec<[f64; 2]> {
         .collect()
 }
 
-/// The readings along `path` with background `fraction` of the spot power.
-fn readings(path: &[[f64; 2]], fraction: f64) -> Vec<[f64; 2]> {
+/// The readings along `path` with background `fraction` of the spot power: positions (pixels)
+/// and sums (volts), with the PSD's noise.
+fn readings(path: &[[f64; 2]], fraction: f64) -> (Vec<[f64; 2]>, Vec<f64>) {
     let flux = gaussian_flux(1.0, SPOT_SIGMA_PX);
     let level = fraction * flux / (SIDE_PX * SIDE_PX);
-    path.iter()
-        .map(|&pos| {
-            let spot = SensorSpot {
-                pos,
-                flux,
-                sigma: SPOT_SIGMA_PX,
-                clipped: true,
-            };
-            sensor_centroid(&[spot], SIDE_PX / 2.0, level).1
-        })
-        .collect()
+    let (mut xs, mut ys, mut sums) = (Vec::new(), Vec::new(), Vec::new());
+    for &pos in path {
+        let spot = SensorSpot {
+            pos,
+            flux,
+            sigma: SPOT_SIGMA_PX,
+            clipped: true,
+        };
+        let (mass, c) = sensor_centroid(&[spot], SIDE_PX / 2.0, level);
+        xs.push(c[0]);
+        ys.push(c[1]);
+        sums.push(SPOT_SUM_V * mass / flux);
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(SEED);
+    let sigma_px = POSITION_NOISE_UM * SIDE_PX / SIDE_UM;
+    gaussian_noise(&mut xs, sigma_px, &mut rng);
+    gaussian_noise(&mut ys, sigma_px, &mut rng);
+    gaussian_noise(&mut sums, SUM_NOISE_V, &mut rng);
+    (xs.into_iter().zip(ys).map(|(x, y)| [x, y]).collect(), sums)
+}
+
+/// The readings compensated from the sum, and the background fraction the sum shows.
+fn compensated(read: &[[f64; 2]], sums: &[f64]) -> (Vec<[f64; 2]>, f64) {
+    let (b, _) = background_sum(&mut sums.to_vec(), SPOT_SUM_V).expect("samples");
+    let out = read
+        .iter()
+        .zip(sums)
+        .map(|(r, &s)| compensate_sample(r[0], r[1], s, b).expect("the spot stays on the sensor"))
+        .collect();
+    (out, b / SPOT_SUM_V)
+}
+
+fn errors_um(read: &[[f64; 2]], truth: &[[f64; 2]]) -> (f64, f64) {
+    let um = SIDE_UM / SIDE_PX;
+    let e: Vec<f64> = read
+        .iter()
+        .zip(truth)
+        .map(|(r, p)| (r[0] - p[0]).hypot(r[1] - p[1]) * um)
+        .collect();
+    (
+        (e.iter().map(|e| e * e).sum::<f64>() / e.len() as f64).sqrt(),
+        e.iter().copied().fold(0.0, f64::max),
+    )
 }
 
 /// Runs the study.
@@ -90,16 +145,14 @@ pub fn tracking_study() -> TrackingStudy {
     let um = SIDE_UM / SIDE_PX;
     let to_um = |p: &[f64; 2]| [p[0] * um, p[1] * um];
     let truth = true_path_px();
-    let levels = LEVELS_PCT
-        .iter()
-        .map(|&pct| {
+    let levels = levels_pct()
+        .into_iter()
+        .map(|pct| {
             let f = pct / 100.0;
-            let read = readings(&truth, f);
-            let errors: Vec<f64> = read
-                .iter()
-                .zip(&truth)
-                .map(|(r, p)| (r[0] - p[0]).hypot(r[1] - p[1]) * um)
-                .collect();
+            let (read, sums) = readings(&truth, f);
+            let (rms, max) = errors_um(&read, &truth);
+            let (fixed, estimated) = compensated(&read, &sums);
+            let (rms_c, max_c) = errors_um(&fixed, &truth);
             let scale = read
                 .iter()
                 .zip(&truth)
@@ -108,20 +161,29 @@ pub fn tracking_study() -> TrackingStudy {
                 / SAMPLES as f64;
             LevelResult {
                 background_pct: pct,
-                rms_error_um: (errors.iter().map(|e| e * e).sum::<f64>() / SAMPLES as f64).sqrt(),
-                max_error_um: errors.iter().copied().fold(0.0, f64::max),
+                rms_error_um: rms,
+                max_error_um: max,
                 mean_scale: scale,
                 predicted_scale: 1.0 / (1.0 + f),
+                rms_error_compensated_um: rms_c,
+                max_error_compensated_um: max_c,
+                estimated_pct: 100.0 * estimated,
             }
         })
         .collect();
-    let paths_um = PATH_LEVELS_PCT
+    let mut paths_um: Vec<(String, Vec<[f64; 2]>)> = PATH_LEVELS_PCT
         .iter()
         .map(|&pct| {
-            let read = readings(&truth, pct / 100.0);
-            (pct, read.iter().map(to_um).collect())
+            let (read, _) = readings(&truth, pct / 100.0);
+            (format!("{pct}pct"), read.iter().map(to_um).collect())
         })
         .collect();
+    let last = PATH_LEVELS_PCT[PATH_LEVELS_PCT.len() - 1];
+    let (read, sums) = readings(&truth, last / 100.0);
+    paths_um.push((
+        format!("{last}pct_compensated"),
+        compensated(&read, &sums).0.iter().map(to_um).collect(),
+    ));
     TrackingStudy {
         levels,
         truth_um: truth.iter().map(to_um).collect(),
@@ -132,13 +194,21 @@ pub fn tracking_study() -> TrackingStudy {
 impl TrackingStudy {
     /// `tracking_study.csv` (Fig. 4).
     pub fn levels_csv(&self) -> String {
-        let mut s =
-            String::from("background_pct,rms_error_um,max_error_um,mean_scale,predicted_scale\n");
+        let mut s = String::from(
+            "background_pct,rms_error_um,max_error_um,mean_scale,predicted_scale,rms_error_compensated_um,max_error_compensated_um,estimated_pct\n",
+        );
         for r in &self.levels {
             let _ = writeln!(
                 s,
-                "{},{:.6},{:.6},{:.8},{:.8}",
-                r.background_pct, r.rms_error_um, r.max_error_um, r.mean_scale, r.predicted_scale
+                "{},{:.6},{:.6},{:.8},{:.8},{:.6},{:.6},{:.4}",
+                r.background_pct,
+                r.rms_error_um,
+                r.max_error_um,
+                r.mean_scale,
+                r.predicted_scale,
+                r.rms_error_compensated_um,
+                r.max_error_compensated_um,
+                r.estimated_pct
             );
         }
         s
@@ -147,8 +217,8 @@ impl TrackingStudy {
     /// `tracking_paths.csv` (Fig. 5): the true path and the readings at each level shown.
     pub fn paths_csv(&self) -> String {
         let mut s = String::from("sample,true_x_um,true_y_um");
-        for (pct, _) in &self.paths_um {
-            let _ = write!(s, ",x_{pct}pct_um,y_{pct}pct_um");
+        for (label, _) in &self.paths_um {
+            let _ = write!(s, ",x_{label}_um,y_{label}_um");
         }
         s.push('\n');
         for (j, p) in self.truth_um.iter().enumerate() {
@@ -169,12 +239,13 @@ impl TrackingStudy {
             .iter()
             .map(|r| r.max_error_um)
             .fold(0.0, f64::max);
+        let top_pct = self.levels.last().map_or(10.0, |r| r.background_pct);
         let fig4 = Panel {
             left: 80.0,
             top: 80.0,
             right: 560.0,
             bottom: 500.0,
-            x: [0.0, 10.0],
+            x: [0.0, top_pct],
             y: [0.0, (max_err * 1.1).max(1.0)],
         };
         fig4.axes(
@@ -191,7 +262,17 @@ impl TrackingStudy {
         };
         fig4.polyline(&mut chart, &series(|r| r.max_error_um), RED, 2);
         fig4.polyline(&mut chart, &series(|r| r.rms_error_um), BLUE, 2);
-        fig4.legend(&mut chart, &[("MAX", RED), ("RMS", BLUE)]);
+        fig4.polyline(&mut chart, &series(|r| r.max_error_compensated_um), ORANGE, 2);
+        fig4.polyline(&mut chart, &series(|r| r.rms_error_compensated_um), GREEN, 2);
+        fig4.legend(
+            &mut chart,
+            &[
+                ("MAX", RED),
+                ("RMS", BLUE),
+                ("MAX COMPENSATED", ORANGE),
+                ("RMS COMPENSATED", GREEN),
+            ],
+        );
         let half = SIDE_UM / 2.0;
         let fig5 = Panel {
             left: 700.0,
@@ -209,12 +290,15 @@ impl TrackingStudy {
         );
         let colours = [BLACK, ORANGE, RED, GREEN];
         let mut names: Vec<String> = Vec::new();
-        for ((pct, path), c) in self.paths_um.iter().zip(colours) {
+        for ((label, path), c) in self.paths_um.iter().zip(colours) {
             fig5.polyline(&mut chart, path, c, 1);
-            names.push(if *pct == 0.0 {
-                "TRUE (0 %)".into()
-            } else {
-                format!("{pct} %")
+            names.push(match label.strip_suffix("pct") {
+                Some("0") => "TRUE (0 %)".into(),
+                Some(pct) => format!("{pct} %"),
+                None => format!(
+                    "{} % COMPENSATED",
+                    label.trim_end_matches("pct_compensated")
+                ),
             });
         }
         let entries: Vec<(&str, _)> = names.iter().map(String::as_str).zip(colours).collect();
@@ -248,21 +332,29 @@ mod tests {
     use super::*;
 
     #[test]
-    fn error_grows_with_background_and_matches_the_centroid_formula() {
+    fn error_grows_with_background_matches_the_centroid_formula_and_compensation_removes_it() {
         let s = tracking_study();
-        assert!(s.levels[0].rms_error_um < 1e-9);
+        assert!(s.levels.len() >= 41 && s.levels.last().unwrap().background_pct >= 30.0);
+        // At 0 % only the PSD noise remains (0.15 um per axis).
+        assert!(s.levels[0].rms_error_um < 0.5, "{:?}", s.levels[0]);
         assert!(s
             .levels
             .windows(2)
             .all(|w| w[1].rms_error_um > w[0].rms_error_um));
         for r in &s.levels {
             // The spot stays well inside the sensor, so the skew is the formula's.
-            assert!((r.mean_scale - r.predicted_scale).abs() < 1e-6, "{r:?}");
+            assert!((r.mean_scale - r.predicted_scale).abs() < 1e-4, "{r:?}");
+            // Compensated, the error stays at the noise's level however strong the background.
+            assert!(r.rms_error_compensated_um < 1.0, "{r:?}");
+            assert!(r.max_error_compensated_um < 3.0, "{r:?}");
+            assert!((r.estimated_pct - r.background_pct).abs() < 0.1, "{r:?}");
         }
-        let five = &s.levels[10];
-        assert_eq!(five.background_pct, 5.0);
+        let five = s.levels.iter().find(|r| r.background_pct == 5.0).unwrap();
         // |error| = |p| f / (1 + f); |p| reaches 0.39 of the side (1560 um) at most.
-        assert!(five.max_error_um < 1560.0 * 0.05 / 1.05 + 1e-6);
+        assert!(five.max_error_um < 1560.0 * 0.05 / 1.05 + 1.0);
         assert!(five.max_error_um > 50.0, "visible: {}", five.max_error_um);
+        let thirty = s.levels.last().unwrap();
+        assert!(thirty.max_error_um > 300.0, "{thirty:?}");
+        assert!(thirty.rms_error_compensated_um < thirty.rms_error_um / 100.0);
     }
 }

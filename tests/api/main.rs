@@ -6,6 +6,7 @@
 mod support;
 
 mod auth;
+mod background;
 mod callbacks;
 mod captures;
 mod cleanup;

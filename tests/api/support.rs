@@ -320,12 +320,10 @@ pub fn fixture(width: usize, height: usize, samples: usize, shift_px: f64) -> Fi
                 scale_px_per_v: Some(4.0 + i as f64),
                 theta_rad: Some(0.05 * i as f64),
                 center_px: Some(*f),
-                l_mm: None,
-                sum_valid_v: None,
-                range_v: None,
-                extra: Default::default(),
+                ..Default::default()
             })
             .collect(),
+        distortion: None,
         extra: Default::default(),
     };
     let calibration = serde_json::to_string(&record).unwrap();

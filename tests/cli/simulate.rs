@@ -108,11 +108,23 @@ fn tracking_study_writes_its_table_paths_and_plot() {
     let table = std::fs::read_to_string(dir.path().join("tracking_study.csv")).unwrap();
     assert_eq!(
         table.lines().count(),
-        22,
-        "header and 0..10 % in 0.5 % steps"
+        42,
+        "header, 0..10 % in 0.5 % steps and 11..30 % in 1 % steps"
     );
+    assert!(table.starts_with("background_pct,rms_error_um,max_error_um,mean_scale,predicted_scale,rms_error_compensated_um,max_error_compensated_um,estimated_pct\n"));
+    // At 30 % the compensated error is a hundredth of the uncompensated one, or less.
+    let last: Vec<f64> = table
+        .lines()
+        .last()
+        .unwrap()
+        .split(',')
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert_eq!(last[0], 30.0);
+    assert!(last[5] * 100.0 < last[1], "{last:?}");
     let paths = std::fs::read_to_string(dir.path().join("tracking_paths.csv")).unwrap();
     assert!(paths.starts_with("sample,true_x_um,true_y_um,x_0pct_um"));
+    assert!(paths.lines().next().unwrap().ends_with("x_30pct_compensated_um,y_30pct_compensated_um"));
     let png = std::fs::read(dir.path().join("tracking_study.png")).unwrap();
     assert!(png.starts_with(b"\x89PNG"));
 }

@@ -6,4 +6,5 @@ mod hard_cases;
 mod hard_cases_restore;
 mod psf_pipeline;
 mod restore_quality;
+mod sensor_extensions;
 mod simulate_scenes;

@@ -332,6 +332,7 @@ fn outputs_read_back_through_the_shared_readers_and_feed_the_psf_stage() {
         grid: 5,
         model: MotionModel::Affine,
         composition: Composition::Direct,
+        ..PsfOptions::default()
     };
     let stage = pipeline::compute_psf(
         &inputs,
@@ -473,18 +474,29 @@ fn example_scenes_parse_and_show_their_hard_case() {
             "crossing_feature" => {
                 assert!(sim.manifest.effects.iter().any(|e| e.name == "crossing"))
             }
-            "strong_background" => {
+            "strong_background" | "bright_sky" => {
                 assert!(sim
                     .manifest
                     .psds
                     .iter()
-                    .all(|p| p.background_fraction.unwrap() >= 0.1))
+                    .all(|p| p.background_fraction.unwrap() >= 0.1));
+                assert_eq!(invalid, 0, "{name}");
+            }
+            "lens_distortion" => {
+                let shift = sim.manifest.distortion.as_ref().unwrap().corner_shift_px;
+                assert!((shift - 5.0).abs() < 0.01, "{shift}");
+                assert!(sim.calibration.distortion.is_some());
+                assert_eq!(invalid, 0, "{name}");
+            }
+            "psd_array" => {
+                assert!(sim.manifest.psds.iter().any(|p| p.tiles == Some([3, 3])));
+                assert_eq!(invalid, 0, "{name}");
             }
             _ => assert_eq!(invalid, 0, "{name}"),
         }
         seen += 1;
     }
-    assert!(seen >= 6, "{seen} example scenes");
+    assert!(seen >= 9, "{seen} example scenes");
 }
 
 proptest::proptest! {
