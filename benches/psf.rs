@@ -22,10 +22,7 @@ fn measurements() -> Measurements {
             scale_px_per_v: Some(22.0),
             theta_rad: Some(0.01 * i as f64),
             center_px: Some(features[i]),
-            l_mm: None,
-            sum_valid_v: None,
-            range_v: None,
-            extra: Default::default(),
+            ..Default::default()
         })
         .collect();
     let calibration = Calibration::from_record(&CalibrationRecord {
@@ -34,6 +31,7 @@ fn measurements() -> Measurements {
             height: 512,
         },
         psds,
+        distortion: None,
         extra: Default::default(),
     })
     .unwrap();

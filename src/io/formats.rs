@@ -316,9 +316,7 @@ fn split_tile(prefix: &str, calibration: &Calibration) -> (String, Option<[usize
     if calibration.psd(prefix).is_none() {
         if let Some((rest, v)) = prefix.rsplit_once('.') {
             if let Some((id, u)) = rest.rsplit_once('.') {
-                if let (Ok(u), Ok(v), Some(cal)) =
-                    (u.parse(), v.parse(), calibration.psd(id))
-                {
+                if let (Ok(u), Ok(v), Some(cal)) = (u.parse(), v.parse(), calibration.psd(id)) {
                     if cal.is_array() {
                         return (id.to_string(), Some([u, v]));
                     }

@@ -94,11 +94,7 @@ struct Instants {
     pos: Vec<Vec<Option<[f64; 2]>>>,
 }
 
-fn window_instants(
-    readings: &Readings,
-    calibration: &Calibration,
-    window: [f64; 2],
-) -> Instants {
+fn window_instants(readings: &Readings, calibration: &Calibration, window: [f64; 2]) -> Instants {
     let t = &readings.t;
     let [t0, t1] = window;
     // Samples strictly inside, plus the window ends interpolated between their neighbours.

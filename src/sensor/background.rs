@@ -38,9 +38,7 @@ use super::readings::{Readings, Track};
 use crate::{Error, Result};
 
 /// Which background compensation to apply (`--background`, the service's `background` input).
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum BackgroundMode {
     /// Per PSD, the sum when the calibration has `feature_sum_v`, else the image when it has
@@ -161,7 +159,7 @@ fn median(values: &mut [f64]) -> Option<f64> {
     let mid = values.len() / 2;
     let (_, m, _) = values.select_nth_unstable_by(mid, f64::total_cmp);
     let m = *m;
-    Some(if values.len() % 2 == 0 {
+    Some(if values.len().is_multiple_of(2) {
         let lower = values[..mid].iter().copied().fold(f64::MIN, f64::max);
         0.5 * (m + lower)
     } else {
@@ -260,7 +258,7 @@ pub fn measure_in_image(
     }
     let level = sky_level(&mut ring_values).expect("not empty").max(0.0);
     let feature_flux = inside_sum - level * inside_count as f64;
-    if !(feature_flux > 0.0) {
+    if feature_flux.is_nan() || feature_flux <= 0.0 {
         return Err(format!(
             "the footprint holds no light above the surrounding level {level:.4}"
         ));
@@ -304,9 +302,8 @@ pub fn compensate(
             .expect("tracks come from calibrated channels");
         let cal = &calibration.psds[index];
         let by_sum = cal.feature_sum_v.is_some() && track.sum.is_some();
-        let measure = |frame: FrameView<'_>| {
-            measure_in_image(frame.luma, frame.width, frame.height, cal)
-        };
+        let measure =
+            |frame: FrameView<'_>| measure_in_image(frame.luma, frame.width, frame.height, cal);
         let plan = match mode {
             BackgroundMode::Sum => {
                 if cal.feature_sum_v.is_none() {
@@ -340,9 +337,11 @@ pub fn compensate(
                         "background compensation from the image needs the blurred image",
                     ));
                 };
-                Plan::Image(measure(frame).map_err(|m| {
-                    Error::input("image", format!("around PSD '{}'", cal.id), m)
-                })?)
+                Plan::Image(
+                    measure(frame).map_err(|m| {
+                        Error::input("image", format!("around PSD '{}'", cal.id), m)
+                    })?,
+                )
             }
             BackgroundMode::Auto if by_sum => Plan::Sum,
             BackgroundMode::Auto => match frame.filter(|_| cal.active_area_px.is_some()) {
@@ -376,7 +375,8 @@ pub fn compensate(
         });
         let entry = match plan {
             Plan::Sum => {
-                let (fs, b, raw) = by_sum.unwrap_or((cal.feature_sum_v.expect("planned"), 0.0, 0.0));
+                let (fs, b, raw) =
+                    by_sum.unwrap_or((cal.feature_sum_v.expect("planned"), 0.0, 0.0));
                 if raw < -0.02 * fs {
                     warnings.push(format!(
                         "PSD '{}': the sum is {:.1} % below the feature-only sum of the calibration ({fs} V): the feature is dimmer than at calibration; no background assumed",
@@ -478,7 +478,10 @@ fn apply(
     background_sum_v: f64,
     invalid: &mut BTreeMap<String, BTreeMap<InvalidReason, usize>>,
 ) {
-    let sums = track.sum.as_ref().expect("compensation from the sum has one");
+    let sums = track
+        .sum
+        .as_ref()
+        .expect("compensation from the sum has one");
     let counts = invalid.entry(track.id.clone()).or_default();
     for j in 0..track.x.len() {
         if !track.valid[j] {
@@ -554,7 +557,12 @@ mod tests {
                 assert!((r.tracks[0].y[j] - p[1]).abs() < 1e-12);
             }
             // Background above the feature's light works, with a warning.
-            assert_eq!(f > 1.0, r.warnings.iter().any(|w| w.contains("150 %")), "{:?}", r.warnings);
+            assert_eq!(
+                f > 1.0,
+                r.warnings.iter().any(|w| w.contains("150 %")),
+                "{:?}",
+                r.warnings
+            );
         }
     }
 
@@ -568,7 +576,9 @@ mod tests {
         assert!((bg["p"].fraction.unwrap() - 0.29).abs() < 1e-12);
         assert!((r.tracks[0].x[0] - 3.0 / 1.29).abs() < 1e-12, "unchanged");
         assert!(
-            r.warnings.iter().any(|w| w.contains("29.0 %") && w.contains("not compensated")),
+            r.warnings
+                .iter()
+                .any(|w| w.contains("29.0 %") && w.contains("not compensated")),
             "{:?}",
             r.warnings
         );
@@ -595,7 +605,10 @@ mod tests {
             }],
         };
         let mut r = Readings::aggregate(&stream, &cal);
-        assert!(r.tracks[0].valid.iter().all(|v| *v), "the sum alone looks valid");
+        assert!(
+            r.tracks[0].valid.iter().all(|v| *v),
+            "the sum alone looks valid"
+        );
         compensate(&mut r, &cal, [0.0, 2.0], BackgroundMode::Sum, None).unwrap();
         assert_eq!(r.tracks[0].valid, vec![true, true, false]);
         assert_eq!(r.validity.invalid["p"][&InvalidReason::FeatureLost], 1);

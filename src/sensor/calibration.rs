@@ -514,4 +514,49 @@ mod tests {
             .to_string();
         assert!(msg.contains("two pairs"), "{msg}");
     }
+
+    #[test]
+    fn the_extension_fields_are_kept_and_checked() {
+        let mut record = record_with_pairs(vec![]);
+        record.psds[0].scale_px_per_v = Some(2.0);
+        record.psds[0].theta_rad = Some(0.0);
+        record.psds[0].center_px = Some([50.0, 40.0]);
+        record.psds[0].feature_sum_v = Some(3.5);
+        record.psds[0].active_area_px = Some(40.0);
+        record.psds[0].tiles = Some([3, 2]);
+        record.distortion = Some(RadialDistortion {
+            k1: 0.02,
+            k2: 0.0,
+            k3: 0.0,
+            center_px: [50.0, 40.0],
+            focal_px: 100.0,
+        });
+        let cal = Calibration::from_record(&record).unwrap();
+        let p = &cal.psds[0];
+        assert!(p.is_array());
+        assert_eq!(p.half_range_v(), [30.0, 20.0]);
+        assert_eq!((p.feature_sum_v, p.active_area_px), (Some(3.5), Some(40.0)));
+        // Written back as given.
+        let back = cal.to_record();
+        assert_eq!(back.psds[0].tiles, Some([3, 2]));
+        assert_eq!(back.distortion, record.distortion);
+        assert_eq!(Calibration::from_record(&back).unwrap(), cal);
+        for (tiles, what) in [([0, 2], "tiles"), ([20, 20], "at most 256")] {
+            let mut bad = record.clone();
+            bad.psds[0].tiles = Some(tiles);
+            let msg = Calibration::from_record(&bad).unwrap_err().to_string();
+            assert!(msg.contains("PSD 'a'") && msg.contains(what), "{msg}");
+        }
+        let mut bad = record.clone();
+        bad.psds[0].feature_sum_v = Some(-1.0);
+        let msg = Calibration::from_record(&bad).unwrap_err().to_string();
+        assert!(msg.contains("feature_sum_v"), "{msg}");
+        let mut bad = record;
+        bad.distortion.as_mut().unwrap().k1 = -2.0;
+        let msg = Calibration::from_record(&bad).unwrap_err().to_string();
+        assert!(
+            msg.contains("distortion.k1") && msg.contains("folds"),
+            "{msg}"
+        );
+    }
 }

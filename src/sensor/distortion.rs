@@ -76,7 +76,12 @@ impl RadialDistortion {
 
     /// Largest displacement `|D(p) - p|` at the corners of a `width` x `height` frame.
     pub fn corner_shift_px(&self, width: f64, height: f64) -> f64 {
-        let corners = [[0.0, 0.0], [width - 1.0, 0.0], [0.0, height - 1.0], [width - 1.0, height - 1.0]];
+        let corners = [
+            [0.0, 0.0],
+            [width - 1.0, 0.0],
+            [0.0, height - 1.0],
+            [width - 1.0, height - 1.0],
+        ];
         corners
             .iter()
             .map(|&p| {
@@ -93,11 +98,19 @@ impl RadialDistortion {
     pub fn check(&self, width: f64, height: f64, source: &str, field: &str) -> Result<()> {
         for (name, v) in [("k1", self.k1), ("k2", self.k2), ("k3", self.k3)] {
             if !v.is_finite() {
-                return Err(Error::input(source, format!("{field}.{name}"), "must be finite"));
+                return Err(Error::input(
+                    source,
+                    format!("{field}.{name}"),
+                    "must be finite",
+                ));
             }
         }
         if !self.center_px.iter().all(|v| v.is_finite()) {
-            return Err(Error::input(source, format!("{field}.center_px"), "must be finite"));
+            return Err(Error::input(
+                source,
+                format!("{field}.center_px"),
+                "must be finite",
+            ));
         }
         if !(self.focal_px.is_finite() && self.focal_px > 0.0) {
             return Err(Error::input(
@@ -176,9 +189,19 @@ mod tests {
 
     #[test]
     fn undistort_inverts_distort_across_the_frame() {
-        for m in [model(0.03, 0.0, 0.0), model(-0.05, 0.01, -0.002), model(0.1, -0.02, 0.003)] {
+        for m in [
+            model(0.03, 0.0, 0.0),
+            model(-0.05, 0.01, -0.002),
+            model(0.1, -0.02, 0.003),
+        ] {
             m.check(512.0, 512.0, "cal", "distortion").unwrap();
-            for &p in &[[0.0, 0.0], [511.0, 0.0], [250.0, 260.0], [400.0, 100.0], [0.0, 511.0]] {
+            for &p in &[
+                [0.0, 0.0],
+                [511.0, 0.0],
+                [250.0, 260.0],
+                [400.0, 100.0],
+                [0.0, 511.0],
+            ] {
                 let q = m.undistort(m.distort(p));
                 assert!((q[0] - p[0]).hypot(q[1] - p[1]) < 1e-9, "{m:?} {p:?} {q:?}");
                 let d = m.distort(m.undistort(p));
@@ -200,7 +223,10 @@ mod tests {
             .check(1024.0, 1024.0, "cal.json", "distortion")
             .unwrap_err()
             .to_string();
-        assert!(err.contains("cal.json") && err.contains("distortion.k1"), "{err}");
+        assert!(
+            err.contains("cal.json") && err.contains("distortion.k1"),
+            "{err}"
+        );
         assert!(err.contains("folds"), "{err}");
         let err = model(0.01, -2.0, 0.0)
             .check(1024.0, 1024.0, "cal.json", "distortion")

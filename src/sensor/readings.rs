@@ -341,12 +341,7 @@ mod tests {
         };
         let r = Readings::aggregate(&stream, &cal);
         let valid = &r.tracks[0].valid;
-        assert_eq!(
-            valid.iter().filter(|v| !**v).count(),
-            3,
-            "{:?}",
-            r.validity
-        );
+        assert_eq!(valid.iter().filter(|v| !**v).count(), 3, "{:?}", r.validity);
         assert!(!valid[3] && !valid[5] && valid[6]);
         assert_eq!(r.validity.invalid["a"][&InvalidReason::TileSaturated], 3);
         assert!(

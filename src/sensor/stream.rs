@@ -29,7 +29,6 @@ pub struct PsdStream {
     pub channels: Vec<PsdChannel>,
 }
 
-
 /// Per-sample validity of every sensor (in the order of [`Readings::aggregate`]), and counts of
 /// each rejection reason.
 #[derive(Debug, Clone)]

@@ -507,7 +507,10 @@ fn psd_channels(
                 let ch = &mut channels[first + i];
                 ch.x.push(c[0] / scale);
                 ch.y.push(c[1] / scale);
-                ch.sum.as_mut().expect("simulated").push(spec.sum_v * mass / flux);
+                ch.sum
+                    .as_mut()
+                    .expect("simulated")
+                    .push(spec.sum_v * mass / flux);
             }
         }
         for sat in fx.saturated_tile.iter().filter(|s| s.psd == spec.id) {

@@ -262,8 +262,18 @@ impl TrackingStudy {
         };
         fig4.polyline(&mut chart, &series(|r| r.max_error_um), RED, 2);
         fig4.polyline(&mut chart, &series(|r| r.rms_error_um), BLUE, 2);
-        fig4.polyline(&mut chart, &series(|r| r.max_error_compensated_um), ORANGE, 2);
-        fig4.polyline(&mut chart, &series(|r| r.rms_error_compensated_um), GREEN, 2);
+        fig4.polyline(
+            &mut chart,
+            &series(|r| r.max_error_compensated_um),
+            ORANGE,
+            2,
+        );
+        fig4.polyline(
+            &mut chart,
+            &series(|r| r.rms_error_compensated_um),
+            GREEN,
+            2,
+        );
         fig4.legend(
             &mut chart,
             &[

@@ -20,9 +20,7 @@ async fn the_background_input_reaches_the_psf_stage_and_the_estimate_the_outputs
         psd["feature_sum_v"] = json!(2.5);
     }
     let cal_id = app.calibration_id(&cal.to_string()).await;
-    let capture = app
-        .capture_id(&f, json!({"calibration_id": cal_id}))
-        .await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal_id})).await;
 
     let b = assert_problem(
         app.execute(
@@ -34,7 +32,13 @@ async fn the_background_input_reaches_the_psf_stage_and_the_estimate_the_outputs
     )
     .await;
     assert_eq!(b["location"], "background", "{b}");
-    assert!(b["detail"].as_str().unwrap().contains("auto, sum, image, none"), "{b}");
+    assert!(
+        b["detail"]
+            .as_str()
+            .unwrap()
+            .contains("auto, sum, image, none"),
+        "{b}"
+    );
 
     let described = app.get_json("/processes/restore-tv").await;
     assert_eq!(

@@ -8,4 +8,5 @@ mod demo;
 mod psf;
 mod restore;
 mod roundtrip;
+mod sensors;
 mod simulate;

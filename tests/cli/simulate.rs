@@ -124,7 +124,11 @@ fn tracking_study_writes_its_table_paths_and_plot() {
     assert!(last[5] * 100.0 < last[1], "{last:?}");
     let paths = std::fs::read_to_string(dir.path().join("tracking_paths.csv")).unwrap();
     assert!(paths.starts_with("sample,true_x_um,true_y_um,x_0pct_um"));
-    assert!(paths.lines().next().unwrap().ends_with("x_30pct_compensated_um,y_30pct_compensated_um"));
+    assert!(paths
+        .lines()
+        .next()
+        .unwrap()
+        .ends_with("x_30pct_compensated_um,y_30pct_compensated_um"));
     let png = std::fs::read(dir.path().join("tracking_study.png")).unwrap();
     assert!(png.starts_with(b"\x89PNG"));
 }

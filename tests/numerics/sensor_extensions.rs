@@ -148,7 +148,10 @@ fn strong_background_compensated_restores_within_10_percent_of_the_scene_without
         comp / reference
     );
     assert!(comp <= 1.10 * reference, "{comp} vs {reference}");
-    assert!(uncomp > 1.5 * reference, "the uncompensated case must be visibly worse");
+    assert!(
+        uncomp > 1.5 * reference,
+        "the uncompensated case must be visibly worse"
+    );
 }
 
 #[test]
@@ -239,10 +242,15 @@ fn tracking_error_at_10_percent_background_is_at_most_0_1_px() {
     for id in ["a", "b", "c"] {
         let (before, _) = track_error(&raw, &sim.calibration, &loaded, id);
         let (after, invalid) = track_error(&fixed, &sim.calibration, &loaded, id);
-        eprintln!("PSD {id}: tracking error {before:.3} px uncompensated, {after:.4} px compensated");
+        eprintln!(
+            "PSD {id}: tracking error {before:.3} px uncompensated, {after:.4} px compensated"
+        );
         assert_eq!(invalid, 0.0);
         assert!(after <= 0.1, "{id}: {after}");
-        assert!(before > 0.5, "{id}: the background must visibly pull: {before}");
+        assert!(
+            before > 0.5,
+            "{id}: the background must visibly pull: {before}"
+        );
     }
 }
 
@@ -264,7 +272,11 @@ fn no_background_leaves_the_readings_and_psfs_as_they_were() {
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
     assert!(diff < 1e-3, "{diff}");
-    assert!(auto.trajectory.report.warnings.is_empty(), "{:?}", auto.trajectory.report.warnings);
+    assert!(
+        auto.trajectory.report.warnings.is_empty(),
+        "{:?}",
+        auto.trajectory.report.warnings
+    );
 }
 
 #[test]
@@ -296,9 +308,10 @@ fn background_larger_than_the_feature_is_compensated_with_a_warning() {
 #[test]
 fn a_feature_leaving_under_background_is_rejected_not_followed() {
     // PSD a's feature runs off its 64 px sensor; the background keeps the sum in range.
-    let text = small_rig("[effects.background]\nlevel = 2e-3\n[effects.spot_leaves_area]\npsds = [\"a\"]")
-        .replace("amplitude = [12.0, 8.0]", "amplitude = [40.0, 8.0]")
-        .replace("id = \"a\"", "id = \"a\"\nsum_v = 2.0");
+    let text =
+        small_rig("[effects.background]\nlevel = 2e-3\n[effects.spot_leaves_area]\npsds = [\"a\"]")
+            .replace("amplitude = [12.0, 8.0]", "amplitude = [40.0, 8.0]")
+            .replace("id = \"a\"", "id = \"a\"\nsum_v = 2.0");
     let loaded = parse(&text);
     let sim = simulate(&loaded).unwrap();
     let raw = Readings::aggregate(&sim.stream, &sim.calibration);
@@ -311,7 +324,10 @@ fn a_feature_leaving_under_background_is_rejected_not_followed() {
     let (worst, _) = track_error(&fixed, &sim.calibration, &loaded, "a");
     eprintln!("feature lost in {lost} samples; worst valid error {worst_raw:.2} px before, {worst:.2} px after");
     assert!(lost > 100, "{lost}");
-    assert!(worst_raw > 5.0, "without compensation the lost feature looks valid: {worst_raw}");
+    assert!(
+        worst_raw > 5.0,
+        "without compensation the lost feature looks valid: {worst_raw}"
+    );
     // What stays valid is the feature partly on the sensor (at least half its light), whose
     // centroid is the part still on it: at most about a spot width off.
     assert!(worst < 2.0, "{worst}");
@@ -324,10 +340,7 @@ fn a_feature_leaving_under_background_is_rejected_not_followed() {
 /// the feature moving across two tile borders.
 fn crossing_rig(third: &str, extra: &str) -> String {
     small_rig(extra)
-        .replace(
-            "[[rig.psd]]\nid = \"c\"\nposition_px = [40, 100]\n",
-            third,
-        )
+        .replace("[[rig.psd]]\nid = \"c\"\nposition_px = [40, 100]\n", third)
         .replace(
             "translation = [{ kind = \"vibration\", amplitude = [12.0, 8.0], frequency_hz = 1.3 }]",
             "translation = [{ kind = \"constant_velocity\", velocity = [26.0, 22.0] }]",
@@ -335,7 +348,8 @@ fn crossing_rig(third: &str, extra: &str) -> String {
         .replace("velocity = 2.0 }", "velocity = 1.0 }")
 }
 
-const ARRAY: &str = "[[rig.psd_array]]\nid = \"c\"\nposition_px = [40, 90]\ntiles = [3, 3]\nactive_area_px = 32\n";
+const ARRAY: &str =
+    "[[rig.psd_array]]\nid = \"c\"\nposition_px = [40, 90]\ntiles = [3, 3]\nactive_area_px = 32\n";
 const ONE_TILE: &str = "[[rig.psd]]\nid = \"c\"\nposition_px = [40, 90]\nactive_area_px = 32\n";
 
 #[test]
@@ -348,9 +362,15 @@ fn a_feature_crossing_two_tile_borders_is_tracked_within_0_2_px_where_one_tile_l
     // the border 16 px to the right and the one 16 px below.
     let motion = Motion::from_scene(&loaded).unwrap();
     let end = motion.at(1.0).apply([40.0, 90.0]);
-    assert!(end[0] > 40.0 + 16.0 + 5.0 && end[1] > 90.0 + 16.0 + 3.0, "{end:?}");
+    assert!(
+        end[0] > 40.0 + 16.0 + 5.0 && end[1] > 90.0 + 16.0 + 3.0,
+        "{end:?}"
+    );
     let (worst, invalid) = track_error(&readings, &sim.calibration, &loaded, "c");
-    eprintln!("array: worst tracking error {worst:.4} px, {:.1} % invalid", 100.0 * invalid);
+    eprintln!(
+        "array: worst tracking error {worst:.4} px, {:.1} % invalid",
+        100.0 * invalid
+    );
     assert_eq!(invalid, 0.0);
     assert!(worst <= 0.2, "{worst}");
 
@@ -362,8 +382,14 @@ fn a_feature_crossing_two_tile_borders_is_tracked_within_0_2_px_where_one_tile_l
     let sim1 = simulate(&single).unwrap();
     let r1 = Readings::aggregate(&sim1.stream, &sim1.calibration);
     let (worst1, invalid1) = track_error(&r1, &sim1.calibration, &single, "c");
-    eprintln!("one tile: worst valid error {worst1:.2} px, {:.1} % invalid", 100.0 * invalid1);
-    assert!(invalid1 > 0.25, "the single tile loses the track: {invalid1}");
+    eprintln!(
+        "one tile: worst valid error {worst1:.2} px, {:.1} % invalid",
+        100.0 * invalid1
+    );
+    assert!(
+        invalid1 > 0.25,
+        "the single tile loses the track: {invalid1}"
+    );
 
     // Through the motion fit the array is one PSD like the others: the PSFs follow the truth.
     let measured = stage(&sim, &sim.calibration, BackgroundMode::Auto);
@@ -397,7 +423,11 @@ fn a_saturated_tile_is_rejected_and_named_and_the_fit_carries_on() {
         .warnings
         .iter()
         .any(|w| w.contains("tile (3, 3)")));
-    for kern in measured.grid.kernels.chunks(measured.grid.k * measured.grid.k) {
+    for kern in measured
+        .grid
+        .kernels
+        .chunks(measured.grid.k * measured.grid.k)
+    {
         let sum: f64 = kern.iter().map(|&v| v as f64).sum();
         assert!((sum - 1.0).abs() < 1e-4 && kern.iter().all(|v| v.is_finite()));
     }
@@ -414,7 +444,10 @@ fn array_streams_round_trip_through_the_csv_and_bad_layouts_are_named() {
     formats::write_psd_csv(&sim.stream, &mut csv).unwrap();
     let text = String::from_utf8(csv).unwrap();
     let header = text.lines().next().unwrap();
-    assert!(header.contains(",c.1.1.x,c.1.1.y,c.1.1.sum,c.2.1.x"), "{header}");
+    assert!(
+        header.contains(",c.1.1.x,c.1.1.y,c.1.1.sum,c.2.1.x"),
+        "{header}"
+    );
     let back = formats::read_psd_csv(text.as_bytes(), "psd.csv", &sim.calibration).unwrap();
     assert_eq!(back.channels.len(), sim.stream.channels.len());
     for (a, b) in back.channels.iter().zip(&sim.stream.channels) {
@@ -438,10 +471,16 @@ fn array_streams_round_trip_through_the_csv_and_bad_layouts_are_named() {
             .to_string()
     };
     let err = bad("c.3.3.x,c.3.3.y,c.3.3.sum", "c.3.4.x,c.3.4.y,c.3.4.sum");
-    assert!(err.contains("psd.csv") && err.contains("tile (3, 4)"), "{err}");
+    assert!(
+        err.contains("psd.csv") && err.contains("tile (3, 4)"),
+        "{err}"
+    );
     let err = bad("c.2.2.sum", "c.2.2.i9");
     assert!(err.contains("i9"), "{err}");
-    let cut: Vec<&str> = header.split(',').filter(|c| !c.starts_with("c.2.2.")).collect();
+    let cut: Vec<&str> = header
+        .split(',')
+        .filter(|c| !c.starts_with("c.2.2."))
+        .collect();
     let err = formats::read_psd_csv(
         format!("{}\n", cut.join(",")).as_bytes(),
         "psd.csv",
@@ -528,7 +567,10 @@ fn corner_psfs_through_the_lens_are_within_0_3_px_and_worse_without_the_model() 
     let mut loaded = example("lens_distortion.toml");
     loaded.scene.time_steps = 40;
     let sim = simulate(&loaded).unwrap();
-    let lens = sim.calibration.distortion.expect("the simulator records the lens");
+    let lens = sim
+        .calibration
+        .distortion
+        .expect("the simulator records the lens");
     let shift = sim.manifest.distortion.as_ref().unwrap().corner_shift_px;
     assert!((shift - 5.0).abs() < 0.2, "{shift}");
     let with = stage(&sim, &sim.calibration, BackgroundMode::Auto);
@@ -536,21 +578,38 @@ fn corner_psfs_through_the_lens_are_within_0_3_px_and_worse_without_the_model() 
     bare.distortion = None;
     let without = stage(&sim, &bare, BackgroundMode::Auto);
     let truth = true_stage(&loaded, &sim, with.grid.gx(), Some(&lens));
-    let (e_with, e_without) = (corner_errors(&with, &truth), corner_errors(&without, &truth));
-    eprintln!("corner PSF centroid errors: with the model {e_with:.3?} px, without {e_without:.3?} px");
+    let (e_with, e_without) = (
+        corner_errors(&with, &truth),
+        corner_errors(&without, &truth),
+    );
+    eprintln!(
+        "corner PSF centroid errors: with the model {e_with:.3?} px, without {e_without:.3?} px"
+    );
     let worst_with = e_with.iter().copied().fold(0.0, f64::max);
     let worst_without = e_without.iter().copied().fold(0.0, f64::max);
     assert!(worst_with <= 0.3, "{worst_with}");
-    assert!(worst_without >= 0.6 && worst_without >= 3.0 * worst_with, "{worst_without}");
+    assert!(
+        worst_without >= 0.6 && worst_without >= 3.0 * worst_with,
+        "{worst_without}"
+    );
     // Pixel-wise RL would ignore the lens: refused, saying why.
     let options = RestoreOptions {
         method: Method::LrPixel,
         ..RestoreOptions::default()
     };
-    let err = pipeline::restore(&sim.blurred, &with, &options, &NoProgress, &CancelFlag::new())
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("lr-pixel") && err.contains("distortion"), "{err}");
+    let err = pipeline::restore(
+        &sim.blurred,
+        &with,
+        &options,
+        &NoProgress,
+        &CancelFlag::new(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("lr-pixel") && err.contains("distortion"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -585,7 +644,10 @@ fn folding_coefficients_are_an_error_naming_the_field() {
     let err = LoadedScene::parse(&text, "lens.toml", PathBuf::from("."))
         .unwrap_err()
         .to_string();
-    assert!(err.contains("lens.toml") && err.contains("rig.distortion.k1"), "{err}");
+    assert!(
+        err.contains("lens.toml") && err.contains("rig.distortion.k1"),
+        "{err}"
+    );
     let sim = simulate(&parse(&small_rig(""))).unwrap();
     let mut json: serde_json::Value =
         serde_json::from_str(&formats::calibration_to_json(&sim.calibration)).unwrap();
@@ -594,7 +656,10 @@ fn folding_coefficients_are_an_error_naming_the_field() {
     let err = formats::parse_calibration(&json.to_string(), "cal.json")
         .unwrap_err()
         .to_string();
-    assert!(err.contains("cal.json") && err.contains("distortion.k2"), "{err}");
+    assert!(
+        err.contains("cal.json") && err.contains("distortion.k2"),
+        "{err}"
+    );
 }
 
 #[test]
