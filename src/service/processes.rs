@@ -470,7 +470,7 @@ mod tests {
         .unwrap();
         let restore = job.restore.unwrap();
         assert_eq!(job.psf.grid, 7);
-        assert_eq!(job.psf.background, Some(crate::sensor::BackgroundMode::Sum));
+        assert_eq!(job.psf.background, crate::sensor::BackgroundMode::Sum);
         assert_eq!(restore.iterations, Some(3));
         assert_eq!(restore.boundary, crate::operator::Boundary::Frame);
         assert!(restore.precondition);

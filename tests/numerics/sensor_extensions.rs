@@ -515,7 +515,7 @@ fn true_stage(
     let maps: Vec<Affine> = t.iter().map(|&s| motion.at(s)).collect();
     let trajectory = Trajectory::from_transforms(t, maps);
     let (w, h) = (sim.blurred.width, sim.blurred.height);
-    let dwell = trajectory.dwell_points(w as f64, h as f64, pipeline::DWELL_TOLERANCE_PX);
+    let dwell = trajectory.dwell_points(w as f64, h as f64, pipeline::GRID_DWELL_TOLERANCE_PX);
     let grid = svdeblur::psf::PsfGrid::from_dwell_through(&dwell, lens, w, h, g, g);
     PsfStage {
         trajectory,
