@@ -171,7 +171,14 @@ scene at exposure start, so the blurred image's RMSE includes the displacement o
 frame. `*` marks the scene's Pareto front: no faster configuration is more than 1 % more
 accurate (a tolerance for the noise of one scene and one run). The quality
 presets (`--quality fast|balanced|best`, the `quality` input of the service) are the rows of
-the last sweep; a test checks that they lie on the natural scene's front of the committed run.
+their own table; a test checks that they lie on the natural scene's front of the committed run.
+The \"Sensor extensions\" rows run on variants of each scene that need one (README \"Sensor
+extensions\"): 25 % background light on the PSDs, the last PSD replaced by a 3 x 3 PSD array of
+the same area (against one of its tiles alone), a lens with 5 px of radial distortion at the
+corners; each handled (compensated from the sum, aggregated by Eq. 21, PSFs through the lens
+model) and ignored. They are scored against the variant's own truth and blurred image, are not
+on the Pareto front or the plot, and their PSF time against the Table 2 TV row is what the
+extension costs (`--quick` runs the handled rows only).
 
 ![Interior RMSE against time](accuracy-vs-time.png)
 
@@ -315,6 +322,7 @@ fn colour(group: Group) -> Rgb {
         Group::Solver => [23, 190, 207],
         Group::Composition | Group::Model => [148, 103, 189],
         Group::Presets => [140, 86, 75],
+        Group::Sensors => [127, 127, 127],
     }
 }
 
@@ -325,7 +333,12 @@ pub fn plot(results: &[SceneResult]) -> Chart {
     let panel_w = 520.0;
     let mut chart = Chart::new(80 + results.len().max(1) * 600, 600);
     for (i, result) in results.iter().enumerate() {
-        let restored: Vec<&Row> = result.rows.iter().filter(|r| r.method != "none").collect();
+        // The sensor-extension rows are on variants of the scene, not on this panel.
+        let restored: Vec<&Row> = result
+            .rows
+            .iter()
+            .filter(|r| r.method != "none" && r.group != Group::Sensors)
+            .collect();
         let blurred = result.rows.iter().find(|r| r.method == "none");
         let times: Vec<f64> = restored
             .iter()

@@ -42,17 +42,21 @@ pub enum Group {
     Solver,
     /// The quality presets of [`crate::presets`].
     Presets,
+    /// The sensor extensions, each on a variant of the scene that needs it
+    /// ([`SensorVariant`]): handled, and (full run) ignored.
+    Sensors,
 }
 
 impl Group {
     /// The sweeps, in the report's order (`--quick` leaves out composition and model).
-    pub const SWEEPS: [Group; 6] = [
+    pub const SWEEPS: [Group; 7] = [
         Group::Grid,
         Group::Iterations,
         Group::Lambda,
         Group::Solver,
         Group::Composition,
         Group::Model,
+        Group::Sensors,
     ];
 
     pub fn title(self) -> &'static str {
@@ -65,9 +69,99 @@ impl Group {
             Group::Model => "Motion model",
             Group::Solver => "TV solver",
             Group::Presets => "Quality presets",
+            Group::Sensors => "Sensor extensions",
         }
     }
 }
+
+/// A variant of a reference scene that needs a sensor extension (README "Sensor extensions").
+/// Its rows are scored against the variant's own truth and blurred image, and are not on the
+/// Pareto front (another scene); their PSF time against the Table 2 TV row is the extension's
+/// cost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SensorVariant {
+    /// Background light of 25 % of each feature's on every PSD, and on the image.
+    Background,
+    /// The last PSD replaced by a 3 x 3 array of tiles a third of its side (the same area).
+    Array,
+    /// That PSD as one tile of the array alone, its spot clipped by the tile.
+    OneTile,
+    /// A radial lens distortion of 5 px at the frame's corners.
+    Lens,
+}
+
+impl SensorVariant {
+    /// The variant of `loaded`.
+    pub fn scene(self, loaded: &LoadedScene) -> LoadedScene {
+        use crate::simulate::scene::{Background, PsdArraySpec, SpotLeavesArea};
+        let mut out = loaded.clone();
+        let rig = &mut out.scene.rig;
+        match self {
+            SensorVariant::Background => {
+                let first = rig.sensors()[0].clone();
+                let (area, _) = first.area_and_scale();
+                out.scene.effects.background = Some(Background {
+                    level: 0.25 * first.feature_flux() / (area * area),
+                });
+            }
+            SensorVariant::Array | SensorVariant::OneTile => {
+                let Some(mut last) = rig.psds.pop() else {
+                    return out;
+                };
+                let (area, _) = last.area_and_scale();
+                let tile = area / 3.0;
+                last.active_area_px = Some(tile);
+                last.scale_px_per_v = None;
+                if self == SensorVariant::OneTile {
+                    let leaves = out
+                        .scene
+                        .effects
+                        .spot_leaves_area
+                        .get_or_insert_with(|| SpotLeavesArea { psds: Some(vec![]) });
+                    if let Some(list) = leaves.psds.as_mut() {
+                        list.push(last.id.clone());
+                    }
+                    rig.psds.push(last);
+                } else {
+                    rig.psd_arrays.push(PsdArraySpec {
+                        id: last.id.clone(),
+                        position_px: last.position_px,
+                        tiles: [3, 3],
+                        active_area_px: Some(tile),
+                        scale_px_per_v: None,
+                        mounting_angle_deg: last.mounting_angle_deg,
+                        l_mm: last.l_mm,
+                        range_v: last.range_v,
+                        sum_valid_v: last.sum_valid_v,
+                        sum_v: last.sum_v,
+                        feature_peak: last.feature_peak,
+                        feature_sigma_px: last.feature_sigma_px,
+                    });
+                }
+            }
+            SensorVariant::Lens => {
+                let (w, h) = (rig.width as f64, rig.height as f64);
+                let center = [(w - 1.0) / 2.0, (h - 1.0) / 2.0];
+                let focal = w.max(h);
+                // 5 px at the corners: r_d = r_u (1 + k1 (r_u / f)^2) with r_d - r_u = 5.
+                let rd = center[0].hypot(center[1]);
+                let ru = rd - LENS_CORNER_SHIFT_PX;
+                rig.distortion = Some(crate::sensor::RadialDistortion {
+                    k1: LENS_CORNER_SHIFT_PX / (ru * (ru / focal).powi(2)),
+                    k2: 0.0,
+                    k3: 0.0,
+                    center_px: center,
+                    focal_px: focal,
+                });
+            }
+        }
+        out
+    }
+}
+
+/// The lens variant's distortion at the frame's corners.
+pub const LENS_CORNER_SHIFT_PX: f64 = 5.0;
 
 /// One way to restore a scene; `restore: None` is the blurred image itself.
 #[derive(Debug, Clone, PartialEq)]
@@ -78,6 +172,10 @@ pub struct Config {
     pub restore: Option<RestoreOptions>,
     /// TV: the weight as a multiple of the automatic one ([`pipeline::lambda_from_noise`]).
     pub lambda_factor: f64,
+    /// Run on this variant of the scene instead of the scene itself.
+    pub variant: Option<SensorVariant>,
+    /// Compute the PSFs without the calibration's lens model (the lens ignored).
+    pub ignore_lens: bool,
 }
 
 impl Config {
@@ -94,7 +192,14 @@ impl Config {
                 ..RestoreOptions::default()
             }),
             lambda_factor: 1.0,
+            variant: None,
+            ignore_lens: false,
         }
+    }
+
+    fn on(mut self, variant: SensorVariant) -> Self {
+        self.variant = Some(variant);
+        self
     }
 
     fn iterations(mut self, n: usize) -> Self {
@@ -114,7 +219,10 @@ impl Config {
             }));
             r
         });
-        format!("{:?} {restore:?} {}", self.psf, self.lambda_factor)
+        format!(
+            "{:?} {restore:?} {} {:?} {}",
+            self.psf, self.lambda_factor, self.variant, self.ignore_lens
+        )
     }
 }
 
@@ -130,6 +238,8 @@ pub fn configurations(quick: bool) -> Vec<Config> {
             psf: PsfOptions::default(),
             restore: None,
             lambda_factor: 1.0,
+            variant: None,
+            ignore_lens: false,
         },
         Config::new(Group::Table2, "every pixel + RL", LrPixel, g),
         Config::new(Group::Table2, "bilinear grid + RL", Lr, g),
@@ -216,7 +326,32 @@ pub fn configurations(quick: bool) -> Vec<Config> {
             psf: resolved.psf,
             restore: Some(resolved.restore),
             lambda_factor: 1.0,
+            variant: None,
+            ignore_lens: false,
         });
+    }
+    // The sensor extensions handled (what they cost: PSF time against the Table 2 TV row)
+    // and, in the full run, ignored (what they buy).
+    use SensorVariant::{Array, Background, Lens, OneTile};
+    let sensors = |label: &str, variant| Config::new(Group::Sensors, label, Tv, g).on(variant);
+    list.push(sensors("TV, background 25 %, compensated", Background));
+    if !quick {
+        let mut c = sensors("TV, background 25 %, not compensated", Background);
+        c.psf.background = crate::sensor::BackgroundMode::None;
+        list.push(c);
+    }
+    list.push(sensors("TV, 3 x 3 PSD array (Eq. 21)", Array));
+    if !quick {
+        list.push(sensors("TV, one tile of the array alone", OneTile));
+    }
+    list.push(sensors(
+        "TV, lens 5 px at the corners, through the model",
+        Lens,
+    ));
+    if !quick {
+        let mut c = sensors("TV, lens 5 px at the corners, ignored", Lens);
+        c.ignore_lens = true;
+        list.push(c);
     }
     list
 }
@@ -355,23 +490,24 @@ pub fn run_scene(
         window_tolerance_s: None,
     };
     let cancel = CancelFlag::new();
-    let depth = sim.blurred.depth;
-    let blurred_planes = as_written(&sim.blurred, depth)?;
-    let (blurred_interior, ..) = scores(&blurred_planes, &sim.truth);
-    let auto_lambda = {
-        let z = &sim.blurred.channels[0];
-        pipeline::lambda_from_noise(restore::noise_sigma(z, w, h), restore::full_scale(z))
-    };
+    let base = Scored::of(sim, inputs)?;
+    let mut variants: HashMap<SensorVariant, Scored> = HashMap::new();
 
     // One untimed iteration of the first restoration: the first run pays for page faults and
     // the FFT planner's caches, which would otherwise inflate whichever configuration is first.
     if let Some(first) = configs.iter().find(|c| c.restore.is_some()) {
-        let stage = pipeline::compute_psf(&inputs, w, h, &first.psf, &NoProgress, &cancel)?;
+        let stage = pipeline::compute_psf_with_image(
+            &base.inputs,
+            &base.sim.blurred,
+            &first.psf,
+            &NoProgress,
+            &cancel,
+        )?;
         let options = RestoreOptions {
             iterations: Some(1),
             ..first.restore.expect("found with restore options")
         };
-        pipeline::restore(&sim.blurred, &stage, &options, &NoProgress, &cancel)?;
+        pipeline::restore(&base.sim.blurred, &stage, &options, &NoProgress, &cancel)?;
     }
     let mut rows: Vec<Row> = Vec::new();
     let mut done: HashMap<String, Row> = HashMap::new();
@@ -386,22 +522,51 @@ pub fn run_scene(
             rows.push(row);
             continue;
         }
+        let scored = match config.variant {
+            None => &base,
+            Some(v) => {
+                if let std::collections::hash_map::Entry::Vacant(slot) = variants.entry(v) {
+                    let variant_sim = crate::simulate::simulate(&v.scene(loaded))?;
+                    let variant_inputs = Measurements::new(
+                        variant_sim.stream.clone(),
+                        variant_sim.calibration.clone(),
+                        variant_sim.capture.clone(),
+                    );
+                    slot.insert(Scored::of(variant_sim, variant_inputs)?);
+                }
+                &variants[&v]
+            }
+        };
+        let mut stripped;
+        let inputs = if config.ignore_lens {
+            stripped = scored.inputs.clone();
+            stripped.calibration.distortion = None;
+            &stripped
+        } else {
+            &scored.inputs
+        };
+        let sim = &scored.sim;
         PeakMemory::reset();
         let (planes, psf_seconds, restore_seconds, psf_memory, iterations, lambda) =
             match &config.restore {
-                None => (blurred_planes.clone(), 0.0, 0.0, 0, None, None),
+                None => (scored.blurred_planes.clone(), 0.0, 0.0, 0, None, None),
                 Some(options) => {
-                    let stage =
-                        pipeline::compute_psf(&inputs, w, h, &config.psf, &NoProgress, &cancel)?;
+                    let stage = pipeline::compute_psf_with_image(
+                        inputs,
+                        &sim.blurred,
+                        &config.psf,
+                        &NoProgress,
+                        &cancel,
+                    )?;
                     let mut options = *options;
                     if options.method == Method::Tv {
-                        options.lambda = Some(auto_lambda * config.lambda_factor);
+                        options.lambda = Some(scored.auto_lambda * config.lambda_factor);
                     }
                     let restored =
                         pipeline::restore(&sim.blurred, &stage, &options, &NoProgress, &cancel)?;
                     let report = Report::new(&stage, &restored.report);
                     (
-                        as_written(&restored.image, depth)?,
+                        as_written(&restored.image, sim.blurred.depth)?,
                         stage.seconds,
                         report.restore_seconds(),
                         report.restore.psf_memory_bytes,
@@ -434,7 +599,7 @@ pub fn run_scene(
             psf_memory_bytes: psf_memory,
             rmse_interior: interior,
             rmse_full: full,
-            rmse_ratio: interior / blurred_interior,
+            rmse_ratio: interior / scored.blurred_interior,
             psnr_db: psnr(interior),
             ssim: s,
             pareto: false,
@@ -446,7 +611,7 @@ pub fn run_scene(
     mark_pareto(&mut rows);
 
     let grid_options = PsfOptions::default();
-    let stage = pipeline::compute_psf(&inputs, w, h, &grid_options, &NoProgress, &cancel)?;
+    let stage = pipeline::compute_psf(&base.inputs, w, h, &grid_options, &NoProgress, &cancel)?;
     let (every_pixel_seconds, sampled_pixels, kernel) =
         every_pixel_psf_seconds(&stage, w, h, if quick { 8 } else { 1 });
     let psf_cost = PsfCost {
@@ -464,11 +629,39 @@ pub fn run_scene(
     Ok(SceneResult {
         scene,
         frame: [w, h],
-        max_blur_extent_px: sim.manifest.blur_extent.max_px,
+        max_blur_extent_px: base.sim.manifest.blur_extent.max_px,
         simulate_seconds,
         rows,
         psf_cost,
     })
+}
+
+/// A simulated scene with what its rows are scored against.
+struct Scored {
+    sim: Simulation,
+    inputs: Measurements,
+    blurred_planes: Vec<Vec<f32>>,
+    blurred_interior: f64,
+    auto_lambda: f64,
+}
+
+impl Scored {
+    /// The blurred image is scored as its file holds it, like every restoration.
+    fn of(sim: Simulation, inputs: Measurements) -> Result<Self> {
+        let (w, h) = (sim.blurred.width, sim.blurred.height);
+        let blurred_planes = as_written(&sim.blurred, sim.blurred.depth)?;
+        let (blurred_interior, ..) = scores(&blurred_planes, &sim.truth);
+        let z = &sim.blurred.channels[0];
+        let auto_lambda =
+            pipeline::lambda_from_noise(restore::noise_sigma(z, w, h), restore::full_scale(z));
+        Ok(Scored {
+            sim,
+            inputs,
+            blurred_planes,
+            blurred_interior,
+            auto_lambda,
+        })
+    }
 }
 
 /// RMSE differences below this share are within what the noise of one simulated scene and
@@ -480,13 +673,14 @@ pub const PARETO_RMSE_TOLERANCE: f64 = 0.01;
 /// blurred image is the reference, not a choice). The tolerance keeps a configuration whose twin
 /// ran a little faster with an RMSE equal to three digits from falling off by chance.
 pub fn mark_pareto(rows: &mut [Row]) {
+    let on_scene = |r: &Row| r.method != "none" && r.group != Group::Sensors;
     let restored: Vec<(f64, f64)> = rows
         .iter()
-        .filter(|r| r.method != "none")
+        .filter(|r| on_scene(r))
         .map(|r| (r.total_seconds, r.rmse_interior))
         .collect();
     for r in rows.iter_mut() {
-        r.pareto = r.method != "none"
+        r.pareto = on_scene(r)
             && !restored.iter().any(|&(seconds, rmse)| {
                 seconds < r.total_seconds && rmse < r.rmse_interior * (1.0 - PARETO_RMSE_TOLERANCE)
             });

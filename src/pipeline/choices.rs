@@ -246,7 +246,13 @@ macro_rules! value_enum_schemas {
     )*};
 }
 
-value_enum_schemas!(MotionModel, Composition, BackgroundMode, Boundary, SampleDepth);
+value_enum_schemas!(
+    MotionModel,
+    Composition,
+    BackgroundMode,
+    Boundary,
+    SampleDepth
+);
 
 #[cfg(test)]
 mod tests {

@@ -577,7 +577,10 @@ mod tests {
         let psf = description(ProcessId::Psf);
         let inputs = psf["inputs"].as_object().unwrap();
         let names: Vec<&str> = inputs.keys().map(String::as_str).collect();
-        assert_eq!(names, ["background", "capture", "composition", "grid", "model"]);
+        assert_eq!(
+            names,
+            ["background", "capture", "composition", "grid", "model"]
+        );
         assert_eq!(inputs["capture"]["minOccurs"], 1);
         assert_eq!(inputs["grid"]["minOccurs"], 0);
         assert_eq!(inputs["grid"]["schema"]["type"], "integer");

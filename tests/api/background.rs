@@ -36,7 +36,7 @@ async fn the_background_input_reaches_the_psf_stage_and_the_estimate_the_outputs
         b["detail"]
             .as_str()
             .unwrap()
-            .contains("auto, sum, image, none"),
+            .contains("`auto`, `sum`, `image`, `none`"),
         "{b}"
     );
 

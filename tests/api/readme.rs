@@ -99,8 +99,14 @@ fn quick_start_test_command_is_the_one_ci_runs() {
         .collect();
     assert_eq!(
         commands,
-        ["cargo run --release -- demo", "cargo test --release --locked"]
+        [
+            "cargo run --release -- demo",
+            "cargo test --release --locked"
+        ]
     );
     let ci = include_str!("../../.ci/run");
-    assert!(ci.lines().any(|l| l == "cargo test --release --locked"), "{ci}");
+    assert!(
+        ci.lines().any(|l| l == "cargo test --release --locked"),
+        "{ci}"
+    );
 }

@@ -104,20 +104,33 @@ fn bench_accuracy_writes_tables_csv_and_plot() {
     assert_eq!(rows.len(), configurations);
     let blurred: f64 = field(&rows[0], "rmse_interior").parse().unwrap();
     assert_eq!(field(&rows[0], "method"), "none");
-    // Every restoration beats the blurred image here, and some lie on the front.
+    // Every restoration beats the blurred image here (the sensor-extension rows their own
+    // variant's blurred image, and never on the front), and some lie on the front.
+    let mut sensor_rows = 0;
     for r in &rows[1..] {
         let rmse: f64 = field(r, "rmse_interior").parse().unwrap();
-        assert!(rmse < blurred, "{}: {rmse} vs {blurred}", field(r, "label"));
+        if field(r, "group") == "sensors" {
+            sensor_rows += 1;
+            let ratio: f64 = field(r, "rmse_ratio").parse().unwrap();
+            assert!(ratio < 1.0, "{}: {ratio}", field(r, "label"));
+            assert_eq!(field(r, "pareto"), "false", "{}", field(r, "label"));
+            assert!(field(r, "psf_seconds").parse::<f64>().unwrap() > 0.0);
+        } else {
+            assert!(rmse < blurred, "{}: {rmse} vs {blurred}", field(r, "label"));
+        }
         let ssim: f64 = field(r, "ssim").parse().unwrap();
         assert!(ssim > 0.0 && ssim <= 1.0);
         assert!(field(r, "peak_memory_bytes").parse::<u64>().unwrap() > 0);
     }
+    // Background compensated, the PSD array, the lens through the model (`--quick`).
+    assert_eq!(sensor_rows, 3);
     assert!(rows.iter().any(|r| field(r, "pareto") == "true"));
     let page = std::fs::read_to_string(out_dir.join("accuracy-vs-time.md")).unwrap();
     for heading in [
         "### Table 2",
         "### Grid size G",
         "### Quality presets",
+        "### Sensor extensions",
         "every pixel + RL",
         "## PSF for every pixel against the grid",
     ] {
