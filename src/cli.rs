@@ -254,6 +254,11 @@ pub fn parse_tolerance(text: &str) -> std::result::Result<f64, String> {
 impl MeasurementArgs {
     pub fn load(&self) -> Result<Measurements> {
         let calibration = formats::read_calibration_file(&self.calibration)?;
+        self.load_with(calibration)
+    }
+
+    /// [`Self::load`] with the calibration already read (to check the run against it first).
+    pub fn load_with(&self, calibration: crate::sensor::Calibration) -> Result<Measurements> {
         let stream = formats::read_psd_csv_file(&self.psd, &calibration)?;
         let capture = match &self.capture {
             Some(p) => formats::read_capture_file(p)?,
@@ -271,6 +276,61 @@ impl MeasurementArgs {
 /// A choice the command line cannot use: an error naming its flag.
 fn invalid_flag(e: Invalid) -> Error {
     Error::input("command line", format!("--{}", e.field), e.message)
+}
+
+/// An error naming the flag `flag` (with its dashes).
+fn flag_error(flag: &str, message: String) -> Error {
+    Error::input("command line", flag, message)
+}
+
+/// Refuses, before any work, an image output `path` (`flag`) no writer can write at `depth`
+/// or whose folder is missing or not writable.
+fn check_image_out(flag: &str, path: &std::path::Path, depth: Option<SampleDepth>) -> Result<()> {
+    image::check_writable_as(path, depth).map_err(|m| flag_error(flag, m))?;
+    outputs::check_file(path).map_err(|m| flag_error(flag, m))
+}
+
+/// Refuses, before any work, a file output `path` (`flag`) that cannot be written.
+fn check_file_out(flag: &str, path: &std::path::Path) -> Result<()> {
+    outputs::check_file(path).map_err(|m| flag_error(flag, m))
+}
+
+/// Refuses, before any work, an output folder (`flag`) that cannot be created or written.
+fn check_dir_out(flag: &str, dir: &std::path::Path) -> Result<()> {
+    outputs::check_dir(dir).map_err(|m| flag_error(flag, m))
+}
+
+/// Refuses, before the PSD stream is read, a run whose memory estimate is over the limit
+/// (`pipeline::budget`), naming the flag that drives it.
+fn check_budget(
+    calibration: &crate::sensor::Calibration,
+    channels: usize,
+    grid: usize,
+    restore: Option<&pipeline::RestoreOptions>,
+) -> Result<()> {
+    let (w, h) = (
+        calibration.image.width as usize,
+        calibration.image.height as usize,
+    );
+    pipeline::budget::check_frame(w, h, channels, grid, restore)
+        .map_err(|e| flag_error(&format!("--{}", e.field), e.message))
+}
+
+/// The word a person types for a choice (its clap and serde name: `tv`, `lr-pixel`).
+fn flag_name<T: clap::ValueEnum>(value: &T) -> String {
+    value
+        .to_possible_value()
+        .map(|v| v.get_name().to_string())
+        .unwrap_or_default()
+}
+
+/// The word a report uses for a value (its serde name: `affine`, `sum`).
+fn serde_name<T: serde::Serialize>(value: &T) -> String {
+    match serde_json::to_value(value) {
+        Ok(serde_json::Value::String(s)) => s,
+        Ok(other) => other.to_string(),
+        Err(_) => String::new(),
+    }
 }
 
 #[derive(Args)]
@@ -338,11 +398,14 @@ fn run_psf(args: &PsfArgs) -> Result<()> {
         .resolve()
         .map_err(invalid_flag)?
         .psf;
-    let inputs = args.measurements.load()?;
+    check_dir_out("--out", &args.out)?;
     let img = match &args.image {
         Some(p) => Some(image::read_image(p, &ImageLimits::default())?),
         None => None,
     };
+    let calibration = formats::read_calibration_file(&args.measurements.calibration)?;
+    check_budget(&calibration, 1, options.grid, None)?;
+    let inputs = args.measurements.load_with(calibration)?;
     let (w, h) = match &img {
         Some(i) => (i.width, i.height),
         None => (
@@ -368,7 +431,7 @@ fn run_psf(args: &PsfArgs) -> Result<()> {
         psf_dir: Some(args.out.clone()),
         ..Default::default()
     };
-    outputs::write(run, &destination, &bar)?;
+    let written = outputs::write(run, &destination, &bar)?;
     bar.finish();
     let s = stage.summary();
     let report = &stage.trajectory.report;
@@ -382,30 +445,50 @@ fn run_psf(args: &PsfArgs) -> Result<()> {
         stage.seconds,
         k = s.k
     );
+    print_motion(report, inputs.stream.channels.len());
+    for w in &report.warnings {
+        eprintln!("warning: {w}");
+    }
+    print_written(&written);
+    Ok(())
+}
+
+/// The motion report in words: invalid samples, the instants fitted by each model, the
+/// background of each PSD.
+fn print_motion(report: &crate::motion::MotionReport, channels: usize) {
+    let fits = report
+        .fits
+        .iter()
+        .map(|(kind, n)| format!("{n} {}", serde_name(kind)))
+        .collect::<Vec<_>>()
+        .join(", ");
     eprintln!(
-        "{} of {} samples invalid; fits {:?}; {} interpolated instants",
+        "{} of {} samples invalid; instants fitted: {fits}; {} interpolated instants",
         report.validity.total_invalid(),
-        report.validity.samples * inputs.stream.channels.len(),
-        report.fits,
+        report.validity.samples * channels,
         report.interpolated
     );
     for (id, b) in &report.background {
         if let Some(f) = b.fraction {
             eprintln!(
-                "PSD '{id}': background {:.1} % of the feature's light, compensated: {:?}",
+                "PSD '{id}': background {:.1} % of the feature's light, compensated: {}",
                 100.0 * f,
-                b.method
+                serde_name(&b.method)
             );
         }
     }
-    for w in &report.warnings {
-        eprintln!("warning: {w}");
+}
+
+/// Where each output file went.
+fn print_written(written: &outputs::Written) {
+    for (file, path) in &written.files {
+        eprintln!("wrote {} ({})", path.display(), file.title);
     }
-    Ok(())
 }
 
 fn run_simulate(args: &SimulateArgs) -> Result<()> {
     if let Some(SimulateStudy::TrackingStudy { out }) = &args.study {
+        check_dir_out("--out", out)?;
         let study = crate::simulate::study::tracking_study();
         study.write(out)?;
         for r in &study.levels {
@@ -429,6 +512,7 @@ fn run_simulate(args: &SimulateArgs) -> Result<()> {
             "give SCENE.toml and --out DIR, or a study",
         ));
     };
+    check_dir_out("--out", out)?;
     let loaded = crate::simulate::LoadedScene::load(scene)?;
     let sim = crate::simulate::simulate(&loaded)?;
     let manifest = crate::simulate::write_outputs(&sim, out)?;
@@ -465,13 +549,32 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
         restore: args.restore,
     };
     let resolved = choices.resolve().map_err(invalid_flag)?;
-    let inputs = args.measurements.load()?;
+    // Every output is checked before anything is read or computed.
+    check_image_out("--out", &args.out, resolved.depth)?;
+    if let Some(report) = &args.report {
+        check_file_out("--report", report)?;
+    }
+    if let Some(dir) = &args.psf_grid {
+        check_dir_out("--psf-grid", dir)?;
+    }
     let img = image::read_image(&args.image, &ImageLimits::default())?;
+    if resolved.depth.is_none() {
+        // The input's depth, known now.
+        check_image_out("--out", &args.out, Some(img.depth))?;
+    }
+    let calibration = formats::read_calibration_file(&args.measurements.calibration)?;
+    check_budget(
+        &calibration,
+        img.channels.len(),
+        resolved.psf.grid,
+        Some(&resolved.restore),
+    )?;
+    let inputs = args.measurements.load_with(calibration)?;
     if let Some(p) = &resolved.preset {
         eprintln!(
-            "quality {}: {:?} on a {g} x {g} grid, {} iterations; expected about {:.0} s for {} x {} x {} on the reference machine",
+            "quality {}: {} on a {g} x {g} grid, {} iterations; expected about {:.0} s for {} x {} x {} on the reference machine",
             p.quality.as_str(),
-            p.method,
+            flag_name(&p.method),
             p.iterations,
             p.expected_seconds(img.width, img.height, img.channels.len()),
             img.width,
@@ -513,25 +616,36 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
     };
     let written = outputs::write(run, &destination, &bar)?;
     bar.finish();
-    let report = &written.report.expect("a restoration has a report").restore;
+    let report = &written
+        .report
+        .as_ref()
+        .expect("a restoration has a report")
+        .restore;
     let total: f64 = report.timings.iter().map(|t| t.seconds).sum();
+    let samples = report.width * report.height * report.channels;
     eprintln!(
-        "{:?}: {} iterations, {} operator pairs, residual {:.4}, {} samples clipped, {total:.2} s",
-        report.method,
+        "{}: {} iterations, {} operator pairs, residual {:.4}, {} of {samples} samples ({:.2} %) clipped when written, {total:.2} s",
+        flag_name(&report.method),
         report.iterations,
         report.operator_pairs,
         report.final_residual,
-        report.clipped_samples
+        report.clipped_samples,
+        100.0 * report.clipped_samples as f64 / samples.max(1) as f64,
     );
     for w in &report.warnings {
         eprintln!("warning: {w}");
     }
+    print_written(&written);
     Ok(())
 }
 
 fn run_blur(args: &BlurArgs) -> Result<()> {
     use crate::operator::{LinearOperator, SvConv};
+    check_image_out("--out", &args.out, args.depth)?;
     let img = image::read_image(&args.image, &ImageLimits::default())?;
+    if args.depth.is_none() {
+        check_image_out("--out", &args.out, Some(img.depth))?;
+    }
     let (grid, _) = formats::read_psf_grid(&args.psf_grid)?;
     if (grid.width, grid.height) != (img.width, img.height) {
         return Err(Error::input(
@@ -563,11 +677,12 @@ fn run_blur(args: &BlurArgs) -> Result<()> {
         eprintln!("warning: {w}");
     }
     eprintln!(
-        "blurred {} x {} with a {} x {} grid of {k} x {k} PSFs; {clipped} samples clipped",
+        "blurred {} x {} with a {} x {} grid of {k} x {k} PSFs; {clipped} samples clipped; wrote {}",
         img.width,
         img.height,
         grid.gx(),
         grid.gy(),
+        args.out.display(),
         k = grid.k
     );
     Ok(())

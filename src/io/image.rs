@@ -573,7 +573,8 @@ fn inspect_tiff<R: std::io::Read + std::io::Seek>(
 // ---------------------------------------------------------------------------------------------
 // Writing
 
-/// Whether a path names a TIFF file (by extension); anything else is written as PNG.
+/// Whether a path names a TIFF file (by extension); `.png` is written as PNG, and
+/// [`check_writable_as`] refuses any other.
 fn is_tiff(path: &std::path::Path) -> bool {
     matches!(
         path.extension()
@@ -582,6 +583,35 @@ fn is_tiff(path: &std::path::Path) -> bool {
             .as_deref(),
         Some("tif" | "tiff")
     )
+}
+
+/// Whether [`write_image`] can write `path` at `depth` (`None`: the input's, not known yet):
+/// the extension must name a format it writes (`.png`, `.tif`, `.tiff`) and the format must
+/// hold the depth (PNG holds no floats). The message says why not, for the caller to name its
+/// flag; checked before a run, so nothing is computed for a file that cannot be written.
+pub fn check_writable_as(
+    path: &std::path::Path,
+    depth: Option<SampleDepth>,
+) -> std::result::Result<(), String> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase());
+    match ext.as_deref() {
+        Some("png") if depth == Some(SampleDepth::F32) => Err(format!(
+            "{} is a PNG, which cannot hold 32-bit float samples (--depth f32): give a .tif path or --depth u16",
+            path.display()
+        )),
+        Some("png" | "tif" | "tiff") => Ok(()),
+        Some(other) => Err(format!(
+            "no image writer for '.{other}' ({}): give a .png, .tif or .tiff path",
+            path.display()
+        )),
+        None => Err(format!(
+            "{} has no extension: give a .png, .tif or .tiff path",
+            path.display()
+        )),
+    }
 }
 
 /// What writing an image did: samples clipped to [0, 1] at an integer depth, and the metadata
@@ -597,6 +627,7 @@ pub struct Written {
 /// path.
 pub fn write_image(image: &Image, path: &std::path::Path, depth: SampleDepth) -> Result<Written> {
     let name = path.display().to_string();
+    check_writable_as(path, Some(depth)).map_err(|m| img_err(&name, m))?;
     let (written, bytes) = encode_image(image, is_tiff(path), depth, &name)?;
     std::fs::write(path, bytes).map_err(|e| Error::io(format!("writing {name}"), e))?;
     Ok(written)

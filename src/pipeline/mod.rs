@@ -4,6 +4,7 @@
 //! (flags, execute inputs, a preset) into the options, [`compute_psf`] and [`restore`] compute,
 //! and [`outputs`] writes the files, the report and the provenance.
 
+pub mod budget;
 pub mod choices;
 pub mod outputs;
 
@@ -221,6 +222,14 @@ fn psf_stage(
     cancel.check()?;
     progress.update(0.5, "psf");
     let dwell = trajectory.dwell_points(width as f64, height as f64, GRID_DWELL_TOLERANCE_PX);
+    // The kernel size is known now: the grid's memory is checked before it is allocated.
+    let k = 2 * crate::psf::raster::kernel_radius_through(
+        &dwell,
+        trajectory.distortion.as_ref(),
+        width as f64,
+        height as f64,
+    ) + 1;
+    budget::check_grid(options.grid, k)?;
     let grid = PsfGrid::from_dwell_through(
         &dwell,
         trajectory.distortion.as_ref(),
@@ -367,6 +376,22 @@ pub fn restore(
 ) -> Result<Restoration> {
     let (kind, solver) = dispatch(options);
     validate(image, stage, options, solver)?;
+    let grid = &stage.grid;
+    let estimate = budget::estimate(
+        image.width,
+        image.height,
+        image.channels.len(),
+        grid.gx().max(grid.gy()),
+        grid.k,
+        Some(options),
+    );
+    budget::check(
+        estimate,
+        grid.gx().max(grid.gy()),
+        grid.k,
+        budget::max_memory_bytes(),
+    )
+    .map_err(|e| Error::input("options", e.field, e.message))?;
     let mut timings = vec![StageTiming {
         stage: "psf".into(),
         seconds: stage.seconds,
@@ -686,8 +711,10 @@ fn assemble(
         .filter(|v| !(0.0..=1.0).contains(*v))
         .count();
     if out_of_range * 1000 > nch * w * h {
+        let total = nch * w * h;
         warnings.push(format!(
-            "{out_of_range} restored samples fall outside [0, 1] and are clipped at integer depths"
+            "{out_of_range} of the frame's {total} restored samples ({:.2} %) fall outside [0, 1], from ringing at edges and noise the deconvolution amplifies; an integer-depth image clips them (a float TIFF keeps them)",
+            100.0 * out_of_range as f64 / total as f64
         ));
     }
     let (res2, z2) = channels

@@ -193,6 +193,51 @@ impl Written {
     }
 }
 
+/// Whether a file can be created in `dir` (which must exist): a probe file is created and
+/// removed again.
+fn probe_dir(dir: &Path) -> std::result::Result<(), String> {
+    if !dir.is_dir() {
+        return Err(format!("the folder {} does not exist", dir.display()));
+    }
+    let probe = dir.join(format!(".svdeblur-write-probe-{}", std::process::id()));
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+    {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) => Err(format!("the folder {} is not writable: {e}", dir.display())),
+    }
+}
+
+/// Whether the file `path` can be written: its folder exists and is writable, and the path is
+/// not a folder. Checked before a run; the message says why not, for the caller to name its
+/// flag.
+pub fn check_file(path: &Path) -> std::result::Result<(), String> {
+    if path.is_dir() {
+        return Err(format!("{} is a folder, not a file", path.display()));
+    }
+    let parent = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    probe_dir(parent)
+}
+
+/// Whether files can be written into the folder `dir`, creating it (and its parents) if
+/// needed, as the run would. Checked before a run.
+pub fn check_dir(dir: &Path) -> std::result::Result<(), String> {
+    if dir.exists() && !dir.is_dir() {
+        return Err(format!("{} is a file, not a folder", dir.display()));
+    }
+    std::fs::create_dir_all(dir)
+        .map_err(|e| format!("cannot create the folder {}: {e}", dir.display()))?;
+    probe_dir(dir)
+}
+
 fn create_dir(dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(format!("creating {}", dir.display()), e))
 }

@@ -63,6 +63,15 @@ pub async fn run(
     listener: tokio::net::TcpListener,
     stop: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
+    if !crate::pipeline::budget::set_max_memory_bytes(args.max_memory_bytes)
+        && crate::pipeline::budget::max_memory_bytes() != args.max_memory_bytes
+    {
+        tracing::warn!(
+            "--max-memory-bytes {} ignored: this process's limit is already {}",
+            args.max_memory_bytes,
+            crate::pipeline::budget::max_memory_bytes()
+        );
+    }
     std::fs::create_dir_all(&args.data_dir)?;
     let store: Arc<dyn Store> = Arc::new(
         SqliteStore::open(&args.database_path())

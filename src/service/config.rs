@@ -23,7 +23,8 @@ pub struct ServeArgs {
     /// Threads of the compute (rayon) pool shared by the running jobs; 0: one per core.
     #[arg(long, env = "SVDEBLUR_COMPUTE_THREADS", default_value_t = 0)]
     pub compute_threads: usize,
-    /// Largest request body in bytes (a whole multipart upload).
+    /// Largest request body in bytes (a whole multipart upload); a larger `Content-Length` is
+    /// refused (413) from the headers, before `100 Continue`.
     #[arg(long, env = "SVDEBLUR_MAX_BODY_BYTES", default_value_t = 512 * 1024 * 1024)]
     pub max_body_bytes: u64,
     /// Largest image part in bytes.
@@ -35,6 +36,17 @@ pub struct ServeArgs {
     /// Largest JSON body or `meta` part in bytes.
     #[arg(long, env = "SVDEBLUR_MAX_JSON_BYTES", default_value_t = 1024 * 1024)]
     pub max_json_bytes: u64,
+    /// A request body that sends nothing for this many seconds while it is read is cut
+    /// (answered 408, connection closed).
+    #[arg(long, env = "SVDEBLUR_BODY_IDLE_TIMEOUT_SECONDS", default_value_t = 30,
+        value_parser = clap::value_parser!(u64).range(1..))]
+    pub body_idle_timeout_seconds: u64,
+    /// Memory one job may be estimated to need (`pipeline::budget`, the limit `svdeblur psf`
+    /// and `restore` read from the same variable); a job over it is refused (400).
+    #[arg(long, env = "SVDEBLUR_MAX_MEMORY_BYTES",
+        default_value_t = crate::pipeline::budget::DEFAULT_MAX_MEMORY_BYTES,
+        value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_memory_bytes: u64,
     /// Largest image in pixels (width x height), checked from the header.
     #[arg(long, env = "SVDEBLUR_MAX_PIXELS", default_value_t = 64_000_000)]
     pub max_pixels: u64,

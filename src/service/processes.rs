@@ -179,6 +179,28 @@ pub struct JobInputs {
     pub expected_seconds: Option<f64>,
 }
 
+/// Refuses a job whose memory estimate on the capture's `width` x `height` x `channels` frame
+/// is over the limit the CLI is held to too (`pipeline::budget`), naming the input that drives
+/// it (`grid`, or `capture` for the frame), before it is queued.
+pub fn check_budget(
+    inputs: &JobInputs,
+    width: usize,
+    height: usize,
+    channels: usize,
+) -> Result<(), Problem> {
+    crate::pipeline::budget::check_frame(
+        width,
+        height,
+        channels,
+        inputs.psf.grid,
+        inputs.restore.as_ref(),
+    )
+    .map_err(|e| {
+        let field = if e.field == "grid" { "grid" } else { "capture" };
+        input_problem(field, format!("inputs.{field}: {}", e.message))
+    })
+}
+
 fn input_problem(location: &str, detail: impl Into<String>) -> Problem {
     Problem::bad_request("invalid-input", detail).at("inputs", location)
 }

@@ -18,6 +18,7 @@ mod jobs;
 mod openapi;
 mod quality;
 mod readme;
+mod refusals;
 mod restart;
 mod same_outputs;
 mod token_add;

@@ -6,6 +6,7 @@ mod accuracy;
 mod captures;
 mod demo;
 mod psf;
+mod refusals;
 mod restore;
 mod roundtrip;
 mod sensors;

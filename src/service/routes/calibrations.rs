@@ -5,7 +5,7 @@
 
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
-use axum::extract::{DefaultBodyLimit, State};
+use axum::extract::State;
 use axum::http::HeaderMap;
 use axum::response::Response;
 use axum::routing;
@@ -25,9 +25,11 @@ use crate::service::store::{CalibrationRow, Created, Inserted};
 
 /// The calibration routes (bodies up to `--max-json-bytes`).
 pub fn router(config: &ServeArgs) -> Router<AppState> {
-    let json_limit = DefaultBodyLimit::max(config.max_json_bytes as usize);
     Router::new()
-        .route("/calibrations", routing::post(create).layer(json_limit))
+        .route(
+            "/calibrations",
+            super::limited(routing::post(create), config.max_json_bytes),
+        )
         .route("/calibrations/{id}", routing::get(self::get))
 }
 

@@ -8,7 +8,7 @@
 //! [`Blobs::commit`]: crate::service::blobs::Blobs::commit
 
 use axum::extract::multipart::{Field, MultipartError, MultipartRejection};
-use axum::extract::{DefaultBodyLimit, Multipart, State};
+use axum::extract::{Multipart, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::Response;
 use axum::routing;
@@ -18,7 +18,7 @@ use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
-use super::{created_or_replay, idempotency_key, replay_or_conflict};
+use super::{created_or_replay, idempotency_key, limited, replay_or_conflict};
 use crate::io::formats::{self, Capture};
 use crate::io::image;
 use crate::service::auth::Station;
@@ -31,9 +31,11 @@ use crate::service::store::{BlobRef, CaptureDeletion, CaptureMeta, CaptureRow, C
 
 /// The capture routes (upload bodies up to `--max-body-bytes`).
 pub fn router(config: &ServeArgs) -> Router<AppState> {
-    let upload_limit = DefaultBodyLimit::max(config.max_body_bytes as usize);
     Router::new()
-        .route("/captures", routing::post(create).layer(upload_limit))
+        .route(
+            "/captures",
+            limited(routing::post(create), config.max_body_bytes),
+        )
         .route("/captures/{id}", routing::get(self::get).delete(delete))
 }
 
@@ -232,7 +234,8 @@ fn parse_meta(bytes: &[u8]) -> Result<(String, Capture, Map<String, Value>), Pro
     responses(
         (status = 201, description = "stored (or the first response to this Idempotency-Key)", body = CaptureInfo),
         (status = 400, description = "missing, duplicate or unknown part", body = Problem, content_type = "application/problem+json"),
-        (status = 413, description = "a part or the body over its limit", body = Problem, content_type = "application/problem+json"),
+        (status = 408, description = "the body stalled longer than the server's idle timeout", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "a part or the body over its limit (a Content-Length over the body limit is refused from the headers)", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "invalid image, stream or metadata (names part, line, field)", body = Problem, content_type = "application/problem+json"),
         (status = 507, description = "disk full; nothing was stored", body = Problem, content_type = "application/problem+json"),
     ),

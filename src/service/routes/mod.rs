@@ -10,9 +10,15 @@ pub mod jobs;
 pub mod ops;
 pub mod processes;
 
-use axum::body::Bytes;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::body::{Body, Bytes};
 use axum::extract::rejection::BytesRejection;
-use axum::extract::Request;
+use axum::extract::{DefaultBodyLimit, Request, State};
+use axum::routing::MethodRouter;
+use futures_util::StreamExt;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
@@ -24,10 +30,12 @@ use super::problem::{panic_response, problem_errors, Problem};
 use super::state::AppState;
 use super::store::{IdempotencyKey, Inserted, StoredResponse};
 
-/// Every route of the service, with the middleware: problem bodies for bare errors, no reuse
-/// of a connection whose request body was refused, panics as 500 problems, request tracing.
+/// Every route of the service, with the middleware: problem bodies for bare errors, a request
+/// body that stalls cut after `--body-idle-timeout-seconds` (408), no reuse of a connection
+/// whose request body was refused, panics as 500 problems, request tracing.
 pub fn router(state: AppState) -> Router {
     let config = state.config.clone();
+    let idle = Duration::from_secs(config.body_idle_timeout_seconds);
     Router::new()
         .merge(ops::router())
         .merge(calibrations::router(&config))
@@ -36,10 +44,100 @@ pub fn router(state: AppState) -> Router {
         .merge(jobs::router())
         .merge(super::openapi::router())
         .layer(axum::middleware::from_fn(problem_errors))
+        .layer(axum::middleware::from_fn_with_state(idle, cut_stalled_body))
         .layer(axum::middleware::from_fn(close_after_refused_body))
         .layer(CatchPanicLayer::custom(panic_response))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
+}
+
+/// A route whose request body may be at most `limit` bytes: a request that declares more in
+/// its `Content-Length` is refused from its headers (413, before the body is touched, so no
+/// `100 Continue` is sent), and a body that turns out longer is cut at the limit as it is read.
+pub fn limited<S>(route: MethodRouter<S>, limit: u64) -> MethodRouter<S>
+where
+    S: Clone + Send + Sync + 'static,
+{
+    route
+        .layer(DefaultBodyLimit::max(usize::try_from(limit).unwrap_or(usize::MAX)))
+        .layer(axum::middleware::from_fn_with_state(
+            limit,
+            refuse_declared_length,
+        ))
+}
+
+/// The 413 of [`limited`], from the headers alone. hyper sends `100 Continue` only when the
+/// body is first polled; this answers without polling it.
+async fn refuse_declared_length(State(limit): State<u64>, request: Request, next: Next) -> Response {
+    let declared = request
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    match declared {
+        Some(n) if n > limit => Problem::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too-large",
+            format!("the body ({n} bytes, from Content-Length) is over the limit of {limit} bytes"),
+        )
+        .at("Content-Length", "header")
+        .into_response(),
+        _ => next.run(request).await,
+    }
+}
+
+/// Cuts a request body that sends nothing for `idle` while it is being read: the handler's read
+/// fails, and whatever it answered becomes a 408 problem (with `Connection: close`, added by
+/// [`close_after_refused_body`]). The clock runs only while the server waits for the next
+/// piece, not while it handles the last one.
+async fn cut_stalled_body(State(idle): State<Duration>, request: Request, next: Next) -> Response {
+    let has_body = request.headers().contains_key(header::CONTENT_LENGTH)
+        || request.headers().contains_key(header::TRANSFER_ENCODING);
+    if !has_body {
+        return next.run(request).await;
+    }
+    let stalled = Arc::new(AtomicBool::new(false));
+    let (parts, body) = request.into_parts();
+    let flag = stalled.clone();
+    let pieces = futures_util::stream::unfold(
+        (body.into_data_stream(), false),
+        move |(mut stream, cut)| {
+            let flag = flag.clone();
+            async move {
+                if cut {
+                    return None;
+                }
+                match tokio::time::timeout(idle, stream.next()).await {
+                    Ok(Some(piece)) => Some((piece, (stream, false))),
+                    Ok(None) => None,
+                    Err(_) => {
+                        flag.store(true, Ordering::Release);
+                        let e = axum::Error::new(format!(
+                            "nothing received for {} s",
+                            idle.as_secs()
+                        ));
+                        Some((Err(e), (stream, true)))
+                    }
+                }
+            }
+        },
+    );
+    let request = Request::from_parts(parts, Body::from_stream(pieces));
+    let response = next.run(request).await;
+    if stalled.load(Ordering::Acquire) {
+        tracing::warn!("a request body stalled for {} s: cut", idle.as_secs());
+        return Problem::new(
+            StatusCode::REQUEST_TIMEOUT,
+            "body-timeout",
+            format!(
+                "the request body sent nothing for {} s (--body-idle-timeout-seconds): the request was cut",
+                idle.as_secs()
+            ),
+        )
+        .at("body", "timeout")
+        .into_response();
+    }
+    response
 }
 
 /// An error answered before the request body was read whole (a refused upload) leaves the

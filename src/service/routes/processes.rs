@@ -3,7 +3,7 @@
 //! `subscriber`, queues a job and answers 201 with `Location: /jobs/{jobId}` and its
 //! `statusInfo` (execution is always asynchronous).
 
-use axum::extract::{DefaultBodyLimit, State};
+use axum::extract::State;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing;
@@ -25,13 +25,12 @@ use crate::service::store::{codec, Inserted, JobRow, NewJob};
 
 /// The process routes (execute request bodies up to `--max-json-bytes`).
 pub fn router(config: &ServeArgs) -> Router<AppState> {
-    let json_limit = DefaultBodyLimit::max(config.max_json_bytes as usize);
     Router::new()
         .route("/processes", routing::get(list))
         .route("/processes/{id}", routing::get(self::get))
         .route(
             "/processes/{id}/execution",
-            routing::post(execute).layer(json_limit),
+            super::limited(routing::post(execute), config.max_json_bytes),
         )
 }
 
@@ -98,7 +97,7 @@ pub async fn get(Path(id): Path<String>) -> Result<Json<Value>, Problem> {
     request_body = ExecuteRequest,
     responses(
         (status = 201, description = "job queued; Location: /jobs/{jobId}", body = StatusInfo),
-        (status = 400, description = "unknown or invalid input or subscriber URI (names it)", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "unknown or invalid input or subscriber URI, or a job whose memory estimate is over the limit (names the input)", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "no such process", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "unknown capture, or Idempotency-Key reused with another body", body = Problem, content_type = "application/problem+json"),
     ),
@@ -137,6 +136,12 @@ pub async fn execute(
     let Some(capture) = state.store.capture(&station, &inputs.capture).await? else {
         return Err(Problem::unknown_capture(&inputs.capture));
     };
+    processes::check_budget(
+        &inputs,
+        capture.width as usize,
+        capture.height as usize,
+        capture.channels as usize,
+    )?;
     if let Some(quality) = inputs.quality {
         inputs.expected_seconds = Some(quality.preset().expected_seconds(
             capture.width as usize,

@@ -1,0 +1,234 @@
+//! The memory a run needs, estimated before the work that needs it, and the one limit it is
+//! held to for the CLI and the service alike. A request that would not fit is refused with an
+//! error naming the estimate, the limit and the choice that drives it, instead of running for
+//! hours or aborting in the allocator.
+//!
+//! Two checks, both called from the pipeline so no front end can skip them:
+//! [`check_frame`] from what is known before any PSD is read (the frame size from the
+//! calibration, the channels, the grid and the method; the kernel size taken as 1), and
+//! [`check_grid`] right after the motion fit, when the kernel size `k` is known and before the
+//! grid of G x G kernels of k x k is allocated. The estimates are simple upper bounds of the
+//! large buffers (the kernels, the operator's spectra, the solver's frames), not a measurement.
+//!
+//! The limit is [`DEFAULT_MAX_MEMORY_BYTES`] unless the environment variable
+//! `SVDEBLUR_MAX_MEMORY_BYTES` sets another (read once, by [`max_memory_bytes`], for the CLI
+//! and the server alike; `svdeblur serve --max-memory-bytes` is the same setting as a flag).
+
+use std::sync::OnceLock;
+
+use super::{Method, RestoreOptions};
+use crate::{Error, Result};
+
+/// The memory limit of one run unless `SVDEBLUR_MAX_MEMORY_BYTES` says otherwise: 16 GiB.
+pub const DEFAULT_MAX_MEMORY_BYTES: u64 = 16 * 1024 * 1024 * 1024;
+
+/// The environment variable that sets the limit.
+pub const MAX_MEMORY_ENV: &str = "SVDEBLUR_MAX_MEMORY_BYTES";
+
+/// Frames of the estimate's size a solver holds at once (estimate, data, gradients, CG
+/// vectors, weights, scratch), counted generously.
+const SOLVER_FRAMES: u64 = 16;
+
+/// The process's limit, set once: by [`set_max_memory_bytes`] (the server's
+/// `--max-memory-bytes`, whose default is the same variable) or from the environment.
+static LIMIT: OnceLock<u64> = OnceLock::new();
+
+/// Sets the limit of every run of this process (`svdeblur serve --max-memory-bytes`, which
+/// reads the same environment variable); `false` if it was set or read already.
+pub fn set_max_memory_bytes(limit: u64) -> bool {
+    LIMIT.set(limit).is_ok()
+}
+
+/// The limit a run's estimate is held to (see the module documentation). An unreadable value
+/// of the variable is ignored for the default, with a warning on the log.
+pub fn max_memory_bytes() -> u64 {
+    *LIMIT.get_or_init(|| match std::env::var(MAX_MEMORY_ENV) {
+        Err(_) => DEFAULT_MAX_MEMORY_BYTES,
+        Ok(text) => match text.trim().parse::<u64>() {
+            Ok(v) if v > 0 => v,
+            _ => {
+                tracing::warn!(
+                    "{MAX_MEMORY_ENV}={text:?} is not a positive number of bytes: using {DEFAULT_MAX_MEMORY_BYTES}"
+                );
+                DEFAULT_MAX_MEMORY_BYTES
+            }
+        },
+    })
+}
+
+/// What a run is estimated to need, and what it needs it for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Estimate {
+    /// The PSF grid's kernels: G x G x k x k x 4 bytes.
+    pub psf_grid_bytes: u64,
+    /// The restoration's operator and solver (0 for the PSF alone).
+    pub restore_bytes: u64,
+}
+
+impl Estimate {
+    pub fn total(&self) -> u64 {
+        self.psf_grid_bytes.saturating_add(self.restore_bytes)
+    }
+}
+
+/// The PSF grid's kernels: `grid` x `grid` kernels of `k` x `k` f32.
+pub fn psf_grid_bytes(grid: usize, k: usize) -> u64 {
+    (grid as u64)
+        .saturating_mul(grid as u64)
+        .saturating_mul(k as u64)
+        .saturating_mul(k as u64)
+        .saturating_mul(4)
+}
+
+/// The restoration of a `width` x `height` frame of `channels` with `grid` x `grid` kernels of
+/// `k` x `k`: the solver's frames of the domain enlarged by the kernel, and the operator (for
+/// the grid methods, each of the G x G windows covers two grid cells plus the kernel and keeps
+/// its complex spectrum; for lr-pixel over single pixels, every pixel's dwell points, counted
+/// as a k x k kernel per pixel).
+pub fn restore_bytes(
+    width: usize,
+    height: usize,
+    channels: usize,
+    grid: usize,
+    k: usize,
+    options: &RestoreOptions,
+) -> u64 {
+    let (w, h, g, k) = (width as u64, height as u64, grid as u64, k as u64);
+    let domain = (w + 2 * k).saturating_mul(h + 2 * k);
+    let frames = domain
+        .saturating_mul(4)
+        .saturating_mul(SOLVER_FRAMES + channels as u64);
+    let operator = if options.method == Method::LrPixel && options.tile <= 1 {
+        w.saturating_mul(h).saturating_mul(k * k).saturating_mul(4)
+    } else {
+        (2 * w + g * k)
+            .saturating_mul(2 * h + g * k)
+            .saturating_mul(8)
+    };
+    frames.saturating_add(operator)
+}
+
+/// The estimate of a run on a `width` x `height` frame of `channels` with a `grid` x `grid`
+/// PSF grid of `k` x `k` kernels, restored by `restore` if given.
+pub fn estimate(
+    width: usize,
+    height: usize,
+    channels: usize,
+    grid: usize,
+    k: usize,
+    restore: Option<&RestoreOptions>,
+) -> Estimate {
+    Estimate {
+        psf_grid_bytes: psf_grid_bytes(grid, k),
+        restore_bytes: restore
+            .map(|r| restore_bytes(width, height, channels, grid, k, r))
+            .unwrap_or(0),
+    }
+}
+
+/// Why an estimate is over the limit: the message names the estimate, the limit and what
+/// drives it, for the choice `field`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct OverBudget {
+    /// The choice to change: `grid` when the PSF grid dominates, else `image` (the frame).
+    pub field: &'static str,
+    pub message: String,
+}
+
+fn gb(bytes: u64) -> String {
+    format!("{:.2} GB", bytes as f64 / 1e9)
+}
+
+/// Checks `estimate` against `limit`; `k` is the kernel size it was made with.
+pub fn check(
+    estimate: Estimate,
+    grid: usize,
+    k: usize,
+    limit: u64,
+) -> std::result::Result<(), OverBudget> {
+    let total = estimate.total();
+    if total <= limit {
+        return Ok(());
+    }
+    let field = if estimate.psf_grid_bytes >= estimate.restore_bytes {
+        "grid"
+    } else {
+        "image"
+    };
+    let mut message = format!(
+        "needs an estimated {} ({} bytes) of memory, over the limit of {} ({limit} bytes; {MAX_MEMORY_ENV} sets it): ",
+        gb(total),
+        total,
+        gb(limit),
+    );
+    if field == "grid" {
+        message.push_str(&format!(
+            "the PSF grid of {grid} x {grid} kernels of {k} x {k} px alone takes {}; choose a smaller grid",
+            gb(estimate.psf_grid_bytes)
+        ));
+    } else {
+        message.push_str(&format!(
+            "the restoration of the frame takes {}; use a smaller image or a grid method",
+            gb(estimate.restore_bytes)
+        ));
+    }
+    Err(OverBudget { field, message })
+}
+
+/// The check before any PSD is read: kernels taken as 1 x 1 (the least they can be).
+pub fn check_frame(
+    width: usize,
+    height: usize,
+    channels: usize,
+    grid: usize,
+    restore: Option<&RestoreOptions>,
+) -> std::result::Result<(), OverBudget> {
+    check(
+        estimate(width, height, channels, grid, 1, restore),
+        grid,
+        1,
+        max_memory_bytes(),
+    )
+}
+
+/// The check after the motion fit, with the kernel size `k`, before the grid is built.
+pub fn check_grid(grid: usize, k: usize) -> Result<()> {
+    check(estimate(0, 0, 0, grid, k, None), grid, k, max_memory_bytes())
+        .map_err(|e| Error::input("options", e.field, e.message))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_grid_estimate_is_g_g_k_k_4() {
+        assert_eq!(psf_grid_bytes(15, 101), 15 * 15 * 101 * 101 * 4);
+        assert_eq!(psf_grid_bytes(usize::MAX, usize::MAX), u64::MAX);
+    }
+
+    #[test]
+    fn over_the_limit_names_the_grid_or_the_image_and_both_numbers() {
+        let e = estimate(100, 100, 1, 64, 1001, None);
+        let err = check(e, 64, 1001, 1_000_000).unwrap_err();
+        assert_eq!(err.field, "grid");
+        assert!(err.message.contains(&e.total().to_string()), "{}", err.message);
+        assert!(err.message.contains("1000000 bytes"), "{}", err.message);
+        assert!(err.message.contains("64 x 64 kernels of 1001 x 1001"));
+        let r = RestoreOptions::default();
+        let e = estimate(20_000, 20_000, 3, 5, 1, Some(&r));
+        let err = check(e, 5, 1, 1_000_000_000).unwrap_err();
+        assert_eq!(err.field, "image");
+        assert!(check(estimate(640, 480, 3, 15, 41, Some(&r)), 15, 41, DEFAULT_MAX_MEMORY_BYTES).is_ok());
+    }
+
+    #[test]
+    fn pixel_wise_lucy_counts_a_kernel_per_pixel() {
+        let pixel = RestoreOptions {
+            method: Method::LrPixel,
+            ..Default::default()
+        };
+        let tv = RestoreOptions::default();
+        assert!(restore_bytes(500, 500, 1, 15, 51, &pixel) > restore_bytes(500, 500, 1, 15, 51, &tv));
+    }
+}
