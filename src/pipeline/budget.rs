@@ -193,8 +193,13 @@ pub fn check_frame(
 
 /// The check after the motion fit, with the kernel size `k`, before the grid is built.
 pub fn check_grid(grid: usize, k: usize) -> Result<()> {
-    check(estimate(0, 0, 0, grid, k, None), grid, k, max_memory_bytes())
-        .map_err(|e| Error::input("options", e.field, e.message))
+    check(
+        estimate(0, 0, 0, grid, k, None),
+        grid,
+        k,
+        max_memory_bytes(),
+    )
+    .map_err(|e| Error::input("options", e.field, e.message))
 }
 
 #[cfg(test)]
@@ -212,14 +217,24 @@ mod tests {
         let e = estimate(100, 100, 1, 64, 1001, None);
         let err = check(e, 64, 1001, 1_000_000).unwrap_err();
         assert_eq!(err.field, "grid");
-        assert!(err.message.contains(&e.total().to_string()), "{}", err.message);
+        assert!(
+            err.message.contains(&e.total().to_string()),
+            "{}",
+            err.message
+        );
         assert!(err.message.contains("1000000 bytes"), "{}", err.message);
         assert!(err.message.contains("64 x 64 kernels of 1001 x 1001"));
         let r = RestoreOptions::default();
         let e = estimate(20_000, 20_000, 3, 5, 1, Some(&r));
         let err = check(e, 5, 1, 1_000_000_000).unwrap_err();
         assert_eq!(err.field, "image");
-        assert!(check(estimate(640, 480, 3, 15, 41, Some(&r)), 15, 41, DEFAULT_MAX_MEMORY_BYTES).is_ok());
+        assert!(check(
+            estimate(640, 480, 3, 15, 41, Some(&r)),
+            15,
+            41,
+            DEFAULT_MAX_MEMORY_BYTES
+        )
+        .is_ok());
     }
 
     #[test]
@@ -229,6 +244,8 @@ mod tests {
             ..Default::default()
         };
         let tv = RestoreOptions::default();
-        assert!(restore_bytes(500, 500, 1, 15, 51, &pixel) > restore_bytes(500, 500, 1, 15, 51, &tv));
+        assert!(
+            restore_bytes(500, 500, 1, 15, 51, &pixel) > restore_bytes(500, 500, 1, 15, 51, &tv)
+        );
     }
 }

@@ -58,10 +58,7 @@ async fn an_upload_declaring_more_than_the_limit_gets_413_and_never_100_continue
         stream.write_all(head.as_bytes()).await.unwrap();
         // Nothing of the body is sent: the answer must come from the headers alone.
         let response = read_to_close(&mut stream, Duration::from_secs(30)).await;
-        assert!(
-            response.starts_with("HTTP/1.1 413"),
-            "{path}: {response}"
-        );
+        assert!(response.starts_with("HTTP/1.1 413"), "{path}: {response}");
         assert!(!response.contains("100 Continue"), "{path}: {response}");
         let lower = response.to_ascii_lowercase();
         assert!(
@@ -107,7 +104,10 @@ async fn a_body_that_stalls_is_cut_after_the_idle_timeout() {
     assert_eq!(problem["status"], 408, "{problem}");
     assert_eq!(problem["source"], "body", "{problem}");
     // Nothing of the upload was kept, and the server goes on.
-    assert_eq!(crate::support::row_count(&app.data_dir, "captures").await, 0);
+    assert_eq!(
+        crate::support::row_count(&app.data_dir, "captures").await,
+        0
+    );
     assert_eq!(app.get("/healthz").await.status(), StatusCode::OK);
 }
 
@@ -120,14 +120,20 @@ async fn a_job_over_the_memory_limit_is_refused_naming_the_input() {
 
     // Known from the capture's frame before the job is queued.
     let b = assert_problem(
-        app.execute("restore-tv", json!({"inputs": {"capture": capture, "grid": 5}}))
-            .await,
+        app.execute(
+            "restore-tv",
+            json!({"inputs": {"capture": capture, "grid": 5}}),
+        )
+        .await,
         StatusCode::BAD_REQUEST,
     )
     .await;
     assert_eq!(b["location"], "capture", "{b}");
     let detail = b["detail"].as_str().unwrap();
-    assert!(detail.contains("1000 bytes") && detail.contains("estimated"), "{b}");
+    assert!(
+        detail.contains("1000 bytes") && detail.contains("estimated"),
+        "{b}"
+    );
     let b = assert_problem(
         app.execute("psf", json!({"inputs": {"capture": capture, "grid": 64}}))
             .await,
@@ -135,7 +141,10 @@ async fn a_job_over_the_memory_limit_is_refused_naming_the_input() {
     )
     .await;
     assert_eq!(b["location"], "grid", "{b}");
-    assert!(b["detail"].as_str().unwrap().contains("64 x 64 kernels"), "{b}");
+    assert!(
+        b["detail"].as_str().unwrap().contains("64 x 64 kernels"),
+        "{b}"
+    );
 
     // 5 x 5 kernels of 1 px fit; the kernels of this blur do not, found after the motion fit.
     let job = app

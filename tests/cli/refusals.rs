@@ -83,7 +83,11 @@ fn restore_refuses_outputs_it_cannot_write_before_reading_the_stream() {
     for (extra, flag, why) in [
         (&["--out", "r.jpg"][..], "--out", "'.jpg'"),
         (&["--out", "r"][..], "--out", "no extension"),
-        (&["--out", "r.png", "--depth", "f32"][..], "--out", "32-bit float"),
+        (
+            &["--out", "r.png", "--depth", "f32"][..],
+            "--out",
+            "32-bit float",
+        ),
         (&["--out", "missing/r.png"][..], "--out", "does not exist"),
         (&["--out", "a-folder"][..], "--out", "no extension"),
         (
@@ -104,11 +108,11 @@ fn restore_refuses_outputs_it_cannot_write_before_reading_the_stream() {
     ] {
         let (ok, err) = run(dir.path(), &restore_args("absent.csv", extra), &[]);
         assert!(!ok, "{extra:?} succeeded");
+        assert!(err.contains(flag) && err.contains(why), "{extra:?}: {err}");
         assert!(
-            err.contains(flag) && err.contains(why),
-            "{extra:?}: {err}"
+            !err.contains("absent.csv"),
+            "{extra:?} read the stream: {err}"
         );
-        assert!(!err.contains("absent.csv"), "{extra:?} read the stream: {err}");
         assert_eq!(outputs_in(dir.path()), Vec::<PathBuf>::new(), "{extra:?}");
     }
     // A float TIFF holds f32; the same request with a .tif path gets as far as the stream.
@@ -136,7 +140,10 @@ fn psf_and_blur_refuse_their_outputs_before_any_work() {
         ],
         &[],
     );
-    assert!(!ok && err.contains("--out") && err.contains("is a file"), "{err}");
+    assert!(
+        !ok && err.contains("--out") && err.contains("is a file"),
+        "{err}"
+    );
     assert!(!err.contains("absent.csv"), "{err}");
     // blur checks its output before it reads the image or the grid.
     let (ok, err) = run(
@@ -152,7 +159,10 @@ fn psf_and_blur_refuse_their_outputs_before_any_work() {
         ],
         &[],
     );
-    assert!(!ok && err.contains("--out") && err.contains("'.jpg'"), "{err}");
+    assert!(
+        !ok && err.contains("--out") && err.contains("'.jpg'"),
+        "{err}"
+    );
     assert!(!err.contains("absent.png"), "{err}");
 }
 
@@ -167,7 +177,10 @@ fn a_run_over_the_memory_limit_is_refused_naming_the_estimate_and_the_limit() {
         &limit,
     );
     assert!(!ok, "{err}");
-    assert!(err.contains("--image") && err.contains("100000 bytes"), "{err}");
+    assert!(
+        err.contains("--image") && err.contains("100000 bytes"),
+        "{err}"
+    );
     assert!(err.contains("estimated"), "{err}");
     assert!(!err.contains("absent.csv"), "{err}");
     assert_eq!(outputs_in(dir.path()), Vec::<PathBuf>::new());
@@ -185,11 +198,7 @@ fn a_run_over_the_memory_limit_is_refused_naming_the_estimate_and_the_limit() {
         "--out",
         "grid",
     ];
-    let (ok, err) = run(
-        dir.path(),
-        &psf,
-        &[("SVDEBLUR_MAX_MEMORY_BYTES", "1000")],
-    );
+    let (ok, err) = run(dir.path(), &psf, &[("SVDEBLUR_MAX_MEMORY_BYTES", "1000")]);
     assert!(!ok, "{err}");
     assert!(
         err.contains("grid") && err.contains("5 x 5 kernels of") && err.contains("1000 bytes"),
@@ -204,8 +213,18 @@ fn a_run_over_the_memory_limit_is_refused_naming_the_estimate_and_the_limit() {
 
 /// Rust's debug names of the choices and of the motion report, none of which a person types.
 const DEBUG_NAMES: [&str; 12] = [
-    "Tv:", "Lr:", "LrPixel", "Affine", "Rigid", "Similarity", "Translation", ": Sum",
-    ": Image", ": None", "{", "}",
+    "Tv:",
+    "Lr:",
+    "LrPixel",
+    "Affine",
+    "Rigid",
+    "Similarity",
+    "Translation",
+    ": Sum",
+    ": Image",
+    ": None",
+    "{",
+    "}",
 ];
 
 fn assert_no_debug_names(text: &str) {
@@ -245,20 +264,28 @@ fn restore_and_psf_speak_the_users_words_and_say_where_they_wrote() {
                 .any(|l| l.starts_with(&summary) && l.contains(" iterations, ")),
             "{err}"
         );
-        assert!(err.contains("samples (") && err.contains("%) clipped"), "{err}");
-        for written in ["r.png", "report.json", "grid/psf_grid.npy", "grid/psf_grid.json"] {
-            assert!(err.contains(&format!("wrote {written}")), "{written}: {err}");
+        assert!(
+            err.contains("samples (") && err.contains("%) clipped"),
+            "{err}"
+        );
+        for written in [
+            "r.png",
+            "report.json",
+            "grid/psf_grid.npy",
+            "grid/psf_grid.json",
+        ] {
+            assert!(
+                err.contains(&format!("wrote {written}")),
+                "{written}: {err}"
+            );
         }
     }
     let (ok, err) = run(
         dir.path(),
-        &restore_args(
-            "psd.csv",
-            &["--quality", "fast", "--out", "q.png"],
-        )
-        .into_iter()
-        .filter(|a| !["--grid", "5"].contains(a))
-        .collect::<Vec<_>>(),
+        &restore_args("psd.csv", &["--quality", "fast", "--out", "q.png"])
+            .into_iter()
+            .filter(|a| !["--grid", "5"].contains(a))
+            .collect::<Vec<_>>(),
         &[],
     );
     assert!(ok, "{err}");
@@ -282,6 +309,9 @@ fn restore_and_psf_speak_the_users_words_and_say_where_they_wrote() {
     );
     assert!(ok, "{err}");
     assert_no_debug_names(&err);
-    assert!(err.contains("instants fitted: ") && err.contains(" affine"), "{err}");
+    assert!(
+        err.contains("instants fitted: ") && err.contains(" affine"),
+        "{err}"
+    );
     assert!(err.contains("wrote grid2/psf_grid.npy"), "{err}");
 }

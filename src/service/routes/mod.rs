@@ -17,12 +17,12 @@ use std::time::Duration;
 use axum::body::{Body, Bytes};
 use axum::extract::rejection::BytesRejection;
 use axum::extract::{DefaultBodyLimit, Request, State};
-use axum::routing::MethodRouter;
-use futures_util::StreamExt;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
+use axum::routing::MethodRouter;
 use axum::Router;
+use futures_util::StreamExt;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::trace::TraceLayer;
 
@@ -59,7 +59,9 @@ where
     S: Clone + Send + Sync + 'static,
 {
     route
-        .layer(DefaultBodyLimit::max(usize::try_from(limit).unwrap_or(usize::MAX)))
+        .layer(DefaultBodyLimit::max(
+            usize::try_from(limit).unwrap_or(usize::MAX),
+        ))
         .layer(axum::middleware::from_fn_with_state(
             limit,
             refuse_declared_length,
@@ -68,7 +70,11 @@ where
 
 /// The 413 of [`limited`], from the headers alone. hyper sends `100 Continue` only when the
 /// body is first polled; this answers without polling it.
-async fn refuse_declared_length(State(limit): State<u64>, request: Request, next: Next) -> Response {
+async fn refuse_declared_length(
+    State(limit): State<u64>,
+    request: Request,
+    next: Next,
+) -> Response {
     let declared = request
         .headers()
         .get(header::CONTENT_LENGTH)
@@ -112,10 +118,8 @@ async fn cut_stalled_body(State(idle): State<Duration>, request: Request, next: 
                     Ok(None) => None,
                     Err(_) => {
                         flag.store(true, Ordering::Release);
-                        let e = axum::Error::new(format!(
-                            "nothing received for {} s",
-                            idle.as_secs()
-                        ));
+                        let e =
+                            axum::Error::new(format!("nothing received for {} s", idle.as_secs()));
                         Some((Err(e), (stream, true)))
                     }
                 }
