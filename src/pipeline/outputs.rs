@@ -227,15 +227,28 @@ pub fn check_file(path: &Path) -> std::result::Result<(), String> {
     probe_dir(parent)
 }
 
-/// Whether files can be written into the folder `dir`, creating it (and its parents) if
-/// needed, as the run would. Checked before a run.
+/// Whether files can be written into the folder `dir`: it is a writable folder, or the nearest
+/// folder that exists above it is writable, so the run can create it. Checked before a run;
+/// nothing is left behind (a run refused later has written nothing, not even its folder).
 pub fn check_dir(dir: &Path) -> std::result::Result<(), String> {
     if dir.exists() && !dir.is_dir() {
         return Err(format!("{} is a file, not a folder", dir.display()));
     }
-    std::fs::create_dir_all(dir)
-        .map_err(|e| format!("cannot create the folder {}: {e}", dir.display()))?;
-    probe_dir(dir)
+    let mut existing = dir;
+    while !existing.exists() {
+        existing = match existing.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => Path::new("."),
+        };
+    }
+    if !existing.is_dir() {
+        return Err(format!(
+            "cannot create the folder {}: {} is a file",
+            dir.display(),
+            existing.display()
+        ));
+    }
+    probe_dir(existing)
 }
 
 fn create_dir(dir: &Path) -> Result<()> {
