@@ -83,8 +83,8 @@ pub fn psf_grid_bytes(grid: usize, k: usize) -> u64 {
 /// The restoration of a `width` x `height` frame of `channels` with `grid` x `grid` kernels of
 /// `k` x `k`: the solver's frames of the domain enlarged by the kernel, and the operator (for
 /// the grid methods, each of the G x G windows covers two grid cells plus the kernel and keeps
-/// its complex spectrum; for lr-pixel over single pixels, every pixel's dwell points, counted
-/// as a k x k kernel per pixel).
+/// its complex spectrum; lr-pixel over single pixels stores no kernels: it splats the path's
+/// dwell points, which take little, into one accumulation frame per worker thread).
 pub fn restore_bytes(
     width: usize,
     height: usize,
@@ -99,7 +99,9 @@ pub fn restore_bytes(
         .saturating_mul(4)
         .saturating_mul(SOLVER_FRAMES + channels as u64);
     let operator = if options.method == Method::LrPixel && options.tile <= 1 {
-        w.saturating_mul(h).saturating_mul(k * k).saturating_mul(4)
+        domain
+            .saturating_mul(4)
+            .saturating_mul(rayon::current_num_threads() as u64)
     } else {
         (2 * w + g * k)
             .saturating_mul(2 * h + g * k)
@@ -238,14 +240,16 @@ mod tests {
     }
 
     #[test]
-    fn pixel_wise_lucy_counts_a_kernel_per_pixel() {
+    fn pixel_wise_lucy_holds_frames_not_a_kernel_per_pixel() {
         let pixel = RestoreOptions {
             method: Method::LrPixel,
             ..Default::default()
         };
-        let tv = RestoreOptions::default();
-        assert!(
-            restore_bytes(500, 500, 1, 15, 51, &pixel) > restore_bytes(500, 500, 1, 15, 51, &tv)
-        );
+        // The accuracy benchmark's scenes: 512 x 512 with kernels of 157 px, which pixel-wise
+        // RL restores in about 150 MB; a kernel per pixel would be 26 GB.
+        let bytes = restore_bytes(512, 512, 1, 15, 157, &pixel);
+        let frames = (512 + 2 * 157) * (512 + 2 * 157) * 4;
+        assert!(bytes >= frames * SOLVER_FRAMES, "{bytes}");
+        assert!(bytes < 1_000_000_000, "{bytes}");
     }
 }
