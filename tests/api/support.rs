@@ -136,6 +136,16 @@ impl TestApp {
 
     /// `POST /captures` with the given parts (name, file name, bytes).
     pub async fn upload(&self, parts: Vec<(&str, &str, Vec<u8>)>, key: Option<&str>) -> Response {
+        self.try_upload(parts, key).await.expect("request")
+    }
+
+    /// [`Self::upload`], `Err` when the server closed the connection while the body was still
+    /// being written (a body refused from its headers).
+    pub async fn try_upload(
+        &self,
+        parts: Vec<(&str, &str, Vec<u8>)>,
+        key: Option<&str>,
+    ) -> reqwest::Result<Response> {
         let mut form = Form::new();
         for (name, file, bytes) in parts {
             form = form.part(
@@ -149,7 +159,7 @@ impl TestApp {
         if let Some(k) = key {
             r = r.header("Idempotency-Key", k);
         }
-        r.send().await.expect("request")
+        r.send().await
     }
 
     /// Uploads a fixture with `meta` and returns the capture id.

@@ -252,10 +252,18 @@ async fn every_bad_input_gets_its_problem_and_the_server_keeps_serving() {
     .await;
     assert_eq!(b["location"], "size");
 
-    // Body over the limit.
+    // Body over the limit: refused from its Content-Length before the body is read, so a
+    // client still writing the body may see the connection closed instead of the 413 (the
+    // answer before `100 Continue` is checked over raw TCP in `refusals`); either way nothing
+    // is stored and the server keeps serving (below).
     let mut p = parts();
     replace(&mut p, "psd", vec![b'1'; 2_100_000]);
-    assert_problem(app.upload(p, None).await, StatusCode::PAYLOAD_TOO_LARGE).await;
+    match app.try_upload(p, None).await {
+        Ok(r) => {
+            assert_problem(r, StatusCode::PAYLOAD_TOO_LARGE).await;
+        }
+        Err(e) => assert!(e.is_request(), "{e:?}"),
+    }
 
     // PSD streams: malformed row, non-finite value, unknown PSD ids (with line numbers).
     let csv = String::from_utf8(f.psd_csv.clone()).unwrap();
