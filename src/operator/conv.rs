@@ -98,8 +98,10 @@ impl Convolution {
 }
 
 /// `dst[i] += a * src[i + shift]` wherever `i + shift` falls inside `src`.
+/// `dst[i] += a * src[i + shift]` where both indices are in range (a row of a kernel
+/// splatted at an offset); shared by the space-invariant and the windowed operator.
 #[inline]
-fn shifted_axpy(dst: &mut [f32], src: &[f32], shift: isize, a: f32) {
+pub(crate) fn shifted_axpy(dst: &mut [f32], src: &[f32], shift: isize, a: f32) {
     let lo = (-shift).clamp(0, dst.len() as isize) as usize;
     let hi = (src.len() as isize - shift).clamp(lo as isize, dst.len() as isize) as usize;
     if hi == lo {

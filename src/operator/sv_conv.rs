@@ -24,6 +24,7 @@
 
 use std::sync::Mutex;
 
+use super::conv::shifted_axpy;
 use super::{Boundary, Domain, Fft2, LinearOperator, Planner, Work};
 use crate::psf::PsfGrid;
 use rayon::prelude::*;
@@ -427,20 +428,6 @@ impl SvConv {
 }
 
 /// `dst[i] += a * src[i + shift]` wherever `i + shift` falls inside `src`.
-#[inline]
-fn shifted_axpy(dst: &mut [f32], src: &[f32], shift: isize, a: f32) {
-    let lo = (-shift).clamp(0, dst.len() as isize) as usize;
-    let hi = (src.len() as isize - shift).clamp(lo as isize, dst.len() as isize) as usize;
-    if hi == lo {
-        return;
-    }
-    let from = (lo as isize + shift) as usize;
-    dst[lo..hi]
-        .iter_mut()
-        .zip(&src[from..from + (hi - lo)])
-        .for_each(|(d, &s)| *d += a * s);
-}
-
 impl LinearOperator for SvConv {
     fn domain_len(&self) -> usize {
         self.dw * self.dh
