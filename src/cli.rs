@@ -275,7 +275,12 @@ impl MeasurementArgs {
 
 /// A choice the command line cannot use: an error naming its flag.
 fn invalid_flag(e: Invalid) -> Error {
-    Error::input("command line", format!("--{}", e.field), e.message)
+    // The input's name as a flag: `psf_tolerance` is `--psf-tolerance`.
+    Error::input(
+        "command line",
+        format!("--{}", e.field.replace('_', "-")),
+        e.message,
+    )
 }
 
 /// An error naming the flag `flag` (with its dashes).
@@ -404,7 +409,7 @@ fn run_psf(args: &PsfArgs) -> Result<()> {
         None => None,
     };
     let calibration = formats::read_calibration_file(&args.measurements.calibration)?;
-    check_budget(&calibration, 1, options.grid, None)?;
+    check_budget(&calibration, 1, options.least_grid(), None)?;
     let inputs = args.measurements.load_with(calibration)?;
     let (w, h) = match &img {
         Some(i) => (i.width, i.height),
@@ -445,12 +450,41 @@ fn run_psf(args: &PsfArgs) -> Result<()> {
         stage.seconds,
         k = s.k
     );
+    print_grid_choice(&stage.choice);
     print_motion(report, inputs.stream.channels.len());
     for w in &report.warnings {
         eprintln!("warning: {w}");
     }
     print_written(&written);
     Ok(())
+}
+
+/// How the grid was chosen, in words: its interpolation error, and for a tolerance the grids
+/// measured on the way.
+fn print_grid_choice(choice: &crate::psf::refine::GridChoice) {
+    let e = &choice.error;
+    let chosen = match choice.tolerance {
+        None => format!("grid {g} x {g} as given", g = e.grid),
+        Some(t) => format!(
+            "grid {g} x {g} chosen for the PSF tolerance {t} ({}; grids measured: {})",
+            if choice.met {
+                "met"
+            } else {
+                "not met: the largest grid allowed"
+            },
+            choice
+                .tried
+                .iter()
+                .map(|t| t.grid.to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            g = e.grid
+        ),
+    };
+    eprintln!(
+        "{chosen}: interpolation misplaces at most {:.4} (mean {:.4}) of a PSF's weight midway between grid points, {} test points, {:.3} s",
+        e.max, e.mean, e.test_points, choice.seconds
+    );
 }
 
 /// The motion report in words: invalid samples, the instants fitted by each model, the
@@ -566,7 +600,7 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
     check_budget(
         &calibration,
         img.channels.len(),
-        resolved.psf.grid,
+        resolved.psf.least_grid(),
         Some(&resolved.restore),
     )?;
     let inputs = args.measurements.load_with(calibration)?;
@@ -616,12 +650,18 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
     };
     let written = outputs::write(run, &destination, &bar)?;
     bar.finish();
+    print_grid_choice(&stage.choice);
     let report = &written
         .report
         .as_ref()
         .expect("a restoration has a report")
         .restore;
-    let total: f64 = report.timings.iter().map(|t| t.seconds).sum();
+    let total: f64 = report
+        .timings
+        .iter()
+        .filter(|t| t.is_own())
+        .map(|t| t.seconds)
+        .sum();
     let samples = report.width * report.height * report.channels;
     eprintln!(
         "{}: {} iterations, {} operator pairs, residual {:.4}, {} of {samples} samples ({:.2} %) clipped when written, {total:.2} s",

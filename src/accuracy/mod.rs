@@ -19,9 +19,10 @@ use crate::Result;
 
 /// The reference scenes (paths under `examples/`), built into the binary with the image they
 /// blur, so the benchmark runs from any directory.
-pub const SCENES: [(&str, &[u8]); 2] = [
+pub const SCENES: [(&str, &[u8]); 3] = [
     crate::simulate::examples::ACCURACY_NATURAL_SCENE,
     crate::simulate::examples::ACCURACY_STARFIELD_SCENE,
+    crate::simulate::examples::ACCURACY_ROTATION_SCENE,
 ];
 
 /// Loads the built-in reference scenes: written with the files they use into a temporary
@@ -99,7 +100,8 @@ mod tests {
             names,
             [
                 "examples/scenes/accuracy/natural.toml",
-                "examples/scenes/accuracy/starfield.toml"
+                "examples/scenes/accuracy/starfield.toml",
+                "examples/scenes/accuracy/rotation.toml"
             ]
         );
         let natural = &scenes[0];

@@ -121,18 +121,22 @@ fn restored_only(r: &Row, text: String) -> String {
 fn table_header(out: &mut String, first: &str) {
     let _ = writeln!(
         out,
-        "| {first} | PSF | restoration | total | peak memory | PSF memory | RMSE interior | RMSE full | ratio to blurred | PSNR (dB) | SSIM | Pareto |"
+        "| {first} | grid (PSF error) | PSF | restoration | total | peak memory | PSF memory | RMSE interior | RMSE full | ratio to blurred | PSNR (dB) | SSIM | Pareto |"
     );
     let _ = writeln!(
         out,
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:-:|"
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:-:|"
     );
 }
 
 fn table_row(out: &mut String, first: &str, r: &Row) {
     let _ = writeln!(
         out,
-        "| {first} | {} | {} | {} | {} | {} | {:.4} | {:.4} | {:.3} | {:.2} | {:.4} | {} |",
+        "| {first} | {} | {} | {} | {} | {} | {} | {:.4} | {:.4} | {:.3} | {:.2} | {:.4} | {} |",
+        match r.psf_error {
+            Some(e) => format!("{g} x {g} ({e:.3})", g = r.grid),
+            None => String::new(),
+        },
         seconds(r.psf_seconds),
         seconds(r.restore_seconds),
         seconds(r.total_seconds),
@@ -317,6 +321,8 @@ fn colour(group: Group) -> Rgb {
     match group {
         Group::Table2 => RED,
         Group::Grid => BLUE,
+        Group::Tolerance => [0, 128, 128],
+        Group::Prior => [227, 119, 194],
         Group::Iterations => ORANGE,
         Group::Lambda => GREEN,
         Group::Solver => [23, 190, 207],

@@ -40,6 +40,11 @@ pub enum Group {
     Model,
     /// How the Eq. (8) solves are accelerated.
     Solver,
+    /// The PSF grid chosen for a tolerance on its interpolation error.
+    Tolerance,
+    /// The regulariser and the forward model of TV: TV or the hyper-Laplacian prior, over the
+    /// grid or every pixel's own PSF.
+    Prior,
     /// The quality presets of [`crate::presets`].
     Presets,
     /// The sensor extensions, each on a variant of the scene that needs it
@@ -49,8 +54,10 @@ pub enum Group {
 
 impl Group {
     /// The sweeps, in the report's order (`--quick` leaves out composition and model).
-    pub const SWEEPS: [Group; 7] = [
+    pub const SWEEPS: [Group; 9] = [
         Group::Grid,
+        Group::Tolerance,
+        Group::Prior,
         Group::Iterations,
         Group::Lambda,
         Group::Solver,
@@ -68,6 +75,8 @@ impl Group {
             Group::Composition => "PSF composition",
             Group::Model => "Motion model",
             Group::Solver => "TV solver",
+            Group::Tolerance => "PSF tolerance",
+            Group::Prior => "Prior and per-pixel PSF",
             Group::Presets => "Quality presets",
             Group::Sensors => "Sensor extensions",
         }
@@ -202,6 +211,19 @@ impl Config {
         self
     }
 
+    fn prior(mut self, alpha: f64) -> Self {
+        if let Some(r) = self.restore.as_mut() {
+            r.prior = pipeline::Prior::HyperLaplacian;
+            r.alpha = alpha;
+        }
+        self
+    }
+
+    fn tolerance(mut self, t: f64) -> Self {
+        self.psf.tolerance = Some(t);
+        self
+    }
+
     fn iterations(mut self, n: usize) -> Self {
         if let Some(r) = self.restore.as_mut() {
             r.iterations = Some(n);
@@ -214,7 +236,7 @@ impl Config {
     fn key(&self) -> String {
         let restore = self.restore.map(|mut r| {
             r.iterations = Some(r.iterations.unwrap_or(match r.method {
-                Method::Tv => TvOptions::default().max_outer,
+                Method::Tv | Method::TvPixel => TvOptions::default().max_outer,
                 Method::Lr | Method::LrPixel => DEFAULT_LR_ITERATIONS,
             }));
             r
@@ -229,7 +251,7 @@ impl Config {
 /// The configurations of a run: the Table 2 rows, then the sweeps. `quick` keeps the Table 2
 /// rows and the end points of each sweep.
 pub fn configurations(quick: bool) -> Vec<Config> {
-    use Method::{Lr, LrPixel, Tv};
+    use Method::{Lr, LrPixel, Tv, TvPixel};
     let g = DEFAULT_GRID;
     let mut list = vec![
         Config {
@@ -260,6 +282,46 @@ pub fn configurations(quick: bool) -> Vec<Config> {
     } {
         list.push(Config::new(Group::Grid, format!("RL, G = {n}"), Lr, n));
     }
+    let tolerances: &[f64] = if quick {
+        &[0.3, 0.15]
+    } else {
+        &[0.5, 0.3, 0.2, 0.15, 0.1, 0.07]
+    };
+    for &t in tolerances {
+        list.push(
+            Config::new(Group::Tolerance, format!("TV, PSF tolerance {t}"), Tv, g).tolerance(t),
+        );
+    }
+    let alphas: &[f64] = if quick { &[0.7] } else { &[0.5, 0.6, 0.7, 0.8] };
+    for &a in alphas {
+        list.push(
+            Config::new(
+                Group::Prior,
+                format!("hyper-Laplacian alpha {a}, grid"),
+                Tv,
+                g,
+            )
+            .prior(a),
+        );
+    }
+    list.push(Config::new(
+        Group::Prior,
+        "TV, every pixel's own PSF",
+        TvPixel,
+        g,
+    ));
+    list.push(
+        Config::new(
+            Group::Prior,
+            format!(
+                "hyper-Laplacian alpha {}, every pixel's own PSF",
+                pipeline::DEFAULT_ALPHA
+            ),
+            TvPixel,
+            g,
+        )
+        .prior(pipeline::DEFAULT_ALPHA),
+    );
     let tv_max = TvOptions::default().max_outer;
     let tv_steps: &[usize] = if quick { &[2] } else { &[1, 2, 4, 10, 15] };
     for &n in tv_steps.iter().chain([tv_max].iter()) {
@@ -362,9 +424,14 @@ pub struct Row {
     pub scene: String,
     pub group: Group,
     pub label: String,
-    /// `none` (the blurred image), `tv`, `lr` or `lr-pixel`.
+    /// `none` (the blurred image), `tv`, `lr`, `lr-pixel` or `tv-pixel`.
     pub method: String,
+    /// The PSF grid used (per side): the fixed grid, or the one chosen for a tolerance.
     pub grid: usize,
+    /// The grid's interpolation error: the largest share of a PSF's weight misplaced midway
+    /// between grid points (`psf::refine`).
+    #[serde(default)]
+    pub psf_error: Option<f64>,
     pub iterations: Option<usize>,
     pub lambda: Option<f64>,
     pub composition: Composition,
@@ -547,9 +614,9 @@ pub fn run_scene(
         };
         let sim = &scored.sim;
         PeakMemory::reset();
-        let (planes, psf_seconds, restore_seconds, psf_memory, iterations, lambda) =
+        let (planes, psf_seconds, restore_seconds, psf_memory, iterations, lambda, psf) =
             match &config.restore {
-                None => (scored.blurred_planes.clone(), 0.0, 0.0, 0, None, None),
+                None => (scored.blurred_planes.clone(), 0.0, 0.0, 0, None, None, None),
                 Some(options) => {
                     let stage = pipeline::compute_psf_with_image(
                         inputs,
@@ -559,7 +626,7 @@ pub fn run_scene(
                         &cancel,
                     )?;
                     let mut options = *options;
-                    if options.method == Method::Tv {
+                    if options.method.is_tv() {
                         options.lambda = Some(scored.auto_lambda * config.lambda_factor);
                     }
                     let restored =
@@ -572,6 +639,7 @@ pub fn run_scene(
                         report.restore.psf_memory_bytes,
                         Some(report.restore.iterations),
                         report.restore.lambda,
+                        Some((stage.grid.gx(), stage.choice.error.max)),
                     )
                 }
             };
@@ -587,7 +655,8 @@ pub fn run_scene(
                     .and_then(|v| v.as_str().map(String::from))
                     .unwrap_or_default()
             }),
-            grid: config.psf.grid,
+            grid: psf.map_or(config.psf.grid, |(g, _)| g),
+            psf_error: psf.map(|(_, e)| e),
             iterations,
             lambda,
             composition: config.psf.composition,
@@ -698,6 +767,7 @@ mod tests {
             label: label.into(),
             method: "tv".into(),
             grid: 15,
+            psf_error: None,
             iterations: None,
             lambda: None,
             composition: Composition::Direct,

@@ -98,7 +98,12 @@ pub fn restore_bytes(
     let frames = domain
         .saturating_mul(4)
         .saturating_mul(SOLVER_FRAMES + channels as u64);
-    let operator = if options.method == Method::LrPixel && options.tile <= 1 {
+    let pixel = match options.method {
+        Method::LrPixel => options.tile <= 1,
+        Method::TvPixel => true,
+        Method::Tv | Method::Lr => false,
+    };
+    let operator = if pixel {
         domain
             .saturating_mul(4)
             .saturating_mul(rayon::current_num_threads() as u64)

@@ -10,7 +10,9 @@ use serde::{Deserialize, Serialize};
 use utoipa::openapi::schema::{ObjectBuilder, Schema, Type};
 use utoipa::openapi::RefOr;
 
-use super::{Method, PsfOptions, RestoreOptions, DEFAULT_GRID, DEFAULT_LR_PIXEL_TILE};
+use super::{
+    Method, Prior, PsfOptions, RestoreOptions, DEFAULT_ALPHA, DEFAULT_GRID, DEFAULT_LR_PIXEL_TILE,
+};
 use crate::io::image::SampleDepth;
 use crate::motion::{Composition, MotionModel};
 use crate::operator::Boundary;
@@ -19,6 +21,19 @@ use crate::sensor::BackgroundMode;
 
 /// Largest PSF grid per side anyone may ask for (a grid of G x G kernels is held in memory).
 pub const MAX_GRID: usize = 64;
+
+/// The PSF tolerance's bounds: the share of a PSF's weight the interpolation may misplace.
+pub const MIN_PSF_TOLERANCE: f64 = 1e-3;
+pub const MAX_PSF_TOLERANCE: f64 = 1.0;
+
+/// The hyper-Laplacian exponent's bounds (1 is TV; below about 0.3 the prior is so far from
+/// convex that the reweighting stalls on the first estimate's edges).
+pub const MIN_ALPHA: f64 = 0.3;
+pub const MAX_ALPHA: f64 = 1.0;
+
+fn default_alpha() -> f64 {
+    DEFAULT_ALPHA
+}
 
 fn default_grid() -> usize {
     DEFAULT_GRID
@@ -40,6 +55,14 @@ pub struct PsfChoices {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(minimum = 1, maximum = 64, default = default_grid)]
     pub grid: Option<usize>,
+    /// The grid chosen from the blur instead: the largest share of a PSF's weight that the
+    /// bilinear interpolation of Eq. (9)-(11) may misplace midway between grid points (half
+    /// the L1 distance to the exact PSF, 0.001 to 1); the grid is refined until it holds or
+    /// the memory limit stops it. Exclusive with `grid`.
+    #[arg(long)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0.001, maximum = 1)]
+    pub psf_tolerance: Option<f64>,
     /// Per-instant motion model (section 4); default affine.
     #[arg(long, value_enum)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -93,6 +116,17 @@ pub struct RestoreChoices {
     #[arg(long)]
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub precondition: bool,
+    /// tv and tv-pixel: the regulariser, tv (|grad u|, Eq. 7) or hyper-laplacian
+    /// (|grad u|^alpha, sharper edges; its weight derived from lambda); default tv.
+    #[arg(long, value_enum)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(inline, default = Prior::default)]
+    pub prior: Option<Prior>,
+    /// hyper-laplacian: the exponent alpha (0.3 to 1); default 0.7.
+    #[arg(long)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0.3, maximum = 1, default = default_alpha)]
+    pub alpha: Option<f64>,
     /// Sample depth of the restored image; default the input's (f32 needs a TIFF file).
     #[arg(long, value_enum)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -175,6 +209,29 @@ impl Choices {
                 ));
             }
         }
+        if let Some(t) = psf.psf_tolerance {
+            if psf.grid.is_some() {
+                return Err(invalid(
+                    "psf_tolerance",
+                    "chooses the grid: give the grid or the tolerance, not both",
+                ));
+            }
+            if let Some(p) = &preset {
+                return Err(invalid(
+                    "psf_tolerance",
+                    format!(
+                        "is chosen by quality {}: give the tolerance or the quality, not both",
+                        p.quality.as_str()
+                    ),
+                ));
+            }
+            if !(MIN_PSF_TOLERANCE..=MAX_PSF_TOLERANCE).contains(&t) {
+                return Err(invalid(
+                    "psf_tolerance",
+                    format!("must be in {MIN_PSF_TOLERANCE}..={MAX_PSF_TOLERANCE}, not {t}"),
+                ));
+            }
+        }
         let grid = preset.map(|p| p.grid).or(psf.grid).unwrap_or(DEFAULT_GRID);
         if !(1..=MAX_GRID).contains(&grid) {
             return Err(invalid(
@@ -197,6 +254,32 @@ impl Choices {
                 ));
             }
         }
+        let method = preset.map(|p| p.method).or(self.method).unwrap_or_default();
+        if let Some(prior) = restore.prior {
+            if !method.is_tv() && prior != Prior::Tv {
+                return Err(invalid(
+                    "prior",
+                    format!(
+                        "applies to the tv and tv-pixel methods, not {}",
+                        method.as_str()
+                    ),
+                ));
+            }
+        }
+        if let Some(a) = restore.alpha {
+            if restore.prior != Some(Prior::HyperLaplacian) {
+                return Err(invalid(
+                    "alpha",
+                    "is the hyper-laplacian prior's exponent: choose prior hyper-laplacian with it",
+                ));
+            }
+            if !(MIN_ALPHA..=MAX_ALPHA).contains(&a) {
+                return Err(invalid(
+                    "alpha",
+                    format!("must be in {MIN_ALPHA}..={MAX_ALPHA}, not {a}"),
+                ));
+            }
+        }
         let psf_defaults = PsfOptions::default();
         let defaults = RestoreOptions::default();
         Ok(Resolved {
@@ -205,14 +288,17 @@ impl Choices {
                 model: psf.model.unwrap_or(psf_defaults.model),
                 composition: psf.composition.unwrap_or(psf_defaults.composition),
                 background: psf.background.unwrap_or(psf_defaults.background),
+                tolerance: psf.psf_tolerance,
             },
             restore: RestoreOptions {
-                method: preset.map(|p| p.method).or(self.method).unwrap_or_default(),
+                method,
                 iterations,
                 lambda: restore.lambda,
                 boundary: restore.boundary.unwrap_or(defaults.boundary),
                 tile: restore.tile.unwrap_or(defaults.tile),
                 precondition: restore.precondition,
+                prior: restore.prior.unwrap_or(defaults.prior),
+                alpha: restore.alpha.unwrap_or(defaults.alpha),
             },
             depth: restore.depth,
             preset,
@@ -247,6 +333,7 @@ macro_rules! value_enum_schemas {
 }
 
 value_enum_schemas!(
+    Prior,
     MotionModel,
     Composition,
     BackgroundMode,
@@ -286,6 +373,7 @@ mod tests {
             names::<Boundary>(),
             names::<SampleDepth>(),
             names::<Method>(),
+            names::<Prior>(),
             names::<Quality>(),
         ] {
             assert_eq!(serde, clap);
@@ -356,6 +444,40 @@ mod tests {
         assert_eq!(with(|c| c.restore.tile = Some(0)), "tile");
         assert_eq!(with(|c| c.restore.lambda = Some(-1.0)), "lambda");
         assert_eq!(with(|c| c.restore.lambda = Some(f64::NAN)), "lambda");
+        assert_eq!(
+            with(|c| {
+                c.psf.grid = Some(9);
+                c.psf.psf_tolerance = Some(0.1);
+            }),
+            "psf_tolerance"
+        );
+        assert_eq!(
+            with(|c| {
+                c.quality = Some(Quality::Fast);
+                c.psf.psf_tolerance = Some(0.1);
+            }),
+            "psf_tolerance"
+        );
+        assert_eq!(with(|c| c.psf.psf_tolerance = Some(0.0)), "psf_tolerance");
+        assert_eq!(
+            with(|c| c.psf.psf_tolerance = Some(f64::NAN)),
+            "psf_tolerance"
+        );
+        assert_eq!(
+            with(|c| {
+                c.method = Some(Method::Lr);
+                c.restore.prior = Some(Prior::HyperLaplacian);
+            }),
+            "prior"
+        );
+        assert_eq!(with(|c| c.restore.alpha = Some(0.7)), "alpha");
+        assert_eq!(
+            with(|c| {
+                c.restore.prior = Some(Prior::HyperLaplacian);
+                c.restore.alpha = Some(1.5);
+            }),
+            "alpha"
+        );
         // The preset's own method may be named.
         let tv = Choices {
             quality: Some(Quality::Fast),

@@ -21,6 +21,7 @@ use crate::operator::pixel_psf::PIXEL_PSF_DWELL_TOLERANCE_PX;
 use crate::operator::{Boundary, Domain, Gradient, LinearOperator, PixelPsf, SvConv};
 use crate::progress::{CancelFlag, Progress, SubProgress};
 use crate::psf::grid::GridSummary;
+use crate::psf::refine::{self, GridChoice};
 use crate::psf::PsfGrid;
 use crate::restore::tv::{self, MeanPsfCirculant, StepPreconditioner, TvOptions};
 use crate::restore::{self, lucy, Solution};
@@ -44,6 +45,10 @@ pub struct PsfOptions {
     /// Background compensation of the PSD readings (`sensor::background`).
     #[serde(default)]
     pub background: BackgroundMode,
+    /// The grid chosen from the blur: the largest interpolation error allowed midway between
+    /// grid points (`psf::refine`); `None`: the fixed `grid`.
+    #[serde(default)]
+    pub tolerance: Option<f64>,
 }
 
 impl Default for PsfOptions {
@@ -53,6 +58,18 @@ impl Default for PsfOptions {
             model: MotionModel::Affine,
             composition: Composition::Direct,
             background: BackgroundMode::Auto,
+            tolerance: None,
+        }
+    }
+}
+
+impl PsfOptions {
+    /// The least grid the run will hold, for a memory check before the blur is known: the
+    /// fixed grid, or 1 when a tolerance chooses it (refined up to what the limit allows).
+    pub fn least_grid(&self) -> usize {
+        match self.tolerance {
+            Some(_) => 1,
+            None => self.grid,
         }
     }
 }
@@ -86,12 +103,36 @@ pub struct PsfStage {
     pub trajectory: Trajectory,
     pub dwell: Vec<DwellPoint>,
     pub grid: PsfGrid,
+    /// How the grid was chosen and its measured interpolation error.
+    pub choice: GridChoice,
     pub seconds: f64,
 }
 
 impl PsfStage {
+    /// The stage of a grid built elsewhere (a fixed grid of `trajectory`'s `dwell` points),
+    /// its interpolation error measured.
+    pub fn new(
+        trajectory: Trajectory,
+        dwell: Vec<DwellPoint>,
+        grid: PsfGrid,
+        seconds: f64,
+    ) -> Self {
+        let choice = refine::measured(&grid, &dwell, trajectory.distortion.as_ref());
+        PsfStage {
+            trajectory,
+            dwell,
+            grid,
+            choice,
+            seconds,
+        }
+    }
+
+    /// The grid's numbers with how it was chosen.
     pub fn summary(&self) -> GridSummary {
-        self.grid.summary()
+        GridSummary {
+            choice: Some(self.choice.clone()),
+            ..self.grid.summary()
+        }
     }
 
     /// What `psf_grid.json` records beside the geometry: model, composition, sample validity
@@ -229,20 +270,34 @@ fn psf_stage(
         width as f64,
         height as f64,
     ) + 1;
-    budget::check_grid(options.grid, k)?;
-    let grid = PsfGrid::from_dwell_through(
-        &dwell,
-        trajectory.distortion.as_ref(),
-        width,
-        height,
-        options.grid,
-        options.grid,
-    );
+    let lens = trajectory.distortion.as_ref();
+    let (grid, choice) = match options.tolerance {
+        None => {
+            budget::check_grid(options.grid, k)?;
+            refine::fixed(&dwell, lens, width, height, options.grid)
+        }
+        Some(tolerance) => {
+            // Refined up to the largest grid the memory limit allows.
+            let cap = (1..=choices::MAX_GRID)
+                .rev()
+                .find(|&g| budget::check_grid(g, k).is_ok())
+                .ok_or_else(|| budget::check_grid(1, k).unwrap_err())?;
+            let (grid, choice) = refine::for_tolerance(&dwell, lens, width, height, tolerance, cap);
+            if !choice.met {
+                trajectory.report.warnings.push(format!(
+                    "the PSF tolerance {tolerance} is not met: the largest grid allowed ({cap} x {cap}, by the grid limit and the memory limit) misplaces {:.4} of a PSF's weight between its points",
+                    choice.error.max
+                ));
+            }
+            (grid, choice)
+        }
+    };
     progress.update(1.0, "psf");
     Ok(PsfStage {
         trajectory,
         dwell,
         grid,
+        choice,
         seconds: started.elapsed().as_secs_f64(),
     })
 }
@@ -262,7 +317,42 @@ pub enum Method {
     Lr,
     /// Richardson-Lucy pixel by pixel (Fig. 11).
     LrPixel,
+    /// Total variation over every pixel's own PSF, Eq. (5), by the same solver as `tv`.
+    TvPixel,
 }
+
+impl Method {
+    /// Whether the method is the regularised solver of Eq. (7)-(8) (its weight, prior and
+    /// preconditioner apply).
+    pub fn is_tv(self) -> bool {
+        matches!(self, Method::Tv | Method::TvPixel)
+    }
+
+    /// The word a person types and a report prints (the flag value and the serde name).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Method::Tv => "tv",
+            Method::Lr => "lr",
+            Method::LrPixel => "lr-pixel",
+            Method::TvPixel => "tv-pixel",
+        }
+    }
+}
+
+/// The regulariser of the TV methods: `lambda sum phi(|grad u|)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Prior {
+    /// `phi(t) = t`, Eq. (7).
+    #[default]
+    Tv,
+    /// `phi(t) = t^alpha`, alpha below 1: the heavy-tailed gradients of natural images, edges
+    /// kept sharper than TV keeps them ([`tv::PriorShape::HyperLaplacian`]).
+    HyperLaplacian,
+}
+
+/// Default exponent of the hyper-Laplacian prior.
+pub const DEFAULT_ALPHA: f64 = 0.7;
 
 /// Default Richardson-Lucy iterations (both variants).
 pub const DEFAULT_LR_ITERATIONS: usize = 30;
@@ -288,6 +378,16 @@ pub struct RestoreOptions {
     /// ([`MeanPsfCirculant`]). Opt-in: it costs accuracy on the natural reference scene and gains
     /// a little on the starfield (docs/accuracy-vs-time.md, group "TV solver").
     pub precondition: bool,
+    /// TV methods: the regulariser.
+    #[serde(default)]
+    pub prior: Prior,
+    /// Hyper-Laplacian prior: the exponent alpha ([`DEFAULT_ALPHA`]).
+    #[serde(default = "default_alpha")]
+    pub alpha: f64,
+}
+
+fn default_alpha() -> f64 {
+    DEFAULT_ALPHA
 }
 
 impl Default for RestoreOptions {
@@ -299,6 +399,8 @@ impl Default for RestoreOptions {
             boundary: Boundary::Enlarged,
             tile: DEFAULT_LR_PIXEL_TILE,
             precondition: false,
+            prior: Prior::Tv,
+            alpha: DEFAULT_ALPHA,
         }
     }
 }
@@ -311,11 +413,22 @@ pub fn lambda_from_noise(sigma: f64, scale: f64) -> f64 {
     (0.1 * sigma).max(2e-4 * scale)
 }
 
+/// The timing of choosing or measuring the PSF grid: part of the `psf` stage's, so left out
+/// of sums over the stages.
+pub const PSF_GRID_CHOICE_STAGE: &str = "psf_grid_choice";
+
 /// Wall time of one stage.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct StageTiming {
     pub stage: String,
     pub seconds: f64,
+}
+
+impl StageTiming {
+    /// Whether the stage's time is its own (not part of another stage's).
+    pub fn is_own(&self) -> bool {
+        self.stage != PSF_GRID_CHOICE_STAGE
+    }
 }
 
 /// What a restoration did, for `report.json` and the service.
@@ -328,6 +441,14 @@ pub struct RestoreReport {
     pub channels: usize,
     /// TV weight used (None for RL).
     pub lambda: Option<f64>,
+    /// TV methods: the regulariser, and for the hyper-Laplacian prior its exponent and the
+    /// weight it ran with (derived from `lambda`, last channel).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prior: Option<Prior>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prior_weight: Option<f64>,
     /// TV: whether CG ran with the circulant mean-PSF preconditioner.
     pub preconditioned: bool,
     /// Estimated noise standard deviation per channel.
@@ -392,10 +513,17 @@ pub fn restore(
         budget::max_memory_bytes(),
     )
     .map_err(|e| Error::input("options", e.field, e.message))?;
-    let mut timings = vec![StageTiming {
-        stage: "psf".into(),
-        seconds: stage.seconds,
-    }];
+    let mut timings = vec![
+        StageTiming {
+            stage: "psf".into(),
+            seconds: stage.seconds,
+        },
+        // Part of the PSF stage: choosing or measuring the grid.
+        StageTiming {
+            stage: PSF_GRID_CHOICE_STAGE.into(),
+            seconds: stage.choice.seconds,
+        },
+    ];
     progress.update(0.0, "operator");
     let started = Instant::now();
     let model = Model::build(kind, stage, options.boundary);
@@ -434,7 +562,7 @@ pub fn restore(
         });
     }
     timings.push(StageTiming {
-        stage: format!("{:?}", options.method).to_lowercase(),
+        stage: options.method.as_str().to_string(),
         seconds: solving.as_secs_f64(),
     });
     progress.update(1.0, "done");
@@ -470,6 +598,7 @@ fn dispatch(options: &RestoreOptions) -> (ModelKind, Solver) {
         Method::Lr => (ModelKind::Grid, Solver::Lucy),
         Method::LrPixel if options.tile <= 1 => (ModelKind::Pixel, Solver::Lucy),
         Method::LrPixel => (ModelKind::Grid, Solver::LucyPixelwise),
+        Method::TvPixel => (ModelKind::Pixel, Solver::Tv),
     }
 }
 
@@ -513,11 +642,13 @@ fn validate(
     if solver == Solver::Tv && options.lambda.is_some_and(|l| !(l.is_finite() && l >= 0.0)) {
         return Err(Error::input("options", "lambda", "must be finite and >= 0"));
     }
-    if options.method == Method::LrPixel && stage.trajectory.distortion.is_some() {
+    if matches!(options.method, Method::LrPixel | Method::TvPixel)
+        && stage.trajectory.distortion.is_some()
+    {
         return Err(Error::input(
             "options",
             "method",
-            "lr-pixel builds every pixel's PSF from the affine maps without the calibration's radial distortion; use tv or lr, whose PSF grid is mapped through it",
+            format!("{} builds every pixel's PSF from the affine maps without the calibration's radial distortion; use tv or lr, whose PSF grid is mapped through it", options.method.as_str()),
         ));
     }
     Ok(())
@@ -608,6 +739,12 @@ impl Parameters {
                     // The smoothing of |grad u| is in image units: a multiple of full scale.
                     epsilon: defaults.epsilon * scale,
                     max_outer: options.iterations.unwrap_or(defaults.max_outer),
+                    prior: match options.prior {
+                        Prior::Tv => tv::PriorShape::Tv,
+                        Prior::HyperLaplacian => tv::PriorShape::HyperLaplacian {
+                            alpha: options.alpha,
+                        },
+                    },
                     ..defaults
                 })
             }
@@ -728,6 +865,10 @@ fn assemble(
         height: h,
         channels: nch,
         lambda: last.lambda,
+        prior: (solver == Solver::Tv).then_some(options.prior),
+        alpha: (solver == Solver::Tv && options.prior == Prior::HyperLaplacian)
+            .then_some(options.alpha),
+        prior_weight: last.solution.prior_weight,
         preconditioned: solver == Solver::Tv && options.precondition,
         noise_sigma: channels.iter().map(|c| c.noise_sigma).collect(),
         iterations: last.solution.iterations,

@@ -125,7 +125,7 @@ impl Report {
         self.restore
             .timings
             .iter()
-            .filter(|t| t.stage != "psf")
+            .filter(|t| t.stage != "psf" && t.is_own())
             .map(|t| t.seconds)
             .sum()
     }
@@ -268,6 +268,7 @@ pub fn write(run: Run<'_>, dest: &Destination, progress: &dyn Progress) -> Resul
     let mut files = Vec::new();
     let mut timings_s = BTreeMap::new();
     timings_s.insert("psf_s".to_string(), stage.seconds);
+    timings_s.insert("psf_grid_choice_s".to_string(), stage.choice.seconds);
     progress.update(0.0, "writing");
 
     let started = Instant::now();

@@ -32,6 +32,9 @@ pub struct GridSummary {
     pub memory_bytes: usize,
     /// Largest extent (max - min displacement along x or y) of any grid PSF, in pixels.
     pub max_extent_px: f64,
+    /// How the grid was chosen and its interpolation error (`refine`), where it was measured.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub choice: Option<super::refine::GridChoice>,
 }
 
 /// `n` positions spread evenly over `0 ..= len - 1` (the centre for one point).
@@ -177,6 +180,7 @@ impl PsfGrid {
             k,
             memory_bytes: self.memory_bytes(),
             max_extent_px: max_extent,
+            choice: None,
         }
     }
 }

@@ -171,6 +171,7 @@ pub fn lucy_pixelwise(
         operator_pairs: iterations * tiles.len(),
         rel_change: f64::NAN,
         cg_residual: None,
+        prior_weight: None,
     })
 }
 

@@ -25,6 +25,9 @@ pub struct Solution {
     /// solve to its tolerance within the cap (a PSF with spectral zeros and a tiny weight) stops
     /// at the cap: this says how far it got.
     pub cg_residual: Option<f64>,
+    /// The weight of the regulariser in its last step, where the solver derives it (the
+    /// hyper-Laplacian prior's, matched to TV's weight at the estimate's RMS gradient).
+    pub prior_weight: Option<f64>,
 }
 
 /// `Err(Error::Numerics)` naming `stage` if any value is NaN or infinite.

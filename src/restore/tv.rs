@@ -10,6 +10,14 @@
 //! system of the grid's mean PSF ([`MeanPsfCirculant`]) is the one the pipeline offers. Stops
 //! when the estimate changes by less than `tol` (relative) between outer steps, or at the step
 //! cap.
+//!
+//! The same scheme minimises `1/2 ||z - H u||^2 + lambda' sum |grad u|^alpha` with `alpha < 1`
+//! (a hyper-Laplacian prior, [`PriorShape::HyperLaplacian`]): the weights become
+//! `alpha (|grad u|^2 + eps^2)^((alpha - 2) / 2)`. The objective is not convex, so the first
+//! step is TV's (from the blurred start) and the later steps reweight with the prior's weights
+//! from that estimate; `lambda'` is set so that the prior's weight equals TV's at the RMS
+//! gradient of the TV estimate (`lambda' = lambda g_rms^(1 - alpha) / alpha`), which keeps the
+//! noise-derived `lambda` meaningful and scales with the data as `lambda` does.
 
 use std::sync::Mutex;
 
@@ -36,6 +44,27 @@ pub struct TvOptions {
     pub cg_tol: f64,
     /// Relative change of the estimate below which the reweighting stops.
     pub tol: f64,
+    /// The regulariser's shape.
+    pub prior: PriorShape,
+}
+
+/// `phi` of the regulariser `lambda sum phi(|grad u|)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PriorShape {
+    /// `phi(t) = t`.
+    Tv,
+    /// `phi(t) = t^alpha`, `0 < alpha < 1` (alpha = 1 is TV).
+    HyperLaplacian { alpha: f64 },
+}
+
+impl PriorShape {
+    /// The exponent alpha of `phi(t) = t^alpha`.
+    pub fn alpha(self) -> f64 {
+        match self {
+            PriorShape::Tv => 1.0,
+            PriorShape::HyperLaplacian { alpha } => alpha,
+        }
+    }
 }
 
 impl Default for TvOptions {
@@ -47,6 +76,7 @@ impl Default for TvOptions {
             cg_iterations: 4,
             cg_tol: 1e-3,
             tol: 2e-3,
+            prior: PriorShape::Tv,
         }
     }
 }
@@ -172,20 +202,59 @@ impl LinearOperator for MeanPsfCirculant {
     }
 }
 
-/// Eq. (8) weights `1 / sqrt(|grad u|^2 + eps^2)`; returns the weight of the RMS gradient,
-/// the typical weight the circulant preconditioner uses (the mean weight is dominated by flat
-/// regions and over-smooths the approximation).
-fn irls_weights(grad: &Gradient, u: &[f32], eps: f64, g: &mut [f32], w: &mut [f32]) -> f64 {
+/// The weights of one reweighting step and what they derive from.
+struct Reweighted {
+    /// The weight at the RMS gradient, relative to `lambda` (the typical weight the circulant
+    /// preconditioner uses: the mean weight is dominated by flat regions and over-smooths the
+    /// approximation).
+    typical: f64,
+}
+
+/// Eq. (8) weights `alpha (|grad u|^2 + eps^2)^((alpha - 2) / 2)` for `phi(t) = t^alpha`
+/// (`1 / sqrt(|grad u|^2 + eps^2)` for TV, alpha = 1) into `w`, scaled by `scale` (the ratio of
+/// the step's weight to `lambda`).
+fn irls_weights(
+    grad: &Gradient,
+    u: &[f32],
+    eps: f64,
+    alpha: f64,
+    scale: f64,
+    g: &mut [f32],
+    w: &mut [f32],
+) -> Reweighted {
     grad.apply(u, g);
     let n = w.len();
     let eps2 = (eps * eps) as f32;
     let mut sum2 = 0.0f64;
-    for i in 0..n {
-        let m2 = g[i] * g[i] + g[i + n] * g[i + n];
-        sum2 += m2 as f64;
-        w[i] = 1.0 / (m2 + eps2).sqrt();
+    if alpha == 1.0 {
+        let scale = scale as f32;
+        for i in 0..n {
+            let m2 = g[i] * g[i] + g[i + n] * g[i + n];
+            sum2 += m2 as f64;
+            w[i] = scale / (m2 + eps2).sqrt();
+        }
+    } else {
+        let (power, coefficient) = (((alpha - 2.0) / 2.0) as f32, (scale * alpha) as f32);
+        for i in 0..n {
+            let m2 = g[i] * g[i] + g[i + n] * g[i + n];
+            sum2 += m2 as f64;
+            w[i] = coefficient * (m2 + eps2).powf(power);
+        }
     }
-    1.0 / (sum2 / n as f64 + eps * eps).sqrt()
+    let rms2 = sum2 / n as f64 + eps * eps;
+    Reweighted {
+        typical: scale * alpha * rms2.powf((alpha - 2.0) / 2.0),
+    }
+}
+
+/// The RMS of `sqrt(|grad u|^2 + eps^2)` (`g`: the gradient's scratch, `2 n`).
+fn rms_gradient(grad: &Gradient, u: &[f32], eps: f64, g: &mut [f32]) -> f64 {
+    grad.apply(u, g);
+    let n = g.len() / 2;
+    let sum2: f64 = (0..n)
+        .map(|i| (g[i] * g[i] + g[i + n] * g[i + n]) as f64)
+        .sum();
+    (sum2 / n as f64 + eps * eps).sqrt()
 }
 
 /// Restores one channel `z` (frame) with the blur `h` from the start `u0` (on `h`'s domain,
@@ -218,12 +287,28 @@ pub fn restore_tv(
     let mut g = vec![0.0f32; 2 * n];
     let mut previous = u.clone();
     let mut solution = Solution::default();
+    // The prior's weight relative to lambda: TV's in the first step, then the prior's, matched
+    // to TV at the RMS gradient of the first step's estimate.
+    let alpha = options.prior.alpha();
+    let mut prior_scale: Option<f64> = None;
     for outer in 0..options.max_outer {
         cancel.check()?;
         progress.update(outer as f64 / options.max_outer as f64, "tv");
-        let typical_w = irls_weights(grad, &u, options.epsilon, &mut g, system.b.weights_mut());
+        let (step_alpha, scale) = match prior_scale {
+            Some(s) => (alpha, s),
+            None => (1.0, 1.0),
+        };
+        let weights = irls_weights(
+            grad,
+            &u,
+            options.epsilon,
+            step_alpha,
+            scale,
+            &mut g,
+            system.b.weights_mut(),
+        );
         if let Some(p) = preconditioner.as_deref_mut() {
-            p.set_weight(options.lambda * typical_w);
+            p.set_weight(options.lambda * weights.typical);
         }
         let stage = format!("tv step {}", outer + 1);
         let cg = pcg_with(
@@ -247,7 +332,15 @@ pub fn restore_tv(
             .map(|(&a, &b)| ((a - b) as f64).powi(2))
             .sum();
         solution.rel_change = (diff / dot(&u, &u).max(f64::MIN_POSITIVE)).sqrt();
-        if solution.rel_change < options.tol {
+        let switching = alpha != 1.0 && prior_scale.is_none();
+        if switching {
+            // From the TV estimate on, the prior's weights: lambda' / lambda =
+            // g_rms^(1 - alpha) / alpha, g_rms of this estimate.
+            let g_rms = rms_gradient(grad, &u, options.epsilon, &mut g);
+            prior_scale = Some(g_rms.powf(1.0 - alpha) / alpha);
+            solution.prior_weight = Some(options.lambda * g_rms.powf(1.0 - alpha) / alpha);
+        }
+        if solution.rel_change < options.tol && !switching {
             break;
         }
         previous.copy_from_slice(&u);
@@ -384,6 +477,18 @@ mod tests {
 
     /// Eq. (7) with the smoothed norm: `1/2 ||z - H u||^2 + lambda sum sqrt(|grad u|^2 + eps^2)`.
     fn objective(h: &SvConv, z: &[f32], u: &[f32], options: &TvOptions) -> f64 {
+        prior_objective(h, z, u, options.lambda, 1.0, options.epsilon)
+    }
+
+    /// `1/2 ||z - H u||^2 + weight sum (|grad u|^2 + eps^2)^(alpha / 2)`.
+    fn prior_objective(
+        h: &SvConv,
+        z: &[f32],
+        u: &[f32],
+        weight: f64,
+        alpha: f64,
+        epsilon: f64,
+    ) -> f64 {
         let (dw, dh) = h.domain_size();
         let mut hu = vec![0.0f32; z.len()];
         h.apply(u, &mut hu);
@@ -402,9 +507,128 @@ mod tests {
         let tv: f64 = gx
             .iter()
             .zip(gy)
-            .map(|(&a, &b)| ((a * a + b * b) as f64 + options.epsilon.powi(2)).sqrt())
+            .map(|(&a, &b)| ((a * a + b * b) as f64 + epsilon.powi(2)).powf(alpha / 2.0))
             .sum();
-        0.5 * data + options.lambda * tv
+        0.5 * data + weight * tv
+    }
+
+    /// `v` with Gaussian noise of `sigma` (seeded).
+    fn noisy(v: &[f32], sigma: f64, seed: u64) -> Vec<f32> {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let normal = Normal::new(0.0, sigma).unwrap();
+        v.iter()
+            .map(|&x| x + normal.sample(&mut rng) as f32)
+            .collect()
+    }
+
+    #[test]
+    fn the_hyper_laplacian_prior_lowers_its_objective_and_recovers_blocks_closer_than_tv() {
+        // A blocky scene (known answer, the sparse gradients a prior sharper than TV favours),
+        // blurred by the SV operator, with noise. After TV's first step, every step of the
+        // hyper-Laplacian weights lowers its own objective (each majorises it and touches it at
+        // the current estimate: t^alpha is concave in t^2); the estimate is closer to the
+        // truth than TV's with the same noise-derived lambda.
+        let (w, h_) = (48, 40);
+        let grid = box_grid(w, h_, 5);
+        let op = SvConv::new(&grid, Boundary::Frame);
+        let truth = blocks(w, h_);
+        let mut clean = vec![0.0; w * h_];
+        op.apply(&truth, &mut clean);
+        let z = noisy(&clean, 0.01, 5);
+        let tv_options = TvOptions {
+            lambda: crate::pipeline::lambda_from_noise(0.01, 1.0),
+            max_outer: 10,
+            cg_iterations: 30,
+            tol: 0.0,
+            ..TvOptions::default()
+        };
+        let alpha = 0.6;
+        let hl_options = TvOptions {
+            prior: PriorShape::HyperLaplacian { alpha },
+            ..tv_options
+        };
+        let run = |o: &TvOptions| {
+            restore_tv(
+                &op,
+                &Gradient::on(op.domain()),
+                &z,
+                z.clone(),
+                o,
+                None,
+                &NoProgress,
+                &CancelFlag::new(),
+            )
+            .unwrap()
+        };
+        let tv = run(&tv_options);
+        let hl = run(&hl_options);
+        assert!(tv.prior_weight.is_none());
+        let weight = hl.prior_weight.expect("the prior's weight is reported");
+        assert!(weight.is_finite() && weight > 0.0, "{weight}");
+        let (blurred, tv_rmse, hl_rmse) =
+            (rmse(&z, &truth), rmse(&tv.u, &truth), rmse(&hl.u, &truth));
+        eprintln!("blurred {blurred:.4}, TV {tv_rmse:.4}, hyper-Laplacian {hl_rmse:.4}");
+        assert!(
+            hl_rmse < 0.9 * tv_rmse,
+            "TV {tv_rmse} vs hyper-Laplacian {hl_rmse}"
+        );
+        assert!(hl_rmse < 0.3 * blurred, "{blurred} -> {hl_rmse}");
+        let values: Vec<f64> = (2..=hl_options.max_outer)
+            .map(|steps| {
+                let u = run(&TvOptions {
+                    max_outer: steps,
+                    ..hl_options
+                })
+                .u;
+                prior_objective(&op, &z, &u, weight, alpha, hl_options.epsilon)
+            })
+            .collect();
+        eprintln!("hyper-Laplacian objective by step from 2: {values:?}");
+        for pair in values.windows(2) {
+            assert!(pair[1] <= pair[0] * (1.0 + 1e-5), "{values:?}");
+        }
+    }
+
+    #[test]
+    fn alpha_one_is_tv() {
+        // The hyper-Laplacian weights at alpha = 1 are TV's: the same estimate.
+        let (w, h_) = (30, 24);
+        let grid = box_grid(w, h_, 5);
+        let op = SvConv::new(&grid, Boundary::Enlarged);
+        let truth = op.extend(&blocks(w, h_));
+        let mut z = vec![0.0; w * h_];
+        op.apply(&truth, &mut z);
+        let options = TvOptions {
+            lambda: 1e-3,
+            ..TvOptions::default()
+        };
+        let run = |o: &TvOptions| {
+            restore_tv(
+                &op,
+                &Gradient::on(op.domain()),
+                &z,
+                op.extend(&z),
+                o,
+                None,
+                &NoProgress,
+                &CancelFlag::new(),
+            )
+            .unwrap()
+            .u
+        };
+        let tv = run(&options);
+        let one = run(&TvOptions {
+            prior: PriorShape::HyperLaplacian { alpha: 1.0 },
+            ..options
+        });
+        let worst = tv
+            .iter()
+            .zip(&one)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(worst < 1e-5, "{worst}");
     }
 
     #[test]

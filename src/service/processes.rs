@@ -1,5 +1,6 @@
 //! The OGC processes the service offers, what they take and what they give: `psf` (motion and
-//! PSF grid) and the restorations `restore-tv`, `restore-lr`, `restore-lr-pixel`.
+//! PSF grid) and the restorations `restore-tv`, `restore-lr`, `restore-lr-pixel`,
+//! `restore-tv-pixel`.
 //!
 //! A process's inputs are groups of typed fields: the capture, the PSF choices and, for the
 //! restorations, the restoration choices ([`PsfChoices`], [`RestoreChoices`]: the flags of
@@ -30,14 +31,16 @@ pub enum ProcessId {
     RestoreTv,
     RestoreLr,
     RestoreLrPixel,
+    RestoreTvPixel,
 }
 
 impl ProcessId {
-    pub const ALL: [ProcessId; 4] = [
+    pub const ALL: [ProcessId; 5] = [
         ProcessId::Psf,
         ProcessId::RestoreTv,
         ProcessId::RestoreLr,
         ProcessId::RestoreLrPixel,
+        ProcessId::RestoreTvPixel,
     ];
 
     pub fn id(self) -> &'static str {
@@ -46,6 +49,7 @@ impl ProcessId {
             ProcessId::RestoreTv => "restore-tv",
             ProcessId::RestoreLr => "restore-lr",
             ProcessId::RestoreLrPixel => "restore-lr-pixel",
+            ProcessId::RestoreTvPixel => "restore-tv-pixel",
         }
     }
 
@@ -61,6 +65,9 @@ impl ProcessId {
                 "Lucy-Richardson restoration with the interpolated PSF grid (Eq. 20)"
             }
             ProcessId::RestoreLrPixel => "Lucy-Richardson restoration with a PSF at every pixel",
+            ProcessId::RestoreTvPixel => {
+                "Restoration with total-variation regularisation and a PSF at every pixel"
+            }
         }
     }
 
@@ -90,6 +97,7 @@ impl ProcessId {
             ProcessId::RestoreTv => Some(Method::Tv),
             ProcessId::RestoreLr => Some(Method::Lr),
             ProcessId::RestoreLrPixel => Some(Method::LrPixel),
+            ProcessId::RestoreTvPixel => Some(Method::TvPixel),
         }
     }
 
@@ -192,7 +200,7 @@ pub fn check_budget(
         width,
         height,
         channels,
-        inputs.psf.grid,
+        inputs.psf.least_grid(),
         inputs.restore.as_ref(),
     )
     .map_err(|e| {

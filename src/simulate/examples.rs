@@ -30,6 +30,13 @@ pub const ACCURACY_STARFIELD_SCENE: (&str, &[u8]) = (
     include_bytes!("../../examples/scenes/accuracy/starfield.toml"),
 );
 
+/// `examples/scenes/accuracy/rotation.toml`: a reference scene of `svdeblur bench accuracy`
+/// (a fast roll and zoom, the PSF changing strongly across the frame).
+pub const ACCURACY_ROTATION_SCENE: (&str, &[u8]) = (
+    "scenes/accuracy/rotation.toml",
+    include_bytes!("../../examples/scenes/accuracy/rotation.toml"),
+);
+
 /// Writes built-in `files` (paths under `examples/`) under `dir`, keeping their folders, so
 /// the relative paths inside a scene resolve as they do in the repository.
 pub fn write_files(files: &[(&str, &[u8])], dir: &Path) -> Result<()> {

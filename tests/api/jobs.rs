@@ -402,7 +402,16 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
         .iter()
         .map(|p| p["id"].as_str().unwrap())
         .collect();
-    assert_eq!(ids, ["psf", "restore-tv", "restore-lr", "restore-lr-pixel"]);
+    assert_eq!(
+        ids,
+        [
+            "psf",
+            "restore-tv",
+            "restore-lr",
+            "restore-lr-pixel",
+            "restore-tv-pixel"
+        ]
+    );
     let psf = app.get_json("/processes/psf").await;
     assert_eq!(psf["jobControlOptions"][0], "async-execute");
     assert_eq!(psf["inputs"]["grid"]["schema"]["default"], 15);
@@ -435,6 +444,7 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
         ("restore-tv", json!({"iterations": 3})),
         ("restore-lr", json!({"iterations": 5})),
         ("restore-lr-pixel", json!({"iterations": 3, "tile": 16})),
+        ("restore-tv-pixel", json!({"iterations": 2})),
     ] {
         let job = app
             .job_id(
@@ -470,6 +480,58 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
             "{provenance}"
         );
     }
+}
+
+#[tokio::test]
+async fn a_grid_chosen_for_a_psf_tolerance_and_the_hyper_laplacian_prior_are_reported() {
+    let app = spawn_app(&[]);
+    let f = small();
+    let cal_id = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal_id})).await;
+    let job = app
+        .job_id(
+            "restore-tv",
+            json!({"capture": capture, "psf_tolerance": 0.3, "prior": "hyper-laplacian",
+                   "alpha": 0.6, "iterations": 3}),
+        )
+        .await;
+    let done = app.wait_final(&job, WAIT).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    let results = app.get_json(&format!("/jobs/{job}/results")).await;
+    let report = app
+        .get(results["report.json"]["href"].as_str().unwrap())
+        .await
+        .json::<Value>()
+        .await
+        .unwrap();
+    let choice = &report["psf"]["choice"];
+    assert_eq!(choice["tolerance"], 0.3, "{report}");
+    assert_eq!(choice["met"], true, "{report}");
+    assert!(choice["error"]["max"].as_f64().unwrap() <= 0.3, "{report}");
+    assert_eq!(choice["error"]["grid"], report["psf"]["gx"], "{report}");
+    assert_eq!(report["prior"], "hyper-laplacian", "{report}");
+    assert_eq!(report["alpha"], 0.6, "{report}");
+    assert!(report["prior_weight"].as_f64().unwrap() > 0.0, "{report}");
+    let provenance = app.get_json(&format!("/jobs/{job}/provenance")).await;
+    assert_eq!(provenance["psf_grid"]["choice"], *choice, "{provenance}");
+    assert!(
+        provenance["timings_s"]["psf_grid_choice_s"]
+            .as_f64()
+            .unwrap()
+            >= 0.0,
+        "{provenance}"
+    );
+    // A tolerance beside a fixed grid is refused, naming the input.
+    let body = assert_problem(
+        app.execute(
+            "restore-tv",
+            json!({"inputs": {"capture": capture, "grid": 5, "psf_tolerance": 0.3}}),
+        )
+        .await,
+        StatusCode::BAD_REQUEST,
+    )
+    .await;
+    assert!(body.to_string().contains("psf_tolerance"), "{body}");
 }
 
 #[tokio::test]

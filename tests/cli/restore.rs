@@ -24,6 +24,7 @@ fn restore_and_blur_commands_run_end_to_end() {
         ("tv", &["--precondition"][..]),
         ("lr", &[]),
         ("lr-pixel", &[]),
+        ("tv-pixel", &[]),
     ] {
         let out = svdeblur()
             .args(["restore", "--image"])
@@ -65,6 +66,67 @@ fn restore_and_blur_commands_run_end_to_end() {
         assert_eq!(report["method"], method);
         assert_eq!(report["preconditioned"], !extra.is_empty(), "{method}");
         assert!(report["final_residual"].as_f64().unwrap() < 0.05);
+    }
+
+    // The grid chosen for a PSF tolerance and the hyper-Laplacian prior: what was chosen, its
+    // measured interpolation error and the prior's weight in the report and on the terminal.
+    let out = svdeblur()
+        .args(["restore", "--image"])
+        .arg(p("blurred.png"))
+        .arg("--psd")
+        .arg(p("psd.csv"))
+        .arg("--calibration")
+        .arg(p("cal.json"))
+        .args(["--psf-tolerance", "0.25", "--prior", "hyper-laplacian"])
+        .arg("--out")
+        .arg(p("restored.png"))
+        .arg("--report")
+        .arg(p("report.json"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("chosen for the PSF tolerance 0.25 (met"),
+        "{stderr}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("report.json")).unwrap()).unwrap();
+    let choice = &report["psf"]["choice"];
+    assert!(choice["error"]["max"].as_f64().unwrap() <= 0.25, "{report}");
+    assert_eq!(choice["error"]["grid"], report["psf"]["gx"], "{report}");
+    assert_eq!(report["prior"], "hyper-laplacian");
+    assert_eq!(report["alpha"], 0.7);
+    let restored = read_image(&p("restored.png"), &ImageLimits::default()).unwrap();
+    let ratio =
+        interior_rmse(&s, &restored.channels[0]) / interior_rmse(&s, &s.blurred.channels[0]);
+    assert!(ratio < 0.8, "hyper-Laplacian: {ratio}");
+    // Refused before any work, naming the flag: both a grid and a tolerance; a prior for RL.
+    for args in [
+        &["--grid", "5", "--psf-tolerance", "0.2"][..],
+        &["--method", "lr", "--prior", "hyper-laplacian"][..],
+    ] {
+        let out = svdeblur()
+            .args(["restore", "--image"])
+            .arg(p("blurred.png"))
+            .arg("--psd")
+            .arg(p("psd.csv"))
+            .arg("--calibration")
+            .arg(p("cal.json"))
+            .args(args)
+            .arg("--out")
+            .arg(p("refused.png"))
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?}");
+        let flag = if args[0] == "--grid" {
+            "--psf-tolerance"
+        } else {
+            "--prior"
+        };
+        assert!(stderr.contains(flag), "{args:?}: {stderr}");
+        assert!(!p("refused.png").exists());
     }
 
     // The forward model alone, from the grid the `psf` command writes.

@@ -16,12 +16,60 @@ use svdeblur::io::formats;
 use svdeblur::io::image::{read_image, write_image, Image, ImageLimits, SampleDepth};
 use svdeblur::motion::Trajectory;
 use svdeblur::pipeline::{
-    restore, Method, PsfStage, Restoration, RestoreOptions, GRID_DWELL_TOLERANCE_PX,
+    restore, Method, Prior, PsfStage, Restoration, RestoreOptions, GRID_DWELL_TOLERANCE_PX,
 };
 use svdeblur::progress::{CancelFlag, NoProgress};
 use svdeblur::psf::PsfGrid;
 
-const METHODS: [Method; 3] = [Method::Tv, Method::Lr, Method::LrPixel];
+/// A solver of the hard cases: a method with, for the TV methods, its prior.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Case {
+    method: Method,
+    prior: Prior,
+}
+
+impl From<Method> for Case {
+    fn from(method: Method) -> Self {
+        Case {
+            method,
+            prior: Prior::Tv,
+        }
+    }
+}
+
+impl Case {
+    fn is_tv(self) -> bool {
+        self.method.is_tv()
+    }
+}
+
+/// Every method, and the TV methods with the hyper-Laplacian prior too.
+const METHODS: [Case; 6] = [
+    Case {
+        method: Method::Tv,
+        prior: Prior::Tv,
+    },
+    Case {
+        method: Method::Lr,
+        prior: Prior::Tv,
+    },
+    Case {
+        method: Method::LrPixel,
+        prior: Prior::Tv,
+    },
+    Case {
+        method: Method::TvPixel,
+        prior: Prior::Tv,
+    },
+    Case {
+        method: Method::Tv,
+        prior: Prior::HyperLaplacian,
+    },
+    Case {
+        method: Method::TvPixel,
+        prior: Prior::HyperLaplacian,
+    },
+];
 
 /// The PSF stage of known motion `motion(s)`, s in [0, 1], on a `w` x `h` frame.
 fn stage_of(w: usize, h: usize, grid: usize, motion: impl Fn(f64) -> Affine) -> PsfStage {
@@ -30,12 +78,7 @@ fn stage_of(w: usize, h: usize, grid: usize, motion: impl Fn(f64) -> Affine) -> 
     let trajectory = Trajectory::from_transforms(t, maps);
     let dwell = trajectory.dwell_points(w as f64, h as f64, GRID_DWELL_TOLERANCE_PX);
     let grid = PsfGrid::from_dwell(&dwell, w, h, grid, grid);
-    PsfStage {
-        trajectory,
-        dwell,
-        grid,
-        seconds: 0.0,
-    }
+    PsfStage::new(trajectory, dwell, grid, 0.0)
 }
 
 fn run(image: &Image, stage: &PsfStage, options: RestoreOptions) -> Restoration {
@@ -52,10 +95,12 @@ fn run(image: &Image, stage: &PsfStage, options: RestoreOptions) -> Restoration 
     r
 }
 
-fn with(method: Method) -> RestoreOptions {
+fn with(case: impl Into<Case>) -> RestoreOptions {
+    let case = case.into();
     RestoreOptions {
-        method,
-        iterations: Some(if method == Method::Tv { 3 } else { 10 }),
+        method: case.method,
+        prior: case.prior,
+        iterations: Some(if case.is_tv() { 3 } else { 10 }),
         ..RestoreOptions::default()
     }
 }
@@ -137,15 +182,15 @@ fn case_05_zero_motion_every_restoration_returns_the_input_up_to_noise() {
         let u = &r.image.channels[0];
         let (to_input, to_clean) = (rmse(u, &z.channels[0]), rmse(u, &clean));
         eprintln!("{method:?}: RMSE to input {to_input:.2e}, to clean {to_clean:.2e}");
-        match method {
+        match method.is_tv() {
             // TV may only remove noise: it stays within the noise level of the input and
             // no farther from the clean frame than the input is.
-            Method::Tv => {
+            true => {
                 assert!(to_input <= sigma, "{to_input}");
                 assert!(to_clean <= sigma, "{to_clean}");
             }
             // RL with a delta PSF is the identity: the ratio z / u is 1 after one step.
-            _ => assert!(max_abs_diff(u, &z.channels[0]) <= 1e-5, "{method:?}"),
+            false => assert!(max_abs_diff(u, &z.channels[0]) <= 1e-5, "{method:?}"),
         }
     }
 }
@@ -221,9 +266,13 @@ fn case_06_a_single_star_on_black_keeps_its_flux_and_rl_zeros_stay_zero() {
         let flux: f32 = u.iter().sum();
         let peak = u.iter().copied().fold(0.0, f32::max);
         eprintln!("{method:?}: flux {flux:.4}, peak {blurred_peak:.4} -> {peak:.4}");
-        assert!((flux - 1.0).abs() < 0.05, "{method:?}: flux {flux}");
+        // RL keeps the flux exactly; the TV family only up to what a few reweighting steps of
+        // a few CG iterations settle, cropped from the enlarged domain (after 3 steps TV keeps
+        // 96 % of it, the hyper-Laplacian prior 106 %).
+        let tolerance = if method.is_tv() { 0.07 } else { 1e-3 };
+        assert!((flux - 1.0).abs() < tolerance, "{method:?}: flux {flux}");
         assert!(peak > 1.5 * blurred_peak, "{method:?}: peak {peak}");
-        if method != Method::Tv {
+        if !method.is_tv() {
             // RL is multiplicative: pixels whose light cannot reach the star stay exactly 0.
             assert!(u.iter().all(|&v| v >= 0.0));
             assert_eq!(u[0], 0.0, "{method:?}");
@@ -265,12 +314,28 @@ fn case_07_lambda_near_zero_and_very_large_and_tv_of_a_constant() {
     let zv = noisy(&blur(&stage, &clean), 0.005, 3);
     let z = Image::gray(w, h, zv.clone(), SampleDepth::F32);
     let blurred = rmse(&zv, &clean);
+    for prior in [Prior::Tv, Prior::HyperLaplacian] {
+        case_07_with(prior, &stage, &clean, &z, &zv, blurred);
+    }
+}
+
+/// Case 7 for one prior of the TV method.
+fn case_07_with(
+    prior: Prior,
+    stage: &PsfStage,
+    clean: &[f32],
+    z: &Image,
+    zv: &[f32],
+    blurred: f64,
+) {
+    let (w, h) = (z.width, z.height);
     let tv = |lambda: f64| {
         let options = RestoreOptions {
             lambda: Some(lambda),
+            prior,
             ..with(Method::Tv)
         };
-        run(&z, &stage, options)
+        run(z, stage, options)
     };
     // Near 0: deconvolution without regularisation, a few CG steps from the data: no blow-up.
     let r = tv(1e-12);
@@ -291,14 +356,15 @@ fn case_07_lambda_near_zero_and_very_large_and_tv_of_a_constant() {
     for lambda in [None, Some(1e-12), Some(1e6)] {
         let options = RestoreOptions {
             lambda,
+            prior,
             ..with(Method::Tv)
         };
-        let r = run(&c, &stage, options);
+        let r = run(&c, stage, options);
         let d = r.image.channels[0]
             .iter()
             .map(|v| (v - 0.37).abs())
             .fold(0.0, f32::max);
-        assert!(d <= 1e-4, "lambda {lambda:?}: {d}");
+        assert!(d <= 1e-4, "{prior:?}, lambda {lambda:?}: {d}");
     }
 }
 
@@ -324,11 +390,14 @@ fn case_08_a_box_blur_with_spectral_zeros_stops_cleanly_and_reports_the_residual
         noisy(&blur(&stage, &clean), 0.002, 4),
         SampleDepth::F32,
     );
-    // lambda 0 leaves H* H, singular at the box's spectral zeros; 1e-9 barely lifts them.
-    for lambda in [0.0, 1e-9] {
+    // lambda 0 leaves H* H, singular at the box's spectral zeros; 1e-9 barely lifts them. TV
+    // and the hyper-Laplacian prior.
+    let priors = [Prior::Tv, Prior::HyperLaplacian];
+    for (lambda, prior) in [0.0, 1e-9].into_iter().flat_map(|l| priors.map(|p| (l, p))) {
         let options = RestoreOptions {
             lambda: Some(lambda),
             iterations: Some(4),
+            prior,
             ..with(Method::Tv)
         };
         let r = run(&z, &stage, options);
@@ -337,7 +406,7 @@ fn case_08_a_box_blur_with_spectral_zeros_stops_cleanly_and_reports_the_residual
             r.report.cg_iterations,
         );
         eprintln!(
-            "lambda {lambda}: {its} CG iterations, CG residual {cg:.2e}, data residual {:.2e}",
+            "lambda {lambda}, {prior:?}: {its} CG iterations, CG residual {cg:.2e}, data residual {:.2e}",
             r.report.final_residual
         );
         // 4 reweighting steps of at most 4 CG iterations (the defaults' cap): CG stops at the

@@ -517,12 +517,7 @@ fn true_stage(
     let (w, h) = (sim.blurred.width, sim.blurred.height);
     let dwell = trajectory.dwell_points(w as f64, h as f64, pipeline::GRID_DWELL_TOLERANCE_PX);
     let grid = svdeblur::psf::PsfGrid::from_dwell_through(&dwell, lens, w, h, g, g);
-    PsfStage {
-        trajectory,
-        dwell,
-        grid,
-        seconds: 0.0,
-    }
+    PsfStage::new(trajectory, dwell, grid, 0.0)
 }
 
 /// Centroid of each grid kernel (pixels of displacement).

@@ -81,7 +81,7 @@ pub async fn list() -> Json<Value> {
 
 /// One process with its inputs and outputs.
 #[utoipa::path(get, path = "/processes/{id}", operation_id = "getProcessDescription", tag = "processes",
-    params(("id" = String, Path, description = "psf, restore-tv, restore-lr or restore-lr-pixel")),
+    params(("id" = String, Path, description = "psf, restore-tv, restore-lr, restore-lr-pixel or restore-tv-pixel")),
     responses((status = 200, body = ProcessDocument), (status = 404, body = Problem, content_type = "application/problem+json")))]
 pub async fn get(Path(id): Path<String>) -> Result<Json<Value>, Problem> {
     Ok(Json(processes::description(process_or_404(&id)?)))

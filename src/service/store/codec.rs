@@ -13,7 +13,7 @@ use serde::Deserialize;
 use super::{CaptureMeta, JobRow, JobStatus, StoreError};
 use crate::io::image::SampleDepth;
 use crate::operator::Boundary;
-use crate::pipeline::{PsfOptions, RestoreOptions};
+use crate::pipeline::{Prior, PsfOptions, RestoreOptions};
 use crate::presets::Quality;
 use crate::service::callbacks::Subscriber;
 use crate::service::processes::{JobInputs, ProcessId};
@@ -150,6 +150,10 @@ struct StoredRestore {
     tile: Option<usize>,
     #[serde(default)]
     precondition: bool,
+    #[serde(default)]
+    prior: Option<Prior>,
+    #[serde(default)]
+    alpha: Option<f64>,
 }
 
 fn decode_inputs(process: ProcessId, text: &str) -> Result<JobInputs, serde_json::Error> {
@@ -162,6 +166,8 @@ fn decode_inputs(process: ProcessId, text: &str) -> Result<JobInputs, serde_json
             boundary: None,
             tile: None,
             precondition: false,
+            prior: None,
+            alpha: None,
         });
         RestoreOptions {
             method,
@@ -170,6 +176,8 @@ fn decode_inputs(process: ProcessId, text: &str) -> Result<JobInputs, serde_json
             boundary: given.boundary.unwrap_or(defaults.boundary),
             tile: given.tile.unwrap_or(defaults.tile),
             precondition: given.precondition,
+            prior: given.prior.unwrap_or(defaults.prior),
+            alpha: given.alpha.unwrap_or(defaults.alpha),
         }
     });
     Ok(JobInputs {
