@@ -75,8 +75,12 @@ fn main() {
             last = Some(r);
         }
         let r = last.expect("at least one run");
+        let name = match method {
+            Method::LrPixel if tile > 1 => format!("lr-pixel, blocks of {tile} x {tile}"),
+            _ => method.as_str().to_string(),
+        };
         println!(
-            "{method:?} (tile {tile}): median {:.2} s over {runs}, ratio {:.3}, iterations {}, operator pairs {}, \
+            "{name}: median {:.2} s over {runs}, ratio {:.3}, iterations {}, operator pairs {}, \
              peak RSS so far {:.0} MB",
             median(times),
             interior_rmse(&s, &r.image.channels[0]) / blurred,

@@ -282,17 +282,23 @@ pub fn configurations(quick: bool) -> Vec<Config> {
     } {
         list.push(Config::new(Group::Grid, format!("RL, G = {n}"), Lr, n));
     }
+    // The grid chosen from the blur, and the prior and the per-pixel PSF (`--quick`: the
+    // cheaper rows only; the per-pixel operator costs several grid restorations).
     let tolerances: &[f64] = if quick {
-        &[0.3, 0.15]
+        &[0.45, 0.3]
     } else {
-        &[0.5, 0.3, 0.2, 0.15, 0.1, 0.07]
+        &[0.6, 0.45, 0.3, 0.2, 0.15]
     };
     for &t in tolerances {
         list.push(
             Config::new(Group::Tolerance, format!("TV, PSF tolerance {t}"), Tv, g).tolerance(t),
         );
     }
-    let alphas: &[f64] = if quick { &[0.7] } else { &[0.5, 0.6, 0.7, 0.8] };
+    let alphas: &[f64] = if quick {
+        &[pipeline::DEFAULT_ALPHA]
+    } else {
+        &[0.5, 0.6, 0.7, 0.8]
+    };
     for &a in alphas {
         list.push(
             Config::new(
@@ -304,24 +310,36 @@ pub fn configurations(quick: bool) -> Vec<Config> {
             .prior(a),
         );
     }
-    list.push(Config::new(
-        Group::Prior,
-        "TV, every pixel's own PSF",
-        TvPixel,
-        g,
-    ));
-    list.push(
-        Config::new(
+    if !quick {
+        list.push(Config::new(
             Group::Prior,
-            format!(
-                "hyper-Laplacian alpha {}, every pixel's own PSF",
-                pipeline::DEFAULT_ALPHA
-            ),
+            "TV, every pixel's own PSF",
             TvPixel,
             g,
-        )
-        .prior(pipeline::DEFAULT_ALPHA),
-    );
+        ));
+        list.push(
+            Config::new(
+                Group::Prior,
+                format!(
+                    "hyper-Laplacian alpha {}, every pixel's own PSF",
+                    pipeline::DEFAULT_ALPHA
+                ),
+                TvPixel,
+                g,
+            )
+            .prior(pipeline::DEFAULT_ALPHA),
+        );
+        list.push(
+            Config::new(
+                Group::Prior,
+                "TV, PSF tolerance 0.3 and hyper-Laplacian",
+                Tv,
+                g,
+            )
+            .tolerance(0.3)
+            .prior(pipeline::DEFAULT_ALPHA),
+        );
+    }
     let tv_max = TvOptions::default().max_outer;
     let tv_steps: &[usize] = if quick { &[2] } else { &[1, 2, 4, 10, 15] };
     for &n in tv_steps.iter().chain([tv_max].iter()) {
@@ -850,8 +868,15 @@ mod tests {
                 .into_iter()
                 .filter(|g| !quick || !matches!(g, Group::Composition | Group::Model));
             for group in sweeps {
-                assert!(list.iter().filter(|c| c.group == group).count() >= 2);
+                // `--quick` runs one prior row, on the grid.
+                let least = if quick && group == Group::Prior { 1 } else { 2 };
+                assert!(list.iter().filter(|c| c.group == group).count() >= least);
             }
+            let per_pixel = list
+                .iter()
+                .filter(|c| c.restore.is_some_and(|r| r.method == Method::TvPixel))
+                .count();
+            assert_eq!(per_pixel, if quick { 0 } else { 2 });
             assert_eq!(
                 list.iter().filter(|c| c.group == Group::Presets).count(),
                 Quality::ALL.len()

@@ -124,6 +124,21 @@ fn bench_accuracy_writes_tables_csv_and_plot() {
     }
     // Background compensated, the PSD array, the lens through the model (`--quick`).
     assert_eq!(sensor_rows, 3);
+    // Every restoration row gives its grid's measured error; a tolerance row's grid meets it
+    // (or is the largest grid allowed).
+    let mut tolerance_rows = 0;
+    for r in rows.iter().filter(|r| field(r, "method") != "none") {
+        let error: f64 = field(r, "psf_error").parse().unwrap();
+        assert!((0.0..=1.0).contains(&error), "{}: {error}", field(r, "label"));
+        if field(r, "group") == "tolerance" {
+            tolerance_rows += 1;
+            let label = field(r, "label");
+            let tolerance: f64 = label.rsplit(' ').next().unwrap().parse().unwrap();
+            let grid: usize = field(r, "grid").parse().unwrap();
+            assert!(error <= tolerance || grid == 64, "{label}: {error} on {grid}");
+        }
+    }
+    assert!(tolerance_rows > 0);
     assert!(rows.iter().any(|r| field(r, "pareto") == "true"));
     let page = std::fs::read_to_string(out_dir.join("accuracy-vs-time.md")).unwrap();
     for heading in [
@@ -131,6 +146,8 @@ fn bench_accuracy_writes_tables_csv_and_plot() {
         "### Grid size G",
         "### Quality presets",
         "### Sensor extensions",
+        "### PSF tolerance",
+        "### Prior and per-pixel PSF",
         "every pixel + RL",
         "## PSF for every pixel against the grid",
     ] {
