@@ -486,8 +486,9 @@ mod tests {
             {
                 continue;
             }
+            // A flag's words joined by `-` are the input's joined by `_`.
             assert!(
-                inputs.contains_key(&flag),
+                inputs.contains_key(&flag.replace('-', "_")),
                 "--{flag} is no input of restore-tv"
             );
         }
@@ -609,7 +610,14 @@ mod tests {
         let names: Vec<&str> = inputs.keys().map(String::as_str).collect();
         assert_eq!(
             names,
-            ["background", "capture", "composition", "grid", "model"]
+            [
+                "background",
+                "capture",
+                "composition",
+                "grid",
+                "model",
+                "psf_tolerance"
+            ]
         );
         assert_eq!(inputs["capture"]["minOccurs"], 1);
         assert_eq!(inputs["grid"]["minOccurs"], 0);

@@ -129,13 +129,20 @@ fn bench_accuracy_writes_tables_csv_and_plot() {
     let mut tolerance_rows = 0;
     for r in rows.iter().filter(|r| field(r, "method") != "none") {
         let error: f64 = field(r, "psf_error").parse().unwrap();
-        assert!((0.0..=1.0).contains(&error), "{}: {error}", field(r, "label"));
+        assert!(
+            (0.0..=1.0).contains(&error),
+            "{}: {error}",
+            field(r, "label")
+        );
         if field(r, "group") == "tolerance" {
             tolerance_rows += 1;
             let label = field(r, "label");
             let tolerance: f64 = label.rsplit(' ').next().unwrap().parse().unwrap();
             let grid: usize = field(r, "grid").parse().unwrap();
-            assert!(error <= tolerance || grid == 64, "{label}: {error} on {grid}");
+            assert!(
+                error <= tolerance || grid == 64,
+                "{label}: {error} on {grid}"
+            );
         }
     }
     assert!(tolerance_rows > 0);

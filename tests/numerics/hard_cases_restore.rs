@@ -339,7 +339,7 @@ fn case_07_with(
     };
     // Near 0: deconvolution without regularisation, a few CG steps from the data: no blow-up.
     let r = tv(1e-12);
-    let e = rmse(&r.image.channels[0], &clean);
+    let e = rmse(&r.image.channels[0], clean);
     eprintln!("lambda 1e-12: RMSE {blurred:.4} -> {e:.4}");
     assert!(e < 2.0 * blurred, "{e}");
     // Very large: TV dominates; the estimate flattens towards the mean and stays in range.
