@@ -440,11 +440,39 @@ pub fn parse_calibration(text: &str, source: &str) -> Result<Calibration> {
     })
 }
 
+/// Refuses a calibration for a frame no image within `limits` can have (the same limits as
+/// the image's: `--max-side` and the pixel count), naming the field: a job on it could never
+/// get its image.
+pub fn check_calibration_size(
+    calibration: &Calibration,
+    limits: &crate::io::image::ImageLimits,
+    source: &str,
+) -> Result<()> {
+    let (w, h) = (calibration.image.width, calibration.image.height);
+    if w > limits.max_side || h > limits.max_side || (w as u64) * (h as u64) > limits.max_pixels {
+        return Err(Error::input(
+            source,
+            "image",
+            format!(
+                "{w} x {h} pixels exceeds the image limit ({} pixels, {} per side)",
+                limits.max_pixels, limits.max_side
+            ),
+        ));
+    }
+    Ok(())
+}
+
 pub fn read_calibration_file(path: &Path) -> Result<Calibration> {
     let name = path.display().to_string();
     let text =
         std::fs::read_to_string(path).map_err(|e| Error::io(format!("reading {name}"), e))?;
-    parse_calibration(&text, &name)
+    let calibration = parse_calibration(&text, &name)?;
+    check_calibration_size(
+        &calibration,
+        &crate::io::image::ImageLimits::default(),
+        &name,
+    )?;
+    Ok(calibration)
 }
 
 /// The calibration as JSON (pairs where known, and the derived values).

@@ -198,8 +198,23 @@ pub fn check_frame(
     )
 }
 
-/// The check after the motion fit, with the kernel size `k`, before the grid is built.
+/// The largest PSF kernel side: a blur longer than this (about 2,000 px either way) is no
+/// platform motion a PSD stream can describe, but a wrong calibration scale or a stream from
+/// another capture.
+pub const MAX_KERNEL: usize = 4097;
+
+/// The check after the motion fit, with the kernel size `k`, before the grid is built: the
+/// kernel bound, then the memory estimate.
 pub fn check_grid(grid: usize, k: usize) -> Result<()> {
+    if k > MAX_KERNEL {
+        return Err(Error::input(
+            "motion",
+            "kernel",
+            format!(
+                "the fitted motion needs PSF kernels of {k} x {k} pixels, more than the {MAX_KERNEL} x {MAX_KERNEL} allowed: check the calibration's scale and that the stream is this capture's"
+            ),
+        ));
+    }
     check(
         estimate(0, 0, 0, grid, k, None),
         grid,
@@ -212,6 +227,15 @@ pub fn check_grid(grid: usize, k: usize) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_kernel_over_the_bound_is_refused_naming_it() {
+        let e = check_grid(1, MAX_KERNEL + 2).unwrap_err().to_string();
+        assert!(
+            e.contains("kernel") && e.contains(&MAX_KERNEL.to_string()),
+            "{e}"
+        );
+    }
 
     #[test]
     fn the_grid_estimate_is_g_g_k_k_4() {

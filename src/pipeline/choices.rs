@@ -22,6 +22,15 @@ use crate::sensor::BackgroundMode;
 /// Largest PSF grid per side anyone may ask for (a grid of G x G kernels is held in memory).
 pub const MAX_GRID: usize = 64;
 
+/// The most TV reweighting steps and RL iterations one run may take (a shared service must
+/// not let one job hold a worker for days; TV settles in 4-15 steps, RL in tens to hundreds).
+pub const MAX_TV_ITERATIONS: usize = 100;
+pub const MAX_RL_ITERATIONS: usize = 10_000;
+/// The largest block side of pixel-wise RL (Fig. 11's neighbourhoods).
+pub const MAX_TILE: usize = 1024;
+/// The largest TV weight (images in [0, 1] flatten to their mean far below it).
+pub const MAX_LAMBDA: f64 = 1e6;
+
 /// The PSF tolerance's bounds: the share of a PSF's weight the interpolation may misplace.
 pub const MIN_PSF_TOLERANCE: f64 = 1e-3;
 pub const MAX_PSF_TOLERANCE: f64 = 1.0;
@@ -90,15 +99,16 @@ pub struct PsfChoices {
 )]
 #[serde(deny_unknown_fields)]
 pub struct RestoreChoices {
-    /// TV: cap on reweighting steps; RL: iterations (default 6 for TV, 30 for RL).
+    /// TV: cap on reweighting steps (1 to 100); RL: iterations (1 to 10000); default 6 for
+    /// TV, 30 for RL.
     #[arg(long)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schema(minimum = 1)]
+    #[schema(minimum = 1, maximum = 10000)]
     pub iterations: Option<usize>,
-    /// TV weight (default: from the estimated noise level).
+    /// TV weight, 0 to 1e6 (default: from the estimated noise level).
     #[arg(long)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schema(minimum = 0)]
+    #[schema(minimum = 0, maximum = 1000000)]
     pub lambda: Option<f64>,
     /// Domain of the estimate: the frame enlarged by the PSF radius, or the frame itself;
     /// default enlarged.
@@ -107,10 +117,11 @@ pub struct RestoreChoices {
     #[schema(inline, default = Boundary::default)]
     pub boundary: Option<Boundary>,
     /// lr-pixel: 1 = every pixel its own PSF, exactly, over the whole frame; N > 1 = Fig. 11's
-    /// neighbourhoods, N x N pixels sharing one and the PSF of their centre; default 1.
+    /// neighbourhoods, N x N pixels sharing one and the PSF of their centre (N up to 1024);
+    /// default 1.
     #[arg(long)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schema(minimum = 1, default = default_tile)]
+    #[schema(minimum = 1, maximum = 1024, default = default_tile)]
     pub tile: Option<usize>,
     /// TV: precondition conjugate gradients with the circulant system of the mean PSF.
     #[arg(long)]
@@ -243,18 +254,39 @@ impl Choices {
         if iterations == Some(0) {
             return Err(invalid("iterations", "must be at least 1"));
         }
-        if restore.tile == Some(0) {
-            return Err(invalid("tile", "must be at least 1"));
+        if let Some(t) = restore.tile {
+            if !(1..=MAX_TILE).contains(&t) {
+                return Err(invalid(
+                    "tile",
+                    format!("must be in 1..={MAX_TILE}, not {t}"),
+                ));
+            }
         }
         if let Some(l) = restore.lambda {
-            if !(l.is_finite() && l >= 0.0) {
+            if !(l.is_finite() && (0.0..=MAX_LAMBDA).contains(&l)) {
                 return Err(invalid(
                     "lambda",
-                    format!("must be finite and non-negative, not {l}"),
+                    format!("must be finite and in 0..={MAX_LAMBDA:e}, not {l}"),
                 ));
             }
         }
         let method = preset.map(|p| p.method).or(self.method).unwrap_or_default();
+        if let Some(n) = iterations {
+            let (most, what) = if method.is_tv() {
+                (MAX_TV_ITERATIONS, "reweighting steps")
+            } else {
+                (MAX_RL_ITERATIONS, "iterations")
+            };
+            if n > most {
+                return Err(invalid(
+                    "iterations",
+                    format!(
+                        "must be at most {most} for {} ({what}), not {n}",
+                        method.as_str()
+                    ),
+                ));
+            }
+        }
         if let Some(prior) = restore.prior {
             if !method.is_tv() && prior != Prior::Tv {
                 return Err(invalid(
@@ -442,6 +474,36 @@ mod tests {
         assert_eq!(with(|c| c.psf.grid = Some(MAX_GRID + 1)), "grid");
         assert_eq!(with(|c| c.restore.iterations = Some(0)), "iterations");
         assert_eq!(with(|c| c.restore.tile = Some(0)), "tile");
+        assert_eq!(with(|c| c.restore.tile = Some(MAX_TILE + 1)), "tile");
+        assert_eq!(
+            with(|c| c.restore.lambda = Some(2.0 * MAX_LAMBDA)),
+            "lambda"
+        );
+        assert_eq!(
+            with(|c| c.restore.iterations = Some(MAX_TV_ITERATIONS + 1)),
+            "iterations"
+        );
+        assert_eq!(
+            with(|c| {
+                c.method = Some(Method::Lr);
+                c.restore.iterations = Some(1_000_000_000);
+            }),
+            "iterations"
+        );
+        // At the bounds: accepted.
+        for f in [
+            (|c: &mut Choices| c.restore.iterations = Some(MAX_TV_ITERATIONS)) as fn(&mut Choices),
+            |c| {
+                c.method = Some(Method::Lr);
+                c.restore.iterations = Some(MAX_RL_ITERATIONS);
+            },
+            |c| c.restore.tile = Some(MAX_TILE),
+            |c| c.restore.lambda = Some(MAX_LAMBDA),
+        ] {
+            let mut c = Choices::default();
+            f(&mut c);
+            assert!(c.resolve().is_ok(), "{c:?}");
+        }
         assert_eq!(with(|c| c.restore.lambda = Some(-1.0)), "lambda");
         assert_eq!(with(|c| c.restore.lambda = Some(f64::NAN)), "lambda");
         assert_eq!(

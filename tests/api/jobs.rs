@@ -277,7 +277,7 @@ async fn a_running_job_stops_when_dismissed() {
     let job_id = app
         .job_id(
             "restore-tv",
-            json!({"capture": capture_id, "grid": 64, "options": {"iterations": 200}}),
+            json!({"capture": capture_id, "grid": 64, "options": {"iterations": 100}}),
         )
         .await;
     // Dismissed while the solver runs.
@@ -532,6 +532,43 @@ async fn a_grid_chosen_for_a_psf_tolerance_and_the_hyper_laplacian_prior_are_rep
     )
     .await;
     assert!(body.to_string().contains("psf_tolerance"), "{body}");
+}
+
+#[tokio::test]
+async fn inputs_over_their_bounds_and_an_oversized_calibration_are_refused_naming_them() {
+    let app = spawn_app(&[]);
+    let f = small();
+    let cal_id = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal_id})).await;
+    for (process, inputs, field) in [
+        (
+            "restore-lr",
+            json!({"iterations": 1_000_000_000u64}),
+            "iterations",
+        ),
+        ("restore-tv", json!({"iterations": 101}), "iterations"),
+        ("restore-lr-pixel", json!({"tile": 1e18}), "tile"),
+        ("restore-tv", json!({"lambda": 1e9}), "lambda"),
+    ] {
+        let mut all = inputs.as_object().unwrap().clone();
+        all.insert("capture".into(), json!(capture));
+        let body = assert_problem(
+            app.execute(process, json!({ "inputs": all })).await,
+            StatusCode::BAD_REQUEST,
+        )
+        .await;
+        assert!(
+            body.to_string().contains(field),
+            "{process} {inputs}: {body}"
+        );
+    }
+    let mut cal: Value = serde_json::from_str(&f.calibration).unwrap();
+    cal["image"]["width"] = 4_000_000_000u64.into();
+    let r = app.post_calibration(&cal.to_string()).await;
+    assert!(r.status().is_client_error(), "{}", r.status());
+    let body: Value = r.json().await.unwrap();
+    assert!(body.to_string().contains("image"), "{body}");
+    assert!(body.to_string().contains("32768"), "{body}");
 }
 
 #[tokio::test]

@@ -226,11 +226,23 @@ async fn every_bad_input_gets_its_problem_and_the_server_keeps_serving() {
         &["not a PNG or TIFF"],
     )
     .await;
+    // A frame over the pixel limit: its calibration is refused when stored, and its image,
+    // uploaded with another calibration, from its header.
     let big = crate::support::fixture(200, 100, 50, 1.0);
-    let cal_big = app.calibration_id(&big.calibration).await;
+    let r = app.post_calibration(&big.calibration).await;
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    let body: Value = r.json().await.unwrap();
+    let text = body.to_string();
+    assert!(
+        text.contains("200 x 100") && text.contains("exceeds the image limit"),
+        "{text}"
+    );
+    assert_eq!(body["location"], "image", "{body}");
+    let mut p = parts();
+    replace(&mut p, "image", big.image_png.clone());
     rejected(
         &app,
-        big.parts(json!({"calibration_id": cal_big})),
+        p,
         StatusCode::UNPROCESSABLE_ENTITY,
         "blurred.png",
         &["200 x 100", "exceeds the limit"],

@@ -211,6 +211,54 @@ fn a_run_over_the_memory_limit_is_refused_naming_the_estimate_and_the_limit() {
     assert!(dir.path().join("grid/psf_grid.npy").exists());
 }
 
+#[test]
+fn bounds_are_refused_before_any_work_naming_the_flag() {
+    let dir = capture();
+    for (extra, flag) in [
+        (
+            &["--iterations", "1000000000", "--method", "lr"][..],
+            "--iterations",
+        ),
+        (&["--iterations", "101"][..], "--iterations"),
+        (
+            &["--method", "lr-pixel", "--tile", "1000000000000000000"][..],
+            "--tile",
+        ),
+        (&["--lambda", "1e9"][..], "--lambda"),
+    ] {
+        let mut args = restore_args("absent.csv", extra);
+        args.extend(["--out", "r.png"]);
+        let (ok, err) = run(dir.path(), &args, &[]);
+        assert!(!ok, "{extra:?}: {err}");
+        assert!(err.contains(flag), "{extra:?}: {err}");
+        assert!(!err.contains("absent.csv"), "{extra:?}: {err}");
+    }
+    // A calibration for a frame no image may have (over 32768 per side) is refused reading it.
+    let text = std::fs::read_to_string(dir.path().join("cal.json")).unwrap();
+    let mut cal: serde_json::Value = serde_json::from_str(&text).unwrap();
+    cal["image"]["width"] = 4_000_000_000u64.into();
+    std::fs::write(dir.path().join("cal.json"), cal.to_string()).unwrap();
+    let (ok, err) = run(
+        dir.path(),
+        &[
+            "psf",
+            "--psd",
+            "psd.csv",
+            "--calibration",
+            "cal.json",
+            "--out",
+            "grid",
+        ],
+        &[],
+    );
+    assert!(!ok, "{err}");
+    assert!(
+        err.contains("cal.json") && err.contains("image") && err.contains("32768"),
+        "{err}"
+    );
+    assert_eq!(outputs_in(dir.path()), Vec::<PathBuf>::new());
+}
+
 /// Rust's debug names of the choices and of the motion report, none of which a person types.
 const DEBUG_NAMES: [&str; 12] = [
     "Tv:",

@@ -93,6 +93,7 @@ pub async fn create(
             .at("body", format!("byte {}", e.valid_up_to()))
     })?;
     let calibration = formats::parse_calibration(text, "calibration")?;
+    formats::check_calibration_size(&calibration, &state.config.image_limits(), "calibration")?;
     let document = formats::calibration_to_json(&calibration);
     let row = CalibrationRow {
         id: uuid::Uuid::new_v4().to_string(),

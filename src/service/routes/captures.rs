@@ -157,6 +157,7 @@ fn check_parts(
     limits: &image::ImageLimits,
 ) -> Result<Checked, Problem> {
     let calibration = formats::parse_calibration(calibration_doc, "calibration")?;
+    formats::check_calibration_size(&calibration, limits, "calibration")?;
     let psd = std::fs::File::open(psd_path).map_err(|e| io_problem("reopening the upload", &e))?;
     let stream = formats::read_psd_csv(std::io::BufReader::new(psd), "psd", &calibration)?;
     // The window rule of the CLI and the jobs (`sensor::window`), with the server's tolerance
