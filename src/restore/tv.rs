@@ -359,6 +359,27 @@ mod tests {
     use crate::operator::{dot_test, Boundary, PixelPsf, SvConv};
     use crate::progress::NoProgress;
 
+    /// TV on `op` from `u0` without a preconditioner, progress or cancellation.
+    fn tv_from(
+        op: &dyn LinearOperator,
+        domain: &Domain,
+        z: &[f32],
+        u0: Vec<f32>,
+        o: &TvOptions,
+    ) -> Solution {
+        restore_tv(
+            op,
+            &Gradient::on(domain),
+            z,
+            u0,
+            o,
+            None,
+            &NoProgress,
+            &CancelFlag::new(),
+        )
+        .unwrap()
+    }
+
     fn box_grid(w: usize, h: usize, k: usize) -> PsfGrid {
         let v = 1.0 / (k * k) as f32;
         PsfGrid {
@@ -549,19 +570,7 @@ mod tests {
             prior: PriorShape::HyperLaplacian { alpha },
             ..tv_options
         };
-        let run = |o: &TvOptions| {
-            restore_tv(
-                &op,
-                &Gradient::on(op.domain()),
-                &z,
-                z.clone(),
-                o,
-                None,
-                &NoProgress,
-                &CancelFlag::new(),
-            )
-            .unwrap()
-        };
+        let run = |o: &TvOptions| tv_from(&op, op.domain(), &z, z.clone(), o);
         let tv = run(&tv_options);
         let hl = run(&hl_options);
         assert!(tv.prior_weight.is_none());
@@ -604,20 +613,7 @@ mod tests {
             lambda: 1e-3,
             ..TvOptions::default()
         };
-        let run = |o: &TvOptions| {
-            restore_tv(
-                &op,
-                &Gradient::on(op.domain()),
-                &z,
-                op.extend(&z),
-                o,
-                None,
-                &NoProgress,
-                &CancelFlag::new(),
-            )
-            .unwrap()
-            .u
-        };
+        let run = |o: &TvOptions| tv_from(&op, op.domain(), &z, op.extend(&z), o).u;
         let tv = run(&options);
         let one = run(&TvOptions {
             prior: PriorShape::HyperLaplacian { alpha: 1.0 },
@@ -655,17 +651,7 @@ mod tests {
                 max_outer: steps,
                 ..options
             };
-            last = restore_tv(
-                &op,
-                &Gradient::on(op.domain()),
-                &z,
-                op.extend(&z),
-                &o,
-                None,
-                &NoProgress,
-                &CancelFlag::new(),
-            )
-            .unwrap();
+            last = tv_from(&op, op.domain(), &z, op.extend(&z), &o);
             values.push(objective(&op, &z, &last.u, &options));
         }
         eprintln!("objective by step: {values:?}");
@@ -749,17 +735,7 @@ mod tests {
             tol: 1e-4,
             ..TvOptions::default()
         };
-        let sol = restore_tv(
-            &op,
-            &Gradient::on(&domain),
-            &z,
-            domain.extend(&z),
-            &options,
-            None,
-            &NoProgress,
-            &CancelFlag::new(),
-        )
-        .unwrap();
+        let sol = tv_from(&op, &domain, &z, domain.extend(&z), &options);
         let truth_frame = domain.crop(&truth);
         let (before, after) = (
             rmse(&z, &truth_frame),

@@ -465,12 +465,7 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
             svdeblur::io::image::decode_image(&tiff, "restored.tiff", &Default::default()).unwrap();
         assert_eq!((restored.width, restored.height), (96, 64));
         assert!(restored.channels[0].iter().all(|v| v.is_finite()));
-        let report = app
-            .get(results["report.json"]["href"].as_str().unwrap())
-            .await
-            .json::<Value>()
-            .await
-            .unwrap();
+        let report = app.job_report(&job).await;
         let method = p.trim_start_matches("restore-");
         assert_eq!(report["method"], method, "{report}");
         let provenance = app.get_json(&format!("/jobs/{job}/provenance")).await;
@@ -497,13 +492,7 @@ async fn a_grid_chosen_for_a_psf_tolerance_and_the_hyper_laplacian_prior_are_rep
         .await;
     let done = app.wait_final(&job, WAIT).await;
     assert_eq!(done["status"], "successful", "{done}");
-    let results = app.get_json(&format!("/jobs/{job}/results")).await;
-    let report = app
-        .get(results["report.json"]["href"].as_str().unwrap())
-        .await
-        .json::<Value>()
-        .await
-        .unwrap();
+    let report = app.job_report(&job).await;
     let choice = &report["psf"]["choice"];
     assert_eq!(choice["tolerance"], 0.3, "{report}");
     assert_eq!(choice["met"], true, "{report}");

@@ -108,6 +108,19 @@ impl TestApp {
         r.json().await.expect("json")
     }
 
+    /// The `report.json` of finished job `job`, fetched by the href of its results document.
+    pub async fn job_report(&self, job: &str) -> Value {
+        let results = self.get_json(&format!("/jobs/{job}/results")).await;
+        let href = results["report.json"]["href"]
+            .as_str()
+            .expect("a restoration's results list report.json");
+        self.get(href)
+            .await
+            .json()
+            .await
+            .expect("report.json is JSON")
+    }
+
     pub async fn post_calibration(&self, body: &str) -> Response {
         self.post_calibration_with_key(body, None).await
     }

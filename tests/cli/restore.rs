@@ -12,6 +12,21 @@ fn svdeblur() -> Command {
     Command::new(env!("CARGO_BIN_EXE_svdeblur"))
 }
 
+/// `svdeblur restore` on the capture files in `dir` with `args` after the inputs.
+fn restore_in(dir: &std::path::Path, args: &[&str]) -> std::process::Output {
+    svdeblur()
+        .args(["restore", "--image"])
+        .arg(dir.join("blurred.png"))
+        .arg("--psd")
+        .arg(dir.join("psd.csv"))
+        .arg("--calibration")
+        .arg(dir.join("cal.json"))
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn restore_and_blur_commands_run_end_to_end() {
     let s = scene(128, MODERATE, 0.005, 3);
@@ -26,21 +41,10 @@ fn restore_and_blur_commands_run_end_to_end() {
         ("lr-pixel", &[]),
         ("tv-pixel", &[]),
     ] {
-        let out = svdeblur()
-            .args(["restore", "--image"])
-            .arg(p("blurred.png"))
-            .arg("--psd")
-            .arg(p("psd.csv"))
-            .arg("--calibration")
-            .arg(p("cal.json"))
-            .args(["--method", method, "--grid", "7"])
-            .args(extra)
-            .arg("--out")
-            .arg(p("restored.png"))
-            .arg("--report")
-            .arg(p("report.json"))
-            .output()
-            .unwrap();
+        let mut args = vec!["--method", method, "--grid", "7"];
+        args.extend_from_slice(extra);
+        args.extend(["--out", "restored.png", "--report", "report.json"]);
+        let out = restore_in(dir.path(), &args);
         assert!(
             out.status.success(),
             "{}",
@@ -70,20 +74,19 @@ fn restore_and_blur_commands_run_end_to_end() {
 
     // The grid chosen for a PSF tolerance and the hyper-Laplacian prior: what was chosen, its
     // measured interpolation error and the prior's weight in the report and on the terminal.
-    let out = svdeblur()
-        .args(["restore", "--image"])
-        .arg(p("blurred.png"))
-        .arg("--psd")
-        .arg(p("psd.csv"))
-        .arg("--calibration")
-        .arg(p("cal.json"))
-        .args(["--psf-tolerance", "0.25", "--prior", "hyper-laplacian"])
-        .arg("--out")
-        .arg(p("restored.png"))
-        .arg("--report")
-        .arg(p("report.json"))
-        .output()
-        .unwrap();
+    let out = restore_in(
+        dir.path(),
+        &[
+            "--psf-tolerance",
+            "0.25",
+            "--prior",
+            "hyper-laplacian",
+            "--out",
+            "restored.png",
+            "--report",
+            "report.json",
+        ],
+    );
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(
@@ -106,18 +109,9 @@ fn restore_and_blur_commands_run_end_to_end() {
         &["--grid", "5", "--psf-tolerance", "0.2"][..],
         &["--method", "lr", "--prior", "hyper-laplacian"][..],
     ] {
-        let out = svdeblur()
-            .args(["restore", "--image"])
-            .arg(p("blurred.png"))
-            .arg("--psd")
-            .arg(p("psd.csv"))
-            .arg("--calibration")
-            .arg(p("cal.json"))
-            .args(args)
-            .arg("--out")
-            .arg(p("refused.png"))
-            .output()
-            .unwrap();
+        let mut all = args.to_vec();
+        all.extend(["--out", "refused.png"]);
+        let out = restore_in(dir.path(), &all);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{args:?}");
         let flag = if args[0] == "--grid" {
