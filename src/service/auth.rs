@@ -79,6 +79,14 @@ fn unauthorized(detail: &str) -> Problem {
     }
 }
 
+/// The token of an `Authorization` value `Bearer <token>`: the scheme's name in any case
+/// (RFC 9110 section 11.1), then one or more spaces.
+fn bearer_token(value: &str) -> Option<&str> {
+    let (scheme, rest) = value.split_once(' ')?;
+    let token = rest.trim();
+    (scheme.eq_ignore_ascii_case("bearer") && !token.is_empty()).then_some(token)
+}
+
 impl FromRequestParts<AppState> for Station {
     type Rejection = Problem;
 
@@ -93,13 +101,26 @@ impl FromRequestParts<AppState> for Station {
         let token = value
             .to_str()
             .ok()
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .map(str::trim)
-            .filter(|t| !t.is_empty())
+            .and_then(bearer_token)
             .ok_or_else(|| unauthorized("the Authorization header must be 'Bearer <token>'"))?;
         match state.store.station_for_token(&token_hash(token)).await? {
             Some(station) => Ok(Station(station)),
             None => Err(unauthorized("unknown token")),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::bearer_token;
+
+    #[test]
+    fn the_bearer_scheme_is_case_insensitive() {
+        for value in ["Bearer abc", "bearer abc", "BEARER  abc ", "bEaReR abc"] {
+            assert_eq!(bearer_token(value), Some("abc"), "{value:?}");
+        }
+        for value in ["Basic abc", "Bearer", "Bearer ", "Bearerabc", "Token abc"] {
+            assert_eq!(bearer_token(value), None, "{value:?}");
         }
     }
 }

@@ -89,5 +89,10 @@ pub fn router() -> Router<AppState> {
                 ([(header::CONTENT_TYPE, OAS30_MEDIA_TYPE)], DOCUMENT_30).into_response()
             }),
         )
-        .merge(SwaggerUi::new("/swagger-ui").url("/openapi.json", document()))
+        // No outside validator: the page asks nothing of hosts the operator did not name.
+        .merge(
+            SwaggerUi::new("/swagger-ui")
+                .url("/openapi.json", document())
+                .config(utoipa_swagger_ui::Config::default().validator_url("none")),
+        )
 }

@@ -34,6 +34,27 @@ async fn stations_cannot_see_each_others_data() {
         .await
         .unwrap();
     assert_problem(r, StatusCode::UNAUTHORIZED).await;
+    // The scheme's name in any case (RFC 9110): an unknown token, not a malformed header.
+    let r = app
+        .client
+        .get(app.url("/jobs"))
+        .header("authorization", "bearer svd_forged")
+        .send()
+        .await
+        .unwrap();
+    let b = assert_problem(r, StatusCode::UNAUTHORIZED).await;
+    assert!(
+        b["detail"].as_str().unwrap().contains("unknown token"),
+        "{b}"
+    );
+    let r = app
+        .client
+        .get(app.url("/jobs?f=json"))
+        .header("authorization", format!("bearer {kiruna}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
     // Public: landing page, processes, health.
     assert_eq!(app.get("/").await.status(), StatusCode::OK);
     assert_eq!(app.get("/processes/psf").await.status(), StatusCode::OK);

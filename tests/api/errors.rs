@@ -77,7 +77,19 @@ async fn requests_axum_refuses_get_problems_naming_what_was_wrong() {
         "{b}"
     );
 
-    // The server goes on serving.
+    // A format the job list is not offered in: 400 naming `f`; `f=json` is the list.
+    let b = assert_problem(app.get("/jobs?f=html").await, StatusCode::BAD_REQUEST).await;
+    assert!(b.to_string().contains("json"), "{b}");
+    assert_eq!(app.get("/jobs?f=json").await.status(), StatusCode::OK);
+
+    // The server goes on serving; its Swagger UI asks no outside validator.
     assert_eq!(app.get("/healthz").await.status(), StatusCode::OK);
     assert_eq!(app.get("/swagger-ui/").await.status(), StatusCode::OK);
+    let init = app
+        .get("/swagger-ui/swagger-initializer.js")
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(init.contains(r#""validatorUrl": "none""#), "{init}");
 }

@@ -67,6 +67,16 @@ pub struct JobQuery {
     pub limit: Option<i64>,
     /// Jobs to skip (newest first).
     pub offset: Option<i64>,
+    /// Response format (OGC API `f`): `json`, the one this list is offered in.
+    #[param(value_type = Option<String>)]
+    pub f: Option<ListFormat>,
+}
+
+/// The formats a list is offered in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ListFormat {
+    Json,
 }
 
 /// The values of a comma-separated list parameter; none when it is absent.
