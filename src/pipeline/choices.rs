@@ -412,6 +412,18 @@ mod tests {
         }
     }
 
+    /// The method's word in reports and messages is its flag value and input value.
+    #[test]
+    fn method_words_are_the_flag_and_input_values() {
+        let (serde, clap) = names::<Method>();
+        let words: Vec<&str> = Method::value_variants()
+            .iter()
+            .map(|m| m.as_str())
+            .collect();
+        assert_eq!(words, serde);
+        assert_eq!(words, clap);
+    }
+
     #[test]
     fn a_preset_chooses_method_grid_and_iterations_and_nothing_else() {
         let fast = Quality::Fast.preset();

@@ -480,6 +480,21 @@ mod tests {
         assert!(worst < 1e-6, "{worst}");
     }
 
+    /// The blocky scene of a `w` x `h` frame on the domain of `boundary` and its noise-free
+    /// blur by a 5 x 5 box grid: (grid, operator, truth on the operator's domain, blurred frame).
+    fn blurred_blocks(
+        w: usize,
+        h: usize,
+        boundary: Boundary,
+    ) -> (PsfGrid, SvConv, Vec<f32>, Vec<f32>) {
+        let grid = box_grid(w, h, 5);
+        let op = SvConv::new(&grid, boundary);
+        let truth = op.extend(&blocks(w, h));
+        let mut z = vec![0.0; w * h];
+        op.apply(&truth, &mut z);
+        (grid, op, truth, z)
+    }
+
     /// A blocky `w` x `h` scene: TV's favourite known answer.
     fn blocks(w: usize, h: usize) -> Vec<f32> {
         (0..w * h)
@@ -552,11 +567,7 @@ mod tests {
         // the current estimate: t^alpha is concave in t^2); the estimate is closer to the
         // truth than TV's with the same noise-derived lambda.
         let (w, h_) = (48, 40);
-        let grid = box_grid(w, h_, 5);
-        let op = SvConv::new(&grid, Boundary::Frame);
-        let truth = blocks(w, h_);
-        let mut clean = vec![0.0; w * h_];
-        op.apply(&truth, &mut clean);
+        let (_, op, truth, clean) = blurred_blocks(w, h_, Boundary::Frame);
         let z = noisy(&clean, 0.01, 5);
         let tv_options = TvOptions {
             lambda: crate::pipeline::lambda_from_noise(0.01, 1.0),
@@ -604,11 +615,7 @@ mod tests {
     fn alpha_one_is_tv() {
         // The hyper-Laplacian weights at alpha = 1 are TV's: the same estimate.
         let (w, h_) = (30, 24);
-        let grid = box_grid(w, h_, 5);
-        let op = SvConv::new(&grid, Boundary::Enlarged);
-        let truth = op.extend(&blocks(w, h_));
-        let mut z = vec![0.0; w * h_];
-        op.apply(&truth, &mut z);
+        let (_, op, truth, z) = blurred_blocks(w, h_, Boundary::Enlarged);
         let options = TvOptions {
             lambda: 1e-3,
             ..TvOptions::default()
@@ -634,11 +641,7 @@ mod tests {
         // rises; with the default step and CG caps the steps settle and the blocky scene
         // (known answer) comes back from its noise-free SV blur.
         let (w, h_) = (48, 40);
-        let grid = box_grid(w, h_, 5);
-        let op = SvConv::new(&grid, Boundary::Enlarged);
-        let truth = op.extend(&blocks(w, h_));
-        let mut z = vec![0.0; w * h_];
-        op.apply(&truth, &mut z);
+        let (_, op, truth, z) = blurred_blocks(w, h_, Boundary::Enlarged);
         let options = TvOptions {
             lambda: 1e-4,
             tol: 0.0,
@@ -683,11 +686,7 @@ mod tests {
         // must come close to it (known answer), far closer than the blurred frame, with and
         // without the circulant preconditioner.
         let (w, h_) = (48, 40);
-        let grid = box_grid(w, h_, 5);
-        let op = SvConv::new(&grid, Boundary::Frame);
-        let truth = blocks(w, h_);
-        let mut z = vec![0.0; w * h_];
-        op.apply(&truth, &mut z);
+        let (grid, op, truth, z) = blurred_blocks(w, h_, Boundary::Frame);
         let options = TvOptions {
             lambda: 1e-4,
             max_outer: 30,
