@@ -615,7 +615,7 @@ mod tests {
     fn alpha_one_is_tv() {
         // The hyper-Laplacian weights at alpha = 1 are TV's: the same estimate.
         let (w, h_) = (30, 24);
-        let (_, op, truth, z) = blurred_blocks(w, h_, Boundary::Enlarged);
+        let (_, op, _, z) = blurred_blocks(w, h_, Boundary::Enlarged);
         let options = TvOptions {
             lambda: 1e-3,
             ..TvOptions::default()
