@@ -4,21 +4,42 @@
 
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
+# The dependencies first, in a layer of their own: built against stub sources from the manifest
+# and the lock file alone, so a change to the sources rebuilds only the crate. (The stubs' own
+# outputs are removed, and the real sources touched, so that cargo cannot take the stub's
+# build for theirs.)
+COPY Cargo.toml Cargo.lock build.rs ./
+RUN mkdir -p src benches \
+    && echo 'fn main() {}' > src/main.rs \
+    && touch src/lib.rs \
+    && for b in operator restore psf simulate service; do echo 'fn main() {}' > "benches/$b.rs"; done \
+    && SVDEBLUR_GIT_COMMIT=dependencies cargo build --release --locked --bin svdeblur \
+    && rm -rf src benches target/release/svdeblur* target/release/deps/svdeblur* \
+        target/release/.fingerprint/svdeblur-* target/release/build/svdeblur-*
 # Recorded in every result's provenance (the build context has no git history).
 ARG SVDEBLUR_GIT_COMMIT=unknown
 ENV SVDEBLUR_GIT_COMMIT=${SVDEBLUR_GIT_COMMIT}
-COPY Cargo.toml Cargo.lock build.rs ./
 COPY src ./src
 COPY migrations ./migrations
 COPY benches ./benches
-# The OpenAPI 3.0 definition, served as committed; the demo's scene; both built into the binary.
+# The OpenAPI 3.0 definition, served as committed; the example scenes and images the binary
+# carries (the demo's and the accuracy benchmark's).
 COPY openapi/openapi-3.0.json ./openapi/
-COPY examples/scenes/natural_image.toml ./examples/scenes/
-COPY examples/images/astronaut_gray.png ./examples/images/
-RUN cargo build --release --locked --bin svdeblur \
+COPY examples/scenes ./examples/scenes
+COPY examples/images ./examples/images
+RUN find src benches -name '*.rs' -exec touch {} + \
+    && cargo build --release --locked --bin svdeblur \
     && install -m 0755 target/release/svdeblur /usr/local/bin/svdeblur
 
 FROM debian:bookworm-slim
+ARG SVDEBLUR_GIT_COMMIT=unknown
+ARG SVDEBLUR_VERSION=0.1.0
+# OCI image annotations (https://github.com/opencontainers/image-spec/blob/main/annotations.md).
+LABEL org.opencontainers.image.title="svdeblur" \
+      org.opencontainers.image.description="Restoration of images blurred by spatially-variant platform motion, from PSD sensor streams (OGC API - Processes service)" \
+      org.opencontainers.image.version="${SVDEBLUR_VERSION}" \
+      org.opencontainers.image.revision="${SVDEBLUR_GIT_COMMIT}" \
+      org.opencontainers.image.licenses="MIT OR Apache-2.0"
 # An unprivileged user owning the data volume (SQLite file and blob store).
 RUN useradd --system --uid 10001 --user-group --no-create-home --home-dir /data svdeblur \
     && mkdir /data \

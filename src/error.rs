@@ -69,6 +69,18 @@ impl Error {
         }
     }
 
+    /// Whether this is a write that failed for want of space (ENOSPC): the work may succeed
+    /// once space is freed, so a service retries it rather than failing the job.
+    pub fn is_storage_full(&self) -> bool {
+        match self {
+            Error::Io { source, .. } => {
+                source.kind() == std::io::ErrorKind::StorageFull
+                    || source.raw_os_error() == Some(libc::ENOSPC)
+            }
+            _ => false,
+        }
+    }
+
     /// Shorthand for [`Error::Io`] with the path or action that failed.
     pub fn io(context: impl Into<String>, source: std::io::Error) -> Self {
         Error::Io {

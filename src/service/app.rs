@@ -11,6 +11,7 @@ use tokio::sync::{watch, Semaphore};
 use super::auth::OpenMode;
 use super::blobs::{Blobs, ORPHAN_AGE};
 use super::config::ServeArgs;
+use super::metrics::Metrics;
 use super::state::AppState;
 use super::store::{SqliteStore, Store};
 use super::worker::{WorkerConfig, Workers};
@@ -72,6 +73,13 @@ pub async fn run(
             crate::pipeline::budget::max_memory_bytes()
         );
     }
+    if let Some(token) = &args.metrics_token {
+        anyhow::ensure!(
+            token.len() >= super::MIN_TOKEN_LEN && token.bytes().all(|b| b.is_ascii_graphic()),
+            "--metrics-token: a token must be at least {} visible ASCII characters (e.g. `openssl rand -hex 32`)",
+            super::MIN_TOKEN_LEN
+        );
+    }
     std::fs::create_dir_all(&args.data_dir)?;
     let store: Arc<dyn Store> = Arc::new(
         SqliteStore::open(&args.database_path())
@@ -98,6 +106,7 @@ pub async fn run(
             "re-queued jobs interrupted by the last stop"
         );
     }
+    let metrics = Arc::new(Metrics::new());
     let workers = Workers::start(
         store.clone(),
         blobs.clone(),
@@ -106,6 +115,8 @@ pub async fn run(
             compute_threads: args.compute_threads,
             lease: Duration::from_secs(args.lease_seconds),
             limits: args.image_limits(),
+            metrics: metrics.clone(),
+            full_disk_retry: Duration::from_secs(args.full_disk_retry_seconds),
         },
     )?;
     let (stop_tx, stop_rx) = watch::channel(false);
@@ -122,6 +133,7 @@ pub async fn run(
         store: store.clone(),
         blobs,
         workers: workers.clone(),
+        metrics,
         config: Arc::new(args),
         open: Arc::new(OpenMode::new(open)),
         validation: Arc::new(Semaphore::new(1)),
@@ -138,6 +150,23 @@ pub async fn run(
                 sweep(&state, retention).await;
             }
         });
+    }
+    if let Some(bind) = state.config.metrics_bind {
+        let scraper = tokio::net::TcpListener::bind(bind)
+            .await
+            .map_err(|e| anyhow::anyhow!("--metrics-bind {bind}: {e}"))?;
+        let metrics_addr = scraper.local_addr()?;
+        let mut stop = stop_rx.clone();
+        let router = super::routes::ops::scraper_router(state.clone());
+        tokio::spawn(async move {
+            let serving = axum::serve(scraper, router).with_graceful_shutdown(async move {
+                let _ = stop.changed().await;
+            });
+            if let Err(e) = serving.await {
+                tracing::error!("the metrics address stopped: {e}");
+            }
+        });
+        tracing::info!(%metrics_addr, "metrics listening");
     }
     tracing::info!(%addr, workers = state.config.workers, "listening");
     // The one line on stdout: scripts and tests read the bound address from it.

@@ -87,6 +87,55 @@ fn bearer_token(value: &str) -> Option<&str> {
     (scheme.eq_ignore_ascii_case("bearer") && !token.is_empty()).then_some(token)
 }
 
+/// Where a `/metrics` request came in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MetricsDoor {
+    /// The service's own address.
+    Main,
+    /// The `--metrics-bind` address.
+    Scraper,
+}
+
+/// Whether a `/metrics` request may read the service's metrics: the metrics token when one is
+/// set (wherever `/metrics` is served); else freely on the metrics address, and on the main one
+/// only while the service runs open. The main address does not serve them while a metrics
+/// address exists (404), so there is one way in to guard.
+pub async fn metrics_access(
+    state: &AppState,
+    headers: &axum::http::HeaderMap,
+    door: MetricsDoor,
+) -> Result<(), Problem> {
+    if door == MetricsDoor::Main && state.config.metrics_bind.is_some() {
+        return Err(Problem::new(
+            StatusCode::NOT_FOUND,
+            "not-found",
+            "the metrics are served on the metrics address (--metrics-bind), not here",
+        ));
+    }
+    match &state.config.metrics_token {
+        Some(expected) => {
+            let given = headers
+                .get(header::AUTHORIZATION)
+                .and_then(|v| v.to_str().ok())
+                .and_then(bearer_token)
+                .ok_or_else(|| {
+                    unauthorized("the metrics need 'Authorization: Bearer <metrics token>'")
+                })?;
+            // Compared as hashes: equal length, and a timing difference tells nothing of the token.
+            if token_hash(given) != token_hash(expected) {
+                return Err(unauthorized("not the metrics token"));
+            }
+            Ok(())
+        }
+        None if door == MetricsDoor::Scraper => Ok(()),
+        None if state.open.is_open(state.store.as_ref()).await? => Ok(()),
+        None => Err(unauthorized(
+            "the metrics are the whole service's: a station token does not open them; start \
+             the server with --metrics-token or --metrics-bind to read them",
+        )),
+    }
+}
+
 impl FromRequestParts<AppState> for Station {
     type Rejection = Problem;
 

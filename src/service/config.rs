@@ -8,6 +8,17 @@ use clap::Args;
 
 use crate::io::image::ImageLimits;
 
+/// How `svdeblur serve` writes its log (standard error).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LogFormat {
+    /// Lines for a person.
+    #[default]
+    Text,
+    /// One JSON object per event (timestamp, level, target, message, fields, spans), for a
+    /// log collector.
+    Json,
+}
+
 /// Flags of `svdeblur serve`.
 #[derive(Args, Debug, Clone)]
 pub struct ServeArgs {
@@ -56,6 +67,12 @@ pub struct ServeArgs {
     /// A running job whose worker has not reported for this many seconds may be taken over.
     #[arg(long, env = "SVDEBLUR_LEASE_SECONDS", default_value_t = 60)]
     pub lease_seconds: u64,
+    /// A job whose outputs did not fit on a full disk waits this many seconds in the queue
+    /// before it runs again, doubling at each further attempt (at most an hour); after
+    /// `worker::FULL_DISK_ATTEMPTS` attempts it fails.
+    #[arg(long, env = "SVDEBLUR_FULL_DISK_RETRY_SECONDS", default_value_t = 30,
+        value_parser = clap::value_parser!(u64).range(1..=3600))]
+    pub full_disk_retry_seconds: u64,
     /// On shutdown, how long running jobs may take to finish before they are re-queued.
     #[arg(long, env = "SVDEBLUR_SHUTDOWN_GRACE_SECONDS", default_value_t = 30)]
     pub shutdown_grace_seconds: u64,
@@ -72,6 +89,18 @@ pub struct ServeArgs {
     /// captures whose `meta` gives no `window_tolerance_s`; default 1.5 median sample periods.
     #[arg(long, env = "SVDEBLUR_WINDOW_TOLERANCE_S", value_parser = crate::cli::parse_tolerance)]
     pub window_tolerance_s: Option<f64>,
+    /// Bearer token that reading `/metrics` needs (at least 32 visible ASCII characters). The
+    /// metrics are the whole service's, so a station's token does not open them. With neither
+    /// this nor `--metrics-bind`, `/metrics` is served only while the service runs open.
+    #[arg(long, env = "SVDEBLUR_METRICS_TOKEN", hide_env_values = true)]
+    pub metrics_token: Option<String>,
+    /// A second address serving `/metrics` (and `/healthz`) for the scraper, with no token
+    /// unless `--metrics-token` is set; the main address then answers 404 at `/metrics`.
+    #[arg(long, env = "SVDEBLUR_METRICS_BIND")]
+    pub metrics_bind: Option<SocketAddr>,
+    /// Log format on standard error (the level from `RUST_LOG`, default info).
+    #[arg(long, env = "SVDEBLUR_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
     /// `/readyz` fails when the data directory's file system has less free space than this.
     #[arg(long, env = "SVDEBLUR_MIN_FREE_BYTES", default_value_t = 256 * 1024 * 1024)]
     pub min_free_bytes: u64,

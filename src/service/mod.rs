@@ -9,7 +9,7 @@
 //! - `app` (the server's life: start, sweeps, shutdown) and `state` (what handlers reach);
 //! - `worker` (claiming, leases, heartbeats, cancellation, shutdown of jobs), `run` (one job's
 //!   inputs, the dispatch into `pipeline`, its provenance), `callbacks` (OGC subscriber
-//!   notifications);
+//!   notifications), `metrics` (the node's Prometheus counters and histograms);
 //! - `documents` (statusInfo and results, for routes and workers), `processes` (what can be
 //!   run, its inputs and outputs), `provenance` (a job's provenance document);
 //! - `blobs` (the files, their lock, commit and garbage collection: the invariant that no row
@@ -26,6 +26,7 @@ pub mod callbacks;
 pub mod config;
 pub mod documents;
 pub mod local;
+pub mod metrics;
 pub mod openapi;
 pub mod problem;
 pub mod processes;
@@ -49,16 +50,25 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .map_err(|e| Error::io("starting the async runtime", e))
 }
 
-/// `svdeblur serve`: logs to stderr (`RUST_LOG`, default info), serves until SIGINT/SIGTERM.
+/// `svdeblur serve`: logs to stderr (`RUST_LOG`, default info; text or JSON lines by
+/// `--log-format`), serves until SIGINT/SIGTERM.
 pub fn serve_command(args: config::ServeArgs) -> Result<()> {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .try_init();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let log = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = match args.log_format {
+        config::LogFormat::Text => log
+            .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+            .try_init(),
+        config::LogFormat::Json => log
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .with_span_list(false)
+            .try_init(),
+    };
     runtime()?
         .block_on(app::serve(args))
         .map_err(|e| Error::service("serve", format!("{e:#}")))

@@ -44,7 +44,7 @@ use super::state::AppState;
 )]
 pub struct ApiDoc;
 
-/// Declares the per-station bearer token scheme.
+/// Declares the per-station bearer token scheme and the metrics token.
 struct BearerAuth;
 
 impl Modify for BearerAuth {
@@ -53,6 +53,15 @@ impl Modify for BearerAuth {
         components.add_security_scheme(
             "bearer",
             SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+        components.add_security_scheme(
+            "metrics",
+            SecurityScheme::Http(
+                HttpBuilder::new()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .description(Some("the server's --metrics-token (not a station token)"))
+                    .build(),
+            ),
         );
     }
 }

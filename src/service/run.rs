@@ -84,12 +84,26 @@ pub fn execute(
     let capture = &data.capture;
     let calibration = formats::parse_calibration(&data.calibration.document, "calibration")?;
     let psd_path = files.path(&capture.psd_sha256);
-    let psd_file = std::fs::File::open(&psd_path)
-        .map_err(|e| Error::io(format!("opening {}", psd_path.display()), e))?;
+    let psd_file = std::fs::File::open(&psd_path).map_err(|e| {
+        Error::io(
+            format!(
+                "opening the capture's PSD stream ({})",
+                blob_name(&capture.psd_sha256)
+            ),
+            e,
+        )
+    })?;
     let stream = formats::read_psd_csv(std::io::BufReader::new(psd_file), "psd", &calibration)?;
     let image_path = files.path(&capture.image_sha256);
-    let bytes = std::fs::read(&image_path)
-        .map_err(|e| Error::io(format!("reading {}", image_path.display()), e))?;
+    let bytes = std::fs::read(&image_path).map_err(|e| {
+        Error::io(
+            format!(
+                "reading the capture's image ({})",
+                blob_name(&capture.image_sha256)
+            ),
+            e,
+        )
+    })?;
     let image = image::decode_image(&bytes, &capture.image_name, limits)?;
     drop(bytes);
     let measurements = Measurements {
@@ -104,7 +118,8 @@ pub fn execute(
     let scratch = files
         .scratch_dir()
         .map_err(|e| Error::io("creating a job directory", e))?;
-    let written = dispatch(job, &measurements, &image, scratch.path(), progress, cancel)?;
+    let written = dispatch(job, &measurements, &image, scratch.path(), progress, cancel)
+        .map_err(|e| without_folder(e, scratch.path()))?;
     cancel.check()?;
 
     let t_store = Instant::now();
@@ -141,6 +156,33 @@ pub fn execute(
         provenance,
         pending,
     })
+}
+
+/// How a job's message names a blob: by its hash, not by where the server keeps it.
+fn blob_name(sha256: &str) -> String {
+    format!("blob sha256:{}", &sha256[..sha256.len().min(12)])
+}
+
+/// A job's message names its output files, not the server's folders: the job's scratch
+/// folder goes from the text of an I/O or service error (`writing /data/tmp/.../x.png` is
+/// `writing x.png`).
+fn without_folder(e: Error, dir: &Path) -> Error {
+    let strip = |text: String| {
+        let prefix = format!("{}/", dir.display());
+        text.replace(&prefix, "")
+            .replace(&dir.display().to_string(), "the job's folder")
+    };
+    match e {
+        Error::Io { context, source } => Error::Io {
+            context: strip(context),
+            source,
+        },
+        Error::Service { context, message } => Error::Service {
+            context: strip(context),
+            message: strip(message),
+        },
+        other => other,
+    }
 }
 
 /// THE DISPATCH: runs `job`'s process on loaded inputs and writes its outputs into `dir`:
@@ -211,4 +253,32 @@ pub fn dispatch(
             span: 0.0,
         },
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_jobs_message_names_files_not_the_servers_folders() {
+        let dir = Path::new("/srv/data/tmp/job-1234");
+        let full = std::io::Error::from_raw_os_error(libc::ENOSPC);
+        let e = without_folder(
+            Error::io("writing /srv/data/tmp/job-1234/restored.png", full),
+            dir,
+        );
+        assert!(e.is_storage_full());
+        let text = e.to_string();
+        assert!(text.starts_with("writing restored.png: "), "{text}");
+        assert!(!text.contains("/srv"), "{text}");
+        let e = without_folder(
+            Error::service("creating /srv/data/tmp/job-1234", "exists"),
+            dir,
+        );
+        assert_eq!(e.to_string(), "creating the job's folder: exists");
+        assert_eq!(
+            blob_name("0123456789abcdef0123"),
+            "blob sha256:0123456789ab"
+        );
+    }
 }

@@ -13,7 +13,7 @@
 //! and when it ends (see [`callbacks`](super::callbacks)); the notifications go out in the
 //! background.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -25,6 +25,7 @@ use tokio::task::JoinSet;
 use super::blobs::{Blobs, PendingBlob};
 use super::callbacks::{Event, Notifier, Subscriber};
 use super::documents::{results_document, status_document};
+use super::metrics::Metrics;
 use super::run::{self, Loaded};
 use super::store::{JobRow, JobStatus, Outcome, Store};
 use crate::io::image::ImageLimits;
@@ -35,12 +36,18 @@ use crate::{Error, Result};
 const HEARTBEAT: Duration = Duration::from_millis(500);
 /// How often an idle worker looks for jobs queued by another node.
 const IDLE_POLL: Duration = Duration::from_secs(1);
+/// Attempts of a job whose outputs do not fit on a full disk before it fails.
+pub const FULL_DISK_ATTEMPTS: i64 = 6;
+/// The longest wait between two attempts on a full disk.
+const FULL_DISK_MAX_WAIT: Duration = Duration::from_secs(3600);
 
-/// Count and total seconds of finished jobs, per process (for metrics).
-#[derive(Debug, Clone, Copy, Default)]
-pub struct DurationStats {
-    pub count: u64,
-    pub sum_seconds: f64,
+/// The wait before attempt `attempt + 1` of a job that found the disk full at `attempt`
+/// (1-based): `first`, doubling, at most [`FULL_DISK_MAX_WAIT`].
+fn full_disk_wait(first: Duration, attempt: i64) -> Duration {
+    let doublings = u32::try_from(attempt.saturating_sub(1).clamp(0, 20)).unwrap_or(20);
+    first
+        .saturating_mul(2u32.saturating_pow(doublings))
+        .min(FULL_DISK_MAX_WAIT)
 }
 
 struct Inner {
@@ -53,7 +60,8 @@ struct Inner {
     node: String,
     wake: Notify,
     running: Mutex<HashMap<String, CancelFlag>>,
-    durations: Mutex<BTreeMap<String, DurationStats>>,
+    metrics: Arc<Metrics>,
+    full_disk_retry: Duration,
     stop_claiming: watch::Sender<bool>,
     /// Set when shutdown cancels running jobs: they go back to the queue, not to 'dismissed'.
     requeue_cancelled: AtomicBool,
@@ -72,6 +80,10 @@ pub struct WorkerConfig {
     pub compute_threads: usize,
     pub lease: Duration,
     pub limits: ImageLimits,
+    /// Where finished jobs are counted.
+    pub metrics: Arc<Metrics>,
+    /// The first wait of a job whose outputs did not fit on a full disk.
+    pub full_disk_retry: Duration,
 }
 
 impl Workers {
@@ -94,7 +106,8 @@ impl Workers {
             node: uuid::Uuid::new_v4().to_string(),
             wake: Notify::new(),
             running: Mutex::new(HashMap::new()),
-            durations: Mutex::new(BTreeMap::new()),
+            metrics: config.metrics,
+            full_disk_retry: config.full_disk_retry,
             stop_claiming: watch::channel(false).0,
             requeue_cancelled: AtomicBool::new(false),
         });
@@ -122,10 +135,6 @@ impl Workers {
 
     pub fn running(&self) -> usize {
         self.inner.running.lock().expect("running map").len()
-    }
-
-    pub fn durations(&self) -> BTreeMap<String, DurationStats> {
-        self.inner.durations.lock().expect("durations").clone()
     }
 
     /// Graceful stop: claim nothing more, give running jobs `grace` to finish, then cancel them
@@ -257,6 +266,29 @@ async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
             }
             return;
         }
+        Ok(Ok(Err(e))) if e.is_storage_full() => {
+            tracing::warn!(job = %job.id, attempt = job.attempts, "the disk is full: {e}");
+            if job.attempts < FULL_DISK_ATTEMPTS {
+                let wait = full_disk_wait(inner.full_disk_retry, job.attempts);
+                let message = format!(
+                    "the server's disk was full (attempt {} of {FULL_DISK_ATTEMPTS}): the job \
+                     waits {} s in the queue and runs again",
+                    job.attempts,
+                    wait.as_secs()
+                );
+                match inner.store.defer_job(&job.id, worker, wait, &message).await {
+                    Ok(_) => {}
+                    Err(e) => tracing::error!(job = %job.id, "re-queueing the job failed: {e}"),
+                }
+                return;
+            }
+            Outcome::Failed {
+                message: format!(
+                    "the server's disk stayed full through {FULL_DISK_ATTEMPTS} attempts: the \
+                     job's outputs could not be stored"
+                ),
+            }
+        }
         Ok(Ok(Err(e))) => Outcome::Failed {
             message: e.to_string(),
         },
@@ -317,13 +349,15 @@ async fn record(
         .await;
     match finished {
         Ok(true) => {
-            let secs = started.elapsed().as_secs_f64();
-            {
-                let mut d = inner.durations.lock().expect("durations");
-                let s = d.entry(job.process.id().to_string()).or_default();
-                s.count += 1;
-                s.sum_seconds += secs;
-            }
+            let elapsed = started.elapsed();
+            let secs = elapsed.as_secs_f64();
+            let status = match outcome {
+                Outcome::Successful { .. } => JobStatus::Successful,
+                Outcome::Failed { .. } => JobStatus::Failed,
+            };
+            inner
+                .metrics
+                .job_finished(job.process.id(), status, elapsed);
             if let Some(s) = &job.subscriber {
                 notify_end(inner, job, s).await;
             }
@@ -338,5 +372,21 @@ async fn record(
             tracing::info!(job = %job.id, "job result dropped: the job was dismissed or taken over")
         }
         Err(e) => tracing::error!(job = %job.id, "recording the job's end failed: {e}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn full_disk_waits_double_up_to_an_hour() {
+        let first = Duration::from_secs(30);
+        let waits: Vec<u64> = (1..=FULL_DISK_ATTEMPTS)
+            .map(|a| full_disk_wait(first, a).as_secs())
+            .collect();
+        assert_eq!(waits, [30, 60, 120, 240, 480, 960]);
+        assert_eq!(full_disk_wait(first, 40), FULL_DISK_MAX_WAIT);
+        assert_eq!(full_disk_wait(first, 0), first);
     }
 }

@@ -187,7 +187,13 @@ async fn upload_execute_poll_results_provenance() {
         "{metrics}"
     );
     assert!(
-        metrics.contains("svdeblur_job_duration_seconds_count{process=\"psf\"} 1"),
+        metrics.contains(
+            "svdeblur_job_duration_seconds_count{process=\"psf\",outcome=\"successful\"} 1"
+        ),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("svdeblur_jobs_finished_total{process=\"psf\",outcome=\"successful\"} 1"),
         "{metrics}"
     );
     assert!(metrics.contains("svdeblur_queue_depth 0"), "{metrics}");
@@ -581,6 +587,10 @@ async fn a_failed_job_records_a_clear_message_and_the_server_goes_on() {
     let metrics = app.get("/metrics").await.text().await.unwrap();
     assert!(
         metrics.contains("svdeblur_jobs{status=\"failed\"} 1"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("svdeblur_jobs_finished_total{process=\"psf\",outcome=\"failed\"} 1"),
         "{metrics}"
     );
 }

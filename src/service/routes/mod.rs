@@ -16,7 +16,7 @@ use std::time::Duration;
 
 use axum::body::{Body, Bytes};
 use axum::extract::rejection::BytesRejection;
-use axum::extract::{DefaultBodyLimit, Request, State};
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
@@ -26,15 +26,17 @@ use futures_util::StreamExt;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::trace::TraceLayer;
 
+use super::metrics::Metrics;
 use super::problem::{panic_response, problem_errors, Problem};
 use super::state::AppState;
 use super::store::{IdempotencyKey, Inserted, StoredResponse};
 
 /// Every route of the service, with the middleware: problem bodies for bare errors, a request
 /// body that stalls cut after `--body-idle-timeout-seconds` (408), no reuse of a connection
-/// whose request body was refused, panics as 500 problems, request tracing.
+/// whose request body was refused, panics as 500 problems, request metrics, request tracing.
 pub fn router(state: AppState) -> Router {
     let config = state.config.clone();
+    let metrics = state.metrics.clone();
     let idle = Duration::from_secs(config.body_idle_timeout_seconds);
     Router::new()
         .merge(ops::router())
@@ -47,8 +49,32 @@ pub fn router(state: AppState) -> Router {
         .layer(axum::middleware::from_fn_with_state(idle, cut_stalled_body))
         .layer(axum::middleware::from_fn(close_after_refused_body))
         .layer(CatchPanicLayer::custom(panic_response))
+        .layer(axum::middleware::from_fn_with_state(metrics, count_request))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
+}
+
+/// Counts a request in the node's metrics by its route's template (what a panic turned into a
+/// 500 included), once its response's head is ready.
+async fn count_request(
+    State(metrics): State<Arc<Metrics>>,
+    request: Request,
+    next: Next,
+) -> Response {
+    let started = std::time::Instant::now();
+    let method = request.method().as_str().to_string();
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
+    let response = next.run(request).await;
+    metrics.request(
+        &method,
+        &route,
+        response.status().as_u16(),
+        started.elapsed(),
+    );
+    response
 }
 
 /// A route whose request body may be at most `limit` bytes: a request that declares more in

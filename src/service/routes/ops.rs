@@ -1,23 +1,24 @@
 //! The OGC landing page and conformance classes, and the operational endpoints: `/healthz`
 //! (the process answers), `/readyz` (database writable, disk space above the minimum) and
-//! `/metrics` (Prometheus text: queue depth, jobs by state, job durations by process).
+//! `/metrics` (Prometheus metrics, `service::metrics`; also on a separate address with
+//! `--metrics-bind`).
 
-use std::fmt::Write as _;
 use std::path::Path;
 
 use axum::extract::State;
-use axum::http::{header, StatusCode};
+use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
 use serde::Serialize;
 use utoipa::ToSchema;
 
+use crate::service::auth::{metrics_access, MetricsDoor};
 use crate::service::documents::Link;
+use crate::service::metrics;
 use crate::service::openapi::{OAS30_MEDIA_TYPE, OAS30_PATH};
 use crate::service::problem::{Json, Problem};
 use crate::service::state::AppState;
-use crate::service::store::JobStatus;
 
 /// The landing page, conformance and operational routes.
 pub fn router() -> Router<AppState> {
@@ -137,56 +138,47 @@ pub async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, Probl
     }))
 }
 
-/// Prometheus metrics.
+/// Prometheus metrics (OpenMetrics text; see `service::metrics`): on the main address only with
+/// the metrics token, or while the service runs open.
 #[utoipa::path(get, path = "/metrics", operation_id = "getMetrics", tag = "operations",
-    responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
-pub async fn metrics(State(state): State<AppState>) -> Result<Response, Problem> {
+    responses(
+        (status = 200, description = "OpenMetrics text format", content_type = "application/openmetrics-text"),
+        (status = 401, body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "served on the metrics address instead", body = Problem, content_type = "application/problem+json")),
+    security((), ("metrics" = [])))]
+pub async fn metrics(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    exposition(&state, &headers, MetricsDoor::Main).await
+}
+
+/// `/metrics` on the `--metrics-bind` address.
+async fn scraper_metrics(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    exposition(&state, &headers, MetricsDoor::Scraper).await
+}
+
+async fn exposition(
+    state: &AppState,
+    headers: &HeaderMap,
+    door: MetricsDoor,
+) -> Result<Response, Problem> {
+    metrics_access(state, headers, door).await?;
     let counts = state.store.job_counts().await?;
-    let count = |s: JobStatus| {
-        counts
-            .iter()
-            .find(|(k, _)| k == s.as_str())
-            .map_or(0, |(_, n)| *n)
-    };
-    let mut out = String::new();
-    let _ = writeln!(
-        out,
-        "# HELP svdeblur_queue_depth Jobs accepted and waiting for a worker."
-    );
-    let _ = writeln!(out, "# TYPE svdeblur_queue_depth gauge");
-    let _ = writeln!(out, "svdeblur_queue_depth {}", count(JobStatus::Accepted));
-    let _ = writeln!(out, "# HELP svdeblur_jobs Jobs by status.");
-    let _ = writeln!(out, "# TYPE svdeblur_jobs gauge");
-    for s in JobStatus::ALL {
-        let _ = writeln!(
-            out,
-            "svdeblur_jobs{{status=\"{}\"}} {}",
-            s.as_str(),
-            count(s)
-        );
-    }
-    let _ = writeln!(
-        out,
-        "# HELP svdeblur_workers_busy Jobs running on this node."
-    );
-    let _ = writeln!(out, "# TYPE svdeblur_workers_busy gauge");
-    let _ = writeln!(out, "svdeblur_workers_busy {}", state.workers.running());
-    let _ = writeln!(
-        out,
-        "# HELP svdeblur_job_duration_seconds Wall time of jobs finished on this node since start."
-    );
-    let _ = writeln!(out, "# TYPE svdeblur_job_duration_seconds summary");
-    for (process, d) in state.workers.durations() {
-        let _ = writeln!(
-            out,
-            "svdeblur_job_duration_seconds_sum{{process=\"{process}\"}} {}",
-            d.sum_seconds
-        );
-        let _ = writeln!(
-            out,
-            "svdeblur_job_duration_seconds_count{{process=\"{process}\"}} {}",
-            d.count
-        );
-    }
-    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response())
+    let text = state.metrics.encode(&counts, state.workers.running());
+    Ok(([(header::CONTENT_TYPE, metrics::CONTENT_TYPE)], text).into_response())
+}
+
+/// The routes of the `--metrics-bind` address: `/metrics` and `/healthz`.
+pub fn scraper_router(state: AppState) -> Router {
+    Router::new()
+        .route("/metrics", get(scraper_metrics))
+        .route("/healthz", get(healthz))
+        .layer(axum::middleware::from_fn(
+            crate::service::problem::problem_errors,
+        ))
+        .with_state(state)
 }

@@ -194,6 +194,43 @@ pub async fn stale_and_interrupted_jobs_are_requeued(store: Arc<dyn Store>) {
     );
 }
 
+/// A deferred job waits in the queue with its reason, is passed over by claims (others run
+/// meanwhile) until its time comes, and is then claimed like any other.
+pub async fn deferred_jobs_wait_their_turn(store: Arc<dyn Store>) {
+    let store = store.as_ref();
+    let capture = seed_capture(store, "cap").await;
+    queue(store, &capture, "full", 5).await;
+    let job = claim(store, "w", LEASE).await.unwrap();
+    assert_eq!(job.id, "full");
+    let wait = Duration::from_millis(400);
+    assert!(
+        !store.defer_job("full", "other", wait, "x").await.unwrap(),
+        "not its worker's"
+    );
+    assert!(store
+        .defer_job("full", "w", wait, "the disk was full")
+        .await
+        .unwrap());
+    let waiting = store.job(STATION, "full").await.unwrap().unwrap();
+    assert_eq!(waiting.status, JobStatus::Accepted);
+    assert_eq!(waiting.message.as_deref(), Some("the disk was full"));
+    assert_eq!(waiting.stage.as_deref(), Some("waiting"));
+    // A later, lower-priority job is claimed while the deferred one waits.
+    queue(store, &capture, "next", 0).await;
+    assert_eq!(claim(store, "w", LEASE).await.unwrap().id, "next");
+    assert!(
+        claim(store, "w", LEASE).await.is_none(),
+        "claimed before its time"
+    );
+    tokio::time::sleep(wait + Duration::from_millis(100)).await;
+    let again = claim(store, "w", LEASE).await.unwrap();
+    assert_eq!((again.id.as_str(), again.attempts), ("full", 2));
+    assert_eq!(again.message, None, "the reason goes when it runs again");
+    // Deferred once, not forever: a plain requeue is claimable at once.
+    assert!(store.requeue_job("full", "w").await.unwrap());
+    assert_eq!(claim(store, "w", LEASE).await.unwrap().id, "full");
+}
+
 /// A key's first response is recorded with the row and replayed for the same key (per station
 /// and endpoint), and the replayed insert stores nothing.
 pub async fn idempotency_records_round_trip(store: Arc<dyn Store>) {

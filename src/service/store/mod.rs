@@ -372,6 +372,17 @@ pub trait Store: Send + Sync {
     /// Puts a job this worker holds back in the queue (shutdown before it finished).
     async fn requeue_job(&self, id: &str, worker: &str) -> Result<bool, StoreError>;
 
+    /// Puts a job this worker holds back in the queue with `message` saying why, not to be
+    /// claimed before `delay` from now (its outputs did not fit on a full disk: it waits and
+    /// runs again). Other jobs are claimed meanwhile. `false` if it was no longer this worker's.
+    async fn defer_job(
+        &self,
+        id: &str,
+        worker: &str,
+        delay: Duration,
+        message: &str,
+    ) -> Result<bool, StoreError>;
+
     /// At the start of a single-node service every running job was interrupted (crash,
     /// kill -9): back to the queue. (Several nodes rely on the lease of `claim_job` instead.)
     async fn requeue_interrupted(&self) -> Result<u64, StoreError>;

@@ -590,12 +590,15 @@ impl Store for SqliteStore {
             let now = now_ms();
             let raw: Option<Raw> = sqlx::query_as(&format!(
                 "UPDATE jobs SET status = 'running', worker = ?, heartbeat_ms = ?, attempts = attempts + 1, \
-                 progress = 0, stage = 'claimed', message = NULL, started_at = {NOW}, updated_at = {NOW} \
-                 WHERE seq = (SELECT seq FROM jobs WHERE status = 'accepted' \
+                 progress = 0, stage = 'claimed', message = NULL, started_at = {NOW}, updated_at = {NOW}, \
+                 not_before_ms = NULL \
+                 WHERE seq = (SELECT seq FROM jobs \
+                     WHERE (status = 'accepted' AND (not_before_ms IS NULL OR not_before_ms <= ?)) \
                      OR (status = 'running' AND heartbeat_ms < ?) ORDER BY priority DESC, seq LIMIT 1) \
                  RETURNING {JOB_COLUMNS}"
             ))
             .bind(worker)
+            .bind(now)
             .bind(now)
             .bind(now - lease.as_millis() as i64)
             .fetch_optional(&self.pool)
@@ -697,6 +700,29 @@ impl Store for SqliteStore {
             "UPDATE jobs SET status = 'accepted', worker = NULL, heartbeat_ms = NULL, stage = 'requeued', \
              progress = 0, updated_at = {NOW} WHERE id = ? AND worker = ? AND status = 'running'"
         ))
+        .bind(id)
+        .bind(worker)
+        .execute(&self.pool)
+        .await?;
+        Ok(done.rows_affected() == 1)
+    }
+
+    async fn defer_job(
+        &self,
+        id: &str,
+        worker: &str,
+        delay: Duration,
+        message: &str,
+    ) -> Result<bool, StoreError> {
+        let not_before =
+            now_ms().saturating_add(i64::try_from(delay.as_millis()).unwrap_or(i64::MAX));
+        let done = sqlx::query(&format!(
+            "UPDATE jobs SET status = 'accepted', worker = NULL, heartbeat_ms = NULL, stage = 'waiting', \
+             progress = 0, message = ?, not_before_ms = ?, updated_at = {NOW} \
+             WHERE id = ? AND worker = ? AND status = 'running'"
+        ))
+        .bind(message)
+        .bind(not_before)
         .bind(id)
         .bind(worker)
         .execute(&self.pool)
@@ -831,6 +857,12 @@ mod tests {
     async fn stale_and_interrupted_jobs_are_requeued() {
         let (_dir, store) = fresh().await;
         contract::stale_and_interrupted_jobs_are_requeued(store).await;
+    }
+
+    #[tokio::test]
+    async fn deferred_jobs_wait_their_turn() {
+        let (_dir, store) = fresh().await;
+        contract::deferred_jobs_wait_their_turn(store).await;
     }
 
     #[tokio::test]
