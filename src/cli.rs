@@ -187,18 +187,24 @@ enum TokenCommand {
         /// The token (at least 32 characters, e.g. `openssl rand -hex 32`).
         #[arg(long, env = "SVDEBLUR_STATION_TOKEN", hide_env_values = true)]
         token: String,
-        /// The service's data directory.
-        #[arg(long, env = "SVDEBLUR_DATA_DIR", default_value = "./data")]
-        data_dir: PathBuf,
+        #[command(flatten)]
+        database: crate::service::config::DatabaseArgs,
     },
     /// Create a bearer token for a ground station: printed once, only its hash is stored.
     Create {
         /// Station name (its captures and jobs are visible to its tokens only).
         #[arg(long)]
         station: String,
-        /// The service's data directory.
-        #[arg(long, env = "SVDEBLUR_DATA_DIR", default_value = "./data")]
-        data_dir: PathBuf,
+        #[command(flatten)]
+        database: crate::service::config::DatabaseArgs,
+    },
+    /// Delete every token of a station: a running server refuses them from the next request.
+    Revoke {
+        /// Station name.
+        #[arg(long)]
+        station: String,
+        #[command(flatten)]
+        database: crate::service::config::DatabaseArgs,
     },
 }
 
@@ -797,16 +803,20 @@ pub fn main() -> ExitCode {
         Command::Psf(a) => run_psf(a),
         Command::Serve(a) => crate::service::serve_command(a.clone()),
         Command::Token {
-            action: TokenCommand::Create { station, data_dir },
-        } => crate::service::create_token(data_dir, station).map(|token| println!("{token}")),
+            action: TokenCommand::Create { station, database },
+        } => crate::service::create_token(database, station).map(|token| println!("{token}")),
         Command::Token {
             action:
                 TokenCommand::Add {
                     station,
                     token,
-                    data_dir,
+                    database,
                 },
-        } => crate::service::add_token(data_dir, station, token),
+        } => crate::service::add_token(database, station, token),
+        Command::Token {
+            action: TokenCommand::Revoke { station, database },
+        } => crate::service::revoke_tokens(database, station)
+            .map(|n| println!("revoked {n} token(s) of station '{station}'")),
         Command::Simulate(a) => run_simulate(a),
         Command::Restore(a) => run_restore(a),
         Command::Blur(a) => run_blur(a),

@@ -1,4 +1,5 @@
-//! The server's life: open the store, re-queue the jobs a crash interrupted, sweep blob files
+//! The server's life: open the store (`--database`), re-queue the jobs a crash interrupted (on a
+//! database of its own; on a shared one their lease brings them back), sweep blob files
 //! no row knows, start the workers, serve the routes (with a periodic maintenance sweep), and on
 //! SIGINT/SIGTERM stop accepting, let running jobs finish within the grace period and re-queue
 //! the rest.
@@ -12,7 +13,7 @@ use super::auth::OpenMode;
 use super::blobs::{Blobs, ORPHAN_AGE};
 use super::config::ServeArgs;
 use super::state::AppState;
-use super::store::{SqliteStore, Store};
+use super::store::Store;
 use super::worker::{WorkerConfig, Workers};
 
 /// Resolves on SIGINT or SIGTERM.
@@ -73,11 +74,12 @@ pub async fn run(
         );
     }
     std::fs::create_dir_all(&args.data_dir)?;
-    let store: Arc<dyn Store> = Arc::new(
-        SqliteStore::open(&args.database_path())
-            .await?
-            .with_idempotency_ttl(Duration::from_secs(args.idempotency_seconds)),
-    );
+    let database = args.database()?;
+    let store: Arc<dyn Store> = database
+        .open(Duration::from_secs(args.idempotency_seconds))
+        .await
+        .map_err(|e| anyhow::anyhow!("opening the database ({database}): {e}"))?;
+    tracing::info!(%database, "database open");
     let blobs = Blobs::open(&args.data_dir, store.clone())?;
     let open = store.token_count().await? == 0;
     if open {
@@ -91,12 +93,19 @@ pub async fn run(
             "no station token exists: serving OPEN (no authentication) on loopback only"
         );
     }
-    let requeued = store.requeue_interrupted().await?;
-    if requeued > 0 {
-        tracing::warn!(
-            jobs = requeued,
-            "re-queued jobs interrupted by the last stop"
+    if store.is_shared() {
+        // A running job may be another node's: a stopped node's jobs come back by their lease.
+        tracing::info!(
+            "the database is shared: jobs of a stopped node are taken back by their lease"
         );
+    } else {
+        let requeued = store.requeue_interrupted().await?;
+        if requeued > 0 {
+            tracing::warn!(
+                jobs = requeued,
+                "re-queued jobs interrupted by the last stop"
+            );
+        }
     }
     let workers = Workers::start(
         store.clone(),

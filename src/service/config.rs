@@ -2,10 +2,12 @@
 //! variable (a flag wins). Limits are checked before anything is decoded.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use clap::Args;
 
+use super::store::Database;
 use crate::io::image::ImageLimits;
 
 /// Flags of `svdeblur serve`.
@@ -14,9 +16,14 @@ pub struct ServeArgs {
     /// Address to listen on (port 0 picks a free port; the address is logged).
     #[arg(long, env = "SVDEBLUR_BIND", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
-    /// Directory of the SQLite database and the blob store (created on first start).
+    /// Directory of the blob store, and of the SQLite database unless `--database` names
+    /// another (created on first start).
     #[arg(long, env = "SVDEBLUR_DATA_DIR", default_value = "./data")]
     pub data_dir: PathBuf,
+    /// The database: `postgres://USER[:PASSWORD]@HOST[:PORT]/DATABASE` (several nodes may
+    /// share it) or `sqlite://PATH`; none is the SQLite file in `--data-dir`.
+    #[arg(long, env = "SVDEBLUR_DATABASE_URL", hide_env_values = true)]
+    pub database: Option<String>,
     /// Jobs run at once.
     #[arg(long, env = "SVDEBLUR_WORKERS", default_value_t = 1)]
     pub workers: usize,
@@ -65,7 +72,7 @@ pub struct ServeArgs {
     pub retention_seconds: u64,
     /// An `Idempotency-Key` is remembered this many seconds (less if what it created is
     /// deleted, dismissed or purged); a retry after that is a new request.
-    #[arg(long, env = "SVDEBLUR_IDEMPOTENCY_SECONDS", default_value_t = 24 * 3600,
+    #[arg(long, env = "SVDEBLUR_IDEMPOTENCY_SECONDS", default_value_t = DEFAULT_IDEMPOTENCY.as_secs(),
         value_parser = clap::value_parser!(u64).range(1..))]
     pub idempotency_seconds: u64,
     /// How far (seconds) an exposure window may overhang the stream's first or last sample, for
@@ -85,13 +92,40 @@ impl ServeArgs {
         }
     }
 
-    /// The SQLite file.
-    pub fn database_path(&self) -> PathBuf {
-        database_file(&self.data_dir)
+    /// The database `--database` names (the data directory's SQLite file when none).
+    pub fn database(&self) -> crate::Result<Database> {
+        database(self.database.as_deref(), &self.data_dir)
     }
 }
 
+/// How long an idempotency record lives unless `--idempotency-seconds` says (the commands that
+/// open the store without serving use it).
+pub const DEFAULT_IDEMPOTENCY: Duration = Duration::from_secs(24 * 3600);
+
+/// The database flags of the commands that open the store without serving (`svdeblur token`).
+#[derive(Args, Debug, Clone)]
+pub struct DatabaseArgs {
+    /// The service's data directory (its SQLite database is there unless `--database` says).
+    #[arg(long, env = "SVDEBLUR_DATA_DIR", default_value = "./data")]
+    pub data_dir: PathBuf,
+    /// The service's database: `postgres://...` or `sqlite://PATH`, as `svdeblur serve
+    /// --database`; none is the SQLite file in `--data-dir`.
+    #[arg(long, env = "SVDEBLUR_DATABASE_URL", hide_env_values = true)]
+    pub database: Option<String>,
+}
+
+impl DatabaseArgs {
+    pub fn database(&self) -> crate::Result<Database> {
+        database(self.database.as_deref(), &self.data_dir)
+    }
+}
+
+fn database(url: Option<&str>, data_dir: &Path) -> crate::Result<Database> {
+    Database::from_url(url, &database_file(data_dir))
+        .map_err(|e| crate::Error::input("--database", "value", e))
+}
+
 /// The SQLite file of a data directory.
-pub fn database_file(data_dir: &std::path::Path) -> PathBuf {
+pub fn database_file(data_dir: &Path) -> PathBuf {
     data_dir.join("svdeblur.sqlite")
 }

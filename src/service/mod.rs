@@ -14,8 +14,9 @@
 //!   run, its inputs and outputs), `provenance` (a job's provenance document);
 //! - `blobs` (the files, their lock, commit and garbage collection: the invariant that no row
 //!   points at a deleted file), `store` (the database interface, typed rows, their codec; all
-//!   SQL is in its SQLite implementation), `config` (flags);
-//! - `local` (the server as a child process on a loopback port, for the tests and benchmarks).
+//!   SQL is in its two implementations, SQLite and PostgreSQL), `config` (flags);
+//! - `local` (the server as a child process on a loopback port) and `local_postgres` (a
+//!   throwaway PostgreSQL server), for the tests and benchmarks.
 //!
 //! Nothing below the HTTP layer imports `routes`.
 
@@ -26,6 +27,7 @@ pub mod callbacks;
 pub mod config;
 pub mod documents;
 pub mod local;
+pub mod local_postgres;
 pub mod openapi;
 pub mod problem;
 pub mod processes;
@@ -35,10 +37,6 @@ pub mod run;
 pub mod state;
 pub mod store;
 pub mod worker;
-
-use std::path::Path;
-
-use store::Store as _;
 
 use crate::{Error, Result};
 
@@ -67,17 +65,7 @@ pub fn serve_command(args: config::ServeArgs) -> Result<()> {
 /// Shortest token `svdeblur token add` accepts (a hex-encoded 128-bit secret).
 pub const MIN_TOKEN_LEN: usize = 32;
 
-/// `svdeblur token create`: stores the hash of a new token for `station` and returns the token.
-pub fn create_token(data_dir: &Path, station: &str) -> Result<String> {
-    let token = auth::new_token();
-    add_token(data_dir, station, &token)?;
-    Ok(token)
-}
-
-/// `svdeblur token add`: stores the hash of a token chosen by the operator (a deployment's
-/// environment) for `station`. Adding a token the station already has changes nothing, so a
-/// deployment can run it at every start; a token of another station is refused.
-pub fn add_token(data_dir: &Path, station: &str, token: &str) -> Result<()> {
+fn station_name(station: &str) -> Result<()> {
     if station.trim().is_empty() {
         return Err(Error::input(
             "--station",
@@ -85,6 +73,38 @@ pub fn add_token(data_dir: &Path, station: &str, token: &str) -> Result<()> {
             "the station name must not be empty",
         ));
     }
+    Ok(())
+}
+
+/// Opens the database the token commands were given, runs `f` on it and closes it.
+fn with_store<T>(
+    database: &config::DatabaseArgs,
+    f: impl AsyncFnOnce(&dyn store::Store) -> Result<T>,
+) -> Result<T> {
+    let db = database.database()?;
+    runtime()?.block_on(async {
+        let store = db
+            .open(config::DEFAULT_IDEMPOTENCY)
+            .await
+            .map_err(|e| Error::service(format!("opening the database ({db})"), e))?;
+        let result = f(store.as_ref()).await;
+        store.close().await;
+        result
+    })
+}
+
+/// `svdeblur token create`: stores the hash of a new token for `station` and returns the token.
+pub fn create_token(database: &config::DatabaseArgs, station: &str) -> Result<String> {
+    let token = auth::new_token();
+    add_token(database, station, &token)?;
+    Ok(token)
+}
+
+/// `svdeblur token add`: stores the hash of a token chosen by the operator (a deployment's
+/// environment) for `station`. Adding a token the station already has changes nothing, so a
+/// deployment can run it at every start; a token of another station is refused.
+pub fn add_token(database: &config::DatabaseArgs, station: &str, token: &str) -> Result<()> {
+    station_name(station)?;
     if token.len() < MIN_TOKEN_LEN || !token.bytes().all(|b| b.is_ascii_graphic()) {
         return Err(Error::input(
             "--token",
@@ -94,19 +114,13 @@ pub fn add_token(data_dir: &Path, station: &str, token: &str) -> Result<()> {
             ),
         ));
     }
-    std::fs::create_dir_all(data_dir)
-        .map_err(|e| Error::io(format!("creating {}", data_dir.display()), e))?;
-    let db = config::database_file(data_dir);
-    runtime()?.block_on(async {
-        let store = store::SqliteStore::open(&db)
-            .await
-            .map_err(|e| Error::service("opening the database", e))?;
+    with_store(database, async |store| {
         let hash = auth::token_hash(token);
         let existing = store
             .station_for_token(&hash)
             .await
             .map_err(|e| Error::service("reading the tokens", e))?;
-        let result = match existing {
+        match existing {
             Some(s) if s == station => Ok(()),
             Some(_) => Err(Error::input(
                 "--token",
@@ -117,10 +131,29 @@ pub fn add_token(data_dir: &Path, station: &str, token: &str) -> Result<()> {
                 .insert_token(&hash, station)
                 .await
                 .map_err(|e| Error::service("storing the token", e)),
-        };
-        store.close().await;
-        result
+        }
     })
+}
+
+/// `svdeblur token revoke`: deletes every token of `station` (a running server refuses them
+/// from the next request); returns how many. A station with no token is an error, so a
+/// misspelt name is not taken for a revocation.
+pub fn revoke_tokens(database: &config::DatabaseArgs, station: &str) -> Result<u64> {
+    station_name(station)?;
+    let revoked = with_store(database, async |store| {
+        store
+            .revoke_tokens(station)
+            .await
+            .map_err(|e| Error::service("revoking the tokens", e))
+    })?;
+    if revoked == 0 {
+        return Err(Error::input(
+            "--station",
+            "value",
+            format!("station '{station}' has no token: nothing was revoked"),
+        ));
+    }
+    Ok(revoked)
 }
 
 #[cfg(test)]

@@ -8,6 +8,9 @@
 //!
 //! Delivery is at-least-once: a job interrupted by a crash is re-queued at the next start and
 //! re-run from its inputs; outputs are content-addressed, so a re-run gives the same results.
+//! Idle workers wait for a wake: from this node's routes when they queue a job, from the store
+//! when any node does (PostgreSQL's `LISTEN`/`NOTIFY`, [`Store::queue_wakes`]), and at the
+//! latest after [`IDLE_POLL`], the fallback when the signal is lost.
 //! A job's outputs enter the blob store only with its end ([`Blobs::finish_job`]), so a dropped
 //! result leaves no file behind. A job with a callback `subscriber` is announced when it starts
 //! and when it ends (see [`callbacks`](super::callbacks)); the notifications go out in the
@@ -19,6 +22,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use futures_util::StreamExt;
 use tokio::sync::{oneshot, watch, Notify};
 use tokio::task::JoinSet;
 
@@ -33,7 +37,7 @@ use crate::{Error, Result};
 
 /// How often a running job's progress and lease are written.
 const HEARTBEAT: Duration = Duration::from_millis(500);
-/// How often an idle worker looks for jobs queued by another node.
+/// How often an idle worker looks for jobs queued by another node without a wake.
 const IDLE_POLL: Duration = Duration::from_secs(1);
 
 /// Count and total seconds of finished jobs, per process (for metrics).
@@ -102,6 +106,9 @@ impl Workers {
         for i in 0..config.workers {
             tasks.spawn(worker_loop(inner.clone(), format!("{}/{i}", inner.node)));
         }
+        if config.workers > 0 {
+            tokio::spawn(follow_queue(inner.clone()));
+        }
         Ok(Workers {
             inner,
             tasks: Arc::new(tokio::sync::Mutex::new(tasks)),
@@ -145,6 +152,33 @@ impl Workers {
                 flag.cancel();
             }
             while tasks.join_next().await.is_some() {}
+        }
+    }
+}
+
+/// Wakes an idle worker at each job the store says was queued, until claiming stops.
+async fn follow_queue(inner: Arc<Inner>) {
+    let mut stop = inner.stop_claiming.subscribe();
+    let mut wakes = match inner.store.queue_wakes().await {
+        Ok(Some(wakes)) => wakes,
+        Ok(None) => return,
+        Err(e) => {
+            tracing::warn!(
+                "listening for queued jobs failed: {e}; idle workers poll every {IDLE_POLL:?}"
+            );
+            return;
+        }
+    };
+    loop {
+        if *stop.borrow() {
+            return;
+        }
+        tokio::select! {
+            wake = wakes.next() => match wake {
+                Some(()) => inner.wake.notify_one(),
+                None => return,
+            },
+            _ = stop.changed() => return,
         }
     }
 }

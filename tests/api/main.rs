@@ -1,7 +1,8 @@
 //! The service over real HTTP, one test binary: each module starts the real `svdeblur serve`
 //! on a loopback port with a fresh data directory (`support::spawn_app`) and talks to it as a
 //! ground station, a generic client or an operator would. The `client` modules run
-//! `svdeblur client` against it; `readme` runs the README's walkthrough as written.
+//! `svdeblur client` against it; `readme` runs the README's walkthrough as written; `postgres`
+//! runs servers on a PostgreSQL database (several at once on one).
 
 mod support;
 
@@ -16,10 +17,12 @@ mod disk;
 mod errors;
 mod jobs;
 mod openapi;
+mod postgres;
 mod quality;
 mod readme;
 mod refusals;
 mod restart;
 mod same_outputs;
 mod token_add;
+mod token_revoke;
 mod uploads;

@@ -59,20 +59,21 @@ fn curl_walkthrough_runs_as_written() {
 
 #[test]
 fn configuration_table_lists_every_serve_setting() {
+    // Each `env = "VAR"` attribute and the field it is on (`pub NAME:`), whose flag is `--NAME`.
     let config = include_str!("../../src/service/config.rs");
-    let vars: Vec<&str> = config
+    let settings: Vec<(&str, String)> = config
         .split("env = \"")
         .skip(1)
-        .map(|rest| &rest[..rest.find('"').unwrap()])
+        .map(|rest| {
+            let var = &rest[..rest.find('"').unwrap()];
+            let field = rest.split("pub ").nth(1).unwrap();
+            let name = field[..field.find(':').unwrap()].replace('_', "-");
+            (var, name)
+        })
         .collect();
-    assert!(vars.len() >= 10, "{vars:?}");
-    for var in vars {
-        let flag = format!(
-            "`--{}`",
-            var.trim_start_matches("SVDEBLUR_")
-                .to_lowercase()
-                .replace('_', "-")
-        );
+    assert!(settings.len() >= 10, "{settings:?}");
+    for (var, name) in settings {
+        let flag = format!("`--{name}`");
         assert!(
             README
                 .lines()

@@ -1,6 +1,6 @@
-//! The contract every [`Store`] keeps, as tests against `dyn Store`: a backend's test module
-//! calls each check with a fresh, empty store of its kind (see the SQLite one in `sqlite.rs`),
-//! so a PostgreSQL backend is held to the same claim and idempotency semantics.
+//! The contract every [`Store`] keeps, as tests against `dyn Store`: each backend's test module
+//! (`sqlite.rs`, `postgres.rs`) calls every check with a fresh, empty store of its kind, so both
+//! are held to the same claim, lease, idempotency, retention and token semantics.
 
 use std::collections::HashSet;
 use std::sync::Arc;
@@ -427,4 +427,24 @@ pub async fn idempotency_records_expire(store: Arc<dyn Store>) {
         Inserted::New(_) => panic!("the renewed key did not replay"),
     }
     assert_eq!(store.purge_expired_keys().await.unwrap(), 1, "only 'other'");
+}
+
+/// Revoking a station's tokens removes every one of them and no other station's; the revoked
+/// tokens are unknown at once, and revoking again finds none.
+pub async fn tokens_are_revoked_per_station(store: Arc<dyn Store>) {
+    let store = store.as_ref();
+    for (hash, station) in [("h-1", STATION), ("h-2", STATION), ("h-3", "ground-2")] {
+        store.insert_token(hash, station).await.unwrap();
+    }
+    assert_eq!(store.token_count().await.unwrap(), 3);
+    assert_eq!(store.revoke_tokens(STATION).await.unwrap(), 2);
+    for hash in ["h-1", "h-2"] {
+        assert_eq!(store.station_for_token(hash).await.unwrap(), None, "{hash}");
+    }
+    assert_eq!(
+        store.station_for_token("h-3").await.unwrap().as_deref(),
+        Some("ground-2")
+    );
+    assert_eq!(store.token_count().await.unwrap(), 1);
+    assert_eq!(store.revoke_tokens(STATION).await.unwrap(), 0);
 }

@@ -1,23 +1,28 @@
 //! The service's only door to its database: the [`Store`] trait, the typed rows it speaks in
 //! and [`StoreError`]. Handlers and workers hold an `Arc<dyn Store>` and never see SQL or a
 //! stored string: a job's process, inputs and subscriber and a capture's metadata are typed
-//! here and turned into their stored text, and back, by [`codec`] alone. So a PostgreSQL
-//! backend (several API and worker nodes; the claim becomes `FOR UPDATE SKIP LOCKED`) is one
-//! more implementation beside [`SqliteStore`] that keeps its SQL in its own file of `store/`,
-//! calls the same codec and is checked by the same [`contract`] tests, without touching them.
+//! here and turned into their stored text, and back, by [`codec`] alone. Two backends keep
+//! their SQL in their own file of `store/`, call the same codec and are checked by the same
+//! [`contract`] tests: [`SqliteStore`] (one node, the default) and [`PostgresStore`] (several
+//! API and worker nodes on one database; the claim is `FOR UPDATE SKIP LOCKED`, idle workers
+//! are woken by `LISTEN`/`NOTIFY`). [`Database`] is the choice between them (`--database`).
 
 pub mod codec;
+mod postgres;
 mod sqlite;
 
 #[cfg(test)]
 pub(crate) mod contract;
 
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
+use std::sync::Arc;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+pub use postgres::PostgresStore;
 pub use sqlite::SqliteStore;
 
 use super::callbacks::Subscriber;
@@ -96,6 +101,130 @@ pub enum StoreError {
     #[error("database: {0}")]
     Other(String),
 }
+
+/// The one mapping of the SQL library's errors: a database's own error by its engine's codes
+/// (each backend's `classify`), a lost or exhausted connection as unavailable.
+impl From<sqlx::Error> for StoreError {
+    fn from(e: sqlx::Error) -> Self {
+        let kind = match &e {
+            sqlx::Error::Database(db) => {
+                match db.try_downcast_ref::<sqlx::postgres::PgDatabaseError>() {
+                    Some(pg) => postgres::classify(pg.code(), pg.message()),
+                    None => sqlite::classify(db.code().as_deref(), db.message()),
+                }
+            }
+            sqlx::Error::PoolTimedOut
+            | sqlx::Error::PoolClosed
+            | sqlx::Error::Io(_)
+            | sqlx::Error::Tls(_)
+            | sqlx::Error::WorkerCrashed => Some(StoreError::Unavailable(String::new())),
+            _ => None,
+        };
+        match kind {
+            Some(StoreError::StorageFull(_)) => StoreError::StorageFull(e.to_string()),
+            Some(StoreError::Unavailable(_)) => StoreError::Unavailable(e.to_string()),
+            _ => StoreError::Other(e.to_string()),
+        }
+    }
+}
+
+impl From<sqlx::migrate::MigrateError> for StoreError {
+    fn from(e: sqlx::migrate::MigrateError) -> Self {
+        match e {
+            sqlx::migrate::MigrateError::Execute(e) => match StoreError::from(e) {
+                StoreError::Other(m) => StoreError::Other(format!("applying the migrations: {m}")),
+                reachable => reachable,
+            },
+            e => StoreError::Other(format!("applying the migrations: {e}")),
+        }
+    }
+}
+
+/// Which database the service uses (`--database`, `SVDEBLUR_DATABASE_URL`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Database {
+    /// A SQLite file: one node.
+    Sqlite(PathBuf),
+    /// A PostgreSQL server (`postgres://` URL): any number of nodes.
+    Postgres(String),
+}
+
+impl Database {
+    /// The database a `--database` value names: none, the SQLite file `default` (the data
+    /// directory's); `sqlite://PATH` a SQLite file; `postgres://...` or `postgresql://...` a
+    /// PostgreSQL server. `Err` says what is accepted.
+    pub fn from_url(url: Option<&str>, default: &Path) -> Result<Self, String> {
+        let Some(url) = url.map(str::trim).filter(|u| !u.is_empty()) else {
+            return Ok(Database::Sqlite(default.to_path_buf()));
+        };
+        if let Some(path) = url
+            .strip_prefix("sqlite://")
+            .or_else(|| url.strip_prefix("sqlite:"))
+        {
+            if path.is_empty() || path.contains('?') {
+                return Err(format!(
+                    "'{url}': a SQLite URL is sqlite://PATH (a file path, no options)"
+                ));
+            }
+            return Ok(Database::Sqlite(PathBuf::from(path)));
+        }
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            return Ok(Database::Postgres(url.to_string()));
+        }
+        Err(format!(
+            "'{}': not a database URL (sqlite://PATH, postgres://USER@HOST:PORT/DATABASE)",
+            redact(url)
+        ))
+    }
+
+    /// Connects (creating a SQLite file and its folder if needed), applies the engine's
+    /// migrations and sets how long an idempotency record lives.
+    pub async fn open(&self, key_ttl: Duration) -> Result<Arc<dyn Store>, StoreError> {
+        Ok(match self {
+            Database::Sqlite(path) => {
+                if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                    std::fs::create_dir_all(dir).map_err(|e| {
+                        StoreError::Other(format!("creating {}: {e}", dir.display()))
+                    })?;
+                }
+                Arc::new(SqliteStore::open(path).await?.with_idempotency_ttl(key_ttl))
+            }
+            Database::Postgres(url) => Arc::new(
+                PostgresStore::connect(url)
+                    .await?
+                    .with_idempotency_ttl(key_ttl),
+            ),
+        })
+    }
+}
+
+/// What a log may say of a database: a SQLite path, or a URL without its password.
+impl std::fmt::Display for Database {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Database::Sqlite(path) => write!(f, "SQLite {}", path.display()),
+            Database::Postgres(url) => write!(f, "PostgreSQL {}", redact(url)),
+        }
+    }
+}
+
+/// `url` with the password of its user part replaced by `***`.
+fn redact(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_string();
+    };
+    let authority_end = rest.find('/').unwrap_or(rest.len());
+    match rest[..authority_end].rfind('@') {
+        Some(at) => match rest[..at].split_once(':') {
+            Some((user, _)) => format!("{scheme}://{user}:***{}", &rest[at..]),
+            None => url.to_string(),
+        },
+        None => url.to_string(),
+    }
+}
+
+/// Wakes, one per job queued (or put back) by any node, for idle workers; several may merge.
+pub type QueueWakes = futures_util::stream::BoxStream<'static, ()>;
 
 #[derive(Debug, Clone)]
 pub struct CalibrationRow {
@@ -269,6 +398,21 @@ pub trait Store: Send + Sync {
     async fn insert_token(&self, hash: &str, station: &str) -> Result<(), StoreError>;
     async fn station_for_token(&self, hash: &str) -> Result<Option<String>, StoreError>;
     async fn token_count(&self) -> Result<i64, StoreError>;
+    /// Deletes every token of `station`; returns how many. A revoked token is unknown to the
+    /// next request.
+    async fn revoke_tokens(&self, station: &str) -> Result<u64, StoreError>;
+
+    // ---- nodes ----
+
+    /// Whether other nodes may use this database at the same time. Then a job found running
+    /// at start may be another node's: only its lease (`claim_job`) takes it back, never
+    /// `requeue_interrupted`.
+    fn is_shared(&self) -> bool;
+
+    /// A stream that yields when any node queues a job or puts one back, so idle workers
+    /// claim at once instead of at their next poll; `None` when the store has no such signal
+    /// (one node: its routes wake its workers in process). Polling stays the fallback.
+    async fn queue_wakes(&self) -> Result<Option<QueueWakes>, StoreError>;
 
     // ---- idempotency ----
 
@@ -401,6 +545,44 @@ pub trait Store: Send + Sync {
 
 #[cfg(test)]
 mod tests {
+    use super::{redact, Database};
+    use std::path::{Path, PathBuf};
+
+    /// `--database` values: none is the data directory's file; `sqlite://` and `postgres://`
+    /// URLs; anything else is refused saying what is accepted, without the password.
+    #[test]
+    fn database_urls_name_the_engine() {
+        let default = Path::new("data/svdeblur.sqlite");
+        let pick = |url| Database::from_url(url, default);
+        assert_eq!(pick(None), Ok(Database::Sqlite(default.into())));
+        assert_eq!(pick(Some(" ")), Ok(Database::Sqlite(default.into())));
+        assert_eq!(
+            pick(Some("sqlite:///var/lib/s.db")),
+            Ok(Database::Sqlite(PathBuf::from("/var/lib/s.db")))
+        );
+        assert_eq!(
+            pick(Some("sqlite:rel/s.db")),
+            Ok(Database::Sqlite(PathBuf::from("rel/s.db")))
+        );
+        for url in [
+            "postgres://u@h:5432/d",
+            "postgresql://u:p@h/d?sslmode=require",
+        ] {
+            assert_eq!(pick(Some(url)), Ok(Database::Postgres(url.into())));
+        }
+        let refused = pick(Some("mysql://root:secret@h/d")).unwrap_err();
+        assert!(
+            refused.contains("postgres://") && refused.contains("sqlite://"),
+            "{refused}"
+        );
+        assert!(!refused.contains("secret"), "{refused}");
+        assert!(pick(Some("sqlite://x.db?mode=ro")).is_err());
+        assert_eq!(redact("postgres://u:pw@h:1/d"), "postgres://u:***@h:1/d");
+        assert_eq!(redact("postgres://u@h/d"), "postgres://u@h/d");
+        let shown = Database::Postgres("postgres://svc:hunter2@db/svdeblur".into()).to_string();
+        assert_eq!(shown, "PostgreSQL postgres://svc:***@db/svdeblur");
+    }
+
     /// Handlers and workers reach the database through [`super::Store`] only: no file of the
     /// service outside `store/` names the SQL library, so a second backend needs no change there.
     #[test]

@@ -1,5 +1,6 @@
-//! [`SqliteStore`]: the [`Store`] of one service node, a SQLite file. Every SQL statement of
-//! the service is in this file; typed row fields are stored and read through [`codec`].
+//! [`SqliteStore`]: the [`Store`] of one service node, a SQLite file (the default). Every SQL
+//! statement of this backend is in this file, its schema in `migrations/sqlite/`; typed row
+//! fields are stored and read through [`codec`].
 //!
 //! SQLite runs in WAL mode with `synchronous = FULL`: a committed upload or job survives kill -9
 //! and power loss, and readers (job polling) never wait for the writer. The job claim is one
@@ -17,7 +18,8 @@ use sqlx::{FromRow, Row};
 use super::codec::{self, RawJob};
 use super::{
     BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
-    JobResponse, JobRow, JobStatus, NewJob, Outcome, ResultRow, Store, StoreError, StoredResponse,
+    JobResponse, JobRow, JobStatus, NewJob, Outcome, QueueWakes, ResultRow, Store, StoreError,
+    StoredResponse,
 };
 
 /// `strftime` of the current UTC time with milliseconds, RFC 3339.
@@ -28,37 +30,17 @@ const SQLITE_BUSY: &str = "5";
 const SQLITE_LOCKED: &str = "6";
 const SQLITE_FULL: &str = "13";
 
-impl From<sqlx::Error> for StoreError {
-    fn from(e: sqlx::Error) -> Self {
-        match &e {
-            sqlx::Error::Database(db) => {
-                // Extended codes keep the primary code in their low byte.
-                let primary = db
-                    .code()
-                    .and_then(|c| c.parse::<i64>().ok())
-                    .map(|c| (c & 0xff).to_string());
-                match primary.as_deref() {
-                    Some(SQLITE_FULL) => StoreError::StorageFull(db.message().to_string()),
-                    _ if db.message().contains("full") => {
-                        StoreError::StorageFull(db.message().to_string())
-                    }
-                    Some(SQLITE_BUSY | SQLITE_LOCKED) => {
-                        StoreError::Unavailable(db.message().to_string())
-                    }
-                    _ => StoreError::Other(e.to_string()),
-                }
-            }
-            sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Io(_) => {
-                StoreError::Unavailable(e.to_string())
-            }
-            _ => StoreError::Other(e.to_string()),
-        }
-    }
-}
-
-impl From<sqlx::migrate::MigrateError> for StoreError {
-    fn from(e: sqlx::migrate::MigrateError) -> Self {
-        StoreError::Other(format!("applying the migrations: {e}"))
+/// What a SQLite error code (`code`, `message`) means to a handler: `None` for anything but a
+/// full disk or a busy database. Extended codes keep the primary code in their low byte.
+pub(super) fn classify(code: Option<&str>, message: &str) -> Option<StoreError> {
+    let primary = code
+        .and_then(|c| c.parse::<i64>().ok())
+        .map(|c| (c & 0xff).to_string());
+    match primary.as_deref() {
+        Some(SQLITE_FULL) => Some(StoreError::StorageFull(String::new())),
+        _ if message.contains("full") => Some(StoreError::StorageFull(String::new())),
+        Some(SQLITE_BUSY | SQLITE_LOCKED) => Some(StoreError::Unavailable(String::new())),
+        _ => None,
     }
 }
 
@@ -180,7 +162,7 @@ pub struct SqliteStore {
 }
 
 impl SqliteStore {
-    /// Opens (creating it if needed) `path` and applies the migrations in `migrations/`.
+    /// Opens (creating it if needed) `path` and applies the migrations in `migrations/sqlite/`.
     pub async fn open(path: &Path) -> Result<Self, StoreError> {
         let options = SqliteConnectOptions::new()
             .filename(path)
@@ -193,7 +175,7 @@ impl SqliteStore {
             .max_connections(8)
             .connect_with(options)
             .await?;
-        sqlx::migrate!("./migrations").run(&pool).await?;
+        sqlx::migrate!("./migrations/sqlite").run(&pool).await?;
         Ok(SqliteStore {
             pool,
             key_ttl: DEFAULT_KEY_TTL,
@@ -340,6 +322,26 @@ impl Store for SqliteStore {
         Ok(sqlx::query_scalar("SELECT COUNT(*) FROM tokens")
             .fetch_one(&self.pool)
             .await?)
+    }
+
+    async fn revoke_tokens(&self, station: &str) -> Result<u64, StoreError> {
+        let done = sqlx::query("DELETE FROM tokens WHERE station = ?")
+            .bind(station)
+            .execute(&self.pool)
+            .await?;
+        Ok(done.rows_affected())
+    }
+
+    // ---- nodes ----
+
+    /// A SQLite file has one node.
+    fn is_shared(&self) -> bool {
+        false
+    }
+
+    /// The node's routes wake its workers in process.
+    async fn queue_wakes(&self) -> Result<Option<QueueWakes>, StoreError> {
+        Ok(None)
     }
 
     // ---- idempotency ----
@@ -866,7 +868,7 @@ mod tests {
             .create_if_missing(true)
             .foreign_keys(true);
         let pool = SqlitePool::connect_with(options).await.unwrap();
-        let migrator = sqlx::migrate!("./migrations");
+        let migrator = sqlx::migrate!("./migrations/sqlite");
         for m in migrator.iter().take(3) {
             sqlx::raw_sql(&m.sql).execute(&pool).await.unwrap();
         }
@@ -953,6 +955,43 @@ mod tests {
         assert!(message.unwrap().contains("unknown process 'sharpen'"));
     }
 
+    /// A database made by the version whose migrations lay directly in `migrations/` (a token
+    /// of 'ground-old' stored by its `svdeblur token add`) opens with the migrations in
+    /// `migrations/sqlite/`: sqlx checks each applied migration's version and checksum, and
+    /// the files moved unchanged.
+    #[tokio::test]
+    async fn a_database_of_the_earlier_migration_layout_opens() {
+        let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data/databases/five-sqlite-migrations.sqlite");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("svdeblur.sqlite");
+        std::fs::copy(&fixture, &path).unwrap();
+        let store = SqliteStore::open(&path).await.unwrap();
+        let hash =
+            crate::service::auth::token_hash("0123456789abcdef0123456789abcdef0123456789abcdef");
+        assert_eq!(
+            store.station_for_token(&hash).await.unwrap().as_deref(),
+            Some("ground-old")
+        );
+        let applied: Vec<(i64, Vec<u8>)> =
+            sqlx::query_as("SELECT version, checksum FROM _sqlx_migrations ORDER BY version")
+                .fetch_all(&store.pool)
+                .await
+                .unwrap();
+        let migrator = sqlx::migrate!("./migrations/sqlite");
+        let ours: Vec<(i64, Vec<u8>)> = migrator
+            .iter()
+            .map(|m| (m.version, m.checksum.to_vec()))
+            .collect();
+        assert_eq!(applied, ours);
+    }
+
+    #[tokio::test]
+    async fn tokens_are_revoked_per_station() {
+        let (_dir, store) = fresh().await;
+        contract::tokens_are_revoked_per_station(store).await;
+    }
+
     #[test]
     fn sqlite_errors_map_to_what_handlers_answer() {
         assert!(matches!(
@@ -963,5 +1002,15 @@ mod tests {
             StoreError::from(sqlx::Error::RowNotFound),
             StoreError::Other(_)
         ));
+        assert!(matches!(
+            classify(Some("13"), "database or disk is full"),
+            Some(StoreError::StorageFull(_))
+        ));
+        // SQLITE_BUSY_SNAPSHOT (517) is a busy database.
+        assert!(matches!(
+            classify(Some("517"), "database is locked"),
+            Some(StoreError::Unavailable(_))
+        ));
+        assert!(classify(Some("19"), "UNIQUE constraint failed").is_none());
     }
 }

@@ -1,0 +1,1087 @@
+//! [`PostgresStore`]: the [`Store`] of several service nodes sharing one PostgreSQL database
+//! (`--database postgres://...`). Every SQL statement of this backend is in this file, its
+//! schema in `migrations/postgres/`; typed row fields are stored and read through [`codec`],
+//! as SQLite's are, so both backends hold the same rows.
+//!
+//! What changes with several nodes: a job is claimed in a transaction that locks the next row
+//! with `SELECT ... FOR UPDATE SKIP LOCKED` (concurrent claims on any node take different
+//! jobs, none waits on another's lock); a running job's lease and heartbeats are the
+//! database's clock (`heartbeat_at`), so nodes whose clocks differ agree on when a lease ran
+//! out; a queued or re-queued job sends `NOTIFY` on [`QUEUE_CHANNEL`] with its commit, which
+//! [`Store::queue_wakes`] turns into wakes for every node's idle workers. Times the API shows
+//! are written by the database too, as RFC 3339 text, the form SQLite writes.
+
+use std::time::Duration;
+
+use sqlx::postgres::{PgConnectOptions, PgListener, PgPool, PgPoolOptions, PgRow};
+use sqlx::{FromRow, Row};
+
+use super::codec::{self, RawJob};
+use super::{
+    BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
+    JobResponse, JobRow, JobStatus, NewJob, Outcome, QueueWakes, ResultRow, Store, StoreError,
+    StoredResponse,
+};
+
+/// The current UTC time with milliseconds, RFC 3339 (as SQLite's `strftime` writes it).
+const NOW: &str =
+    r#"to_char(clock_timestamp() AT TIME ZONE 'UTC', 'YYYY-MM-DD"T"HH24:MI:SS.MS"Z"')"#;
+
+/// The time `$N` milliseconds ago in the form of [`NOW`] (text times compare in time order).
+fn ago(param: &str) -> String {
+    format!(
+        r#"to_char((clock_timestamp() - {param}::float8 * interval '1 millisecond') AT TIME ZONE 'UTC', 'YYYY-MM-DD"T"HH24:MI:SS.MS"Z"')"#
+    )
+}
+
+/// The channel a queued job is announced on.
+pub const QUEUE_CHANNEL: &str = "svdeblur_jobs";
+
+/// SQLSTATE codes (PostgreSQL's errcodes appendix) the service answers differently.
+const DISK_FULL: &str = "53100";
+const FOREIGN_KEY_VIOLATION: &str = "23503";
+
+/// What a PostgreSQL error (SQLSTATE `code`) means to a handler: a full disk; a server that
+/// cannot take the work now (connection exceptions, insufficient resources, shutdown, a lost
+/// serialization or deadlock race, a lock not available); `None` for anything else.
+pub(super) fn classify(code: &str, _message: &str) -> Option<StoreError> {
+    let unavailable = code.starts_with("08")
+        || code.starts_with("53")
+        || code.starts_with("57P")
+        || matches!(code, "40001" | "40P01" | "55P03" | "55006");
+    if code == DISK_FULL {
+        Some(StoreError::StorageFull(String::new()))
+    } else if unavailable {
+        Some(StoreError::Unavailable(String::new()))
+    } else {
+        None
+    }
+}
+
+/// Whether `e` is a foreign key violation (a row naming a capture that is gone).
+fn is_foreign_key_violation(e: &sqlx::Error) -> bool {
+    matches!(e, sqlx::Error::Database(db) if db.code().as_deref() == Some(FOREIGN_KEY_VIOLATION))
+}
+
+/// Reads a row type from the columns of the same names.
+macro_rules! from_columns {
+    ($t:ident { $($field:ident),* $(,)? }) => {
+        impl<'r> FromRow<'r, PgRow> for $t {
+            fn from_row(row: &'r PgRow) -> sqlx::Result<Self> {
+                Ok($t { $($field: row.try_get(stringify!($field))?),* })
+            }
+        }
+    };
+}
+
+from_columns!(CalibrationRow {
+    id,
+    station,
+    sha256,
+    document,
+    created_at
+});
+from_columns!(ResultRow {
+    name,
+    sha256,
+    media_type,
+    size
+});
+from_columns!(StoredResponse {
+    fingerprint,
+    status,
+    location,
+    body
+});
+
+impl<'r> FromRow<'r, PgRow> for CaptureRow {
+    fn from_row(row: &'r PgRow) -> sqlx::Result<Self> {
+        let id: String = row.try_get("id")?;
+        let meta: String = row.try_get("meta")?;
+        let meta = codec::decode_meta(&id, &meta).map_err(|e| sqlx::Error::Decode(e.into()))?;
+        Ok(CaptureRow {
+            id,
+            station: row.try_get("station")?,
+            calibration_id: row.try_get("calibration_id")?,
+            image_sha256: row.try_get("image_sha256")?,
+            image_name: row.try_get("image_name")?,
+            psd_sha256: row.try_get("psd_sha256")?,
+            width: row.try_get("width")?,
+            height: row.try_get("height")?,
+            channels: row.try_get("channels")?,
+            samples: row.try_get("samples")?,
+            meta,
+            created_at: row.try_get("created_at")?,
+        })
+    }
+}
+
+/// A job row as stored; [`codec::decode_job`] types it.
+struct Raw(RawJob);
+
+impl<'r> FromRow<'r, PgRow> for Raw {
+    fn from_row(row: &'r PgRow) -> sqlx::Result<Self> {
+        Ok(Raw(RawJob {
+            id: row.try_get("id")?,
+            station: row.try_get("station")?,
+            process: row.try_get("process")?,
+            inputs: row.try_get("inputs")?,
+            capture_id: row.try_get("capture_id")?,
+            priority: row.try_get("priority")?,
+            status: row.try_get("status")?,
+            progress: row.try_get("progress")?,
+            stage: row.try_get("stage")?,
+            message: row.try_get("message")?,
+            attempts: row.try_get("attempts")?,
+            provenance: row.try_get("provenance")?,
+            subscriber: row.try_get("subscriber")?,
+            created_at: row.try_get("created_at")?,
+            started_at: row.try_get("started_at")?,
+            finished_at: row.try_get("finished_at")?,
+            updated_at: row.try_get("updated_at")?,
+        }))
+    }
+}
+
+impl Raw {
+    fn decode(self) -> Result<JobRow, StoreError> {
+        codec::decode_job(self.0)
+    }
+}
+
+fn decode_all(rows: Vec<Raw>) -> Result<Vec<JobRow>, StoreError> {
+    rows.into_iter().map(Raw::decode).collect()
+}
+
+const JOB_COLUMNS: &str = "id, station, process, inputs, capture_id, priority, status, progress, \
+     stage, message, attempts, provenance, subscriber, created_at, started_at, finished_at, \
+     updated_at";
+
+/// How long an idempotency record lives unless [`PostgresStore::with_idempotency_ttl`] says.
+const DEFAULT_KEY_TTL: Duration = Duration::from_secs(24 * 3600);
+
+/// Connections one node keeps open at most (its handlers, workers and sweeps share them).
+const POOL_SIZE: u32 = 10;
+
+/// The database of several nodes: a PostgreSQL server.
+#[derive(Clone)]
+pub struct PostgresStore {
+    pool: PgPool,
+    key_ttl: Duration,
+}
+
+fn millis(d: Duration) -> f64 {
+    d.as_secs_f64() * 1000.0
+}
+
+impl PostgresStore {
+    /// Connects to `url` (`postgres://USER[:PASSWORD]@HOST[:PORT]/DATABASE[?OPTIONS]`) and
+    /// applies the migrations in `migrations/postgres/` (sqlx takes an advisory lock, so nodes
+    /// starting together apply them once).
+    pub async fn connect(url: &str) -> Result<Self, StoreError> {
+        let options: PgConnectOptions = url
+            .parse()
+            .map_err(|e| StoreError::Other(format!("--database: not a PostgreSQL URL: {e}")))?;
+        let pool = PgPoolOptions::new()
+            .max_connections(POOL_SIZE)
+            .acquire_timeout(Duration::from_secs(10))
+            .connect_with(options)
+            .await?;
+        sqlx::migrate!("./migrations/postgres").run(&pool).await?;
+        Ok(PostgresStore {
+            pool,
+            key_ttl: DEFAULT_KEY_TTL,
+        })
+    }
+
+    /// Sets how long an idempotency record lives (a day by default).
+    pub fn with_idempotency_ttl(mut self, ttl: Duration) -> Self {
+        self.key_ttl = ttl;
+        self
+    }
+
+    /// Records a blob in `tx` (a blob stored before keeps its first record).
+    async fn insert_blob(
+        tx: &mut sqlx::PgConnection,
+        sha256: &str,
+        size: i64,
+    ) -> Result<(), sqlx::Error> {
+        sqlx::query(&format!(
+            "INSERT INTO blobs (sha256, size, created_at) VALUES ($1, $2, {NOW}) ON CONFLICT DO NOTHING"
+        ))
+        .bind(sha256)
+        .bind(size)
+        .execute(tx)
+        .await?;
+        Ok(())
+    }
+
+    /// The unexpired response recorded for `key` of `station`.
+    async fn key_record(
+        &self,
+        conn: &mut sqlx::PgConnection,
+        station: &str,
+        key: &IdempotencyKey,
+    ) -> Result<Option<StoredResponse>, sqlx::Error> {
+        sqlx::query_as(&format!(
+            "SELECT fingerprint, status, location, body FROM idempotency \
+             WHERE station = $1 AND scope = $2 AND key = $3 AND created_at >= {}",
+            ago("$4")
+        ))
+        .bind(station)
+        .bind(key.scope)
+        .bind(&key.key)
+        .bind(millis(self.key_ttl))
+        .fetch_optional(conn)
+        .await
+    }
+
+    /// Records `key` in `tx` for the resource `target` (an expired record of the key is
+    /// replaced); `Some(first response)` when another request won the race (its insert
+    /// waits for the winner's commit on the primary key, then sees its row).
+    async fn claim_key(
+        &self,
+        tx: &mut sqlx::PgConnection,
+        station: &str,
+        key: Option<&IdempotencyKey>,
+        target: &str,
+        response: Created<'_>,
+    ) -> Result<Option<StoredResponse>, sqlx::Error> {
+        let Some(key) = key else { return Ok(None) };
+        sqlx::query(&format!(
+            "DELETE FROM idempotency WHERE station = $1 AND scope = $2 AND key = $3 \
+             AND created_at < {}",
+            ago("$4")
+        ))
+        .bind(station)
+        .bind(key.scope)
+        .bind(&key.key)
+        .bind(millis(self.key_ttl))
+        .execute(&mut *tx)
+        .await?;
+        let done = sqlx::query(&format!(
+            "INSERT INTO idempotency (station, scope, key, fingerprint, status, location, body, target, created_at) \
+             VALUES ($1, $2, $3, $4, 201, $5, $6, $7, {NOW}) ON CONFLICT DO NOTHING"
+        ))
+        .bind(station)
+        .bind(key.scope)
+        .bind(&key.key)
+        .bind(&key.fingerprint)
+        .bind(response.location)
+        .bind(response.body)
+        .bind(target)
+        .execute(&mut *tx)
+        .await?;
+        if done.rows_affected() == 1 {
+            return Ok(None);
+        }
+        match self.key_record(tx, station, key).await? {
+            Some(first) => Ok(Some(first)),
+            None => Err(sqlx::Error::RowNotFound),
+        }
+    }
+
+    /// Deletes in `tx` the idempotency records of the resource `target`.
+    async fn forget_keys(tx: &mut sqlx::PgConnection, target: &str) -> Result<(), sqlx::Error> {
+        sqlx::query("DELETE FROM idempotency WHERE target = $1")
+            .bind(target)
+            .execute(tx)
+            .await?;
+        Ok(())
+    }
+
+    /// Announces, with `tx`'s commit, that a job can be claimed.
+    async fn announce(tx: &mut sqlx::PgConnection) -> Result<(), sqlx::Error> {
+        sqlx::query("SELECT pg_notify($1, '')")
+            .bind(QUEUE_CHANNEL)
+            .execute(tx)
+            .await?;
+        Ok(())
+    }
+}
+
+#[async_trait::async_trait]
+impl Store for PostgresStore {
+    async fn close(&self) {
+        self.pool.close().await;
+    }
+
+    async fn check_writable(&self) -> Result<(), StoreError> {
+        sqlx::query(&format!(
+            "INSERT INTO health (id, checked_at) VALUES (1, {NOW}) \
+             ON CONFLICT (id) DO UPDATE SET checked_at = excluded.checked_at"
+        ))
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    async fn now(&self) -> Result<String, StoreError> {
+        Ok(sqlx::query_scalar(&format!("SELECT {NOW}"))
+            .fetch_one(&self.pool)
+            .await?)
+    }
+
+    // ---- tokens ----
+
+    async fn insert_token(&self, hash: &str, station: &str) -> Result<(), StoreError> {
+        sqlx::query(&format!(
+            "INSERT INTO tokens (hash, station, created_at) VALUES ($1, $2, {NOW})"
+        ))
+        .bind(hash)
+        .bind(station)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    async fn station_for_token(&self, hash: &str) -> Result<Option<String>, StoreError> {
+        Ok(
+            sqlx::query_scalar("SELECT station FROM tokens WHERE hash = $1")
+                .bind(hash)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
+    }
+
+    async fn token_count(&self) -> Result<i64, StoreError> {
+        Ok(sqlx::query_scalar("SELECT COUNT(*) FROM tokens")
+            .fetch_one(&self.pool)
+            .await?)
+    }
+
+    async fn revoke_tokens(&self, station: &str) -> Result<u64, StoreError> {
+        let done = sqlx::query("DELETE FROM tokens WHERE station = $1")
+            .bind(station)
+            .execute(&self.pool)
+            .await?;
+        Ok(done.rows_affected())
+    }
+
+    // ---- nodes ----
+
+    /// Any number of nodes may use the server.
+    fn is_shared(&self) -> bool {
+        true
+    }
+
+    /// `LISTEN` on [`QUEUE_CHANNEL`] on a connection of its own, in a task that lives while
+    /// the stream does. A lost connection is re-established at the next wait (notifications
+    /// sent meanwhile are lost, so it wakes once then: the claim finds what was queued).
+    async fn queue_wakes(&self) -> Result<Option<QueueWakes>, StoreError> {
+        let mut listener = PgListener::connect_with(&self.pool).await?;
+        listener.listen(QUEUE_CHANNEL).await?;
+        let (tx, rx) = tokio::sync::mpsc::channel::<()>(1);
+        tokio::spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = tx.closed() => return,
+                    got = listener.recv() => {
+                        if let Err(e) = got {
+                            tracing::warn!("listening for queued jobs: {e}; reconnecting");
+                            tokio::time::sleep(Duration::from_secs(1)).await;
+                        }
+                        // Full: a wake is already waiting, which covers this one too.
+                        let _ = tx.try_send(());
+                    }
+                }
+            }
+        });
+        let wakes =
+            futures_util::stream::unfold(
+                rx,
+                |mut rx| async move { rx.recv().await.map(|()| ((), rx)) },
+            );
+        Ok(Some(Box::pin(wakes)))
+    }
+
+    // ---- idempotency ----
+
+    async fn idempotent_response(
+        &self,
+        station: &str,
+        key: &IdempotencyKey,
+    ) -> Result<Option<StoredResponse>, StoreError> {
+        let mut conn = self.pool.acquire().await?;
+        Ok(self.key_record(&mut conn, station, key).await?)
+    }
+
+    // ---- calibrations ----
+
+    async fn insert_calibration(
+        &self,
+        row: &CalibrationRow,
+        key: Option<&IdempotencyKey>,
+        response: Created<'_>,
+    ) -> Result<Inserted, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        if let Some(first) = self
+            .claim_key(&mut tx, &row.station, key, &row.id, response)
+            .await?
+        {
+            tx.rollback().await?;
+            return Ok(Inserted::Replay(first));
+        }
+        sqlx::query(
+            "INSERT INTO calibrations (id, station, sha256, document, created_at) \
+             VALUES ($1, $2, $3, $4, $5)",
+        )
+        .bind(&row.id)
+        .bind(&row.station)
+        .bind(&row.sha256)
+        .bind(&row.document)
+        .bind(&row.created_at)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(Inserted::New(()))
+    }
+
+    async fn calibration(
+        &self,
+        station: &str,
+        id: &str,
+    ) -> Result<Option<CalibrationRow>, StoreError> {
+        Ok(sqlx::query_as(
+            "SELECT id, station, sha256, document, created_at FROM calibrations \
+             WHERE id = $1 AND station = $2",
+        )
+        .bind(id)
+        .bind(station)
+        .fetch_optional(&self.pool)
+        .await?)
+    }
+
+    // ---- captures ----
+
+    async fn insert_capture(
+        &self,
+        row: &CaptureRow,
+        blobs: &[BlobRef],
+        key: Option<&IdempotencyKey>,
+        response: Created<'_>,
+    ) -> Result<Inserted, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        if let Some(first) = self
+            .claim_key(&mut tx, &row.station, key, &row.id, response)
+            .await?
+        {
+            tx.rollback().await?;
+            return Ok(Inserted::Replay(first));
+        }
+        for b in blobs {
+            Self::insert_blob(&mut tx, &b.sha256, b.size as i64).await?;
+        }
+        sqlx::query(
+            "INSERT INTO captures (id, station, calibration_id, image_sha256, image_name, psd_sha256, \
+             width, height, channels, samples, meta, created_at) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)",
+        )
+        .bind(&row.id)
+        .bind(&row.station)
+        .bind(&row.calibration_id)
+        .bind(&row.image_sha256)
+        .bind(&row.image_name)
+        .bind(&row.psd_sha256)
+        .bind(row.width)
+        .bind(row.height)
+        .bind(row.channels)
+        .bind(row.samples)
+        .bind(codec::encode_meta(&row.meta))
+        .bind(&row.created_at)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(Inserted::New(()))
+    }
+
+    async fn capture(&self, station: &str, id: &str) -> Result<Option<CaptureRow>, StoreError> {
+        Ok(sqlx::query_as(
+            "SELECT id, station, calibration_id, image_sha256, image_name, psd_sha256, width, \
+             height, channels, samples, meta, created_at FROM captures WHERE id = $1 AND station = $2",
+        )
+        .bind(id)
+        .bind(station)
+        .fetch_optional(&self.pool)
+        .await?)
+    }
+
+    async fn delete_capture(&self, station: &str, id: &str) -> Result<CaptureDeletion, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        // The row lock waits for job inserts naming the capture (their foreign key check holds
+        // a share lock on it) and makes later ones wait for this transaction: the count below
+        // sees every job that will ever name the capture, and a job inserted after the
+        // deletion fails its foreign key (an unknown capture).
+        let exists: Option<i32> =
+            sqlx::query_scalar("SELECT 1 FROM captures WHERE id = $1 AND station = $2 FOR UPDATE")
+                .bind(id)
+                .bind(station)
+                .fetch_optional(&mut *tx)
+                .await?;
+        if exists.is_none() {
+            return Ok(CaptureDeletion::NotFound);
+        }
+        let busy: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM jobs WHERE capture_id = $1 AND status IN ('accepted', 'running')",
+        )
+        .bind(id)
+        .fetch_one(&mut *tx)
+        .await?;
+        if busy > 0 {
+            return Ok(CaptureDeletion::InUse(busy));
+        }
+        Self::forget_keys(&mut tx, id).await?;
+        // Finished jobs keep their results and provenance but lose the link to the capture
+        // (`jobs.capture_id` is `ON DELETE SET NULL`).
+        sqlx::query("DELETE FROM captures WHERE id = $1")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(CaptureDeletion::Deleted)
+    }
+
+    // ---- jobs ----
+
+    async fn insert_job(
+        &self,
+        job: &NewJob,
+        key: Option<&IdempotencyKey>,
+        respond: JobResponse<'_>,
+    ) -> Result<Inserted<(String, String)>, StoreError> {
+        let unknown = || StoreError::UnknownCapture(job.capture_id.clone());
+        let mut tx = self.pool.begin().await?;
+        // The capture is checked by the insert (of this station's captures) and by its foreign
+        // key, which waits for a deletion in progress (see `delete_capture`).
+        let row: Option<Raw> = sqlx::query_as(&format!(
+            "INSERT INTO jobs (id, station, process, inputs, capture_id, priority, subscriber, \
+             status, created_at, updated_at) SELECT $1, $2, $3, $4, $5, $6, $7, 'accepted', {NOW}, {NOW} \
+             WHERE EXISTS (SELECT 1 FROM captures WHERE id = $5 AND station = $2) \
+             RETURNING {JOB_COLUMNS}"
+        ))
+        .bind(&job.id)
+        .bind(&job.station)
+        .bind(codec::encode_process(job.process))
+        .bind(codec::encode_inputs(&job.inputs))
+        .bind(&job.capture_id)
+        .bind(job.priority)
+        .bind(job.subscriber.as_ref().map(codec::encode_subscriber))
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(|e| {
+            if is_foreign_key_violation(&e) {
+                unknown()
+            } else {
+                e.into()
+            }
+        })?;
+        let Some(row) = row else {
+            tx.rollback().await?;
+            return Err(unknown());
+        };
+        let row = row.decode()?;
+        let (location, body) = respond(&row);
+        let response = Created {
+            location: &location,
+            body: &body,
+        };
+        if let Some(first) = self
+            .claim_key(&mut tx, &job.station, key, &job.id, response)
+            .await?
+        {
+            tx.rollback().await?;
+            return Ok(Inserted::Replay(first));
+        }
+        Self::announce(&mut tx).await?;
+        tx.commit().await?;
+        Ok(Inserted::New((location, body)))
+    }
+
+    async fn job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError> {
+        let row: Option<Raw> = sqlx::query_as(&format!(
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1 AND station = $2"
+        ))
+        .bind(id)
+        .bind(station)
+        .fetch_optional(&self.pool)
+        .await?;
+        row.map(Raw::decode).transpose()
+    }
+
+    async fn list_jobs(
+        &self,
+        station: &str,
+        status: &[JobStatus],
+        process: &[&str],
+        limit: i64,
+        offset: i64,
+    ) -> Result<Vec<JobRow>, StoreError> {
+        // Each list is bound as an array; an empty one is any.
+        let status: Vec<String> = status.iter().map(|s| s.as_str().to_string()).collect();
+        let process: Vec<String> = process.iter().map(|p| p.to_string()).collect();
+        let rows: Vec<Raw> = sqlx::query_as(&format!(
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE station = $1 \
+             AND (cardinality($2::text[]) = 0 OR status = ANY($2)) \
+             AND (cardinality($3::text[]) = 0 OR process = ANY($3)) \
+             ORDER BY seq DESC LIMIT $4 OFFSET $5"
+        ))
+        .bind(station)
+        .bind(status)
+        .bind(process)
+        .bind(limit)
+        .bind(offset)
+        .fetch_all(&self.pool)
+        .await?;
+        decode_all(rows)
+    }
+
+    async fn job_results(&self, id: &str) -> Result<Vec<ResultRow>, StoreError> {
+        Ok(sqlx::query_as(
+            "SELECT name, sha256, media_type, size FROM job_results WHERE job_id = $1 ORDER BY name",
+        )
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
+    async fn claim_job(&self, worker: &str, lease: Duration) -> Result<Option<JobRow>, StoreError> {
+        loop {
+            let mut tx = self.pool.begin().await?;
+            // The next claimable row, locked; rows another claim holds are skipped, not waited
+            // for. A lease ran out by the database's clock.
+            let seq: Option<i64> = sqlx::query_scalar(
+                "SELECT seq FROM jobs WHERE status = 'accepted' \
+                 OR (status = 'running' AND heartbeat_at < clock_timestamp() - $1::float8 * interval '1 millisecond') \
+                 ORDER BY priority DESC, seq LIMIT 1 FOR UPDATE SKIP LOCKED",
+            )
+            .bind(millis(lease))
+            .fetch_optional(&mut *tx)
+            .await?;
+            let Some(seq) = seq else {
+                tx.commit().await?;
+                return Ok(None);
+            };
+            let Raw(raw) = sqlx::query_as(&format!(
+                "UPDATE jobs SET status = 'running', worker = $1, heartbeat_at = clock_timestamp(), \
+                 attempts = attempts + 1, progress = 0, stage = 'claimed', message = NULL, \
+                 started_at = {NOW}, updated_at = {NOW} WHERE seq = $2 RETURNING {JOB_COLUMNS}"
+            ))
+            .bind(worker)
+            .bind(seq)
+            .fetch_one(&mut *tx)
+            .await?;
+            tx.commit().await?;
+            let id = raw.id.clone();
+            match codec::decode_job(raw) {
+                Ok(row) => return Ok(Some(row)),
+                Err(e) => {
+                    tracing::error!(job = %id, "{e}: the job is failed");
+                    let failed = Outcome::Failed {
+                        message: e.to_string(),
+                    };
+                    self.finish_job(&id, worker, &failed).await?;
+                }
+            }
+        }
+    }
+
+    async fn heartbeat(
+        &self,
+        id: &str,
+        worker: &str,
+        progress: f64,
+        stage: &str,
+    ) -> Result<bool, StoreError> {
+        let done = sqlx::query(&format!(
+            "UPDATE jobs SET progress = $1, stage = $2, heartbeat_at = clock_timestamp(), updated_at = {NOW} \
+             WHERE id = $3 AND worker = $4 AND status = 'running'"
+        ))
+        .bind(progress)
+        .bind(stage)
+        .bind(id)
+        .bind(worker)
+        .execute(&self.pool)
+        .await?;
+        Ok(done.rows_affected() == 1)
+    }
+
+    async fn finish_job(
+        &self,
+        id: &str,
+        worker: &str,
+        outcome: &Outcome,
+    ) -> Result<bool, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let (status, message, provenance, progress) = match outcome {
+            Outcome::Successful { provenance, .. } => (
+                "successful",
+                None,
+                Some(codec::encode_provenance(provenance)),
+                1.0,
+            ),
+            Outcome::Failed { message } => ("failed", Some(message.as_str()), None, 0.0),
+        };
+        let done = sqlx::query(&format!(
+            "UPDATE jobs SET status = $1, message = $2, provenance = $3, \
+             progress = CASE WHEN $4 > 0 THEN $4 ELSE progress END, \
+             stage = $1, finished_at = {NOW}, updated_at = {NOW} \
+             WHERE id = $5 AND worker = $6 AND status = 'running'"
+        ))
+        .bind(status)
+        .bind(message)
+        .bind(provenance)
+        .bind(progress)
+        .bind(id)
+        .bind(worker)
+        .execute(&mut *tx)
+        .await?;
+        if done.rows_affected() != 1 {
+            tx.rollback().await?;
+            return Ok(false);
+        }
+        if let Outcome::Successful { results, .. } = outcome {
+            for r in results {
+                Self::insert_blob(&mut tx, &r.sha256, r.size).await?;
+                sqlx::query(
+                    "INSERT INTO job_results (job_id, name, sha256, media_type, size) VALUES ($1, $2, $3, $4, $5) \
+                     ON CONFLICT (job_id, name) DO UPDATE SET sha256 = excluded.sha256, \
+                     media_type = excluded.media_type, size = excluded.size",
+                )
+                .bind(id)
+                .bind(&r.name)
+                .bind(&r.sha256)
+                .bind(&r.media_type)
+                .bind(r.size)
+                .execute(&mut *tx)
+                .await?;
+            }
+        }
+        tx.commit().await?;
+        Ok(true)
+    }
+
+    async fn requeue_job(&self, id: &str, worker: &str) -> Result<bool, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let done = sqlx::query(&format!(
+            "UPDATE jobs SET status = 'accepted', worker = NULL, heartbeat_at = NULL, stage = 'requeued', \
+             progress = 0, updated_at = {NOW} WHERE id = $1 AND worker = $2 AND status = 'running'"
+        ))
+        .bind(id)
+        .bind(worker)
+        .execute(&mut *tx)
+        .await?;
+        if done.rows_affected() == 1 {
+            Self::announce(&mut tx).await?;
+        }
+        tx.commit().await?;
+        Ok(done.rows_affected() == 1)
+    }
+
+    async fn requeue_interrupted(&self) -> Result<u64, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let done = sqlx::query(&format!(
+            "UPDATE jobs SET status = 'accepted', worker = NULL, heartbeat_at = NULL, stage = 'requeued', \
+             progress = 0, updated_at = {NOW} WHERE status = 'running'"
+        ))
+        .execute(&mut *tx)
+        .await?;
+        if done.rows_affected() > 0 {
+            Self::announce(&mut tx).await?;
+        }
+        tx.commit().await?;
+        Ok(done.rows_affected())
+    }
+
+    async fn dismiss_job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let done = sqlx::query(&format!(
+            "UPDATE jobs SET status = 'dismissed', stage = 'dismissed', worker = NULL, \
+             finished_at = COALESCE(finished_at, {NOW}), updated_at = {NOW} WHERE id = $1 AND station = $2"
+        ))
+        .bind(id)
+        .bind(station)
+        .execute(&mut *tx)
+        .await?;
+        if done.rows_affected() == 0 {
+            return Ok(None);
+        }
+        sqlx::query("DELETE FROM job_results WHERE job_id = $1")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        Self::forget_keys(&mut tx, id).await?;
+        let row: Raw = sqlx::query_as(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"))
+            .bind(id)
+            .fetch_one(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        row.decode().map(Some)
+    }
+
+    async fn job_counts(&self) -> Result<Vec<(String, i64)>, StoreError> {
+        Ok(
+            sqlx::query_as("SELECT status, COUNT(*) FROM jobs GROUP BY status")
+                .fetch_all(&self.pool)
+                .await?,
+        )
+    }
+
+    // ---- retention ----
+
+    async fn purge_finished(&self, age: Duration) -> Result<u64, StoreError> {
+        let age = millis(age);
+        let mut tx = self.pool.begin().await?;
+        let old = format!(
+            "SELECT id FROM jobs WHERE status IN ('successful', 'failed', 'dismissed') \
+             AND finished_at < {}",
+            ago("$1")
+        );
+        sqlx::query(&format!("DELETE FROM job_results WHERE job_id IN ({old})"))
+            .bind(age)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query(&format!("DELETE FROM idempotency WHERE target IN ({old})"))
+            .bind(age)
+            .execute(&mut *tx)
+            .await?;
+        let done = sqlx::query(&format!("DELETE FROM jobs WHERE id IN ({old})"))
+            .bind(age)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(done.rows_affected())
+    }
+
+    async fn purge_expired_keys(&self) -> Result<u64, StoreError> {
+        let done = sqlx::query(&format!(
+            "DELETE FROM idempotency WHERE created_at < {}",
+            ago("$1")
+        ))
+        .bind(millis(self.key_ttl))
+        .execute(&self.pool)
+        .await?;
+        Ok(done.rows_affected())
+    }
+
+    async fn take_unreferenced_blobs(&self) -> Result<Vec<String>, StoreError> {
+        Ok(sqlx::query_scalar(
+            "DELETE FROM blobs WHERE sha256 NOT IN (SELECT image_sha256 FROM captures) \
+             AND sha256 NOT IN (SELECT psd_sha256 FROM captures) \
+             AND sha256 NOT IN (SELECT sha256 FROM job_results) RETURNING sha256",
+        )
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
+    async fn unknown_blobs(&self, hashes: &[String]) -> Result<Vec<String>, StoreError> {
+        Ok(sqlx::query_scalar(
+            "SELECT h FROM unnest($1::text[]) WITH ORDINALITY AS u (h, n) \
+             WHERE NOT EXISTS (SELECT 1 FROM blobs WHERE sha256 = u.h) ORDER BY n",
+        )
+        .bind(hashes)
+        .fetch_all(&self.pool)
+        .await?)
+    }
+}
+
+/// The [`contract`](super::contract) on a fresh PostgreSQL database each, on the test
+/// process's throwaway server ([`local_postgres`](crate::service::local_postgres)).
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use futures_util::StreamExt;
+
+    use super::super::contract;
+    use super::*;
+    use crate::service::local_postgres;
+
+    async fn fresh_store() -> PostgresStore {
+        let url = tokio::task::spawn_blocking(local_postgres::test_database)
+            .await
+            .unwrap()
+            .unwrap_or_else(|e| panic!("{e}"));
+        PostgresStore::connect(&url).await.unwrap()
+    }
+
+    async fn fresh() -> Arc<dyn Store> {
+        Arc::new(fresh_store().await)
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn claim_is_exclusive() {
+        contract::claim_is_exclusive(fresh().await).await;
+    }
+
+    /// Claims from two stores (two nodes' pools) on one database never take the same job.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn claims_of_two_nodes_are_exclusive() {
+        let url = tokio::task::spawn_blocking(local_postgres::test_database)
+            .await
+            .unwrap()
+            .unwrap_or_else(|e| panic!("{e}"));
+        let a: Arc<dyn Store> = Arc::new(PostgresStore::connect(&url).await.unwrap());
+        let b: Arc<dyn Store> = Arc::new(PostgresStore::connect(&url).await.unwrap());
+        let capture = contract::seed_capture(a.as_ref(), "cap").await;
+        for i in 0..30 {
+            contract::queue(a.as_ref(), &capture, &format!("job-{i:02}"), 0).await;
+        }
+        let mut claimers = tokio::task::JoinSet::new();
+        for (w, store) in [a.clone(), b.clone(), a, b].into_iter().enumerate() {
+            claimers.spawn(async move {
+                let mut got = Vec::new();
+                while let Some(job) = store
+                    .claim_job(&format!("node-{w}"), Duration::from_secs(60))
+                    .await
+                    .unwrap()
+                {
+                    got.push(job.id);
+                }
+                got
+            });
+        }
+        let mut all = Vec::new();
+        while let Some(got) = claimers.join_next().await {
+            all.extend(got.unwrap());
+        }
+        all.sort();
+        let expected: Vec<String> = (0..30).map(|i| format!("job-{i:02}")).collect();
+        assert_eq!(all, expected, "every job claimed exactly once");
+    }
+
+    #[tokio::test]
+    async fn claim_order_is_priority_then_fifo() {
+        contract::claim_order_is_priority_then_fifo(fresh().await).await;
+    }
+
+    #[tokio::test]
+    async fn stale_and_interrupted_jobs_are_requeued() {
+        contract::stale_and_interrupted_jobs_are_requeued(fresh().await).await;
+    }
+
+    #[tokio::test]
+    async fn idempotency_records_round_trip() {
+        contract::idempotency_records_round_trip(fresh().await).await;
+    }
+
+    #[tokio::test]
+    async fn records_follow_their_resources() {
+        contract::records_follow_their_resources(fresh().await).await;
+    }
+
+    #[tokio::test]
+    async fn idempotency_records_expire() {
+        let store = fresh_store()
+            .await
+            .with_idempotency_ttl(contract::SHORT_KEY_TTL);
+        contract::idempotency_records_expire(Arc::new(store)).await;
+    }
+
+    #[tokio::test]
+    async fn tokens_are_revoked_per_station() {
+        contract::tokens_are_revoked_per_station(fresh().await).await;
+    }
+
+    /// A job queued through one store (node) wakes the listener of another within a second,
+    /// and so does a job put back in the queue; a replayed insert sends nothing.
+    #[tokio::test]
+    async fn queued_jobs_wake_the_listeners_of_every_node() {
+        let url = tokio::task::spawn_blocking(local_postgres::test_database)
+            .await
+            .unwrap()
+            .unwrap_or_else(|e| panic!("{e}"));
+        let api = PostgresStore::connect(&url).await.unwrap();
+        let worker = PostgresStore::connect(&url).await.unwrap();
+        let mut wakes = worker.queue_wakes().await.unwrap().expect("a wake stream");
+        let soon = Duration::from_secs(5);
+        let quiet = Duration::from_millis(300);
+        assert!(
+            tokio::time::timeout(quiet, wakes.next()).await.is_err(),
+            "woken with nothing queued"
+        );
+        assert!(worker.is_shared());
+        let capture = contract::seed_capture(&api, "cap").await;
+        contract::queue(&api, &capture, "j1", 0).await;
+        tokio::time::timeout(soon, wakes.next())
+            .await
+            .expect("the queued job woke the other node")
+            .expect("the stream goes on");
+        let claimed = worker
+            .claim_job("w", Duration::from_secs(60))
+            .await
+            .unwrap()
+            .unwrap();
+        assert!(
+            tokio::time::timeout(quiet, wakes.next()).await.is_err(),
+            "a claim is no wake"
+        );
+        assert!(worker.requeue_job(&claimed.id, "w").await.unwrap());
+        tokio::time::timeout(soon, wakes.next())
+            .await
+            .expect("the re-queued job woke the listener")
+            .expect("the stream goes on");
+    }
+
+    /// A queued job whose row this version cannot read is failed by the claim, with the reason,
+    /// and the next job is claimed instead.
+    #[tokio::test]
+    async fn an_unreadable_job_is_failed_not_claimed() {
+        let store = fresh_store().await;
+        let capture = contract::seed_capture(&store, "cap").await;
+        contract::queue(&store, &capture, "good", 0).await;
+        sqlx::query(
+            "INSERT INTO jobs (id, station, process, inputs, capture_id, priority, status, \
+             created_at, updated_at) VALUES ('bad', 'ground-1', 'sharpen', '{}', $1, 5, \
+             'accepted', 't', 't')",
+        )
+        .bind(&capture)
+        .execute(&store.pool)
+        .await
+        .unwrap();
+        let claimed = store
+            .claim_job("w", Duration::from_secs(60))
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(claimed.id, "good");
+        let (status, message): (String, Option<String>) =
+            sqlx::query_as("SELECT status, message FROM jobs WHERE id = 'bad'")
+                .fetch_one(&store.pool)
+                .await
+                .unwrap();
+        assert_eq!(status, "failed");
+        assert!(message.unwrap().contains("unknown process 'sharpen'"));
+    }
+
+    /// A server that does not answer is unavailable (503), not an internal error; SQLSTATEs
+    /// map onto what handlers answer.
+    #[tokio::test]
+    async fn postgres_errors_map_to_what_handlers_answer() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let url = format!("postgres://nobody@127.0.0.1:{port}/none");
+        match PostgresStore::connect(&url).await {
+            Err(StoreError::Unavailable(_)) => {}
+            Err(e) => panic!("a closed port: {e:?}"),
+            Ok(_) => panic!("connected to a closed port"),
+        }
+        assert!(matches!(
+            classify(DISK_FULL, "could not extend file"),
+            Some(StoreError::StorageFull(_))
+        ));
+        for code in ["53300", "57P01", "08006", "40001"] {
+            assert!(
+                matches!(classify(code, ""), Some(StoreError::Unavailable(_))),
+                "{code}"
+            );
+        }
+        assert!(classify("23505", "duplicate key").is_none());
+        match PostgresStore::connect("postgres://h:notaport/d").await {
+            Err(StoreError::Other(m)) => assert!(m.contains("--database"), "{m}"),
+            other => panic!("a bad URL: {:?}", other.err()),
+        }
+    }
+}
