@@ -2,6 +2,12 @@
 #   export SVDEBLUR_STATION_TOKEN=$(openssl rand -hex 32)   # the ground station's bearer token
 #   docker compose -f docker/compose.yaml up -d --build
 # Settings come from the environment (or a docker/.env file); see the README's "Docker" section.
+#
+# On PostgreSQL instead of the SQLite file (the `postgres` profile: a PostgreSQL server, the
+# token step and two service nodes sharing it and one blob volume):
+#   export SVDEBLUR_STATION_TOKEN=$(openssl rand -hex 32) POSTGRES_PASSWORD=$(openssl rand -hex 16)
+#   docker compose -f docker/compose.yaml --profile postgres up -d --build \
+#     postgres tokens-pg svdeblur-pg-1 svdeblur-pg-2
 
 x-image: &image
   image: svdeblur:latest
@@ -10,6 +16,9 @@ x-image: &image
     dockerfile: docker/Dockerfile
     args:
       SVDEBLUR_GIT_COMMIT: ${SVDEBLUR_GIT_COMMIT:-unknown}
+
+# The database of the `postgres` profile's nodes.
+x-database-url: &database-url postgres://svdeblur:${POSTGRES_PASSWORD:-}@postgres:5432/svdeblur
 
 services:
   # Stores the station token from the environment before the service starts (idempotent).
@@ -44,5 +53,67 @@ services:
     stop_grace_period: 40s
     restart: unless-stopped
 
+  # ---- the `postgres` profile ----
+
+  postgres:
+    image: postgres:16-bookworm
+    profiles: ["postgres"]
+    environment:
+      POSTGRES_USER: svdeblur
+      POSTGRES_DB: svdeblur
+      # Required by the image (it refuses to start without one).
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-}
+    volumes:
+      - svdeblur-postgres:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U svdeblur -d svdeblur"]
+      interval: 2s
+      timeout: 5s
+      retries: 30
+    restart: unless-stopped
+
+  tokens-pg:
+    <<: *image
+    profiles: ["postgres"]
+    command: ["token", "add", "--station", "${SVDEBLUR_STATION:-ground-1}"]
+    depends_on:
+      postgres:
+        condition: service_healthy
+    environment:
+      SVDEBLUR_DATABASE_URL: *database-url
+      SVDEBLUR_STATION_TOKEN: ${SVDEBLUR_STATION_TOKEN:?set SVDEBLUR_STATION_TOKEN, e.g. to the output of openssl rand -hex 32}
+    restart: "no"
+
+  svdeblur-pg-1: &pg-node
+    <<: *image
+    profiles: ["postgres"]
+    command: ["serve"]
+    depends_on:
+      tokens-pg:
+        condition: service_completed_successfully
+    ports:
+      - "${SVDEBLUR_PORT:-8080}:8080"
+    # Nodes on one database share the blob folder (a shared mount): each reads what another wrote.
+    volumes:
+      - svdeblur-blobs:/data
+    environment:
+      SVDEBLUR_DATABASE_URL: *database-url
+      SVDEBLUR_WORKERS: ${SVDEBLUR_WORKERS:-1}
+      SVDEBLUR_COMPUTE_THREADS: ${SVDEBLUR_COMPUTE_THREADS:-0}
+      SVDEBLUR_RETENTION_SECONDS: ${SVDEBLUR_RETENTION_SECONDS:-0}
+      SVDEBLUR_MAX_BODY_BYTES: ${SVDEBLUR_MAX_BODY_BYTES:-536870912}
+      SVDEBLUR_SHUTDOWN_GRACE_SECONDS: ${SVDEBLUR_SHUTDOWN_GRACE_SECONDS:-30}
+      SVDEBLUR_IDEMPOTENCY_SECONDS: ${SVDEBLUR_IDEMPOTENCY_SECONDS:-86400}
+      RUST_LOG: ${RUST_LOG:-info}
+    stop_grace_period: 40s
+    restart: unless-stopped
+
+  svdeblur-pg-2:
+    <<: *pg-node
+    ports:
+      - "${SVDEBLUR_PORT_2:-8081}:8080"
+
 volumes:
   svdeblur-data:
+  svdeblur-postgres:
+  svdeblur-blobs:
