@@ -1,6 +1,7 @@
-//! The server's life: open the store (`--database`), re-queue the jobs a crash interrupted (on a
-//! database of its own; on a shared one their lease brings them back), sweep blob files
-//! no row knows, start the workers, serve the routes (with a periodic maintenance sweep), and on
+//! The server's life, for any `--role`: open the store (`--database`), re-queue the jobs a crash
+//! interrupted (on a database of its own; on a shared one their lease brings them back), sweep
+//! blob files no row knows, start the workers (none on an API node), serve the routes (on a
+//! worker node only health, readiness and metrics) with a periodic maintenance sweep, and on
 //! SIGINT/SIGTERM stop accepting, let running jobs finish within the grace period and re-queue
 //! the rest.
 
@@ -11,7 +12,7 @@ use tokio::sync::{watch, Semaphore};
 
 use super::auth::OpenMode;
 use super::blobs::{Blobs, ORPHAN_AGE};
-use super::config::ServeArgs;
+use super::config::{Role, ServeArgs};
 use super::state::AppState;
 use super::store::Store;
 use super::worker::{WorkerConfig, Workers};
@@ -51,6 +52,18 @@ async fn sweep(state: &AppState, retention: Option<Duration>) {
     state.blobs.sweep_orphans(ORPHAN_AGE).await;
 }
 
+/// The routes of a worker node: health, readiness and metrics; anything else is a 404 problem.
+fn worker_router(state: AppState) -> axum::Router {
+    use super::routes::ops;
+    use axum::routing::get;
+    axum::Router::new()
+        .route("/healthz", get(ops::healthz))
+        .route("/readyz", get(ops::readyz))
+        .route("/metrics", get(ops::metrics))
+        .layer(axum::middleware::from_fn(super::problem::problem_errors))
+        .with_state(state)
+}
+
 /// Runs the service until SIGINT/SIGTERM.
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
@@ -73,6 +86,10 @@ pub async fn run(
             crate::pipeline::budget::max_memory_bytes()
         );
     }
+    anyhow::ensure!(
+        args.role != Role::Worker || args.workers > 0,
+        "--role worker with --workers 0 would do nothing: give --workers 1 or more"
+    );
     std::fs::create_dir_all(&args.data_dir)?;
     let database = args.database()?;
     let store: Arc<dyn Store> = database
@@ -82,7 +99,8 @@ pub async fn run(
     tracing::info!(%database, "database open");
     let blobs = Blobs::open(&args.data_dir, store.clone())?;
     let open = store.token_count().await? == 0;
-    if open {
+    // A worker node serves no station's data: open mode does not concern it.
+    if open && args.role != Role::Worker {
         anyhow::ensure!(
             listener.local_addr()?.ip().is_loopback(),
             "no station token exists, and the service runs open only on a loopback address: \
@@ -111,7 +129,7 @@ pub async fn run(
         store.clone(),
         blobs.clone(),
         WorkerConfig {
-            workers: args.workers,
+            workers: args.node_workers(),
             compute_threads: args.compute_threads,
             lease: Duration::from_secs(args.lease_seconds),
             limits: args.image_limits(),
@@ -148,7 +166,7 @@ pub async fn run(
             }
         });
     }
-    tracing::info!(%addr, workers = state.config.workers, "listening");
+    tracing::info!(%addr, role = ?state.config.role, workers = state.config.node_workers(), "listening");
     // The one line on stdout: scripts and tests read the bound address from it.
     println!("listening on http://{addr}");
     let draining = {
@@ -159,7 +177,11 @@ pub async fn run(
             workers.shutdown(grace).await;
         })
     };
-    axum::serve(listener, super::routes::router(state))
+    let router = match state.config.role {
+        Role::All | Role::Api => super::routes::router(state),
+        Role::Worker => worker_router(state),
+    };
+    axum::serve(listener, router)
         .with_graceful_shutdown(async move {
             stop.await;
             tracing::info!("shutting down: no new requests; running jobs get {grace:?}");

@@ -24,7 +24,11 @@ pub struct ServeArgs {
     /// share it) or `sqlite://PATH`; none is the SQLite file in `--data-dir`.
     #[arg(long, env = "SVDEBLUR_DATABASE_URL", hide_env_values = true)]
     pub database: Option<String>,
-    /// Jobs run at once.
+    /// What this node does: `all` (the API and the workers, one process), `api` (the API, no
+    /// workers) or `worker` (the workers, and on `--bind` only /healthz, /readyz and /metrics).
+    #[arg(long, env = "SVDEBLUR_ROLE", value_enum, default_value_t = Role::All)]
+    pub role: Role,
+    /// Jobs run at once (none on an `api` node).
     #[arg(long, env = "SVDEBLUR_WORKERS", default_value_t = 1)]
     pub workers: usize,
     /// Threads of the compute (rayon) pool shared by the running jobs; 0: one per core.
@@ -84,7 +88,26 @@ pub struct ServeArgs {
     pub min_free_bytes: u64,
 }
 
+/// What a `serve` node does (`--role`); nodes of different roles share one PostgreSQL database.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// The API and the workers.
+    All,
+    /// The API only: jobs it queues are run by worker nodes.
+    Api,
+    /// The workers only, with health and metrics.
+    Worker,
+}
+
 impl ServeArgs {
+    /// Jobs this node runs at once: none on an `api` node.
+    pub fn node_workers(&self) -> usize {
+        match self.role {
+            Role::Api => 0,
+            Role::All | Role::Worker => self.workers,
+        }
+    }
+
     pub fn image_limits(&self) -> ImageLimits {
         ImageLimits {
             max_pixels: self.max_pixels,

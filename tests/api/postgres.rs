@@ -104,20 +104,21 @@ fn statuses(events: &str) -> Vec<String> {
         .collect()
 }
 
-fn start_node(dir: &Path, url: &str, workers: &str) -> TestApp {
-    spawn_app_in(dir, &["--database", url, "--workers", workers])
+fn start_node(dir: &Path, url: &str, role: &str) -> TestApp {
+    spawn_app_in(dir, &["--database", url, "--role", role, "--workers", "1"])
 }
 
-/// Two API nodes without workers and one worker node on one database (and one blob folder, a
-/// shared mount): a job queued through node A is followed through node B's event stream from
-/// `accepted` (no worker exists yet) to `successful` (run by the worker node started after),
-/// polled and its results downloaded through B.
+/// Two API nodes (`--role api`: no workers, whatever `--workers` says) and one worker node on
+/// one database (and one blob folder, a shared mount): a job queued through node A is followed
+/// through node B's event stream from `accepted` (no worker exists yet) to `successful` (run by
+/// the worker node started after), polled and its results downloaded through B. The worker
+/// node answers health and metrics only.
 #[tokio::test]
 async fn a_job_queued_on_one_node_is_run_by_another_and_followed_on_a_third() {
     let url = database();
     let dir = tempfile::tempdir().unwrap();
-    let a = start_node(dir.path(), &url, "0");
-    let b = start_node(dir.path(), &url, "0");
+    let a = start_node(dir.path(), &url, "api");
+    let b = start_node(dir.path(), &url, "api");
     let f = small();
     let cal = a.calibration_id(&f.calibration).await;
     let capture = a.capture_id(&f, json!({"calibration_id": cal})).await;
@@ -132,7 +133,7 @@ async fn a_job_queued_on_one_node_is_run_by_another_and_followed_on_a_third() {
     assert_eq!(events.status(), StatusCode::OK);
     assert_eq!(events.headers()["content-type"], "text/event-stream");
 
-    let worker = start_node(dir.path(), &url, "1");
+    let worker = start_node(dir.path(), &url, "worker");
     let text = tokio::time::timeout(WAIT, events.text())
         .await
         .expect("the event stream ends when the job is final")
@@ -155,5 +156,18 @@ async fn a_job_queued_on_one_node_is_run_by_another_and_followed_on_a_third() {
         metrics.contains("svdeblur_jobs{status=\"successful\"} 1"),
         "{metrics}"
     );
-    drop(worker);
+    assert_eq!(worker.get("/healthz").await.status(), StatusCode::OK);
+    assert_eq!(worker.get("/readyz").await.status(), StatusCode::OK);
+    let worked = worker.get("/metrics").await.text().await.unwrap();
+    assert!(
+        worked.contains("svdeblur_job_duration_seconds_count{process=\"psf\"} 1"),
+        "{worked}"
+    );
+    for path in [
+        format!("/jobs/{job}"),
+        "/".to_string(),
+        "/processes".to_string(),
+    ] {
+        assert_problem(worker.get(&path).await, StatusCode::NOT_FOUND).await;
+    }
 }
