@@ -1,5 +1,7 @@
-//! The server's life: open the store, re-queue the jobs a crash interrupted, sweep blob files
-//! no row knows, start the workers, serve the routes (with a periodic maintenance sweep), and on
+//! The server's life, for any `--role`: open the store (`--database`), re-queue the jobs a crash
+//! interrupted (on a database of its own; on a shared one their lease brings them back), sweep
+//! blob files no row knows, start the workers (none on an API node), serve the routes (on a
+//! worker node only health, readiness and metrics) with a periodic maintenance sweep, and on
 //! SIGINT/SIGTERM stop accepting, let running jobs finish within the grace period and re-queue
 //! the rest.
 
@@ -10,10 +12,10 @@ use tokio::sync::{watch, Semaphore};
 
 use super::auth::OpenMode;
 use super::blobs::{Blobs, ORPHAN_AGE};
-use super::config::ServeArgs;
+use super::config::{Role, ServeArgs};
 use super::metrics::Metrics;
 use super::state::AppState;
-use super::store::{SqliteStore, Store};
+use super::store::Store;
 use super::worker::{WorkerConfig, Workers};
 
 /// Resolves on SIGINT or SIGTERM.
@@ -51,6 +53,18 @@ async fn sweep(state: &AppState, retention: Option<Duration>) {
     state.blobs.sweep_orphans(ORPHAN_AGE).await;
 }
 
+/// The routes of a worker node: health, readiness and metrics; anything else is a 404 problem.
+fn worker_router(state: AppState) -> axum::Router {
+    use super::routes::ops;
+    use axum::routing::get;
+    axum::Router::new()
+        .route("/healthz", get(ops::healthz))
+        .route("/readyz", get(ops::readyz))
+        .route("/metrics", get(ops::metrics))
+        .layer(axum::middleware::from_fn(super::problem::problem_errors))
+        .with_state(state)
+}
+
 /// Runs the service until SIGINT/SIGTERM.
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
@@ -80,15 +94,21 @@ pub async fn run(
             super::MIN_TOKEN_LEN
         );
     }
-    std::fs::create_dir_all(&args.data_dir)?;
-    let store: Arc<dyn Store> = Arc::new(
-        SqliteStore::open(&args.database_path())
-            .await?
-            .with_idempotency_ttl(Duration::from_secs(args.idempotency_seconds)),
+    anyhow::ensure!(
+        args.role != Role::Worker || args.workers > 0,
+        "--role worker with --workers 0 would do nothing: give --workers 1 or more"
     );
+    std::fs::create_dir_all(&args.data_dir)?;
+    let database = args.database()?;
+    let store: Arc<dyn Store> = database
+        .open(Duration::from_secs(args.idempotency_seconds))
+        .await
+        .map_err(|e| anyhow::anyhow!("opening the database ({database}): {e}"))?;
+    tracing::info!(%database, "database open");
     let blobs = Blobs::open(&args.data_dir, store.clone())?;
     let open = store.token_count().await? == 0;
-    if open {
+    // A worker node serves no station's data: open mode does not concern it.
+    if open && args.role != Role::Worker {
         anyhow::ensure!(
             listener.local_addr()?.ip().is_loopback(),
             "no station token exists, and the service runs open only on a loopback address: \
@@ -99,19 +119,26 @@ pub async fn run(
             "no station token exists: serving OPEN (no authentication) on loopback only"
         );
     }
-    let requeued = store.requeue_interrupted().await?;
-    if requeued > 0 {
-        tracing::warn!(
-            jobs = requeued,
-            "re-queued jobs interrupted by the last stop"
+    if store.is_shared() {
+        // A running job may be another node's: a stopped node's jobs come back by their lease.
+        tracing::info!(
+            "the database is shared: jobs of a stopped node are taken back by their lease"
         );
+    } else {
+        let requeued = store.requeue_interrupted().await?;
+        if requeued > 0 {
+            tracing::warn!(
+                jobs = requeued,
+                "re-queued jobs interrupted by the last stop"
+            );
+        }
     }
     let metrics = Arc::new(Metrics::new());
     let workers = Workers::start(
         store.clone(),
         blobs.clone(),
         WorkerConfig {
-            workers: args.workers,
+            workers: args.node_workers(),
             compute_threads: args.compute_threads,
             lease: Duration::from_secs(args.lease_seconds),
             limits: args.image_limits(),
@@ -168,7 +195,7 @@ pub async fn run(
         });
         tracing::info!(%metrics_addr, "metrics listening");
     }
-    tracing::info!(%addr, workers = state.config.workers, "listening");
+    tracing::info!(%addr, role = ?state.config.role, workers = state.config.node_workers(), "listening");
     // The one line on stdout: scripts and tests read the bound address from it.
     println!("listening on http://{addr}");
     let draining = {
@@ -179,7 +206,11 @@ pub async fn run(
             workers.shutdown(grace).await;
         })
     };
-    axum::serve(listener, super::routes::router(state))
+    let router = match state.config.role {
+        Role::All | Role::Api => super::routes::router(state),
+        Role::Worker => worker_router(state),
+    };
+    axum::serve(listener, router)
         .with_graceful_shutdown(async move {
             stop.await;
             tracing::info!("shutting down: no new requests; running jobs get {grace:?}");

@@ -76,3 +76,73 @@ async fn a_full_disk_is_a_507_and_nothing_stored_is_lost() {
     std::fs::remove_file(&filler).unwrap();
     drop(app);
 }
+
+/// Writes zeros to `path` until the file system is full.
+fn fill(path: &std::path::Path) {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).unwrap();
+    let chunk = vec![0u8; 16 * 1024];
+    loop {
+        match f.write_all(&chunk).and_then(|()| f.sync_data()) {
+            Ok(()) => {}
+            Err(e) if e.raw_os_error() == Some(libc::ENOSPC) => break,
+            Err(e) => panic!("filling {}: {e}", path.display()),
+        }
+    }
+}
+
+/// A job whose outputs do not fit (the blob store's disk full, the database on another) waits
+/// in the queue with a message that says so, naming no server path, and runs again once there
+/// is room; it is not failed.
+#[tokio::test]
+async fn a_job_that_finds_the_disk_full_waits_in_the_queue_and_runs_when_there_is_room() {
+    let fs = Tmpfs::mount("4m");
+    let db_dir = tempfile::tempdir().unwrap();
+    let database = format!(
+        "sqlite://{}",
+        db_dir.path().join("svdeblur.sqlite").display()
+    );
+    let app = spawn_app_in(
+        fs.0.path(),
+        &[
+            "--database",
+            &database,
+            "--full-disk-retry-seconds",
+            "1",
+            "--min-free-bytes",
+            "0",
+        ],
+    );
+    let f = small();
+    let cal = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+    let filler = fs.0.path().join("filler");
+    fill(&filler);
+    let job = app
+        .job_id("psf", json!({"capture": capture, "grid": 3}))
+        .await;
+    let wait = std::time::Duration::from_secs(60);
+    let waiting = app.wait_field(&job, "stage", "waiting", wait).await;
+    assert_eq!(waiting["status"], "accepted", "{waiting}");
+    let message = waiting["message"].as_str().unwrap();
+    assert!(
+        message.contains("disk was full (attempt 1 of 6)") && message.contains("waits 1 s"),
+        "{message}"
+    );
+    assert!(
+        !message.contains(fs.0.path().to_str().unwrap()) && !message.contains("/tmp"),
+        "{message}"
+    );
+    // Room again: the next attempt stores its outputs.
+    std::fs::remove_file(&filler).unwrap();
+    let done = app.wait_final(&job, wait).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    let grid = app.get(&format!("/jobs/{job}/results/psf_grid.npy")).await;
+    assert_eq!(grid.status(), StatusCode::OK);
+    let metrics = app.get("/metrics").await.text().await.unwrap();
+    assert!(
+        metrics.contains("svdeblur_jobs_finished_total{process=\"psf\",outcome=\"successful\"} 1")
+            && !metrics.contains("outcome=\"failed\""),
+        "{metrics}"
+    );
+}
