@@ -116,8 +116,14 @@ impl Client {
         })
     }
 
+    /// The URL of `path` on the server, or `path` itself when it is absolute (the server's
+    /// hrefs are).
     fn url(&self, path: &str) -> String {
-        format!("{}{path}", self.base)
+        if path.starts_with("http://") || path.starts_with("https://") {
+            path.to_string()
+        } else {
+            format!("{}{path}", self.base)
+        }
     }
 
     /// What went wrong on the link, naming a silence as such.

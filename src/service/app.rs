@@ -3,6 +3,7 @@
 //! SIGINT/SIGTERM stop accepting, let running jobs finish within the grace period and re-queue
 //! the rest.
 
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -48,6 +49,17 @@ async fn sweep(state: &AppState, retention: Option<Duration>) {
     }
     state.blobs.collect().await;
     state.blobs.sweep_orphans(ORPHAN_AGE).await;
+}
+
+/// The base of the hrefs in the documents POSTed to callback subscribers, which no request
+/// names a host for: `--public-url`, else the address listened on when it is a concrete one,
+/// else nothing (relative hrefs).
+fn callback_base(args: &ServeArgs, addr: SocketAddr) -> String {
+    match &args.public_url {
+        Some(url) => url.as_str().to_string(),
+        None if addr.ip().is_unspecified() => String::new(),
+        None => format!("http://{addr}"),
+    }
 }
 
 /// Runs the service until SIGINT/SIGTERM.
@@ -106,6 +118,7 @@ pub async fn run(
             compute_threads: args.compute_threads,
             lease: Duration::from_secs(args.lease_seconds),
             limits: args.image_limits(),
+            base_url: callback_base(&args, listener.local_addr()?),
         },
     )?;
     let (stop_tx, stop_rx) = watch::channel(false);
@@ -150,7 +163,8 @@ pub async fn run(
             workers.shutdown(grace).await;
         })
     };
-    axum::serve(listener, super::routes::router(state))
+    let app = super::routes::router(state).into_make_service_with_connect_info::<SocketAddr>();
+    axum::serve(listener, app)
         .with_graceful_shutdown(async move {
             stop.await;
             tracing::info!("shutting down: no new requests; running jobs get {grace:?}");

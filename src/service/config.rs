@@ -1,7 +1,8 @@
 //! `svdeblur serve` settings: command-line flags, each also read from an `SVDEBLUR_*` environment
-//! variable (a flag wins). Limits are checked before anything is decoded.
+//! variable (a flag wins). Limits are checked before anything is decoded. The public URL and
+//! the trusted proxies (what absolute hrefs are built from) are validated here, at start.
 
-use std::net::SocketAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
 
 use clap::Args;
@@ -75,6 +76,107 @@ pub struct ServeArgs {
     /// `/readyz` fails when the data directory's file system has less free space than this.
     #[arg(long, env = "SVDEBLUR_MIN_FREE_BYTES", default_value_t = 256 * 1024 * 1024)]
     pub min_free_bytes: u64,
+    /// The URL clients reach the service at (`https://host[:port][/prefix]`): every href and
+    /// `Location` is built from it. Without it, from the request's `Host` (and, from a trusted
+    /// proxy, its `Forwarded` or `X-Forwarded-Proto`/`X-Forwarded-Host`).
+    #[arg(long, env = "SVDEBLUR_PUBLIC_URL", value_parser = parse_public_url)]
+    pub public_url: Option<PublicUrl>,
+    /// Peers whose `Forwarded` and `X-Forwarded-*` headers are believed, as a comma-separated
+    /// list of addresses or CIDR blocks (`10.0.0.0/8,::1`); from any other peer they are ignored.
+    #[arg(long, env = "SVDEBLUR_TRUSTED_PROXIES", value_delimiter = ',', value_parser = parse_cidr)]
+    pub trusted_proxies: Vec<Cidr>,
+}
+
+/// Longest public URL accepted.
+pub const MAX_PUBLIC_URL_LEN: usize = 2048;
+
+/// A validated public base URL: `http` or `https`, a host, an optional path prefix, no
+/// user, query or fragment; kept without a trailing slash, so `{base}/jobs` is an href.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PublicUrl(String);
+
+impl PublicUrl {
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+/// Parses `--public-url`.
+pub fn parse_public_url(s: &str) -> Result<PublicUrl, String> {
+    if s.len() > MAX_PUBLIC_URL_LEN {
+        return Err(format!("longer than {MAX_PUBLIC_URL_LEN} characters"));
+    }
+    let url = reqwest::Url::parse(s.trim()).map_err(|e| format!("not an absolute URL: {e}"))?;
+    if !matches!(url.scheme(), "http" | "https") {
+        return Err(format!(
+            "the scheme must be http or https, not '{}'",
+            url.scheme()
+        ));
+    }
+    if url.host_str().is_none_or(str::is_empty) {
+        return Err("the URL has no host".into());
+    }
+    if !url.username().is_empty() || url.password().is_some() {
+        return Err("the URL must not carry a user or password".into());
+    }
+    if url.query().is_some() || url.fragment().is_some() {
+        return Err("the URL must not have a query or fragment".into());
+    }
+    Ok(PublicUrl(url.as_str().trim_end_matches('/').to_string()))
+}
+
+/// An IP address block (`192.0.2.0/24`, `2001:db8::/32`; a bare address is a block of one).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Cidr {
+    pub network: IpAddr,
+    pub prefix: u8,
+}
+
+impl Cidr {
+    /// Whether `ip` lies in the block (an IPv4-mapped IPv6 address counts as its IPv4 one).
+    pub fn contains(&self, ip: IpAddr) -> bool {
+        let ip = match ip {
+            IpAddr::V6(v6) => v6.to_ipv4_mapped().map_or(ip, IpAddr::V4),
+            v4 => v4,
+        };
+        match (self.network, ip) {
+            (IpAddr::V4(n), IpAddr::V4(a)) => {
+                let mask = u32::MAX
+                    .checked_shl(32 - u32::from(self.prefix))
+                    .unwrap_or(0);
+                u32::from(n) & mask == u32::from(a) & mask
+            }
+            (IpAddr::V6(n), IpAddr::V6(a)) => {
+                let mask = u128::MAX
+                    .checked_shl(128 - u32::from(self.prefix))
+                    .unwrap_or(0);
+                u128::from(n) & mask == u128::from(a) & mask
+            }
+            _ => false,
+        }
+    }
+}
+
+/// Parses one entry of `--trusted-proxies`.
+pub fn parse_cidr(s: &str) -> Result<Cidr, String> {
+    let s = s.trim();
+    let (addr, prefix) = match s.split_once('/') {
+        Some((a, p)) => (a, Some(p)),
+        None => (s, None),
+    };
+    let network: IpAddr = addr
+        .parse()
+        .map_err(|_| format!("'{s}' is not an IP address or CIDR block"))?;
+    let max = if network.is_ipv4() { 32 } else { 128 };
+    let prefix = match prefix {
+        None => max,
+        Some(p) => p
+            .parse::<u8>()
+            .ok()
+            .filter(|p| *p <= max)
+            .ok_or_else(|| format!("'{s}': the prefix length must be 0-{max}"))?,
+    };
+    Ok(Cidr { network, prefix })
 }
 
 impl ServeArgs {
@@ -83,6 +185,11 @@ impl ServeArgs {
             max_pixels: self.max_pixels,
             max_side: self.max_side,
         }
+    }
+
+    /// Whether `peer`'s forwarding headers are believed.
+    pub fn trusts_proxy(&self, peer: IpAddr) -> bool {
+        self.trusted_proxies.iter().any(|c| c.contains(peer))
     }
 
     /// The SQLite file.
@@ -94,4 +201,52 @@ impl ServeArgs {
 /// The SQLite file of a data directory.
 pub fn database_file(data_dir: &std::path::Path) -> PathBuf {
     data_dir.join("svdeblur.sqlite")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn public_urls_are_checked_and_kept_without_a_trailing_slash() {
+        let ok = |s: &str| parse_public_url(s).map(|u| u.as_str().to_string());
+        assert_eq!(
+            ok("https://deblur.example.org/").unwrap(),
+            "https://deblur.example.org"
+        );
+        assert_eq!(
+            ok("http://10.1.2.3:8443/svdeblur/").unwrap(),
+            "http://10.1.2.3:8443/svdeblur"
+        );
+        for bad in [
+            "deblur.example.org",
+            "ftp://x.org",
+            "https://u:p@x.org",
+            "https://x.org/?a=1",
+            "https://x.org/#f",
+            "http://",
+        ] {
+            assert!(ok(bad).is_err(), "{bad} accepted");
+        }
+    }
+
+    #[test]
+    fn cidr_blocks_hold_their_addresses_only() {
+        let c = parse_cidr("10.0.0.0/8").unwrap();
+        assert!(c.contains("10.200.3.4".parse().unwrap()));
+        assert!(!c.contains("11.0.0.1".parse().unwrap()));
+        assert!(c.contains("::ffff:10.0.0.1".parse().unwrap()));
+        let one = parse_cidr("127.0.0.1").unwrap();
+        assert!(one.contains("127.0.0.1".parse().unwrap()));
+        assert!(!one.contains("127.0.0.2".parse().unwrap()));
+        let v6 = parse_cidr("2001:db8::/32").unwrap();
+        assert!(v6.contains("2001:db8:1::5".parse().unwrap()));
+        assert!(!v6.contains("2001:db9::5".parse().unwrap()));
+        assert!(parse_cidr("0.0.0.0/0")
+            .unwrap()
+            .contains("8.8.8.8".parse().unwrap()));
+        for bad in ["10.0.0.0/33", "::/129", "host.example", "10.0.0.0/x", ""] {
+            assert!(parse_cidr(bad).is_err(), "{bad} accepted");
+        }
+    }
 }

@@ -1,7 +1,8 @@
 //! The JSON documents the service sends about jobs, in one place for the handlers that answer
 //! with them and the workers that POST them to callback subscribers: links (OGC API Common),
 //! the OGC `statusInfo` and the results document. Built from typed rows, never from stored
-//! strings.
+//! strings. Every href is absolute: `base` (`scheme://host[/prefix]`, what the request or
+//! `--public-url` gives) followed by the resource's path.
 
 use serde::Serialize;
 use serde_json::{json, Map, Value};
@@ -72,9 +73,10 @@ pub fn percent(progress: f64) -> u8 {
     (progress.clamp(0.0, 1.0) * 100.0).round() as u8
 }
 
-impl From<&JobRow> for StatusInfo {
-    fn from(j: &JobRow) -> Self {
-        let base = format!("/jobs/{}", j.id);
+impl StatusInfo {
+    /// The statusInfo of job `j`, its links under `base`.
+    pub fn of(j: &JobRow, base: &str) -> Self {
+        let base = format!("{base}/jobs/{}", j.id);
         let expected = j.inputs.quality.zip(j.inputs.expected_seconds);
         let mut links = vec![
             Link::new(&base, "self", Some("application/json")),
@@ -120,23 +122,23 @@ impl From<&JobRow> for StatusInfo {
 }
 
 /// The statusInfo of `job` as JSON (a callback's body).
-pub fn status_document(job: &JobRow) -> Value {
-    serde_json::to_value(StatusInfo::from(job)).expect("status serialises")
+pub fn status_document(job: &JobRow, base: &str) -> Value {
+    serde_json::to_value(StatusInfo::of(job, base)).expect("status serialises")
 }
 
 /// The results document of a successful job: output name -> link (href, type, sha256, size),
 /// and `provenance` inline. What `GET /jobs/{id}/results` answers and the `successUri`
 /// callback receives.
-pub fn results_document(job: &JobRow, results: &[ResultRow]) -> Value {
+pub fn results_document(job: &JobRow, results: &[ResultRow], base: &str) -> Value {
     let id = &job.id;
     let mut doc = Map::new();
     for r in results {
         doc.insert(
             r.name.clone(),
-            json!({"href": format!("/jobs/{id}/results/{}", r.name), "type": r.media_type, "sha256": r.sha256, "size": r.size}),
+            json!({"href": format!("{base}/jobs/{id}/results/{}", r.name), "type": r.media_type, "sha256": r.sha256, "size": r.size}),
         );
     }
     let provenance = job.provenance.clone().unwrap_or(Value::Null);
-    doc.insert("provenance".into(), json!({"href": format!("/jobs/{id}/provenance"), "type": "application/json", "value": provenance}));
+    doc.insert("provenance".into(), json!({"href": format!("{base}/jobs/{id}/provenance"), "type": "application/json", "value": provenance}));
     Value::Object(doc)
 }

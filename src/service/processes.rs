@@ -352,8 +352,8 @@ pub fn all_inputs_schema() -> RefOr<Schema> {
     object.into()
 }
 
-/// The summary in `GET /processes`.
-pub fn summary(process: ProcessId) -> Value {
+/// The summary in `GET /processes`, its links under `base`.
+pub fn summary(process: ProcessId, base: &str) -> Value {
     json!({
         "id": process.id(),
         "title": process.title(),
@@ -361,8 +361,8 @@ pub fn summary(process: ProcessId) -> Value {
         "jobControlOptions": ["async-execute", "dismiss"],
         "outputTransmission": ["reference"],
         "links": [
-            {"href": format!("/processes/{}", process.id()), "rel": "self", "type": "application/json", "title": "process description"},
-            {"href": format!("/processes/{}/execution", process.id()), "rel": "http://www.opengis.net/def/rel/ogc/1.0/execute", "title": "execute"}
+            {"href": format!("{base}/processes/{}", process.id()), "rel": "self", "type": "application/json", "title": "process description"},
+            {"href": format!("{base}/processes/{}/execution", process.id()), "rel": "http://www.opengis.net/def/rel/ogc/1.0/execute", "title": "execute"}
         ]
     })
 }
@@ -406,8 +406,8 @@ fn input_schema(mut schema: Value) -> Value {
 }
 
 /// The full description in `GET /processes/{id}`.
-pub fn description(process: ProcessId) -> Value {
-    let mut d = summary(process);
+pub fn description(process: ProcessId, base: &str) -> Value {
+    let mut d = summary(process, base);
     let mut inputs = Map::new();
     for group in process.input_groups() {
         let group = serde_json::to_value(group).expect("schemas serialise");
@@ -465,7 +465,7 @@ mod tests {
             .get_arguments()
             .filter_map(|a| a.get_long().map(str::to_string))
             .collect();
-        let tv = description(ProcessId::RestoreTv);
+        let tv = description(ProcessId::RestoreTv, "");
         let inputs = tv["inputs"].as_object().unwrap();
         // The files and the method are the capture and the process here; the window tolerance
         // belongs to the capture too (its upload's `meta.window_tolerance_s`).
@@ -605,7 +605,7 @@ mod tests {
 
     #[test]
     fn descriptions_come_from_the_input_types() {
-        let psf = description(ProcessId::Psf);
+        let psf = description(ProcessId::Psf, "");
         let inputs = psf["inputs"].as_object().unwrap();
         let names: Vec<&str> = inputs.keys().map(String::as_str).collect();
         assert_eq!(
@@ -635,10 +635,10 @@ mod tests {
             .as_str()
             .unwrap()
             .contains("motion model"));
-        let tv = description(ProcessId::RestoreTv);
+        let tv = description(ProcessId::RestoreTv, "");
         assert_eq!(tv["inputs"]["quality"]["schema"]["type"], "string");
         assert!(tv["inputs"]["options"]["schema"]["properties"]["iterations"].is_object());
-        assert!(description(ProcessId::RestoreLr)["inputs"]
+        assert!(description(ProcessId::RestoreLr, "")["inputs"]
             .get("quality")
             .is_none());
     }

@@ -50,6 +50,7 @@ struct Inner {
     compute: rayon::ThreadPool,
     lease: Duration,
     limits: ImageLimits,
+    base_url: String,
     node: String,
     wake: Notify,
     running: Mutex<HashMap<String, CancelFlag>>,
@@ -72,6 +73,9 @@ pub struct WorkerConfig {
     pub compute_threads: usize,
     pub lease: Duration,
     pub limits: ImageLimits,
+    /// The base of the hrefs in callback documents (`--public-url`, else the bound address;
+    /// empty: relative hrefs).
+    pub base_url: String,
 }
 
 impl Workers {
@@ -91,6 +95,7 @@ impl Workers {
             compute,
             lease: config.lease,
             limits: config.limits,
+            base_url: config.base_url,
             node: uuid::Uuid::new_v4().to_string(),
             wake: Notify::new(),
             running: Mutex::new(HashMap::new()),
@@ -176,9 +181,12 @@ async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
     let started = Instant::now();
     tracing::info!(job = %job.id, process = %job.process.id(), attempt = job.attempts, "job started");
     if let Some(s) = &job.subscriber {
-        inner
-            .notifier
-            .notify(&job.id, s, Event::InProgress, status_document(&job));
+        inner.notifier.notify(
+            &job.id,
+            s,
+            Event::InProgress,
+            status_document(&job, &inner.base_url),
+        );
     }
     let data = match run::load(inner.store.as_ref(), &job).await {
         Loaded::Ready(data) => data,
@@ -290,13 +298,16 @@ async fn notify_end(inner: &Inner, job: &JobRow, subscriber: &Subscriber) {
     };
     let (event, body) = match row.status {
         JobStatus::Successful => match inner.store.job_results(&job.id).await {
-            Ok(results) => (Event::Success, results_document(&row, &results)),
+            Ok(results) => (
+                Event::Success,
+                results_document(&row, &results, &inner.base_url),
+            ),
             Err(e) => {
                 tracing::error!(job = %job.id, "building the results callback failed: {e}");
                 return;
             }
         },
-        JobStatus::Failed => (Event::Failed, status_document(&row)),
+        JobStatus::Failed => (Event::Failed, status_document(&row, &inner.base_url)),
         _ => return,
     };
     inner.notifier.notify(&job.id, subscriber, event, body);

@@ -135,7 +135,7 @@ async fn callbacks_announce_the_start_the_results_and_a_failure() {
     assert_eq!(results, app.get_json(&format!("/jobs/{job}/results")).await);
     assert_eq!(
         results["psf_grid.npy"]["href"],
-        format!("/jobs/{job}/results/psf_grid.npy")
+        app.url(&format!("/jobs/{job}/results/psf_grid.npy"))
     );
     assert!(
         app.log().contains("callback attempt failed"),

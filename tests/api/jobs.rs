@@ -19,7 +19,7 @@ async fn upload_execute_poll_results_provenance() {
     let location = cal.headers()["location"].to_str().unwrap().to_string();
     let cal: Value = cal.json().await.unwrap();
     let cal_id = cal["id"].as_str().unwrap();
-    assert_eq!(location, format!("/calibrations/{cal_id}"));
+    assert_eq!(location, app.url(&format!("/calibrations/{cal_id}")));
     // Derived values are stored.
     let stored = app.get_json(&location).await;
     assert_eq!(stored["calibration"]["psds"][1]["scale_px_per_v"], 5.0);
@@ -46,7 +46,7 @@ async fn upload_execute_poll_results_provenance() {
     let job_location = r.headers()["location"].to_str().unwrap().to_string();
     let status: Value = r.json().await.unwrap();
     let job_id = status["jobID"].as_str().unwrap().to_string();
-    assert_eq!(job_location, format!("/jobs/{job_id}"));
+    assert_eq!(job_location, app.url(&format!("/jobs/{job_id}")));
     assert_eq!(status["status"], "accepted");
     assert_eq!(status["processID"], "psf");
 
@@ -159,7 +159,7 @@ async fn upload_execute_poll_results_provenance() {
     assert_eq!(none["jobs"].as_array().unwrap().len(), 0);
     assert_eq!(
         none["links"][0]["href"],
-        "/jobs?limit=5&offset=0&processID=restore%20tv"
+        app.url("/jobs?limit=5&offset=0&processID=restore%20tv")
     );
     let page = app.get_json("/jobs?limit=1").await;
     assert_eq!(page["jobs"].as_array().unwrap().len(), 1);
@@ -352,8 +352,8 @@ async fn the_job_list_takes_the_ogc_type_and_comma_separated_lists() {
     assert_eq!(
         hrefs,
         [
-            "/jobs?limit=1&offset=0&status=accepted,dismissed&type=process",
-            "/jobs?limit=1&offset=1&status=accepted,dismissed&type=process"
+            app.url("/jobs?limit=1&offset=0&status=accepted,dismissed&type=process"),
+            app.url("/jobs?limit=1&offset=1&status=accepted,dismissed&type=process")
         ]
     );
     // A bad value is named.

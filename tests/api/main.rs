@@ -1,6 +1,7 @@
 //! The service over real HTTP, one test binary: each module starts the real `svdeblur serve`
 //! on a loopback port with a fresh data directory (`support::spawn_app`) and talks to it as a
-//! ground station, a generic client or an operator would. The `client` modules run
+//! ground station, a generic client or an operator would (`ogc`: the absolute links OGC
+//! clients follow, behind proxies or not). The `client` modules run
 //! `svdeblur client` against it; `readme` runs the README's walkthrough as written.
 
 mod support;
@@ -15,6 +16,7 @@ mod client_retry;
 mod disk;
 mod errors;
 mod jobs;
+mod ogc;
 mod openapi;
 mod quality;
 mod readme;

@@ -66,7 +66,7 @@ async fn the_openapi_30_definition_is_served_linked_and_checked_in() {
         .as_array()
         .unwrap()
         .iter()
-        .find(|l| l["href"] == "/openapi-3.0.json")
+        .find(|l| l["href"] == app.url("/openapi-3.0.json").as_str())
         .unwrap_or_else(|| panic!("no link to the 3.0 definition: {landing}"));
     assert_eq!(link["rel"], "service-desc");
     assert_eq!(link["type"], "application/vnd.oai.openapi+json;version=3.0");

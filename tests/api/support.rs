@@ -71,8 +71,14 @@ pub fn create_token(data_dir: &Path, station: &str) -> String {
 }
 
 impl TestApp {
+    /// The URL of `path` on the server, or `path` itself when it is absolute (an href the
+    /// server returned).
     pub fn url(&self, path: &str) -> String {
-        format!("{}{path}", self.address)
+        if path.starts_with("http://") || path.starts_with("https://") {
+            path.to_string()
+        } else {
+            format!("{}{path}", self.address)
+        }
     }
 
     /// The same server, acting as another station.

@@ -41,7 +41,8 @@ async fn a_retried_upload_returns_the_first_result() {
     assert_eq!(again.headers()["idempotent-replayed"], "true");
     assert_eq!(
         again.headers()["location"],
-        format!("/captures/{}", first["id"].as_str().unwrap())
+        app.url(&format!("/captures/{}", first["id"].as_str().unwrap()))
+            .as_str()
     );
     let again: Value = again.json().await.unwrap();
     assert_eq!(again, first);

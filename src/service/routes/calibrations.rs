@@ -14,6 +14,7 @@ use serde::Serialize;
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
+use super::base::BaseUrl;
 use super::{body_bytes, created_or_replay, idempotency_key, replay_or_conflict};
 use crate::io::formats;
 use crate::service::auth::Station;
@@ -46,14 +47,14 @@ pub struct CalibrationInfo {
     pub links: Vec<Link>,
 }
 
-fn info(row: &CalibrationRow) -> CalibrationInfo {
+fn info(row: &CalibrationRow, base: &BaseUrl) -> CalibrationInfo {
     CalibrationInfo {
         id: row.id.clone(),
         sha256: row.sha256.clone(),
         calibration: serde_json::from_str(&row.document).expect("stored calibrations are JSON"),
         created: row.created_at.clone(),
         links: vec![Link::new(
-            format!("/calibrations/{}", row.id),
+            base.href(&format!("/calibrations/{}", row.id)),
             "self",
             Some("application/json"),
         )],
@@ -74,6 +75,7 @@ fn info(row: &CalibrationRow) -> CalibrationInfo {
 pub async fn create(
     State(state): State<AppState>,
     Station(station): Station,
+    base: BaseUrl,
     headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, Problem> {
@@ -102,8 +104,8 @@ pub async fn create(
         document,
         created_at: state.store.now().await?,
     };
-    let location = format!("/calibrations/{}", row.id);
-    let body = serde_json::to_string(&info(&row)).expect("calibration info serialises");
+    let location = base.href(&format!("/calibrations/{}", row.id));
+    let body = serde_json::to_string(&info(&row, &base)).expect("calibration info serialises");
     let created = Created {
         location: &location,
         body: &body,
@@ -130,11 +132,12 @@ pub async fn get(
     State(state): State<AppState>,
     Station(station): Station,
     Path(id): Path<String>,
+    base: BaseUrl,
 ) -> Result<Json<CalibrationInfo>, Problem> {
     let row = state
         .store
         .calibration(&station, &id)
         .await?
         .ok_or_else(|| Problem::not_found("calibration", &id))?;
-    Ok(Json(info(&row)))
+    Ok(Json(info(&row, &base)))
 }

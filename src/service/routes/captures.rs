@@ -18,6 +18,7 @@ use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
+use super::base::BaseUrl;
 use super::{created_or_replay, idempotency_key, limited, replay_or_conflict};
 use crate::io::formats::{self, Capture};
 use crate::io::image;
@@ -72,7 +73,7 @@ pub struct CaptureInfo {
     pub links: Vec<Link>,
 }
 
-fn info(row: &CaptureRow) -> CaptureInfo {
+fn info(row: &CaptureRow, base: &BaseUrl) -> CaptureInfo {
     CaptureInfo {
         id: row.id.clone(),
         calibration_id: row.calibration_id.clone(),
@@ -83,12 +84,12 @@ fn info(row: &CaptureRow) -> CaptureInfo {
         created: row.created_at.clone(),
         links: vec![
             Link::new(
-                format!("/captures/{}", row.id),
+                base.href(&format!("/captures/{}", row.id)),
                 "self",
                 Some("application/json"),
             ),
             Link::new(
-                format!("/calibrations/{}", row.calibration_id),
+                base.href(&format!("/calibrations/{}", row.calibration_id)),
                 "calibration",
                 Some("application/json"),
             ),
@@ -244,6 +245,7 @@ fn parse_meta(bytes: &[u8]) -> Result<(String, Capture, Map<String, Value>), Pro
 pub async fn create(
     State(state): State<AppState>,
     Station(station): Station,
+    base: BaseUrl,
     headers: HeaderMap,
     multipart: Result<Multipart, MultipartRejection>,
 ) -> Result<Response, Problem> {
@@ -413,8 +415,8 @@ pub async fn create(
         },
         created_at: state.store.now().await?,
     };
-    let location = format!("/captures/{}", row.id);
-    let body = serde_json::to_string(&info(&row)).expect("capture info serialises");
+    let location = base.href(&format!("/captures/{}", row.id));
+    let body = serde_json::to_string(&info(&row, &base)).expect("capture info serialises");
     let created = Created {
         location: &location,
         body: &body,
@@ -451,13 +453,14 @@ pub async fn get(
     State(state): State<AppState>,
     Station(station): Station,
     Path(id): Path<String>,
+    base: BaseUrl,
 ) -> Result<Json<CaptureInfo>, Problem> {
     let row = state
         .store
         .capture(&station, &id)
         .await?
         .ok_or_else(|| Problem::not_found("capture", &id))?;
-    Ok(Json(info(&row)))
+    Ok(Json(info(&row, &base)))
 }
 
 /// Delete a capture (refused while a job uses it).

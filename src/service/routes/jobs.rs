@@ -19,6 +19,7 @@ use serde_json::Value;
 use tokio::io::AsyncReadExt;
 use utoipa::{IntoParams, ToSchema};
 
+use super::base::BaseUrl;
 use crate::service::auth::Station;
 use crate::service::documents::{percent, results_document, Link, StatusInfo};
 use crate::service::problem::{io_problem, Json, Path, Problem, Query};
@@ -111,6 +112,7 @@ async fn job_or_404(state: &AppState, station: &str, id: &str) -> Result<JobRow,
 pub async fn list(
     State(state): State<AppState>,
     Station(station): Station,
+    base: BaseUrl,
     Query(q): Query<JobQuery>,
 ) -> Result<Json<JobList>, Problem> {
     let statuses = comma_list(q.status.as_deref())
@@ -157,19 +159,22 @@ pub async fn list(
         }
     }
     let mut links = vec![Link::new(
-        format!("/jobs?limit={limit}&offset={offset}{filter}"),
+        base.href(&format!("/jobs?limit={limit}&offset={offset}{filter}")),
         "self",
         Some("application/json"),
     )];
     if rows.len() as i64 == limit {
         links.push(Link::new(
-            format!("/jobs?limit={limit}&offset={}{filter}", offset + limit),
+            base.href(&format!(
+                "/jobs?limit={limit}&offset={}{filter}",
+                offset + limit
+            )),
             "next",
             Some("application/json"),
         ));
     }
     Ok(Json(JobList {
-        jobs: rows.iter().map(StatusInfo::from).collect(),
+        jobs: rows.iter().map(|j| StatusInfo::of(j, &base.0)).collect(),
         links,
     }))
 }
@@ -186,9 +191,10 @@ pub async fn get(
     State(state): State<AppState>,
     Station(station): Station,
     Path(id): Path<String>,
+    base: BaseUrl,
 ) -> Result<Response, Problem> {
     let job = job_or_404(&state, &station, &id).await?;
-    let mut response = Json(StatusInfo::from(&job)).into_response();
+    let mut response = Json(StatusInfo::of(&job, &base.0)).into_response();
     if !job.status.is_final() {
         response
             .headers_mut()
@@ -241,13 +247,14 @@ pub async fn results(
     State(state): State<AppState>,
     Station(station): Station,
     Path(id): Path<String>,
+    base: BaseUrl,
 ) -> Result<Json<Value>, Problem> {
     let job = job_or_404(&state, &station, &id).await?;
     if job.status != JobStatus::Successful {
         return Err(no_results(&job));
     }
     let results = state.store.job_results(&id).await?;
-    Ok(Json(results_document(&job, &results)))
+    Ok(Json(results_document(&job, &results, &base.0)))
 }
 
 /// One output file.
@@ -327,6 +334,7 @@ pub async fn dismiss(
     State(state): State<AppState>,
     Station(station): Station,
     Path(id): Path<String>,
+    base: BaseUrl,
 ) -> Result<Json<StatusInfo>, Problem> {
     let job = state
         .store
@@ -336,7 +344,7 @@ pub async fn dismiss(
     state.workers.cancel(&id);
     state.blobs.collect().await;
     tracing::info!(job = %id, "job dismissed");
-    Ok(Json(StatusInfo::from(&job)))
+    Ok(Json(StatusInfo::of(&job, &base.0)))
 }
 
 /// Server-sent events: a `status` event (statusInfo JSON) at every change, until final.
@@ -348,12 +356,14 @@ pub async fn events(
     State(state): State<AppState>,
     Station(station): Station,
     Path(id): Path<String>,
+    base: BaseUrl,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, Problem> {
     let first = job_or_404(&state, &station, &id).await?;
     struct Watch {
         state: AppState,
         station: String,
         id: String,
+        base: String,
         last: Option<(JobStatus, u8, Option<String>)>,
         next: Option<JobRow>,
         done: bool,
@@ -365,6 +375,7 @@ pub async fn events(
         state,
         station,
         id,
+        base: base.0,
         last: None,
         next: Some(first),
         done: false,
@@ -397,7 +408,7 @@ pub async fn events(
                 continue;
             }
             w.last = Some(key);
-            let info = StatusInfo::from(&job);
+            let info = StatusInfo::of(&job, &w.base);
             w.done = job.status.is_final();
             let event = Event::default()
                 .event("status")

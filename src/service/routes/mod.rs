@@ -4,6 +4,7 @@
 //! blob store and the workers, answer with the [`documents`](super::documents) and turn every
 //! error into a problem. Nothing below this layer imports it.
 
+pub mod base;
 pub mod calibrations;
 pub mod captures;
 pub mod jobs;

@@ -13,6 +13,7 @@ use axum::Router;
 use serde::Serialize;
 use utoipa::ToSchema;
 
+use super::base::BaseUrl;
 use crate::service::documents::Link;
 use crate::service::openapi::{OAS30_MEDIA_TYPE, OAS30_PATH};
 use crate::service::problem::{Json, Problem};
@@ -54,19 +55,20 @@ pub struct Health {
 
 /// Landing page.
 #[utoipa::path(get, path = "/", operation_id = "getLandingPage", tag = "ogc", responses((status = 200, body = LandingPage)))]
-pub async fn landing() -> Json<LandingPage> {
+pub async fn landing(base: BaseUrl) -> Json<LandingPage> {
+    let href = |p: &str| base.href(p);
     let rel = |r: &str| format!("http://www.opengis.net/def/rel/ogc/1.0/{r}");
     Json(LandingPage {
         title: "svdeblur restoration service".into(),
         description: "Restoration of images blurred by spatially-variant platform motion, from PSD sensor streams (OGC API - Processes)".into(),
         links: vec![
-            Link::new("/", "self", Some("application/json")),
-            Link::new("/openapi.json", "service-desc", Some("application/vnd.oai.openapi+json;version=3.1")),
-            Link::new(OAS30_PATH, "service-desc", Some(OAS30_MEDIA_TYPE)),
-            Link::new("/swagger-ui/", "service-doc", Some("text/html")),
-            Link::new("/conformance", &rel("conformance"), Some("application/json")),
-            Link::new("/processes", &rel("processes"), Some("application/json")),
-            Link::new("/jobs", &rel("job-list"), Some("application/json")),
+            Link::new(href("/"), "self", Some("application/json")),
+            Link::new(href("/openapi.json"), "service-desc", Some("application/vnd.oai.openapi+json;version=3.1")),
+            Link::new(href(OAS30_PATH), "service-desc", Some(OAS30_MEDIA_TYPE)),
+            Link::new(href("/swagger-ui/"), "service-doc", Some("text/html")),
+            Link::new(href("/conformance"), &rel("conformance"), Some("application/json")),
+            Link::new(href("/processes"), &rel("processes"), Some("application/json")),
+            Link::new(href("/jobs"), &rel("job-list"), Some("application/json")),
         ],
     })
 }

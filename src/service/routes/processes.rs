@@ -13,6 +13,7 @@ use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
 
+use super::base::BaseUrl;
 use super::{idempotency_key, replay_or_conflict};
 use crate::service::auth::Station;
 use crate::service::callbacks::Subscriber;
@@ -72,10 +73,10 @@ fn process_or_404(id: &str) -> Result<ProcessId, Problem> {
 /// The processes offered.
 #[utoipa::path(get, path = "/processes", operation_id = "getProcesses", tag = "processes",
     responses((status = 200, body = ProcessDocument)))]
-pub async fn list() -> Json<Value> {
+pub async fn list(base: BaseUrl) -> Json<Value> {
     Json(json!({
-        "processes": ProcessId::ALL.map(processes::summary),
-        "links": [Link::new("/processes", "self", Some("application/json"))],
+        "processes": ProcessId::ALL.map(|p| processes::summary(p, &base.0)),
+        "links": [Link::new(base.href("/processes"), "self", Some("application/json"))],
     }))
 }
 
@@ -83,8 +84,8 @@ pub async fn list() -> Json<Value> {
 #[utoipa::path(get, path = "/processes/{id}", operation_id = "getProcessDescription", tag = "processes",
     params(("id" = String, Path, description = "psf, restore-tv, restore-lr, restore-lr-pixel or restore-tv-pixel")),
     responses((status = 200, body = ProcessDocument), (status = 404, body = Problem, content_type = "application/problem+json")))]
-pub async fn get(Path(id): Path<String>) -> Result<Json<Value>, Problem> {
-    Ok(Json(processes::description(process_or_404(&id)?)))
+pub async fn get(Path(id): Path<String>, base: BaseUrl) -> Result<Json<Value>, Problem> {
+    Ok(Json(processes::description(process_or_404(&id)?, &base.0)))
 }
 
 /// Execute a process (asynchronously): queues a job.
@@ -106,6 +107,7 @@ pub async fn execute(
     State(state): State<AppState>,
     Station(station): Station,
     Path(id): Path<String>,
+    base: BaseUrl,
     headers: HeaderMap,
     Json(request): Json<ExecuteRequest>,
 ) -> Result<Response, Problem> {
@@ -159,8 +161,8 @@ pub async fn execute(
         subscriber,
     };
     let respond = |row: &JobRow| {
-        let body = serde_json::to_string(&StatusInfo::from(row)).expect("status serialises");
-        (format!("/jobs/{}", row.id), body)
+        let body = serde_json::to_string(&StatusInfo::of(row, &base.0)).expect("status serialises");
+        (base.href(&format!("/jobs/{}", row.id)), body)
     };
     let (location, body) = match state.store.insert_job(&job, key.as_ref(), &respond).await? {
         Inserted::Replay(first) => {
