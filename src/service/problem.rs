@@ -1,7 +1,9 @@
 //! RFC 9457 problem details: every 4xx/5xx the service sends is an `application/problem+json`
 //! body naming what was wrong (`source` is the upload part or input, `location` the line, column,
 //! field or sample). Crate errors, axum's extractor rejections, its bare 404/405 answers and
-//! panics all end up here.
+//! panics all end up here. The `type` is the exception URI of OGC API - Processes - Part 1 for
+//! the kinds it defines (no such process, no such job, result not ready), which OGC clients
+//! and test suites match on; every other kind is the service's own `urn:svdeblur:problem:`.
 
 use axum::extract::path::ErrorKind;
 use axum::extract::rejection::{JsonRejection, PathRejection, QueryRejection};
@@ -21,7 +23,9 @@ pub const PROBLEM_JSON: &str = "application/problem+json";
 /// An RFC 9457 problem details object.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct Problem {
-    /// A URI naming the kind of problem (`urn:svdeblur:problem:<kind>`).
+    /// A URI naming the kind of problem: an OGC API - Processes exception type
+    /// (`http://www.opengis.net/def/exceptions/ogcapi-processes-1/1.0/no-such-job`, ...) where
+    /// one exists, else `urn:svdeblur:problem:<kind>`.
     #[serde(rename = "type", serialize_with = "type_uri")]
     #[schema(value_type = String)]
     pub kind: &'static str,
@@ -40,9 +44,26 @@ pub struct Problem {
     pub bearer_challenge: bool,
 }
 
+/// Where the exception types of OGC API - Processes - Part 1 (Core) 1.0 live.
+pub const OGC_EXCEPTIONS: &str = "http://www.opengis.net/def/exceptions/ogcapi-processes-1/1.0/";
+
+/// The kinds Part 1 defines an exception type for, under their OGC names.
+pub const OGC_KINDS: [&str; 3] = ["no-such-process", "no-such-job", "result-not-ready"];
+
+/// Our own problem types.
+pub const OWN_TYPES: &str = "urn:svdeblur:problem:";
+
 /// The problem type URI of a kind.
+pub fn type_uri_of(kind: &str) -> String {
+    if OGC_KINDS.contains(&kind) {
+        format!("{OGC_EXCEPTIONS}{kind}")
+    } else {
+        format!("{OWN_TYPES}{kind}")
+    }
+}
+
 fn type_uri<S: serde::Serializer>(kind: &&'static str, s: S) -> Result<S::Ok, S::Error> {
-    s.serialize_str(&format!("urn:svdeblur:problem:{kind}"))
+    s.serialize_str(&type_uri_of(kind))
 }
 
 impl Problem {
@@ -80,6 +101,26 @@ impl Problem {
             "not-found",
             format!("no {what} '{id}'"),
         )
+    }
+
+    /// No process of this id (OGC `no-such-process`).
+    pub fn no_such_process(id: &str) -> Self {
+        Self::new(
+            StatusCode::NOT_FOUND,
+            "no-such-process",
+            format!("no process '{id}'"),
+        )
+        .at("path", "id")
+    }
+
+    /// No job of this id for the caller's station (OGC `no-such-job`).
+    pub fn no_such_job(id: &str) -> Self {
+        Self::new(
+            StatusCode::NOT_FOUND,
+            "no-such-job",
+            format!("no job '{id}'"),
+        )
+        .at("path", "id")
     }
 
     /// An execution's `capture` input names no capture of the station.
@@ -327,6 +368,24 @@ pub fn panic_response(panic: Box<dyn std::any::Any + Send + 'static>) -> Respons
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The OGC kinds get the OGC exception URIs, the rest our own URNs.
+    #[test]
+    fn ogc_kinds_have_ogc_exception_types() {
+        let json = |p: Problem| serde_json::to_value(p).unwrap()["type"].clone();
+        assert_eq!(
+            json(Problem::no_such_job("j")),
+            "http://www.opengis.net/def/exceptions/ogcapi-processes-1/1.0/no-such-job"
+        );
+        assert_eq!(
+            json(Problem::no_such_process("p")),
+            "http://www.opengis.net/def/exceptions/ogcapi-processes-1/1.0/no-such-process"
+        );
+        assert_eq!(
+            json(Problem::not_found("capture", "c")),
+            "urn:svdeblur:problem:not-found"
+        );
+    }
 
     /// A job insert that finds its capture gone answers like an unknown capture (422 naming
     /// the input), not a 500.

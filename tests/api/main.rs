@@ -1,7 +1,7 @@
 //! The service over real HTTP, one test binary: each module starts the real `svdeblur serve`
 //! on a loopback port with a fresh data directory (`support::spawn_app`) and talks to it as a
 //! ground station, a generic client or an operator would (`ogc`: the absolute links OGC
-//! clients follow, behind proxies or not). The `client` modules run
+//! clients follow, behind proxies or not, and the OGC exception types). The `client` modules run
 //! `svdeblur client` against it; `readme` runs the README's walkthrough as written.
 
 mod support;

@@ -1,6 +1,7 @@
 //! What OGC clients rely on besides the job flow itself: every href and `Location` absolute
 //! (from the request's `Host`, from a trusted proxy's `Forwarded` or `X-Forwarded-*`
-//! headers, or from `--public-url`; the forwarding headers of any other peer ignored).
+//! headers, or from `--public-url`; the forwarding headers of any other peer ignored), and the
+//! exception types of OGC API - Processes - Part 1 on the errors it defines.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -8,7 +9,7 @@ use std::time::{Duration, Instant};
 use reqwest::{Method, StatusCode};
 use serde_json::{json, Value};
 
-use crate::support::{assert_problem, binary, small, spawn_app, TestApp};
+use crate::support::{assert_problem, binary, small, spawn_app, TestApp, OGC_EXCEPTION_BASE};
 
 const WAIT: Duration = Duration::from_secs(60);
 
@@ -266,4 +267,38 @@ fn a_bad_public_url_or_proxy_list_is_refused_at_start() {
         &[],
         "--trusted-proxies",
     );
+}
+
+#[tokio::test]
+async fn ogc_errors_carry_the_ogc_exception_types() {
+    let app = spawn_app(&["--workers", "0"]);
+    let ogc = |kind: &str| format!("{OGC_EXCEPTION_BASE}{kind}");
+    let b = assert_problem(app.get("/processes/nope").await, StatusCode::NOT_FOUND).await;
+    assert_eq!(b["type"], ogc("no-such-process"), "{b}");
+    let b = assert_problem(
+        app.execute("nope", json!({"inputs": {}})).await,
+        StatusCode::NOT_FOUND,
+    )
+    .await;
+    assert_eq!(b["type"], ogc("no-such-process"), "{b}");
+    for path in ["/jobs/nope", "/jobs/nope/results", "/jobs/nope/provenance"] {
+        let b = assert_problem(app.get(path).await, StatusCode::NOT_FOUND).await;
+        assert_eq!(b["type"], ogc("no-such-job"), "{path}: {b}");
+    }
+    let b = assert_problem(app.delete("/jobs/nope").await, StatusCode::NOT_FOUND).await;
+    assert_eq!(b["type"], ogc("no-such-job"), "{b}");
+    // A queued job (no worker runs here) has no results yet.
+    let f = small();
+    let cal = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+    let job = app.job_id("psf", json!({"capture": capture})).await;
+    let b = assert_problem(
+        app.get(&format!("/jobs/{job}/results")).await,
+        StatusCode::NOT_FOUND,
+    )
+    .await;
+    assert_eq!(b["type"], ogc("result-not-ready"), "{b}");
+    // What Part 1 defines no type for keeps the service's own.
+    let b = assert_problem(app.get("/captures/nope").await, StatusCode::NOT_FOUND).await;
+    assert_eq!(b["type"], "urn:svdeblur:problem:not-found", "{b}");
 }

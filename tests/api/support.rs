@@ -263,6 +263,12 @@ impl TestApp {
     }
 }
 
+/// Where OGC API - Processes - Part 1 1.0 puts its exception types.
+pub const OGC_EXCEPTION_BASE: &str =
+    "http://www.opengis.net/def/exceptions/ogcapi-processes-1/1.0/";
+/// The exception types of Part 1 the service uses.
+pub const OGC_EXCEPTIONS: [&str; 3] = ["no-such-process", "no-such-job", "result-not-ready"];
+
 /// Asserts that `r` is an RFC 9457 problem with `status`, and returns its body.
 pub async fn assert_problem(r: Response, status: StatusCode) -> Value {
     assert_eq!(
@@ -277,11 +283,13 @@ pub async fn assert_problem(r: Response, status: StatusCode) -> Value {
     let body: Value = r.json().await.expect("problem body");
     assert_eq!(got, status, "{body}");
     assert_eq!(body["status"], status.as_u16(), "{body}");
+    // Our own URN, or one of the exception types OGC API - Processes - Part 1 defines.
+    let kind = body["type"].as_str().unwrap();
     assert!(
-        body["type"]
-            .as_str()
-            .unwrap()
-            .starts_with("urn:svdeblur:problem:"),
+        kind.starts_with("urn:svdeblur:problem:")
+            || OGC_EXCEPTIONS
+                .iter()
+                .any(|e| kind == format!("{OGC_EXCEPTION_BASE}{e}")),
         "{body}"
     );
     assert!(!body["detail"].as_str().unwrap().is_empty(), "{body}");

@@ -102,7 +102,7 @@ async fn job_or_404(state: &AppState, station: &str, id: &str) -> Result<JobRow,
         .store
         .job(station, id)
         .await?
-        .ok_or_else(|| Problem::not_found("job", id))
+        .ok_or_else(|| Problem::no_such_job(id))
 }
 
 /// The jobs of the caller's station, newest first.
@@ -340,7 +340,7 @@ pub async fn dismiss(
         .store
         .dismiss_job(&station, &id)
         .await?
-        .ok_or_else(|| Problem::not_found("job", &id))?;
+        .ok_or_else(|| Problem::no_such_job(&id))?;
     state.workers.cancel(&id);
     state.blobs.collect().await;
     tracing::info!(job = %id, "job dismissed");

@@ -67,7 +67,7 @@ pub struct ExecuteRequest {
 }
 
 fn process_or_404(id: &str) -> Result<ProcessId, Problem> {
-    ProcessId::parse(id).ok_or_else(|| Problem::not_found("process", id))
+    ProcessId::parse(id).ok_or_else(|| Problem::no_such_process(id))
 }
 
 /// The processes offered.
