@@ -24,6 +24,7 @@ pub mod auth;
 pub mod blobs;
 pub mod callbacks;
 pub mod config;
+pub mod datetime;
 pub mod documents;
 pub mod local;
 pub mod openapi;

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use crate::support::{assert_problem, small, spawn_app};
+use crate::support::{assert_problem, small, spawn_app, spawn_app_in};
 use reqwest::StatusCode;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
@@ -691,4 +691,120 @@ async fn the_event_stream_follows_a_job_until_it_is_final() {
         .map(|s| s["progress"].as_u64().unwrap())
         .collect();
     assert!(progress.windows(2).all(|w| w[0] <= w[1]), "{progress:?}");
+}
+
+#[tokio::test]
+async fn the_job_list_filters_by_creation_time_and_duration() {
+    // One worker runs the first job to its end; the others are queued on the same data behind
+    // a server without workers, so they never start.
+    let mut first = spawn_app(&[]);
+    let app = &first;
+    let f = small();
+    let cal = app.calibration_id(&f.calibration).await;
+    let capture = app.capture_id(&f, json!({"calibration_id": cal})).await;
+    let ran = app
+        .job_id("psf", json!({"capture": capture, "grid": 3}))
+        .await;
+    let done = app.wait_final(&ran, WAIT).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    assert!(first.terminate());
+    let app = spawn_app_in(&first.data_dir, &["--workers", "0"]);
+    let mut jobs = vec![ran.clone()];
+    let mut created = vec![done["created"].as_str().unwrap().to_string()];
+    for _ in 0..3 {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let id = app.job_id("psf", json!({"capture": capture})).await;
+        created.push(
+            app.get_json(&format!("/jobs/{id}")).await["created"]
+                .as_str()
+                .unwrap()
+                .into(),
+        );
+        jobs.push(id);
+    }
+    let ids = |list: &Value| -> Vec<String> {
+        list["jobs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|j| j["jobID"].as_str().unwrap().to_string())
+            .collect()
+    };
+    let newest_first =
+        |idx: &[usize]| -> Vec<String> { idx.iter().rev().map(|&i| jobs[i].clone()).collect() };
+    let enc = |s: &str| s.replace('+', "%2B").replace(':', "%3A");
+    for (datetime, expected) in [
+        (
+            format!("{}/{}", created[1], created[2]),
+            newest_first(&[1, 2]),
+        ),
+        (format!("{}/..", created[2]), newest_first(&[2, 3])),
+        (format!("../{}", created[1]), newest_first(&[0, 1])),
+        (format!("/{}", created[0]), newest_first(&[0])),
+        (created[3].clone(), newest_first(&[3])),
+        (
+            "2000-01-01T00:00:00Z/2000-01-02T00:00:00+01:00".into(),
+            vec![],
+        ),
+    ] {
+        let list = app
+            .get_json(&format!("/jobs?datetime={}", enc(&datetime)))
+            .await;
+        assert_eq!(ids(&list), expected, "datetime={datetime}: {list}");
+    }
+    // Only the job that ran has a duration (a PSF job on this capture takes well under 60 s).
+    for (query, expected) in [
+        ("minDuration=0", newest_first(&[0])),
+        ("maxDuration=60", newest_first(&[0])),
+        ("minDuration=60", vec![]),
+        (
+            "minDuration=0&maxDuration=60&status=successful&processID=psf",
+            newest_first(&[0]),
+        ),
+        ("minDuration=0&status=accepted", vec![]),
+    ] {
+        let list = app.get_json(&format!("/jobs?{query}")).await;
+        assert_eq!(ids(&list), expected, "{query}: {list}");
+    }
+    // Paging counts the matching jobs, and its links keep the filter.
+    let query = format!("datetime={}/..&status=accepted&limit=1", enc(&created[1]));
+    let page = app.get_json(&format!("/jobs?{query}&offset=1")).await;
+    assert_eq!(ids(&page), newest_first(&[2]), "{page}");
+    let next = page["links"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|l| l["rel"] == "next")
+        .unwrap();
+    let href = next["href"].as_str().unwrap();
+    assert!(
+        href.contains(&format!("datetime={}%2F..", enc(&created[1]))),
+        "{href}"
+    );
+    assert_eq!(ids(&app.get_json(href).await), newest_first(&[1]));
+
+    // A malformed value is a 400 naming its parameter.
+    for (query, named) in [
+        ("datetime=yesterday", "datetime"),
+        ("datetime=2026-12-18T10:00:00", "datetime"),
+        (
+            "datetime=2026-12-18T10:00:00Z/2026-12-17T10:00:00Z",
+            "datetime",
+        ),
+        ("datetime=..", "datetime"),
+        ("minDuration=-1", "minDuration"),
+        ("maxDuration=soon", "maxDuration"),
+        ("minDuration=5&maxDuration=1", "minDuration"),
+    ] {
+        let b = assert_problem(
+            app.get(&format!("/jobs?{query}")).await,
+            StatusCode::BAD_REQUEST,
+        )
+        .await;
+        assert_eq!(
+            (b["source"].as_str(), b["location"].as_str()),
+            (Some("query"), Some(named)),
+            "{query}: {b}"
+        );
+    }
 }

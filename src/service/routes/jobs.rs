@@ -21,10 +21,11 @@ use utoipa::{IntoParams, ToSchema};
 
 use super::base::BaseUrl;
 use crate::service::auth::Station;
+use crate::service::datetime;
 use crate::service::documents::{percent, results_document, Link, StatusInfo};
 use crate::service::problem::{io_problem, Json, Path, Problem, Query};
 use crate::service::state::AppState;
-use crate::service::store::{JobRow, JobStatus};
+use crate::service::store::{JobFilter, JobRow, JobStatus};
 
 /// How often the event stream looks at the job.
 const EVENT_POLL: Duration = Duration::from_millis(250);
@@ -64,6 +65,20 @@ pub struct JobQuery {
     #[serde(rename = "processID")]
     #[param(rename = "processID", style = Form, explode = false, value_type = Option<Vec<String>>)]
     pub process_id: Option<String>,
+    /// Only jobs created at this RFC 3339 instant, or within this interval (`start/end`,
+    /// either end `..` or empty for open, bounds included), e.g.
+    /// `2026-12-18T00:00:00Z/..`.
+    #[param(value_type = Option<String>)]
+    pub datetime: Option<String>,
+    /// Only jobs that have run at least this many seconds (from `started` to `finished`, or
+    /// to now while running; a job not yet started has no duration).
+    #[serde(rename = "minDuration")]
+    #[param(rename = "minDuration", value_type = Option<f64>, minimum = 0)]
+    pub min_duration: Option<String>,
+    /// Only jobs that have run at most this many seconds (as `minDuration`).
+    #[serde(rename = "maxDuration")]
+    #[param(rename = "maxDuration", value_type = Option<f64>, minimum = 0)]
+    pub max_duration: Option<String>,
     /// Page size, 1-1000 (default 100).
     pub limit: Option<i64>,
     /// Jobs to skip (newest first).
@@ -83,6 +98,70 @@ pub enum ListFormat {
 /// The values of a comma-separated list parameter; none when it is absent.
 fn comma_list(v: Option<&str>) -> Vec<&str> {
     v.map(|s| s.split(',').collect()).unwrap_or_default()
+}
+
+/// Longest `datetime` value accepted (two RFC 3339 date-times with nanoseconds and offsets).
+const MAX_DATETIME_LEN: usize = 80;
+/// Largest duration bound, in seconds (about 31 years).
+const MAX_DURATION_S: f64 = 1e9;
+
+fn datetime_problem(detail: impl Into<String>) -> Problem {
+    Problem::bad_request("invalid-query", detail).at("query", "datetime")
+}
+
+/// The `datetime` parameter as creation bounds in the store's form: an instant (both bounds
+/// that instant) or an interval `start/end` with `..` or nothing for an open end.
+fn created_bounds(v: &str) -> Result<(Option<String>, Option<String>), Problem> {
+    if v.len() > MAX_DATETIME_LEN {
+        return Err(datetime_problem(format!(
+            "datetime is longer than {MAX_DATETIME_LEN} characters"
+        )));
+    }
+    let bound = |s: &str| -> Result<Option<datetime::Instant>, Problem> {
+        match s.trim() {
+            "" | ".." => Ok(None),
+            t => datetime::parse(t).map(Some).map_err(datetime_problem),
+        }
+    };
+    let (from, to) = match v.split_once('/') {
+        Some((a, b)) => (bound(a)?, bound(b)?),
+        None => match bound(v)? {
+            Some(t) => (Some(t), Some(t)),
+            None => {
+                return Err(datetime_problem(
+                    "datetime must be an instant or an interval",
+                ))
+            }
+        },
+    };
+    if let (Some(a), Some(b)) = (from, to) {
+        if a.ms > b.ms {
+            return Err(datetime_problem(format!(
+                "the interval '{v}' ends before it starts"
+            )));
+        }
+    }
+    // Stored stamps are whole milliseconds: a start between two rounds up, an end down.
+    let from = from.map(|t| datetime::format_ms(t.ms + i64::from(!t.exact)));
+    let to = to.map(|t| datetime::format_ms(t.ms));
+    Ok((from, to))
+}
+
+/// A duration bound: seconds, finite, 0 to [`MAX_DURATION_S`].
+fn duration_bound(v: Option<&str>, name: &str) -> Result<Option<f64>, Problem> {
+    let Some(v) = v else { return Ok(None) };
+    v.trim()
+        .parse::<f64>()
+        .ok()
+        .filter(|s| s.is_finite() && (0.0..=MAX_DURATION_S).contains(s))
+        .map(Some)
+        .ok_or_else(|| {
+            Problem::bad_request(
+                "invalid-query",
+                format!("{name} must be a number of seconds from 0 to {MAX_DURATION_S}, not '{v}'"),
+            )
+            .at("query", name)
+        })
 }
 
 /// Percent-encodes everything but unreserved characters (RFC 3986) for a query value.
@@ -121,6 +200,21 @@ pub async fn list(
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| Problem::bad_request("invalid-query", e).at("query", "status"))?;
     let processes = comma_list(q.process_id.as_deref());
+    let (created_from, created_to) = match q.datetime.as_deref() {
+        Some(v) => created_bounds(v)?,
+        None => (None, None),
+    };
+    let min_duration_s = duration_bound(q.min_duration.as_deref(), "minDuration")?;
+    let max_duration_s = duration_bound(q.max_duration.as_deref(), "maxDuration")?;
+    if let (Some(min), Some(max)) = (min_duration_s, max_duration_s) {
+        if min > max {
+            return Err(Problem::bad_request(
+                "invalid-query",
+                format!("minDuration ({min} s) is over maxDuration ({max} s)"),
+            )
+            .at("query", "minDuration"));
+        }
+    }
     let types = comma_list(q.kind.as_deref());
     let limit = q.limit.unwrap_or(100);
     if !(1..=1000).contains(&limit) {
@@ -137,11 +231,19 @@ pub async fn list(
                 .at("query", "offset"),
         );
     }
+    let job_filter = JobFilter {
+        status: statuses.clone(),
+        process: processes.iter().map(|p| p.to_string()).collect(),
+        created_from,
+        created_to,
+        min_duration_s,
+        max_duration_s,
+    };
     // /req/job-list/type-response: only jobs of a listed type, and all of these are processes.
     let rows = if types.is_empty() || types.contains(&"process") {
         state
             .store
-            .list_jobs(&station, &statuses, &processes, limit, offset)
+            .list_jobs(&station, &job_filter, limit, offset)
             .await?
     } else {
         Vec::new()
@@ -156,6 +258,15 @@ pub async fn list(
         if !values.is_empty() {
             let encoded: Vec<String> = values.iter().map(|v| percent_encode(v)).collect();
             filter.push_str(&format!("&{name}={}", encoded.join(",")));
+        }
+    }
+    for (name, value) in [
+        ("datetime", q.datetime.as_deref()),
+        ("minDuration", q.min_duration.as_deref()),
+        ("maxDuration", q.max_duration.as_deref()),
+    ] {
+        if let Some(v) = value {
+            filter.push_str(&format!("&{name}={}", percent_encode(v)));
         }
     }
     let mut links = vec![Link::new(

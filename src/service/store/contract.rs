@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use super::{
     BlobRef, CalibrationRow, CaptureDeletion, CaptureMeta, CaptureRow, Created, IdempotencyKey,
-    Inserted, JobRow, JobStatus, NewJob, Outcome, ResultRow, Store, StoreError,
+    Inserted, JobFilter, JobRow, JobStatus, NewJob, Outcome, ResultRow, Store, StoreError,
 };
 use crate::pipeline::PsfOptions;
 use crate::service::callbacks::Subscriber;
@@ -103,6 +103,91 @@ fn new_job(capture: &str, id: &str, priority: i64) -> NewJob {
 
 async fn claim(store: &dyn Store, worker: &str, lease: Duration) -> Option<JobRow> {
     store.claim_job(worker, lease).await.unwrap()
+}
+
+/// The job list applies its whole filter in the query, before the page is cut: statuses,
+/// process ids, creation bounds (inclusive, either end open) and duration bounds, combined.
+pub async fn job_list_filters_before_paging(store: Arc<dyn Store>) {
+    let store = store.as_ref();
+    let capture = seed_capture(store, "cap").await;
+    let mut created = Vec::new();
+    for id in ["j1", "j2", "j3", "j4"] {
+        queue(store, &capture, id, 0).await;
+        created.push(store.job(STATION, id).await.unwrap().unwrap().created_at);
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let list = |filter: JobFilter, limit: i64, offset: i64| async move {
+        let rows = store
+            .list_jobs(STATION, &filter, limit, offset)
+            .await
+            .unwrap();
+        rows.into_iter().map(|j| j.id).collect::<Vec<_>>()
+    };
+    let from_to = |from: Option<usize>, to: Option<usize>| JobFilter {
+        created_from: from.map(|i| created[i].clone()),
+        created_to: to.map(|i| created[i].clone()),
+        ..JobFilter::default()
+    };
+    assert_eq!(
+        list(JobFilter::default(), 10, 0).await,
+        ["j4", "j3", "j2", "j1"]
+    );
+    assert_eq!(list(from_to(Some(1), Some(2)), 10, 0).await, ["j3", "j2"]);
+    assert_eq!(list(from_to(Some(2), None), 10, 0).await, ["j4", "j3"]);
+    assert_eq!(list(from_to(None, Some(1)), 10, 0).await, ["j2", "j1"]);
+    assert_eq!(list(from_to(Some(1), Some(1)), 10, 0).await, ["j2"]);
+    // Pages count matching jobs only.
+    assert_eq!(list(from_to(Some(1), None), 1, 1).await, ["j3"]);
+    assert_eq!(list(from_to(Some(1), None), 2, 2).await, ["j2"]);
+    assert!(list(from_to(Some(1), None), 2, 3).await.is_empty());
+
+    // j1 runs, then fails after at least 30 ms: the only job with a duration.
+    assert_eq!(claim(store, "w", LEASE).await.unwrap().id, "j1");
+    let seconds = |min: Option<f64>, max: Option<f64>| JobFilter {
+        min_duration_s: min,
+        max_duration_s: max,
+        ..JobFilter::default()
+    };
+    assert_eq!(
+        list(seconds(Some(0.0), None), 10, 0).await,
+        ["j1"],
+        "running counts to now"
+    );
+    assert_eq!(list(seconds(None, Some(3600.0)), 10, 0).await, ["j1"]);
+    assert!(list(seconds(Some(3600.0), None), 10, 0).await.is_empty());
+    tokio::time::sleep(Duration::from_millis(40)).await;
+    let failed = Outcome::Failed {
+        message: "x".into(),
+    };
+    assert!(store.finish_job("j1", "w", &failed).await.unwrap());
+    assert_eq!(list(seconds(Some(0.03), Some(60.0)), 10, 0).await, ["j1"]);
+    assert!(list(seconds(None, Some(0.02)), 10, 0).await.is_empty());
+
+    // Combined with the status and process lists.
+    let combined = |status: Vec<JobStatus>, process: Vec<&str>, min: Option<f64>| JobFilter {
+        status,
+        process: process.into_iter().map(String::from).collect(),
+        created_from: Some(created[0].clone()),
+        min_duration_s: min,
+        ..JobFilter::default()
+    };
+    let accepted = || vec![JobStatus::Accepted];
+    assert_eq!(
+        list(combined(accepted(), vec![], None), 10, 0).await,
+        ["j4", "j3", "j2"]
+    );
+    assert_eq!(
+        list(combined(accepted(), vec!["psf"], None), 2, 0).await,
+        ["j4", "j3"]
+    );
+    assert!(list(combined(accepted(), vec!["restore-tv"], None), 10, 0)
+        .await
+        .is_empty());
+    assert!(list(combined(accepted(), vec![], Some(0.0)), 10, 0)
+        .await
+        .is_empty());
+    let failed_only = combined(vec![JobStatus::Failed], vec!["psf"], Some(0.0));
+    assert_eq!(list(failed_only, 10, 0).await, ["j1"]);
 }
 
 /// Two workers claiming at the same time never get the same job, and together get all.

@@ -251,6 +251,26 @@ pub enum Outcome {
 /// Gives the response to record for a job from its stored row: `(location, body)`.
 pub type JobResponse<'a> = &'a (dyn Fn(&JobRow) -> (String, String) + Sync);
 
+/// Which jobs a job list holds (the OGC job-list parameters); every part empty or `None` is
+/// any. Backends apply all of it in the query, so pagination counts only matching jobs.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct JobFilter {
+    /// In one of these statuses.
+    pub status: Vec<JobStatus>,
+    /// Of one of these process ids (known or not).
+    pub process: Vec<String>,
+    /// Created at or after this instant, in the store's timestamp form
+    /// (`YYYY-MM-DDTHH:MM:SS.sssZ`, UTC; `service::datetime` writes it).
+    pub created_from: Option<String>,
+    /// Created at or before this instant (same form).
+    pub created_to: Option<String>,
+    /// Run for at least this many seconds: from `started` to `finished`, or to now while
+    /// running. A job that has not started has no duration and passes no duration bound.
+    pub min_duration_s: Option<f64>,
+    /// Run for at most this many seconds (as `min_duration_s`).
+    pub max_duration_s: Option<f64>,
+}
+
 /// The database of the service. Every method is one atomic step: what it writes is committed
 /// whole or not at all before it returns.
 #[async_trait::async_trait]
@@ -329,13 +349,12 @@ pub trait Store: Send + Sync {
 
     async fn job(&self, station: &str, id: &str) -> Result<Option<JobRow>, StoreError>;
 
-    /// A station's jobs, newest first, in one of `status` and of one of `process` (process ids,
-    /// known or not; an empty list is any).
+    /// A station's jobs that pass `filter`, newest first, `limit` from `offset` (the filter is
+    /// applied before the page is cut).
     async fn list_jobs(
         &self,
         station: &str,
-        status: &[JobStatus],
-        process: &[&str],
+        filter: &JobFilter,
         limit: i64,
         offset: i64,
     ) -> Result<Vec<JobRow>, StoreError>;

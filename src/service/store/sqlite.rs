@@ -17,7 +17,7 @@ use sqlx::{FromRow, Row};
 use super::codec::{self, RawJob};
 use super::{
     BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
-    JobResponse, JobRow, JobStatus, NewJob, Outcome, ResultRow, Store, StoreError, StoredResponse,
+    JobFilter, JobResponse, JobRow, NewJob, Outcome, ResultRow, Store, StoreError, StoredResponse,
 };
 
 /// `strftime` of the current UTC time with milliseconds, RFC 3339.
@@ -164,6 +164,18 @@ const DEFAULT_KEY_TTL: Duration = Duration::from_secs(24 * 3600);
 const JOB_COLUMNS: &str = "id, station, process, inputs, capture_id, priority, status, progress, \
      stage, message, attempts, provenance, subscriber, created_at, started_at, finished_at, \
      updated_at";
+
+/// The job list's filter ([`JobFilter`]), parameters ?2 to ?7: statuses and process ids as
+/// JSON arrays (NULL: any), the creation bounds as timestamps in the stored form (which sorts
+/// as text), the duration bounds in seconds, a job's duration being from `started_at` to
+/// `finished_at` or now, none before it has started.
+const JOB_FILTER: &str = "(?2 IS NULL OR status IN (SELECT value FROM json_each(?2))) \
+     AND (?3 IS NULL OR process IN (SELECT value FROM json_each(?3))) \
+     AND (?4 IS NULL OR created_at >= ?4) \
+     AND (?5 IS NULL OR created_at <= ?5) \
+     AND ((?6 IS NULL AND ?7 IS NULL) OR (started_at IS NOT NULL AND status <> 'accepted' \
+         AND (?6 IS NULL OR (julianday(COALESCE(finished_at, strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))) - julianday(started_at)) * 86400.0 >= ?6) \
+         AND (?7 IS NULL OR (julianday(COALESCE(finished_at, strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))) - julianday(started_at)) * 86400.0 <= ?7)))";
 
 fn now_ms() -> i64 {
     SystemTime::now()
@@ -551,24 +563,24 @@ impl Store for SqliteStore {
     async fn list_jobs(
         &self,
         station: &str,
-        status: &[JobStatus],
-        process: &[&str],
+        filter: &JobFilter,
         limit: i64,
         offset: i64,
     ) -> Result<Vec<JobRow>, StoreError> {
-        // Each list is bound as a JSON array, or NULL for any.
         let any_of = |names: Vec<&str>| {
             (!names.is_empty()).then(|| serde_json::Value::from(names).to_string())
         };
         let rows: Vec<Raw> = sqlx::query_as(&format!(
-            "SELECT {JOB_COLUMNS} FROM jobs WHERE station = ?1 \
-             AND (?2 IS NULL OR status IN (SELECT value FROM json_each(?2))) \
-             AND (?3 IS NULL OR process IN (SELECT value FROM json_each(?3))) \
-             ORDER BY seq DESC LIMIT ?4 OFFSET ?5"
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE station = ?1 AND {JOB_FILTER} \
+             ORDER BY seq DESC LIMIT ?8 OFFSET ?9"
         ))
         .bind(station)
-        .bind(any_of(status.iter().map(|s| s.as_str()).collect()))
-        .bind(any_of(process.to_vec()))
+        .bind(any_of(filter.status.iter().map(|s| s.as_str()).collect()))
+        .bind(any_of(filter.process.iter().map(String::as_str).collect()))
+        .bind(filter.created_from.as_deref())
+        .bind(filter.created_to.as_deref())
+        .bind(filter.min_duration_s)
+        .bind(filter.max_duration_s)
         .bind(limit)
         .bind(offset)
         .fetch_all(&self.pool)
@@ -825,6 +837,12 @@ mod tests {
     async fn claim_order_is_priority_then_fifo() {
         let (_dir, store) = fresh().await;
         contract::claim_order_is_priority_then_fifo(store).await;
+    }
+
+    #[tokio::test]
+    async fn job_list_filters_before_paging() {
+        let (_dir, store) = fresh().await;
+        contract::job_list_filters_before_paging(store).await;
     }
 
     #[tokio::test]
