@@ -33,7 +33,7 @@ use super::state::AppState;
         jobs::list, jobs::get, jobs::results, jobs::result_file, jobs::provenance, jobs::dismiss, jobs::events,
     ),
     components(schemas(Problem, Link, StatusInfo, crate::service::store::JobStatus, crate::service::callbacks::Subscriber)),
-    modifiers(&BearerAuth),
+    modifiers(&BearerAuth, &OperationLinks),
     tags(
         (name = "ogc", description = "OGC API landing page and conformance"),
         (name = "data", description = "calibrations and captures"),
@@ -57,9 +57,131 @@ impl Modify for BearerAuth {
     }
 }
 
-/// The OpenAPI 3.1 document, as served.
-pub fn document() -> utoipa::openapi::OpenApi {
-    ApiDoc::openapi()
+/// One link: its name, the operationId it leads to, the runtime expression of the `id`.
+type LinkTo = (&'static str, &'static str, &'static str);
+
+/// OpenAPI links between the operations, so a client (and schemathesis's stateful phase)
+/// goes from a new job to its status, results, provenance, events and dismissal, and from a
+/// stored calibration or capture to reading it back: `(path, method, status, [(link name,
+/// operationId, where the id comes from)])`.
+const LINKS: &[(&str, &str, &str, &[LinkTo])] = &[
+    (
+        "/processes/{id}/execution",
+        "post",
+        "201",
+        &[
+            ("GetStatus", "getStatus", "$response.body#/jobID"),
+            ("GetResults", "getResults", "$response.body#/jobID"),
+            ("GetProvenance", "getProvenance", "$response.body#/jobID"),
+            ("GetJobEvents", "getJobEvents", "$response.body#/jobID"),
+            ("Dismiss", "dismiss", "$response.body#/jobID"),
+        ],
+    ),
+    (
+        "/jobs/{id}",
+        "get",
+        "200",
+        &[
+            ("GetResults", "getResults", "$response.body#/jobID"),
+            ("GetProvenance", "getProvenance", "$response.body#/jobID"),
+            ("Dismiss", "dismiss", "$response.body#/jobID"),
+        ],
+    ),
+    (
+        "/jobs/{id}",
+        "delete",
+        "200",
+        &[("GetStatus", "getStatus", "$response.body#/jobID")],
+    ),
+    (
+        "/calibrations",
+        "post",
+        "201",
+        &[("GetCalibration", "getCalibration", "$response.body#/id")],
+    ),
+    (
+        "/captures",
+        "post",
+        "201",
+        &[
+            ("GetCapture", "getCapture", "$response.body#/id"),
+            ("DeleteCapture", "deleteCapture", "$response.body#/id"),
+        ],
+    ),
+];
+
+/// Adds [`LINKS`] to the responses they start from.
+struct OperationLinks;
+
+impl Modify for OperationLinks {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::link::LinkBuilder;
+        use utoipa::openapi::RefOr;
+        for (path, method, status, links) in LINKS {
+            let item = openapi
+                .paths
+                .paths
+                .get_mut(*path)
+                .unwrap_or_else(|| panic!("no path {path} to link from"));
+            let operation = match *method {
+                "get" => item.get.as_mut(),
+                "post" => item.post.as_mut(),
+                "delete" => item.delete.as_mut(),
+                _ => None,
+            }
+            .unwrap_or_else(|| panic!("no {method} {path} to link from"));
+            let Some(RefOr::T(response)) = operation.responses.responses.get_mut(*status) else {
+                panic!("no {status} response of {method} {path} to link from");
+            };
+            for (name, operation_id, id) in *links {
+                let link = LinkBuilder::new()
+                    .operation_id(*operation_id)
+                    .parameter("id", *id)
+                    .description(format!(
+                        "`{operation_id}` of the resource this answer names"
+                    ))
+                    .build();
+                response.links.insert((*name).to_string(), RefOr::T(link));
+            }
+        }
+    }
+}
+
+/// The OpenAPI 3.1 document, as served: the generated one as JSON, with its Link Objects'
+/// fields under their OpenAPI names (utoipa 5 writes `operation_id`, `request_body` and
+/// `operation_ref` in snake case).
+pub fn document() -> serde_json::Value {
+    let mut doc = serde_json::to_value(ApiDoc::openapi()).expect("the API definition serialises");
+    let responses = doc["paths"]
+        .as_object_mut()
+        .into_iter()
+        .flat_map(|paths| paths.values_mut())
+        .filter_map(serde_json::Value::as_object_mut)
+        .flat_map(|item| item.values_mut())
+        .filter_map(|op| {
+            op.get_mut("responses")
+                .and_then(serde_json::Value::as_object_mut)
+        })
+        .flat_map(|r| r.values_mut());
+    for response in responses {
+        let links = response
+            .get_mut("links")
+            .and_then(serde_json::Value::as_object_mut);
+        for link in links.into_iter().flat_map(|l| l.values_mut()) {
+            if let Some(link) = link.as_object_mut() {
+                for (snake, camel) in [
+                    ("operation_id", "operationId"),
+                    ("operation_ref", "operationRef"),
+                    ("request_body", "requestBody"),
+                ] {
+                    if let Some(v) = link.remove(snake) {
+                        link.insert(camel.into(), v);
+                    }
+                }
+            }
+        }
+    }
+    doc
 }
 
 /// Where the OpenAPI 3.0 document is served.
@@ -76,8 +198,7 @@ pub const DOCUMENT_30: &str = include_str!(concat!(
 /// The OpenAPI 3.0.3 form of [`document`], converted now (to regenerate and check the
 /// committed file).
 pub fn convert_to_30() -> Result<serde_json::Value, oas30::Untranslatable> {
-    let doc = serde_json::to_value(document()).expect("the API definition serialises");
-    oas30::convert(&doc)
+    oas30::convert(&document())
 }
 
 /// The API definition routes: both documents and Swagger UI.
@@ -92,7 +213,7 @@ pub fn router() -> Router<AppState> {
         // No outside validator: the page asks nothing of hosts the operator did not name.
         .merge(
             SwaggerUi::new("/swagger-ui")
-                .url("/openapi.json", document())
+                .external_url_unchecked("/openapi.json", document())
                 .config(utoipa_swagger_ui::Config::default().validator_url("none")),
         )
 }

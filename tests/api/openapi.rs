@@ -38,10 +38,7 @@ async fn served_spec_matches_the_checked_in_file() {
     let app = crate::support::spawn_app(&[]);
     let served: Value = app.get_json("/openapi.json").await;
     assert_matches_file(&served, CHECKED_IN);
-    assert_eq!(
-        served,
-        serde_json::to_value(svdeblur::service::openapi::document()).unwrap()
-    );
+    assert_eq!(served, svdeblur::service::openapi::document());
     // The spec documents every resource, and Swagger UI is served offline.
     for path in [
         "/captures",
@@ -230,6 +227,69 @@ fn the_checked_in_definitions_pass_openapi_spec_validator() {
             "{file} is not valid OpenAPI {version}:\n{}{}",
             String::from_utf8_lossy(&out.stdout),
             String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}
+
+/// The OpenAPI links lead from a new job to its status, results and dismissal (and from a
+/// stored calibration or capture back to it): every link names an operation that exists and
+/// only parameters that operation takes, and execute answers with 415 and 413 documented.
+#[tokio::test]
+async fn operations_are_linked_and_every_link_resolves() {
+    let app = crate::support::spawn_app(&[]);
+    let doc = app.get_json("/openapi.json").await;
+    let mut operations = std::collections::HashMap::new();
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for (_, op) in item.as_object().unwrap() {
+            if let Some(id) = op["operationId"].as_str() {
+                let params: Vec<String> = op["parameters"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|p| p["name"].as_str().map(String::from))
+                    .collect();
+                operations.insert(id.to_string(), (path.clone(), params));
+            }
+        }
+    }
+    let mut linked = Vec::new();
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for (method, op) in item.as_object().unwrap() {
+            for (status, response) in op["responses"].as_object().into_iter().flatten() {
+                for (name, link) in response["links"].as_object().into_iter().flatten() {
+                    let target = link["operationId"].as_str().unwrap();
+                    let (_, params) = operations
+                        .get(target)
+                        .unwrap_or_else(|| panic!("{method} {path} {status} {name}: no {target}"));
+                    for p in link["parameters"].as_object().unwrap().keys() {
+                        assert!(params.contains(p), "{name}: {target} takes no {p}");
+                    }
+                    linked.push(format!(
+                        "{}:{status}->{target}",
+                        op["operationId"].as_str().unwrap()
+                    ));
+                }
+            }
+        }
+    }
+    for expected in [
+        "execute:201->getStatus",
+        "execute:201->getResults",
+        "execute:201->dismiss",
+        "getStatus:200->getResults",
+        "dismiss:200->getStatus",
+        "createCapture:201->getCapture",
+    ] {
+        assert!(
+            linked.iter().any(|l| l == expected),
+            "{expected} missing: {linked:?}"
+        );
+    }
+    let execute = &doc["paths"]["/processes/{id}/execution"]["post"]["responses"];
+    for status in ["413", "415"] {
+        assert!(
+            execute[status].is_object(),
+            "execute does not document {status}"
         );
     }
 }

@@ -100,6 +100,8 @@ pub async fn get(Path(id): Path<String>, base: BaseUrl) -> Result<Json<Value>, P
         (status = 201, description = "job queued; Location: /jobs/{jobId}", body = StatusInfo),
         (status = 400, description = "unknown or invalid input or subscriber URI, or a job whose memory estimate is over the limit (names the input)", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "no such process", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "body over --max-json-bytes (a Content-Length over it is refused from the headers)", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "the body is not declared application/json", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "unknown capture, or Idempotency-Key reused with another body", body = Problem, content_type = "application/problem+json"),
     ),
     security(("bearer" = [])))]
