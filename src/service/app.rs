@@ -5,6 +5,7 @@
 //! SIGINT/SIGTERM stop accepting, let running jobs finish within the grace period and re-queue
 //! the rest.
 
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -63,6 +64,17 @@ fn worker_router(state: AppState) -> axum::Router {
         .route("/metrics", get(ops::metrics))
         .layer(axum::middleware::from_fn(super::problem::problem_errors))
         .with_state(state)
+}
+
+/// The base of the hrefs in the documents POSTed to callback subscribers, which no request
+/// names a host for: `--public-url`, else the address listened on when it is a concrete one,
+/// else nothing (relative hrefs).
+fn callback_base(args: &ServeArgs, addr: SocketAddr) -> String {
+    match &args.public_url {
+        Some(url) => url.as_str().to_string(),
+        None if addr.ip().is_unspecified() => String::new(),
+        None => format!("http://{addr}"),
+    }
 }
 
 /// Runs the service until SIGINT/SIGTERM.
@@ -144,6 +156,7 @@ pub async fn run(
             limits: args.image_limits(),
             metrics: metrics.clone(),
             full_disk_retry: Duration::from_secs(args.full_disk_retry_seconds),
+            base_url: callback_base(&args, listener.local_addr()?),
         },
     )?;
     let (stop_tx, stop_rx) = watch::channel(false);
@@ -210,7 +223,8 @@ pub async fn run(
         Role::All | Role::Api => super::routes::router(state),
         Role::Worker => worker_router(state),
     };
-    axum::serve(listener, router)
+    let app = router.into_make_service_with_connect_info::<SocketAddr>();
+    axum::serve(listener, app)
         .with_graceful_shutdown(async move {
             stop.await;
             tracing::info!("shutting down: no new requests; running jobs get {grace:?}");

@@ -19,7 +19,7 @@ use sqlx::{FromRow, Row};
 use super::codec::{self, RawJob};
 use super::{
     BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
-    JobResponse, JobRow, JobStatus, NewJob, Outcome, QueueWakes, ResultRow, Store, StoreError,
+    JobFilter, JobResponse, JobRow, NewJob, Outcome, QueueWakes, ResultRow, Store, StoreError,
     StoredResponse,
 };
 
@@ -169,6 +169,18 @@ pub struct PostgresStore {
     pool: PgPool,
     key_ttl: Duration,
 }
+
+/// The job list's filter after `station = $1` (see `JobFilter`): the status and process lists
+/// as arrays (empty: any), the creation bounds as timestamps in the stored form (which sorts as
+/// text), the duration bounds in seconds, a job's duration being from `started_at` to
+/// `finished_at` or now, none before it has started.
+const JOB_FILTER: &str = "(cardinality($2::text[]) = 0 OR status = ANY($2)) \
+     AND (cardinality($3::text[]) = 0 OR process = ANY($3)) \
+     AND ($4::text IS NULL OR created_at >= $4) \
+     AND ($5::text IS NULL OR created_at <= $5) \
+     AND (($6::float8 IS NULL AND $7::float8 IS NULL) OR (started_at IS NOT NULL AND status <> 'accepted' \
+         AND ($6::float8 IS NULL OR extract(epoch FROM COALESCE(finished_at::timestamptz, clock_timestamp()) - started_at::timestamptz) >= $6) \
+         AND ($7::float8 IS NULL OR extract(epoch FROM COALESCE(finished_at::timestamptz, clock_timestamp()) - started_at::timestamptz) <= $7)))";
 
 fn millis(d: Duration) -> f64 {
     d.as_secs_f64() * 1000.0
@@ -611,23 +623,27 @@ impl Store for PostgresStore {
     async fn list_jobs(
         &self,
         station: &str,
-        status: &[JobStatus],
-        process: &[&str],
+        filter: &JobFilter,
         limit: i64,
         offset: i64,
     ) -> Result<Vec<JobRow>, StoreError> {
         // Each list is bound as an array; an empty one is any.
-        let status: Vec<String> = status.iter().map(|s| s.as_str().to_string()).collect();
-        let process: Vec<String> = process.iter().map(|p| p.to_string()).collect();
+        let status: Vec<String> = filter
+            .status
+            .iter()
+            .map(|s| s.as_str().to_string())
+            .collect();
         let rows: Vec<Raw> = sqlx::query_as(&format!(
-            "SELECT {JOB_COLUMNS} FROM jobs WHERE station = $1 \
-             AND (cardinality($2::text[]) = 0 OR status = ANY($2)) \
-             AND (cardinality($3::text[]) = 0 OR process = ANY($3)) \
-             ORDER BY seq DESC LIMIT $4 OFFSET $5"
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE station = $1 AND {JOB_FILTER} \
+             ORDER BY seq DESC LIMIT $8 OFFSET $9"
         ))
         .bind(station)
         .bind(status)
-        .bind(process)
+        .bind(&filter.process)
+        .bind(filter.created_from.as_deref())
+        .bind(filter.created_to.as_deref())
+        .bind(filter.min_duration_s)
+        .bind(filter.max_duration_s)
         .bind(limit)
         .bind(offset)
         .fetch_all(&self.pool)
@@ -1004,6 +1020,11 @@ mod tests {
     #[tokio::test]
     async fn tokens_are_revoked_per_station() {
         contract::tokens_are_revoked_per_station(fresh().await).await;
+    }
+
+    #[tokio::test]
+    async fn job_list_filters_before_paging() {
+        contract::job_list_filters_before_paging(fresh().await).await;
     }
 
     #[tokio::test]
