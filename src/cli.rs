@@ -84,6 +84,10 @@ enum BenchCommand {
         /// Output directory.
         #[arg(long, default_value = "accuracy")]
         out: PathBuf,
+        /// Run nothing: re-draw OUT/accuracy-vs-time.png from the results in
+        /// OUT/accuracy-vs-time.json (`--out docs --replot` for the committed run).
+        #[arg(long, conflicts_with_all = ["quick", "scenes"])]
+        replot: bool,
     },
 }
 
@@ -813,7 +817,19 @@ pub fn main() -> ExitCode {
         Command::Client { action } => run_client(action),
         Command::Demo { out } => crate::demo::run(out),
         Command::Bench {
-            action: BenchCommand::Accuracy { quick, scenes, out },
+            action: BenchCommand::Accuracy {
+                replot: true, out, ..
+            },
+        } => crate::accuracy::report::replot(out).map(|()| {
+            println!(
+                "wrote {}",
+                out.join(crate::accuracy::report::PLOT).display()
+            )
+        }),
+        Command::Bench {
+            action: BenchCommand::Accuracy {
+                quick, scenes, out, ..
+            },
         } => crate::accuracy::run(scenes, *quick, out).map(|_| ()),
     };
     match result {

@@ -1,8 +1,9 @@
 //! `svdeblur demo`: the whole system on one machine, with nothing to prepare. It simulates the
 //! example natural-image scene, starts the service in-process on a loopback port, and restores the
 //! capture through it exactly as a ground station would (`client`: calibration, upload, job,
-//! polling, download); then writes blurred (with the PSF overlay) | restored | truth side by side
-//! as `demo.png` and prints the RMSE and the timings. The scene is built into the binary, so
+//! polling, download); then writes blurred (with the PSF overlay, not dimmed) | restored | truth
+//! side by side as `demo.png`, each panel captioned with its RMSE against the truth, and prints
+//! the RMSE and the timings. The scene is built into the binary, so
 //! the demo runs from any directory.
 
 use std::path::{Path, PathBuf};
@@ -11,6 +12,7 @@ use std::time::Instant;
 use clap::Parser;
 
 use crate::accuracy::metrics::rmse;
+use crate::charts::{self, Canvas};
 use crate::client::{Backoff, CaptureFiles, Client, Submission};
 use crate::io::formats;
 use crate::io::image::{self, Image, ImageLimits, SampleDepth};
@@ -35,29 +37,37 @@ struct DemoServe {
     args: ServeArgs,
 }
 
-/// Panels side by side, as one 8-bit RGB image (gray panels are repeated in each channel).
-fn side_by_side(panels: &[&Image]) -> Image {
-    let height = panels.iter().map(|p| p.height).max().unwrap_or(0);
-    let width: usize = panels.iter().map(|p| p.width).sum();
-    let mut channels = vec![vec![0.0f32; width * height]; 3];
+/// Height of the caption band above the panels.
+pub const CAPTION_BAND: usize = 58;
+
+/// Panels side by side under a white band that captions each with two lines (what it is, then
+/// its RMSE against the truth), as one 8-bit RGB image; gray panels are repeated in each channel.
+fn captioned(panels: &[(&Image, [String; 2])]) -> Result<Image> {
+    let height = panels.iter().map(|p| p.0.height).max().unwrap_or(0) + CAPTION_BAND;
+    let width: usize = panels.iter().map(|p| p.0.width).sum();
+    let mut channels = vec![vec![1.0f32; width * height]; 3];
     let mut x0 = 0;
-    for p in panels {
+    for (p, _) in panels {
         for (c, plane) in channels.iter_mut().enumerate() {
             let src = &p.channels[c.min(p.channels.len() - 1)];
             for y in 0..p.height {
-                plane[y * width + x0..y * width + x0 + p.width]
-                    .copy_from_slice(&src[y * p.width..(y + 1) * p.width]);
+                let row = (y + CAPTION_BAND) * width + x0;
+                plane[row..row + p.width].copy_from_slice(&src[y * p.width..(y + 1) * p.width]);
             }
         }
         x0 += p.width;
     }
-    Image {
-        width,
-        height,
-        channels,
-        depth: SampleDepth::U8,
-        metadata: Default::default(),
+    let mut canvas = Canvas::from_image(&Image::new(width, height, channels, SampleDepth::U8));
+    {
+        let area = canvas.area();
+        let mut x0 = 0;
+        for (p, [what, score]) in panels {
+            charts::text(&area, what, 20.0, &charts::INK, (x0 as i32 + 10, 8))?;
+            charts::text(&area, score, 16.0, &charts::INK, (x0 as i32 + 10, 34))?;
+            x0 += p.width;
+        }
     }
+    Ok(canvas.into_image())
 }
 
 /// Writes the built-in [`EXAMPLE`] files under `dir`; returns the scene file's path.
@@ -153,28 +163,77 @@ pub fn run(out: &Path) -> Result<()> {
             ),
         ));
     }
-    let overlay = crate::psf::overlay::render(Some(&blurred_lum), &grid);
+    let overlay = crate::psf::overlay::render(&blurred_lum, &grid)?;
     let gray =
         |plane: Vec<f32>| Image::gray(sim.truth.width, sim.truth.height, plane, SampleDepth::U8);
-    let picture = side_by_side(&[
-        &overlay,
-        &gray(restored_lum.iter().map(|v| v.clamp(0.0, 1.0)).collect()),
-        &gray(truth_lum.clone()),
-    ]);
+    let restored_lum: Vec<f32> = restored_lum.iter().map(|v| v.clamp(0.0, 1.0)).collect();
+    let blurred_rmse = rmse(&blurred_lum, &truth_lum);
+    let restored_rmse = rmse(&restored_lum, &truth_lum);
+    let against = |r: f64| format!("RMSE {r:.4} against the truth");
+    let picture = captioned(&[
+        (
+            &overlay,
+            [
+                "blurred, with PSF traces and insets".into(),
+                against(blurred_rmse),
+            ],
+        ),
+        (
+            &gray(restored_lum),
+            [format!("restored ({PROCESS})"), against(restored_rmse)],
+        ),
+        (
+            &gray(truth_lum),
+            [
+                "truth (the scene at exposure start)".into(),
+                "what the RMSE is measured against".into(),
+            ],
+        ),
+    ])?;
     let png: PathBuf = out.join("demo.png");
     image::write_image(&picture, &png, SampleDepth::U8)?;
-    println!(
-        "RMSE against the truth: blurred {:.4}, restored {:.4}",
-        rmse(&blurred_lum, &truth_lum),
-        rmse(&restored_lum, &truth_lum)
-    );
+    println!("RMSE against the truth: blurred {blurred_rmse:.4}, restored {restored_rmse:.4}");
     println!(
         "timings: simulate {simulated:.1} s, service round trip (upload, {PROCESS} job {job}, download) {restored_s:.1} s, total {:.1} s",
         started.elapsed().as_secs_f64()
     );
     println!(
-        "wrote {} (blurred with PSFs | restored | truth)",
+        "wrote {} (captioned: blurred with PSFs | restored | truth)",
         png.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::charts::tests::dark_pixels;
+    use crate::charts::Rect;
+
+    #[test]
+    fn each_panel_is_captioned_above_its_unchanged_pixels() {
+        let gray = Image::gray(300, 200, vec![0.25; 300 * 200], SampleDepth::U8);
+        let texts = || {
+            [
+                "restored".to_string(),
+                "RMSE 0.0123 against the truth".into(),
+            ]
+        };
+        let picture = captioned(&[(&gray, texts()), (&gray, texts())]).unwrap();
+        assert_eq!((picture.width, picture.height), (600, 200 + CAPTION_BAND));
+        for x0 in [0, 300] {
+            let line = |y0, h| Rect::new(x0, y0, 300, h);
+            assert!(
+                dark_pixels(&picture, &line(0, 30), 0.5) > 100,
+                "title at {x0}"
+            );
+            assert!(
+                dark_pixels(&picture, &line(30, 28), 0.5) > 100,
+                "RMSE at {x0}"
+            );
+        }
+        let panel = Rect::new(0, CAPTION_BAND as i32, 600, 200);
+        assert_eq!(dark_pixels(&picture, &panel, 0.26), 600 * 200);
+        assert_eq!(dark_pixels(&picture, &panel, 0.24), 0);
+    }
 }

@@ -5,7 +5,8 @@
 //! `sensor` (PSD samples, validity, calibration) -> `motion` (per-instant fit, trajectory)
 //! -> `psf` (rasterise, grid, interpolation) -> `operator` -> `restore` -> `service`.
 //! `io` holds the interchange formats shared by the CLI, the simulator and the service; `charts`
-//! draws the plots of the tracking study and the accuracy benchmark.
+//! draws (through `plotters`, in an embedded font) the plots of the tracking study and the
+//! accuracy benchmark, the demo's captions and the PSF overlay's insets.
 
 pub mod accuracy;
 pub mod charts;

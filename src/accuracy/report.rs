@@ -2,7 +2,9 @@
 //! accuracy --out docs` regenerates the committed page in place: `.md` (the page: how the run
 //! was made, the machine, Table 2 beside the paper's, each sweep, the PSF cost and the presets),
 //! `.csv` (one row per scene and configuration), `-psf-cost.csv`, `.json` (everything, with the
-//! machine) and `.png` (interior RMSE against wall time, log scale, each scene's Pareto front).
+//! machine) and `.png` (interior RMSE against wall time in seconds on a log axis, the Table 2
+//! rows and presets labelled, each scene's Pareto front); [`replot`] re-draws the `.png` from a
+//! committed `.json` without running anything.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -10,7 +12,11 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::study::{Group, Row, SceneResult};
-use crate::charts::{Chart, Panel, Rgb, BLACK, BLUE, GREEN, ORANGE, RED};
+use plotters::prelude::*;
+
+use crate::charts::{
+    self, Canvas, Entry, Figure, Layout, Mark, Rect, BLUE, GRAY, GREEN, INK, ORANGE, RED,
+};
 use crate::io::image::{write_image, SampleDepth};
 use crate::{Error, Result};
 
@@ -321,101 +327,232 @@ pub fn headline(results: &[SceneResult]) -> String {
     out
 }
 
-/// Colour of a configuration group in the plot.
-fn colour(group: Group) -> Rgb {
-    match group {
+/// Colour and marker of a configuration group in the plot.
+fn style(group: Group) -> (RGBColor, Mark) {
+    let colour = match group {
         Group::Table2 => RED,
         Group::Grid => BLUE,
-        Group::Tolerance => [0, 128, 128],
-        Group::Prior => [227, 119, 194],
+        Group::Tolerance => RGBColor(0, 128, 128),
+        Group::Prior => RGBColor(227, 119, 194),
         Group::Iterations => ORANGE,
         Group::Lambda => GREEN,
-        Group::Solver => [23, 190, 207],
-        Group::Composition | Group::Model => [148, 103, 189],
-        Group::Presets => [140, 86, 75],
-        Group::Sensors => [127, 127, 127],
+        Group::Solver => RGBColor(23, 190, 207),
+        Group::Composition | Group::Model => RGBColor(148, 103, 189),
+        Group::Presets => RGBColor(140, 86, 75),
+        Group::Sensors => GRAY,
+    };
+    let mark = match group {
+        Group::Table2 => Mark::Circle,
+        Group::Presets => Mark::Diamond,
+        _ => Mark::Cross,
+    };
+    (colour, mark)
+}
+
+/// The name a group has in the legend.
+fn legend_name(group: Group) -> &'static str {
+    match group {
+        Group::Table2 => "Table 2 rows",
+        Group::Grid => "grid size G",
+        Group::Tolerance => "PSF tolerance",
+        Group::Prior => "prior, per-pixel PSF",
+        Group::Iterations => "iterations",
+        Group::Lambda => "TV weight lambda",
+        Group::Solver => "TV solver",
+        Group::Composition | Group::Model => "composition, motion model",
+        Group::Presets => "quality presets",
+        Group::Sensors => "sensor extensions",
     }
 }
 
-/// One panel per scene: interior RMSE against log10 of the total time, one cross per
-/// configuration coloured by group, the blurred image's RMSE as a gray line and the Pareto
-/// front joined in black.
-pub fn plot(results: &[SceneResult]) -> Chart {
-    let panel_w = 520.0;
-    let mut chart = Chart::new(80 + results.len().max(1) * 600, 600);
-    for (i, result) in results.iter().enumerate() {
-        // The sensor-extension rows are on variants of the scene, not on this panel.
-        let restored: Vec<&Row> = result
-            .rows
-            .iter()
-            .filter(|r| r.method != "none" && r.group != Group::Sensors)
-            .collect();
-        let blurred = result.rows.iter().find(|r| r.method == "none");
-        let times: Vec<f64> = restored
-            .iter()
-            .map(|r| r.total_seconds.max(1e-3).log10())
-            .collect();
-        let (t0, t1) = times
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| {
-                (a.min(t), b.max(t))
-            });
-        let top = restored
-            .iter()
-            .map(|r| r.rmse_interior)
-            .chain(blurred.map(|b| b.rmse_interior))
-            .fold(0.0, f64::max);
-        let left = 90.0 + i as f64 * 600.0;
-        let panel = Panel {
-            left,
-            top: 90.0,
-            right: left + panel_w - 40.0,
-            bottom: 520.0,
-            x: [(t0 - 0.2).floor(), (t1 + 0.2).ceil()],
-            y: [0.0, top * 1.1 + 1e-6],
-        };
-        panel.axes(
-            &mut chart,
-            &format!("{}: RMSE AGAINST TIME", result.scene.to_uppercase()),
-            "LOG10 OF TOTAL TIME (S)",
-            "RMSE (INTERIOR)",
-        );
-        if let Some(b) = blurred {
-            panel.polyline(
-                &mut chart,
-                &[[panel.x[0], b.rmse_interior], [panel.x[1], b.rmse_interior]],
-                [150, 150, 150],
-                1,
+/// Seconds as an axis label: `0.5 s`, `2 s`, `20 s`.
+fn tick_seconds(v: f64) -> String {
+    format!("{} s", charts::number(v))
+}
+
+/// Interior RMSE against total time, one panel per scene: time on a log axis in seconds, one
+/// marker per configuration coloured by group, each Table 2 row and preset labelled at its point
+/// (configurations at the same point share a label), the blurred image's RMSE as a gray line
+/// and the Pareto front joined in black; one legend to the right of the panels.
+pub fn plot(results: &[SceneResult]) -> Result<Figure> {
+    const PANEL_W: u32 = 660;
+    const LEGEND_W: u32 = 300;
+    const HEIGHT: u32 = 640;
+    let panels = results.len().max(1) as u32;
+    let mut canvas = Canvas::new(PANEL_W * panels + LEGEND_W, HEIGHT);
+    let mut layout = Layout::default();
+    let fail = charts::failed(PLOT);
+    {
+        let root = canvas.area();
+        let (charts_area, _) = root.split_horizontally(PANEL_W * panels);
+        let cells = charts_area.split_evenly((1, panels as usize));
+        let mut groups: Vec<Group> = Vec::new();
+        for (i, (result, cell)) in results.iter().zip(&cells).enumerate() {
+            // The sensor-extension rows are on variants of the scene, not on this panel.
+            let restored: Vec<&Row> = result
+                .rows
+                .iter()
+                .filter(|r| r.method != "none" && r.group != Group::Sensors)
+                .collect();
+            for r in &restored {
+                if !groups.contains(&r.group) {
+                    groups.push(r.group);
+                }
+            }
+            let blurred = result.rows.iter().find(|r| r.method == "none");
+            let (t0, t1) = restored
+                .iter()
+                .map(|r| r.total_seconds.max(1e-3))
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), t| {
+                    (a.min(t), b.max(t))
+                });
+            let (t0, t1) = if t0.is_finite() {
+                (t0 / 1.6, t1 * 1.6)
+            } else {
+                (0.1, 10.0)
+            };
+            let top = restored
+                .iter()
+                .map(|r| r.rmse_interior)
+                .chain(blurred.map(|b| b.rmse_interior))
+                .fold(0.0, f64::max)
+                * 1.08
+                + 1e-6;
+            let ticks = charts::log_ticks(t0, t1);
+            let mut chart = ChartBuilder::on(cell)
+                .caption(
+                    format!("{} scene: interior RMSE against time", result.scene),
+                    charts::font(21.0),
+                )
+                .margin(14)
+                .x_label_area_size(56)
+                .y_label_area_size(72)
+                .build_cartesian_2d(
+                    (t0..t1).log_scale().with_key_points(ticks.clone()),
+                    0.0..top,
+                )
+                .map_err(&fail)?;
+            chart
+                .configure_mesh()
+                .bold_line_style(RGBColor(228, 228, 228))
+                .light_line_style(WHITE)
+                .axis_style(INK)
+                .label_style(charts::font(14.0))
+                .axis_desc_style(charts::font(16.0))
+                .x_label_formatter(&|v| tick_seconds(*v))
+                .y_label_formatter(&|v| charts::number(*v))
+                .x_desc("total time of PSFs and restoration (s, log scale)")
+                .y_desc("interior RMSE (intensity, full scale 1)")
+                .draw()
+                .map_err(&fail)?;
+            let plot_rect = Rect::of_area(chart.plotting_area());
+            layout.plots.push(plot_rect);
+            layout.x_ticks.push(
+                ticks
+                    .iter()
+                    .map(|&v| (v, chart.backend_coord(&(v, 0.0)).0))
+                    .collect(),
             );
-        }
-        let mut front: Vec<[f64; 2]> = Vec::new();
-        for (r, &t) in restored.iter().zip(&times) {
-            let p = panel.map([t, r.rmse_interior]);
-            let c = colour(r.group);
-            chart.line([p[0] - 4.0, p[1] - 4.0], [p[0] + 4.0, p[1] + 4.0], c, 2);
-            chart.line([p[0] - 4.0, p[1] + 4.0], [p[0] + 4.0, p[1] - 4.0], c, 2);
-            if r.pareto {
-                front.push([t, r.rmse_interior]);
+            if let Some(b) = blurred {
+                chart
+                    .draw_series(LineSeries::new(
+                        [(t0, b.rmse_interior), (t1, b.rmse_interior)],
+                        GRAY.stroke_width(2),
+                    ))
+                    .map_err(&fail)?;
+            }
+            let mut front: Vec<(f64, f64)> = restored
+                .iter()
+                .filter(|r| r.pareto)
+                .map(|r| (r.total_seconds.max(1e-3), r.rmse_interior))
+                .collect();
+            front.sort_by(|a, b| a.0.total_cmp(&b.0));
+            chart
+                .draw_series(LineSeries::new(front, INK.stroke_width(2)))
+                .map_err(&fail)?;
+            // Markers on the root, in canvas pixels: the labelled groups last, on top.
+            let mut ordered = restored.clone();
+            ordered.sort_by_key(|r| matches!(r.group, Group::Table2 | Group::Presets));
+            let mut taken: Vec<Rect> = Vec::new();
+            let mut labelled: Vec<((i32, i32), Vec<String>)> = Vec::new();
+            for r in &ordered {
+                let p = chart.backend_coord(&(r.total_seconds.max(1e-3), r.rmse_interior));
+                let (colour, m) = style(r.group);
+                charts::mark(&root, m, p, 5, &colour)?;
+                taken.push(Rect::new(p.0 - 6, p.1 - 6, 13, 13));
+                layout.points.push((i, r.label.clone(), p));
+                if matches!(r.group, Group::Table2 | Group::Presets) {
+                    let name = r.label.clone();
+                    match labelled
+                        .iter_mut()
+                        .find(|(q, _)| (q.0 - p.0).abs() <= 3 && (q.1 - p.1).abs() <= 3)
+                    {
+                        Some((_, names)) => names.push(name),
+                        None => labelled.push((p, vec![name])),
+                    }
+                }
+            }
+            let bounds = plot_rect.grown(-2);
+            if let Some(b) = blurred {
+                let p = chart.backend_coord(&(t1, b.rmse_interior));
+                let text = format!("blurred image {:.3}", b.rmse_interior);
+                let probe = charts::text_box(&root, &text, 14.0, (0, 0))?;
+                let at = (p.0 - probe.x1 - 6, p.1 + 4 - probe.y0);
+                let drawn = charts::text(&root, &text, 14.0, &INK, at)?;
+                taken.push(drawn);
+                layout.texts.push((text, drawn));
+            }
+            for (p, names) in labelled {
+                let text = names.join(" = ");
+                let drawn = charts::label_point(&root, p, &text, 14.0, bounds, &mut taken)?;
+                layout.texts.push((text, drawn));
             }
         }
-        front.sort_by(|a, b| a[0].total_cmp(&b[0]));
-        panel.polyline(&mut chart, &front, BLACK, 2);
-        panel.legend(
-            &mut chart,
-            &[
-                ("TABLE 2", colour(Group::Table2)),
-                ("GRID", colour(Group::Grid)),
-                ("ITERATIONS", colour(Group::Iterations)),
-                ("LAMBDA", colour(Group::Lambda)),
-                ("TV SOLVER", colour(Group::Solver)),
-                ("COMPOSITION, MODEL", colour(Group::Model)),
-                ("PRESETS", colour(Group::Presets)),
-                ("PARETO FRONT", BLACK),
-                ("BLURRED", [150, 150, 150]),
-            ],
-        );
+        let mut entries: Vec<Entry> = Group::SWEEPS
+            .into_iter()
+            .chain([Group::Table2, Group::Presets])
+            .filter(|g| groups.contains(g))
+            .fold(Vec::new(), |mut out: Vec<Entry>, g| {
+                let (colour, mark) = style(g);
+                if !out.iter().any(|e| e.label == legend_name(g)) {
+                    out.push(Entry {
+                        label: legend_name(g).into(),
+                        colour,
+                        mark,
+                    });
+                }
+                out
+            });
+        entries.push(Entry {
+            label: "Pareto front".into(),
+            colour: INK,
+            mark: Mark::Line,
+        });
+        entries.push(Entry {
+            label: "blurred image".into(),
+            colour: GRAY,
+            mark: Mark::Line,
+        });
+        let x = (PANEL_W * panels) as i32 + 8;
+        charts::legend(&root, (x, 70), "configurations", &entries, &mut layout)?;
     }
-    chart
+    Ok(Figure {
+        image: canvas.into_image(),
+        layout,
+    })
+}
+
+/// Re-draws `dir/accuracy-vs-time.png` from `dir/accuracy-vs-time.json` (a run's results),
+/// leaving every other file as it is.
+pub fn replot(dir: &Path) -> Result<()> {
+    let json = dir.join(JSON);
+    let text = std::fs::read_to_string(&json)
+        .map_err(|e| Error::io(format!("reading {}", json.display()), e))?;
+    let doc: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| Error::input(json.display().to_string(), "JSON", e.to_string()))?;
+    let results: Vec<SceneResult> = serde_json::from_value(doc["scenes"].clone())
+        .map_err(|e| Error::input(json.display().to_string(), "scenes", e.to_string()))?;
+    write_image(&plot(&results)?.image, &dir.join(PLOT), SampleDepth::U8).map(|_| ())
 }
 
 /// Writes the page and its data files into `dir`.
@@ -433,10 +570,114 @@ pub fn write(dir: &Path, results: &[SceneResult], machine: &Machine, quick: bool
         serde_json::to_string_pretty(&doc).expect("results serialise"),
     )
     .map_err(|e| io_error(&json, e))?;
-    write_image(
-        &plot(results).into_image(),
-        &dir.join(PLOT),
-        SampleDepth::U8,
-    )?;
-    Ok(())
+    write_image(&plot(results)?.image, &dir.join(PLOT), SampleDepth::U8).map(|_| ())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::charts::tests::dark_pixels;
+
+    fn committed() -> Vec<SceneResult> {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("docs")
+            .join(JSON);
+        let doc: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        serde_json::from_value(doc["scenes"].clone()).unwrap()
+    }
+
+    #[test]
+    fn time_is_a_log_axis_in_seconds() {
+        let results = committed();
+        let figure = plot(&results).unwrap();
+        assert_eq!(figure.layout.x_ticks.len(), results.len());
+        for ticks in &figure.layout.x_ticks {
+            let px = |v: f64| {
+                ticks
+                    .iter()
+                    .find(|t| (t.0 - v).abs() < 1e-9)
+                    .unwrap_or_else(|| panic!("no tick at {v} s in {ticks:?}"))
+                    .1 as f64
+            };
+            let decade = px(10.0) - px(1.0);
+            assert!(decade > 100.0, "{ticks:?}");
+            for v in [2.0f64, 5.0] {
+                let expected = px(1.0) + v.log10() * decade;
+                assert!(
+                    (px(v) - expected).abs() <= 1.5,
+                    "{v} s at {} not {expected}",
+                    px(v)
+                );
+            }
+            assert!((px(1.0) - px(0.5) - 2f64.log10() * decade).abs() <= 1.5);
+        }
+        assert_eq!(tick_seconds(0.5), "0.5 s");
+        assert_eq!(tick_seconds(10.0), "10 s");
+        // The tick labels and the axis descriptions are drawn under and left of each panel.
+        for plot in &figure.layout.plots {
+            let under = Rect::new(plot.x0, plot.y1 + 4, plot.x1 - plot.x0, 50);
+            let left = Rect::new(plot.x0 - 70, plot.y0, 66, plot.y1 - plot.y0);
+            assert!(dark_pixels(&figure.image, &under, 0.5) > 200, "{under:?}");
+            assert!(dark_pixels(&figure.image, &left, 0.5) > 200, "{left:?}");
+        }
+    }
+
+    #[test]
+    fn table_2_rows_and_presets_are_labelled_and_the_legend_is_clear_of_the_data() {
+        let results = committed();
+        let figure = plot(&results).unwrap();
+        let layout = &figure.layout;
+        assert_eq!(
+            (figure.image.width, figure.image.height),
+            (660 * results.len() + 300, 640)
+        );
+        assert_eq!(layout.legends.len(), 1);
+        let legend = layout.legends[0];
+        for plot in &layout.plots {
+            assert!(!legend.overlaps(plot), "{legend:?} over {plot:?}");
+        }
+        for (panel, name, p) in &layout.points {
+            assert!(layout.plots[*panel].contains(*p), "{name} at {p:?}");
+            assert!(!legend.grown(6).contains(*p), "{name} under the legend");
+        }
+        let mut labels = Vec::new();
+        for (panel, result) in results.iter().enumerate() {
+            for r in result
+                .rows
+                .iter()
+                .filter(|r| matches!(r.group, Group::Table2 | Group::Presets))
+            {
+                let wanted = if r.method == "none" {
+                    "blurred image ".to_string()
+                } else {
+                    r.label.clone()
+                };
+                let (text, rect) = layout
+                    .texts
+                    .iter()
+                    .find(|(t, rect)| {
+                        t.split(" = ").any(|part| part.starts_with(&wanted))
+                            && rect.inside(&layout.plots[panel])
+                    })
+                    .unwrap_or_else(|| panic!("{}: no label '{wanted}'", result.scene));
+                assert!(
+                    dark_pixels(&figure.image, rect, 0.5) > 20,
+                    "'{text}' not drawn"
+                );
+                labels.push(*rect);
+            }
+        }
+        labels.dedup();
+        for (i, a) in labels.iter().enumerate() {
+            for b in &labels[i + 1..] {
+                assert!(a == b || !a.overlaps(b), "labels {a:?} and {b:?} overlap");
+            }
+        }
+        // The legend's entries are drawn inside its box.
+        for name in ["Table 2 rows", "quality presets", "Pareto front"] {
+            let (_, rect) = layout.texts.iter().find(|(t, _)| t == name).unwrap();
+            assert!(rect.inside(&legend) && dark_pixels(&figure.image, rect, 0.5) > 20);
+        }
+    }
 }

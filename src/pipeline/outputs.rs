@@ -279,7 +279,7 @@ pub fn write(run: Run<'_>, dest: &Destination, progress: &dyn Progress) -> Resul
         files.push((PSF_GRID_NPY, dir.join(PSF_GRID_NPY.name)));
         files.push((PSF_GRID_JSON, dir.join(PSF_GRID_JSON.name)));
         if let Some(image) = run.image {
-            let overlay = crate::psf::overlay::render(Some(&image.luminance()), &stage.grid);
+            let overlay = crate::psf::overlay::render(&image.luminance(), &stage.grid)?;
             let path = dir.join(PSF_OVERLAY.name);
             image::write_image(&overlay, &path, SampleDepth::U8)?;
             files.push((PSF_OVERLAY, path));

@@ -5,7 +5,8 @@
 //! the factor `1 / (1 + f)`, `f` the background power on the active area over the spot power.
 //! Fig. 4: tracking error against `f` from 0 to 30 % (the paper goes to 10 %), uncompensated
 //! and compensated from the sum output (`sensor::background`, the pipeline's own functions,
-//! with the sum of the spot alone as the calibration records it); Fig. 5: the skewed paths.
+//! with the sum of the spot alone as the calibration records it); Fig. 5: the skewed paths. Both
+//! are drawn into `tracking_study.png` with their units and their legends beside the axes.
 //! The PSD outputs carry the prototype's noise (0.15 um on each position output, 0.1 % of the
 //! spot's sum on the sum output; seeded), which is what limits the compensated curve.
 
@@ -18,7 +19,11 @@ use serde::Serialize;
 
 use super::effects::{gaussian_noise, sensor_centroid, SensorSpot};
 use super::scene::gaussian_flux;
-use crate::charts::{Chart, Panel, BLACK, BLUE, GREEN, ORANGE, RED};
+use plotters::prelude::*;
+
+use crate::charts::{
+    self, Canvas, Entry, Figure, Layout, Mark, Rect, BLUE, GREEN, INK, ORANGE, RED,
+};
 use crate::io::image::{self, SampleDepth};
 use crate::sensor::background::{background_sum, compensate_sample};
 use crate::{Error, Result};
@@ -231,89 +236,163 @@ impl TrackingStudy {
         s
     }
 
-    /// Both figures side by side.
-    pub fn plot(&self) -> Chart {
-        let mut chart = Chart::new(1200, 560);
-        let max_err = self
-            .levels
-            .iter()
-            .map(|r| r.max_error_um)
-            .fold(0.0, f64::max);
-        let top_pct = self.levels.last().map_or(10.0, |r| r.background_pct);
-        let fig4 = Panel {
-            left: 80.0,
-            top: 80.0,
-            right: 560.0,
-            bottom: 500.0,
-            x: [0.0, top_pct],
-            y: [0.0, (max_err * 1.1).max(1.0)],
-        };
-        fig4.axes(
-            &mut chart,
-            "FIG. 4: TRACKING ERROR",
-            "BACKGROUND (% OF SPOT POWER)",
-            "ERROR (UM)",
-        );
-        let series = |f: fn(&LevelResult) -> f64| -> Vec<[f64; 2]> {
-            self.levels
+    /// Both figures side by side, each with its legend to its right: Fig. 4 the tracking
+    /// error (µm, log axis) against the background, Fig. 5 the paths on the sensor (µm, the
+    /// frame is the sensor's edge).
+    pub fn plot(&self) -> Result<Figure> {
+        const CELL_W: u32 = 820;
+        const CHART_W: u32 = 570;
+        const HEIGHT: u32 = 620;
+        let fail = charts::failed("tracking_study.png");
+        let mut canvas = Canvas::new(2 * CELL_W, HEIGHT);
+        let mut layout = Layout::default();
+        {
+            let root = canvas.area();
+            let (left, right) = root.split_horizontally(CELL_W);
+            let (fig4_area, _) = left.split_horizontally(CHART_W);
+            let (fig5_area, _) = right.split_horizontally(CHART_W);
+
+            let max_err = self
+                .levels
                 .iter()
-                .map(|r| [r.background_pct, f(r)])
-                .collect()
-        };
-        fig4.polyline(&mut chart, &series(|r| r.max_error_um), RED, 2);
-        fig4.polyline(&mut chart, &series(|r| r.rms_error_um), BLUE, 2);
-        fig4.polyline(
-            &mut chart,
-            &series(|r| r.max_error_compensated_um),
-            ORANGE,
-            2,
-        );
-        fig4.polyline(
-            &mut chart,
-            &series(|r| r.rms_error_compensated_um),
-            GREEN,
-            2,
-        );
-        fig4.legend(
-            &mut chart,
-            &[
-                ("MAX", RED),
-                ("RMS", BLUE),
-                ("MAX COMPENSATED", ORANGE),
-                ("RMS COMPENSATED", GREEN),
-            ],
-        );
-        let half = SIDE_UM / 2.0;
-        let fig5 = Panel {
-            left: 700.0,
-            top: 80.0,
-            right: 1120.0,
-            bottom: 500.0,
-            x: [-half, half],
-            y: [-half, half],
-        };
-        fig5.axes(
-            &mut chart,
-            "FIG. 5: SKEW TO CENTRE",
-            "X (UM)",
-            "Y (UM); THE FRAME IS THE SENSOR EDGE",
-        );
-        let colours = [BLACK, ORANGE, RED, GREEN];
-        let mut names: Vec<String> = Vec::new();
-        for ((label, path), c) in self.paths_um.iter().zip(colours) {
-            fig5.polyline(&mut chart, path, c, 1);
-            names.push(match label.strip_suffix("pct") {
-                Some("0") => "TRUE (0 %)".into(),
-                Some(pct) => format!("{pct} %"),
-                None => format!(
-                    "{} % COMPENSATED",
-                    label.trim_end_matches("pct_compensated")
+                .map(|r| r.max_error_um)
+                .fold(1.0, f64::max);
+            let min_err = self
+                .levels
+                .iter()
+                .map(|r| r.rms_error_compensated_um.min(r.rms_error_um))
+                .fold(max_err, f64::min)
+                .max(1e-3);
+            let (e0, e1) = (min_err / 2.0, max_err * 2.0);
+            let top_pct = self.levels.last().map_or(10.0, |r| r.background_pct);
+            let mut fig4 = ChartBuilder::on(&fig4_area)
+                .caption(
+                    "Fig. 4: tracking error against background",
+                    charts::font(21.0),
+                )
+                .margin(14)
+                .x_label_area_size(56)
+                .y_label_area_size(72)
+                .build_cartesian_2d(
+                    0.0..top_pct,
+                    (e0..e1)
+                        .log_scale()
+                        .with_key_points(charts::log_ticks(e0, e1)),
+                )
+                .map_err(&fail)?;
+            fig4.configure_mesh()
+                .bold_line_style(RGBColor(228, 228, 228))
+                .light_line_style(WHITE)
+                .axis_style(INK)
+                .label_style(charts::font(14.0))
+                .axis_desc_style(charts::font(16.0))
+                .x_label_formatter(&|v| charts::number(*v))
+                .y_label_formatter(&|v| charts::number(*v))
+                .x_desc("background light on the PSD (% of the spot's power)")
+                .y_desc("tracking error (µm, log scale)")
+                .draw()
+                .map_err(&fail)?;
+            layout.plots.push(Rect::of_area(fig4.plotting_area()));
+            layout.x_ticks.push(Vec::new());
+            let series = |f: fn(&LevelResult) -> f64| -> Vec<(f64, f64)> {
+                self.levels
+                    .iter()
+                    .map(|r| (r.background_pct, f(r).max(e0)))
+                    .collect()
+            };
+            // A curve: its name, what it plots, its colour.
+            type Curve = (&'static str, fn(&LevelResult) -> f64, RGBColor);
+            let lines: [Curve; 4] = [
+                ("maximum, uncompensated", |r| r.max_error_um, RED),
+                ("RMS, uncompensated", |r| r.rms_error_um, BLUE),
+                (
+                    "maximum, compensated",
+                    |r| r.max_error_compensated_um,
+                    ORANGE,
                 ),
-            });
+                ("RMS, compensated", |r| r.rms_error_compensated_um, GREEN),
+            ];
+            for (_, f, c) in &lines {
+                fig4.draw_series(LineSeries::new(series(*f), c.stroke_width(2)))
+                    .map_err(&fail)?;
+            }
+            let entries: Vec<Entry> = lines
+                .iter()
+                .map(|(name, _, c)| Entry {
+                    label: (*name).into(),
+                    colour: *c,
+                    mark: Mark::Line,
+                })
+                .collect();
+            charts::legend(
+                &root,
+                (CHART_W as i32 + 4, 70),
+                "tracking error",
+                &entries,
+                &mut layout,
+            )?;
+
+            let half = SIDE_UM / 2.0;
+            let mut fig5 = ChartBuilder::on(&fig5_area)
+                .caption("Fig. 5: paths skewed to the centre", charts::font(21.0))
+                .margin(14)
+                .x_label_area_size(56)
+                .y_label_area_size(72)
+                .build_cartesian_2d(-half..half, -half..half)
+                .map_err(&fail)?;
+            fig5.configure_mesh()
+                .bold_line_style(RGBColor(228, 228, 228))
+                .light_line_style(WHITE)
+                .axis_style(INK)
+                .label_style(charts::font(14.0))
+                .axis_desc_style(charts::font(16.0))
+                .x_label_formatter(&|v| charts::number(*v))
+                .y_label_formatter(&|v| charts::number(*v))
+                .x_desc("x on the sensor (µm; the frame is its edge)")
+                .y_desc("y on the sensor (µm)")
+                .draw()
+                .map_err(&fail)?;
+            layout.plots.push(Rect::of_area(fig5.plotting_area()));
+            layout.x_ticks.push(Vec::new());
+            // The true path wide and light, so the compensated reading shows lying on it.
+            let styles = [
+                (RGBColor(185, 185, 185), 6),
+                (ORANGE, 2),
+                (RED, 2),
+                (GREEN, 2),
+            ];
+            let mut entries = Vec::new();
+            for ((label, path), (c, width)) in self.paths_um.iter().zip(styles) {
+                fig5.draw_series(LineSeries::new(
+                    path.iter().map(|p| (p[0], p[1])),
+                    c.stroke_width(width),
+                ))
+                .map_err(&fail)?;
+                entries.push(Entry {
+                    label: match label.strip_suffix("pct") {
+                        Some("0") => "true path (0 %)".into(),
+                        Some(pct) => format!("read at {pct} % background"),
+                        None => format!(
+                            "{} %, compensated",
+                            label.trim_end_matches("pct_compensated")
+                        ),
+                    },
+                    colour: c,
+                    mark: Mark::Line,
+                });
+            }
+            charts::legend(
+                &root,
+                ((CELL_W + CHART_W) as i32 + 4, 70),
+                "PSD readings",
+                &entries,
+                &mut layout,
+            )?;
         }
-        let entries: Vec<(&str, _)> = names.iter().map(String::as_str).zip(colours).collect();
-        fig5.legend(&mut chart, &entries);
-        chart
+        Ok(Figure {
+            image: canvas.into_image(),
+            layout,
+        })
     }
 
     /// Writes `tracking_study.csv`, `tracking_paths.csv` and `tracking_study.png` into `dir`.
@@ -329,7 +408,7 @@ impl TrackingStudy {
                 .map_err(|e| Error::io(format!("writing {}", path.display()), e))?;
         }
         image::write_image(
-            &self.plot().into_image(),
+            &self.plot()?.image,
             &dir.join("tracking_study.png"),
             SampleDepth::U8,
         )?;
@@ -366,5 +445,31 @@ mod tests {
         let thirty = s.levels.last().unwrap();
         assert!(thirty.max_error_um > 300.0, "{thirty:?}");
         assert!(thirty.rms_error_compensated_um < thirty.rms_error_um / 100.0);
+    }
+
+    #[test]
+    fn figures_have_units_and_legends_beside_the_axes() {
+        let figure = tracking_study().plot().unwrap();
+        let layout = &figure.layout;
+        assert_eq!((figure.image.width, figure.image.height), (1640, 620));
+        assert_eq!((layout.plots.len(), layout.legends.len()), (2, 2));
+        for legend in &layout.legends {
+            for plot in &layout.plots {
+                assert!(!legend.overlaps(plot), "{legend:?} over {plot:?}");
+            }
+        }
+        assert!(!layout.legends[0].overlaps(&layout.legends[1]));
+        for name in ["RMS, compensated", "true path (0 %)", "30 %, compensated"] {
+            let (_, rect) = layout
+                .texts
+                .iter()
+                .find(|(t, _)| t == name)
+                .unwrap_or_else(|| panic!("no legend entry {name}"));
+            assert!(crate::charts::tests::dark_pixels(&figure.image, rect, 0.5) > 20);
+        }
+        for plot in &layout.plots {
+            let under = Rect::new(plot.x0, plot.y1 + 4, plot.x1 - plot.x0, 50);
+            assert!(crate::charts::tests::dark_pixels(&figure.image, &under, 0.5) > 200);
+        }
     }
 }

@@ -165,9 +165,47 @@ fn bench_accuracy_writes_tables_csv_and_plot() {
         &ImageLimits::default(),
     )
     .unwrap();
-    assert!(plot.width > 500 && plot.height > 500);
+    assert_eq!((plot.width, plot.height), (660 + 300, 640));
     let cost = std::fs::read_to_string(out_dir.join("accuracy-vs-time-psf-cost.csv")).unwrap();
     assert_eq!(cost.lines().count(), 2);
+}
+
+#[test]
+fn bench_accuracy_replot_redraws_the_committed_plot_from_its_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs");
+    std::fs::copy(
+        docs.join("accuracy-vs-time.json"),
+        dir.path().join("accuracy-vs-time.json"),
+    )
+    .unwrap();
+    let out = svdeblur()
+        .args(["bench", "accuracy", "--replot", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let plot = dir.path().join("accuracy-vs-time.png");
+    let drawn = read_image(&plot, &ImageLimits::default()).unwrap();
+    assert_eq!((drawn.width, drawn.height), (2 * 660 + 300, 640));
+    // The committed plot is this drawing of the committed results.
+    assert_eq!(
+        std::fs::read(&plot).unwrap(),
+        std::fs::read(docs.join("accuracy-vs-time.png")).unwrap(),
+        "docs/accuracy-vs-time.png is stale: run `svdeblur bench accuracy --out docs --replot`"
+    );
+    // Nothing else is written, and --replot runs nothing (no scene can be named with it).
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
+    let refused = svdeblur()
+        .args(["bench", "accuracy", "--replot", "--quick", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
 }
 
 fn committed_results() -> serde_json::Value {

@@ -39,8 +39,29 @@ fn demo_restores_the_example_scene_through_the_service() {
     );
     assert!(stdout.contains("timings: simulate "), "{stdout}");
 
-    let picture = image::open(dir.join("demo.png")).unwrap();
-    assert_eq!((picture.width(), picture.height()), (3 * 512, 512));
+    let picture = image::open(dir.join("demo.png")).unwrap().to_rgb8();
+    let band = svdeblur::demo::CAPTION_BAND as u32;
+    assert_eq!((picture.width(), picture.height()), (3 * 512, 512 + band));
+    // Each panel's caption is text in the band above it; the blurred panel is not dimmed:
+    // its brightest pixels are as bright as the truth's.
+    for panel in 0..3 {
+        let dark = (panel * 512..(panel + 1) * 512)
+            .flat_map(|x| (0..band).map(move |y| (x, y)))
+            .filter(|&(x, y)| picture.get_pixel(x, y).0.iter().all(|&v| v < 128))
+            .count();
+        assert!(
+            dark > 300,
+            "panel {panel}: {dark} text pixels in its caption"
+        );
+    }
+    let brightest = |x0: u32| {
+        (x0..x0 + 512)
+            .flat_map(|x| (band..band + 512).map(move |y| (x, y)))
+            .map(|(x, y)| picture.get_pixel(x, y).0[2])
+            .max()
+            .unwrap()
+    };
+    assert!(brightest(0) >= 250 && brightest(2 * 512) >= 250);
     for name in [
         "restored.tiff",
         "psf_grid.npy",
