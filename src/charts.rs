@@ -1,7 +1,7 @@
 //! What the crate's pictures share, drawn with `plotters` into an RGB buffer: the accuracy
 //! benchmark's chart (`accuracy::report`), the tracking study's figures (`simulate::study`), the
 //! demo's captions (`demo`) and the PSF overlay's insets (`psf::overlay`). Text is set in DejaVu
-//! Sans, built into the binary (`assets/fonts/`, its Bitstream Vera licence beside it) and handed
+//! Sans, built into the binary (`src/fonts/`, its Bitstream Vera licence beside it) and handed
 //! to plotters' `ab_glyph` renderer, so no system font or font library is needed and every
 //! machine draws the same pixels. Beside the canvas: a legend drawn outside the data, labels
 //! placed beside their points without covering each other, and the pixel rectangles of what was
@@ -18,7 +18,7 @@ use crate::{Error, Result};
 
 /// The family name the embedded font is registered under.
 const FAMILY: &str = "sans-serif";
-static DEJAVU_SANS: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+static DEJAVU_SANS: &[u8] = include_bytes!("fonts/DejaVuSans.ttf");
 
 pub const INK: RGBColor = RGBColor(20, 20, 20);
 pub const GRAY: RGBColor = RGBColor(140, 140, 140);
