@@ -65,9 +65,9 @@ fn embedded() -> Vec<String> {
                     .0;
                 let call = &rest[..end];
                 let literal = call.rsplit('"').nth(1).expect("a path literal");
-                let file = if literal.starts_with('/') {
+                let file = if let Some(relative) = literal.strip_prefix('/') {
                     // concat!(env!("CARGO_MANIFEST_DIR"), "/path")
-                    root.join(&literal[1..])
+                    root.join(relative)
                 } else {
                     path.parent().unwrap().join(literal)
                 };
