@@ -43,6 +43,9 @@ fn embedded() -> Vec<String> {
                 dirs.push(path);
                 continue;
             }
+            if path.extension() != Some("rs".as_ref()) {
+                continue;
+            }
             let text = std::fs::read_to_string(&path).unwrap();
             for (i, _) in text.match_indices("include_") {
                 let rest = &text[i..];

@@ -150,7 +150,14 @@ async fn a_job_queued_on_one_node_is_run_by_another_and_followed_on_a_third() {
     assert_eq!(polled["status"], "successful", "{polled}");
     let on_b = results_download(&b, &job).await;
     let on_a = a.get_json(&format!("/jobs/{job}/results")).await;
-    assert_eq!(on_a, on_b, "both API nodes give the same results document");
+    // The same document, each node's hrefs on its own address.
+    let relative = |doc: &serde_json::Value, node: &str| doc.to_string().replace(node, "");
+    assert_eq!(
+        relative(&on_a, &a.address),
+        relative(&on_b, &b.address),
+        "both API nodes give the same results document"
+    );
+    assert!(on_b.to_string().contains(&b.address), "{on_b}");
     let metrics = b.get("/metrics").await.text().await.unwrap();
     assert!(
         metrics.contains("svdeblur_jobs{status=\"successful\"} 1"),

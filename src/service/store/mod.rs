@@ -9,6 +9,7 @@
 
 pub mod codec;
 mod postgres;
+mod rows;
 mod sqlite;
 
 #[cfg(test)]

@@ -14,9 +14,9 @@
 use std::time::Duration;
 
 use sqlx::postgres::{PgConnectOptions, PgListener, PgPool, PgPoolOptions, PgRow};
-use sqlx::{FromRow, Row};
 
-use super::codec::{self, RawJob};
+use super::codec;
+use super::rows::JOB_COLUMNS;
 use super::{
     BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
     JobFilter, JobResponse, JobRow, NewJob, Outcome, QueueWakes, ResultRow, Store, StoreError,
@@ -63,99 +63,7 @@ fn is_foreign_key_violation(e: &sqlx::Error) -> bool {
     matches!(e, sqlx::Error::Database(db) if db.code().as_deref() == Some(FOREIGN_KEY_VIOLATION))
 }
 
-/// Reads a row type from the columns of the same names.
-macro_rules! from_columns {
-    ($t:ident { $($field:ident),* $(,)? }) => {
-        impl<'r> FromRow<'r, PgRow> for $t {
-            fn from_row(row: &'r PgRow) -> sqlx::Result<Self> {
-                Ok($t { $($field: row.try_get(stringify!($field))?),* })
-            }
-        }
-    };
-}
-
-from_columns!(CalibrationRow {
-    id,
-    station,
-    sha256,
-    document,
-    created_at
-});
-from_columns!(ResultRow {
-    name,
-    sha256,
-    media_type,
-    size
-});
-from_columns!(StoredResponse {
-    fingerprint,
-    status,
-    location,
-    body
-});
-
-impl<'r> FromRow<'r, PgRow> for CaptureRow {
-    fn from_row(row: &'r PgRow) -> sqlx::Result<Self> {
-        let id: String = row.try_get("id")?;
-        let meta: String = row.try_get("meta")?;
-        let meta = codec::decode_meta(&id, &meta).map_err(|e| sqlx::Error::Decode(e.into()))?;
-        Ok(CaptureRow {
-            id,
-            station: row.try_get("station")?,
-            calibration_id: row.try_get("calibration_id")?,
-            image_sha256: row.try_get("image_sha256")?,
-            image_name: row.try_get("image_name")?,
-            psd_sha256: row.try_get("psd_sha256")?,
-            width: row.try_get("width")?,
-            height: row.try_get("height")?,
-            channels: row.try_get("channels")?,
-            samples: row.try_get("samples")?,
-            meta,
-            created_at: row.try_get("created_at")?,
-        })
-    }
-}
-
-/// A job row as stored; [`codec::decode_job`] types it.
-struct Raw(RawJob);
-
-impl<'r> FromRow<'r, PgRow> for Raw {
-    fn from_row(row: &'r PgRow) -> sqlx::Result<Self> {
-        Ok(Raw(RawJob {
-            id: row.try_get("id")?,
-            station: row.try_get("station")?,
-            process: row.try_get("process")?,
-            inputs: row.try_get("inputs")?,
-            capture_id: row.try_get("capture_id")?,
-            priority: row.try_get("priority")?,
-            status: row.try_get("status")?,
-            progress: row.try_get("progress")?,
-            stage: row.try_get("stage")?,
-            message: row.try_get("message")?,
-            attempts: row.try_get("attempts")?,
-            provenance: row.try_get("provenance")?,
-            subscriber: row.try_get("subscriber")?,
-            created_at: row.try_get("created_at")?,
-            started_at: row.try_get("started_at")?,
-            finished_at: row.try_get("finished_at")?,
-            updated_at: row.try_get("updated_at")?,
-        }))
-    }
-}
-
-impl Raw {
-    fn decode(self) -> Result<JobRow, StoreError> {
-        codec::decode_job(self.0)
-    }
-}
-
-fn decode_all(rows: Vec<Raw>) -> Result<Vec<JobRow>, StoreError> {
-    rows.into_iter().map(Raw::decode).collect()
-}
-
-const JOB_COLUMNS: &str = "id, station, process, inputs, capture_id, priority, status, progress, \
-     stage, message, attempts, provenance, subscriber, created_at, started_at, finished_at, \
-     updated_at";
+super::rows::row_decoders!(PgRow);
 
 /// How long an idempotency record lives unless [`PostgresStore::with_idempotency_ttl`] says.
 const DEFAULT_KEY_TTL: Duration = Duration::from_secs(24 * 3600);
