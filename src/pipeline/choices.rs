@@ -182,6 +182,17 @@ fn invalid(field: &'static str, message: impl Into<String>) -> Invalid {
     }
 }
 
+/// The pairs of choices that cannot both be given, each refused by [`Choices::resolve`] naming
+/// one of them: a quality preset chooses the grid, the iterations and the tolerance, and a
+/// tolerance chooses the grid. (The API definition states them, so a client is told before it
+/// asks; a test checks each is refused.)
+pub const EXCLUSIVE: [(&str, &str); 4] = [
+    ("grid", "psf_tolerance"),
+    ("quality", "grid"),
+    ("quality", "iterations"),
+    ("quality", "psf_tolerance"),
+];
+
 impl Choices {
     /// The PSF choices alone (`svdeblur psf`, the `psf` process).
     pub fn for_psf(psf: PsfChoices) -> Self {

@@ -29,12 +29,19 @@ const ATTEMPTS: u32 = 4;
 /// Delay before the first retry; doubled after each further failure (0.25 s, 0.5 s, 1 s).
 const FIRST_RETRY: Duration = Duration::from_millis(250);
 
-/// The callback URIs of a job (OGC `subscriber`).
+/// The callback URIs of a job (OGC `subscriber`). Each is an http or https URL with a host, at
+/// most [`MAX_URI_LEN`] characters; the schema's pattern states a plain subset of those (the
+/// server accepts any such URL).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct Subscriber {
     /// Receives the results document when the job succeeds.
     #[serde(rename = "successUri")]
-    #[schema(format = "uri")]
+    #[schema(
+        format = "uri",
+        max_length = 2048,
+        pattern = r"^https?://[a-z0-9]([a-z0-9.-]{0,60}[a-z0-9])?(:[0-9]{1,4})?(/[A-Za-z0-9._~/-]*)?$"
+    )]
     pub success_uri: String,
     /// Receives the statusInfo when the job starts running.
     #[serde(
@@ -42,11 +49,19 @@ pub struct Subscriber {
         default,
         skip_serializing_if = "Option::is_none"
     )]
-    #[schema(format = "uri")]
+    #[schema(
+        format = "uri",
+        max_length = 2048,
+        pattern = r"^https?://[a-z0-9]([a-z0-9.-]{0,60}[a-z0-9])?(:[0-9]{1,4})?(/[A-Za-z0-9._~/-]*)?$"
+    )]
     pub in_progress_uri: Option<String>,
     /// Receives the statusInfo when the job fails.
     #[serde(rename = "failedUri", default, skip_serializing_if = "Option::is_none")]
-    #[schema(format = "uri")]
+    #[schema(
+        format = "uri",
+        max_length = 2048,
+        pattern = r"^https?://[a-z0-9]([a-z0-9.-]{0,60}[a-z0-9])?(:[0-9]{1,4})?(/[A-Za-z0-9._~/-]*)?$"
+    )]
     pub failed_uri: Option<String>,
 }
 
@@ -103,7 +118,13 @@ impl Subscriber {
                 format!("subscriber has no field '{unknown}' (fields: {FIELDS:?})"),
             ));
         }
-        let optional = |field: &str| obj.get(field).map(|v| check_uri(field, v)).transpose();
+        // null is absent, as for the inputs.
+        let optional = |field: &str| {
+            obj.get(field)
+                .filter(|v| !v.is_null())
+                .map(|v| check_uri(field, v))
+                .transpose()
+        };
         Ok(Subscriber {
             success_uri: match obj.get("successUri") {
                 Some(v) => check_uri("successUri", v)?,

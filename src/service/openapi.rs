@@ -16,8 +16,11 @@ use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 use utoipa_swagger_ui::SwaggerUi;
 
+use serde_json::{json, Value};
+
 use super::documents::{Link, StatusInfo};
 use super::problem::Problem;
+use super::processes::{inputs_schema, ProcessId};
 use super::routes::{calibrations, captures, jobs, ops, processes};
 use super::state::AppState;
 
@@ -158,9 +161,20 @@ impl Modify for OperationLinks {
 
 /// The OpenAPI 3.1 document, as served: the generated one as JSON, with its Link Objects'
 /// fields under their OpenAPI names (utoipa 5 writes `operation_id`, `request_body` and
-/// `operation_ref` in snake case).
+/// `operation_ref` in snake case), the execute operation described once per process
+/// ([`execution_per_process`]), the 401 of every operation that takes a token, and the
+/// `Idempotency-Key` header's syntax.
 pub fn document() -> serde_json::Value {
     let mut doc = serde_json::to_value(ApiDoc::openapi()).expect("the API definition serialises");
+    rename_link_fields(&mut doc);
+    execution_per_process(&mut doc);
+    unauthorized_responses(&mut doc);
+    idempotency_key_syntax(&mut doc);
+    result_files(&mut doc);
+    doc
+}
+
+fn rename_link_fields(doc: &mut Value) {
     let responses = doc["paths"]
         .as_object_mut()
         .into_iter()
@@ -190,7 +204,125 @@ pub fn document() -> serde_json::Value {
             }
         }
     }
-    doc
+}
+
+/// The path every process is executed at, as the handler declares it.
+const EXECUTION_TEMPLATE: &str = "/processes/{id}/execution";
+
+/// Replaces the handler's `POST /processes/{id}/execution` by one operation per process at
+/// `/processes/<process>/execution` (operationId `execute-<process>`), each with a request
+/// schema (`ExecuteRequest.<process>`) whose `inputs` are that process's own and no other: what
+/// is described is exactly what each process accepts, as its description (`GET
+/// /processes/{id}`) lists it. The handler is one; only its description is per process.
+fn execution_per_process(doc: &mut Value) {
+    let generic = doc["paths"]
+        .as_object_mut()
+        .and_then(|paths| paths.remove(EXECUTION_TEMPLATE))
+        .expect("the execute operation is declared");
+    let request = doc["components"]["schemas"]["ExecuteRequest"].clone();
+    for process in ProcessId::ALL {
+        let id = process.id();
+        let schema_name = format!("ExecuteRequest.{id}");
+        let mut body = request.clone();
+        body["description"] = Value::from(format!("An execute request of `{id}`."));
+        body["properties"]["inputs"] = inputs_schema(
+            process,
+            &format!("Input name -> value: the inputs of `{id}` (GET /processes/{id})."),
+        );
+        doc["components"]["schemas"][&schema_name] = body;
+        let mut item = generic.clone();
+        let op = &mut item["post"];
+        op["operationId"] = Value::from(format!("execute-{id}"));
+        op["summary"] = Value::from(format!("Execute `{id}` ({})", process.title()));
+        if let Some(params) = op["parameters"].as_array_mut() {
+            params.retain(|p| !(p["in"] == "path" && p["name"] == "id"));
+        }
+        op["requestBody"]["content"]["application/json"]["schema"] =
+            json!({"$ref": format!("#/components/schemas/{schema_name}")});
+        // The path names a process that exists: no 404 for an unknown one.
+        if let Some(responses) = op["responses"].as_object_mut() {
+            responses.remove("404");
+        }
+        doc["paths"][format!("/processes/{id}/execution")] = item;
+    }
+}
+
+/// Every operation that takes a token (`bearer`, or the metrics token) documents the 401 it
+/// answers without a valid one.
+fn unauthorized_responses(doc: &mut Value) {
+    let operations = doc["paths"]
+        .as_object_mut()
+        .into_iter()
+        .flat_map(|paths| paths.values_mut())
+        .filter_map(Value::as_object_mut)
+        .flat_map(|item| item.values_mut());
+    for op in operations {
+        let takes_token = op["security"].as_array().is_some_and(|s| {
+            s.iter()
+                .any(|r| r.as_object().is_some_and(|r| !r.is_empty()))
+        });
+        if !takes_token {
+            continue;
+        }
+        let Some(responses) = op["responses"].as_object_mut() else {
+            continue;
+        };
+        responses.entry("401").or_insert_with(|| {
+            json!({
+                "description": "no token, an unknown or revoked token, or a scheme other than Bearer",
+                "content": {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
+            })
+        });
+    }
+}
+
+/// `GET /jobs/{id}/results/{name}`: the output names any process writes, and the media type
+/// each is served in, from the processes' output table.
+fn result_files(doc: &mut Value) {
+    let mut names = Vec::new();
+    let mut content = serde_json::Map::new();
+    for output in ProcessId::ALL.iter().flat_map(|p| p.outputs()) {
+        if !names.contains(&output.name) {
+            names.push(output.name);
+        }
+        let schema = if output.media_type.ends_with("json") {
+            json!({"type": "object"})
+        } else {
+            json!({"type": "string", "format": "binary"})
+        };
+        content.insert(output.media_type.to_string(), json!({ "schema": schema }));
+    }
+    let op = &mut doc["paths"]["/jobs/{id}/results/{name}"]["get"];
+    if let Some(params) = op["parameters"].as_array_mut() {
+        for p in params.iter_mut().filter(|p| p["name"] == "name") {
+            p["schema"] = json!({"type": "string", "enum": names});
+        }
+    }
+    op["responses"]["200"]["content"] = Value::Object(content);
+}
+
+/// The `Idempotency-Key` header's syntax, as [`routes::idempotency_key`] reads it: 1-255
+/// visible ASCII characters without a double quote, no space at either end.
+///
+/// [`routes::idempotency_key`]: super::routes::idempotency_key
+fn idempotency_key_syntax(doc: &mut Value) {
+    let parameters = doc["paths"]
+        .as_object_mut()
+        .into_iter()
+        .flat_map(|paths| paths.values_mut())
+        .filter_map(Value::as_object_mut)
+        .flat_map(|item| item.values_mut())
+        .filter_map(|op| op.get_mut("parameters").and_then(Value::as_array_mut))
+        .flatten()
+        .filter(|p| p["in"] == "header" && p["name"] == "Idempotency-Key");
+    for p in parameters {
+        p["schema"] = json!({
+            "type": "string",
+            "minLength": 1,
+            "maxLength": 255,
+            "pattern": "^[!#-~]([ !#-~]*[!#-~])?$"
+        });
+    }
 }
 
 /// Where the OpenAPI 3.0 document is served.

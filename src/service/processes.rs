@@ -19,7 +19,9 @@ use utoipa::{PartialSchema, ToSchema};
 
 use super::problem::Problem;
 use crate::io::image::SampleDepth;
-use crate::pipeline::choices::{Choices, Invalid, PsfChoices, RestoreChoices};
+use crate::pipeline::choices::{
+    Choices, Invalid, PsfChoices, RestoreChoices, EXCLUSIVE, MAX_RL_ITERATIONS, MAX_TV_ITERATIONS,
+};
 use crate::pipeline::outputs::{self, OutputFile};
 use crate::pipeline::{Method, PsfOptions, RestoreOptions};
 use crate::presets::Quality;
@@ -142,6 +144,7 @@ impl ProcessId {
 #[serde(deny_unknown_fields)]
 struct CaptureInput {
     /// Id of the capture (POST /captures) to process.
+    #[schema(min_length = 1)]
     capture: String,
 }
 
@@ -265,8 +268,28 @@ fn given_fields(value: &impl Serialize) -> Map<String, Value> {
     }
 }
 
+/// The inputs with every number that has no fractional part written as an integer: JSON
+/// Schema counts `10.0` as an integer, so an integer input takes it (a real one takes either).
+fn integral_numbers(inputs: &Map<String, Value>) -> Map<String, Value> {
+    fn walk(v: &Value) -> Value {
+        match v {
+            Value::Number(n) if !n.is_i64() && !n.is_u64() => match n.as_f64() {
+                Some(f) if f.fract() == 0.0 && f.abs() < 9.0e15 => Value::from(f as i64),
+                _ => v.clone(),
+            },
+            Value::Object(m) => {
+                Value::Object(m.iter().map(|(k, v)| (k.clone(), walk(v))).collect())
+            }
+            Value::Array(a) => Value::Array(a.iter().map(walk).collect()),
+            _ => v.clone(),
+        }
+    }
+    inputs.iter().map(|(k, v)| (k.clone(), walk(v))).collect()
+}
+
 /// Checks an execute request's `inputs` against the process and resolves them.
 pub fn parse_inputs(process: ProcessId, inputs: &Map<String, Value>) -> Result<JobInputs, Problem> {
+    let inputs = &integral_numbers(inputs);
     let known: Vec<String> = process
         .input_groups()
         .iter()
@@ -332,14 +355,21 @@ pub fn parse_inputs(process: ProcessId, inputs: &Map<String, Value>) -> Result<J
 /// The inputs any process takes, in one object (the `inputs` of the OpenAPI document's execute
 /// request); which process takes which is in its description.
 pub fn all_inputs_schema() -> RefOr<Schema> {
+    inputs_object(
+        ProcessId::RestoreTv,
+        "Input name -> value; the inputs of each process are in GET /processes/{id}.",
+    )
+    .into()
+}
+
+/// The object of every input `process` takes, and no other.
+fn inputs_object(process: ProcessId, description: &str) -> ObjectBuilder {
     let mut object = ObjectBuilder::new()
-        .description(Some(
-            "Input name -> value; the inputs of each process are in GET /processes/{id}.",
-        ))
+        .description(Some(description))
         .additional_properties(Some(
             utoipa::openapi::schema::AdditionalProperties::FreeForm(false),
         ));
-    for group in ProcessId::RestoreTv.input_groups() {
+    for group in process.input_groups() {
         if let RefOr::T(Schema::Object(o)) = group {
             for (name, schema) in o.properties {
                 object = object.property(name, schema);
@@ -349,7 +379,89 @@ pub fn all_inputs_schema() -> RefOr<Schema> {
             }
         }
     }
-    object.into()
+    object
+}
+
+/// The inputs object of an execute request for `process`, as JSON Schema: every input it
+/// takes and no other, and no two that exclude each other ([`EXCLUSIVE`], and an input given
+/// both by itself and nested in `options`). The schema of its `POST
+/// /processes/{id}/execution` body in the API definition.
+pub fn inputs_schema(process: ProcessId, description: &str) -> Value {
+    let names: Vec<String> = process
+        .input_groups()
+        .iter()
+        .flat_map(property_names)
+        .collect();
+    let object = Schema::from(inputs_object(process, description));
+    let mut schema = serde_json::to_value(object).expect("a schema serialises");
+    if let Some(method) = process.method() {
+        // The bounds that depend on the method, at the top and nested in `options`.
+        let most = if method.is_tv() {
+            MAX_TV_ITERATIONS
+        } else {
+            MAX_RL_ITERATIONS
+        };
+        for_restore_objects(&mut schema, &mut |o: &mut Value| {
+            o["properties"]["iterations"]["maximum"] = json!(most);
+            if !method.is_tv() {
+                // Only TV takes a prior: tv (the default) is all Lucy-Richardson accepts.
+                o["properties"]["prior"] = json!({"enum": ["tv", null]});
+                o["properties"]["alpha"] = json!({"enum": [null]});
+            }
+        });
+    }
+    // An input counts as given when it is there and not null (null is absent).
+    let given =
+        |name: &str| json!({"required": [name], "properties": {name: {"not": {"enum": [null]}}}});
+    let nested =
+        |name: &str| json!({"required": ["options"], "properties": {"options": given(name)}});
+    let restore = if process.is_restoration() {
+        property_names(&RestoreChoices::schema())
+    } else {
+        Vec::new()
+    };
+    let mut both = Vec::new();
+    for (a, b) in EXCLUSIVE {
+        if !(names.iter().any(|n| n == a) && names.iter().any(|n| n == b)) {
+            continue;
+        }
+        both.push(json!({"allOf": [given(a), given(b)]}));
+        if restore.iter().any(|n| n == b) {
+            both.push(json!({"allOf": [given(a), nested(b)]}));
+        }
+        if restore.iter().any(|n| n == a) {
+            both.push(json!({"allOf": [nested(a), given(b)]}));
+        }
+    }
+    for n in &restore {
+        both.push(json!({"allOf": [given(n), nested(n)]}));
+    }
+    // alpha is the hyper-laplacian prior's exponent: given (by itself or in `options`) with
+    // any other prior, it is refused.
+    if process.method().is_some_and(|m| m.is_tv()) {
+        let top_hl =
+            json!({"required": ["prior"], "properties": {"prior": {"enum": ["hyper-laplacian"]}}});
+        let nested_hl = json!({"required": ["options"], "properties": {"options": top_hl.clone()}});
+        both.push(json!({"allOf": [
+            {"anyOf": [given("alpha"), nested("alpha")]},
+            {"not": {"anyOf": [top_hl, nested_hl]}}
+        ]}));
+    }
+    if !both.is_empty() {
+        schema["not"] = json!({ "anyOf": both });
+    }
+    schema
+}
+
+/// Calls `f` on the inputs object and on the object form of its nested `options`.
+fn for_restore_objects(schema: &mut Value, f: &mut dyn FnMut(&mut Value)) {
+    f(schema);
+    let variants = schema["properties"]["options"]["oneOf"].as_array_mut();
+    for v in variants.into_iter().flatten() {
+        if v["properties"].is_object() {
+            f(v);
+        }
+    }
 }
 
 /// The summary in `GET /processes`, its links under `base`.
@@ -543,6 +655,49 @@ mod tests {
                 p.detail
             );
         }
+    }
+
+    /// Each pair the API definition states cannot both be given is refused when both are,
+    /// and accepted one at a time.
+    #[test]
+    fn the_exclusive_inputs_are_refused_together_and_accepted_alone() {
+        let sample = |name: &str| match name {
+            "grid" => json!(5),
+            "psf_tolerance" => json!(0.01),
+            "quality" => json!("fast"),
+            "iterations" => json!(3),
+            other => panic!("no sample value for {other}"),
+        };
+        for (a, b) in EXCLUSIVE {
+            let alone = |n: &str| json!({"capture": "c", n: sample(n)});
+            assert!(parse(ProcessId::RestoreTv, alone(a)).is_ok(), "{a} alone");
+            assert!(parse(ProcessId::RestoreTv, alone(b)).is_ok(), "{b} alone");
+            let both = json!({"capture": "c", a: sample(a), b: sample(b)});
+            assert!(parse(ProcessId::RestoreTv, both).is_err(), "{a} with {b}");
+            // null is absent.
+            let with_null = json!({"capture": "c", a: sample(a), b: null});
+            assert!(
+                parse(ProcessId::RestoreTv, with_null).is_ok(),
+                "{a} with {b}: null"
+            );
+        }
+        // An integral float is an integer, as JSON Schema counts one.
+        let floats = json!({"capture": "c", "grid": 5.0, "iterations": 3.0, "lambda": 2.0});
+        let parsed = parse(ProcessId::RestoreTv, floats).unwrap();
+        assert_eq!(parsed.psf.grid, 5);
+        assert!(parse(ProcessId::RestoreTv, json!({"capture": "c", "grid": 5.5})).is_err());
+        let nested = json!({"capture": "c", "iterations": 3, "options": {"iterations": 4}});
+        assert!(parse(ProcessId::RestoreTv, nested).is_err());
+        let schema = inputs_schema(ProcessId::RestoreTv, "");
+        let stated = schema["not"]["anyOf"].as_array().unwrap();
+        assert!(stated.len() > EXCLUSIVE.len(), "{schema}");
+        assert!(
+            inputs_schema(ProcessId::Psf, "")["not"]["anyOf"]
+                .as_array()
+                .unwrap()
+                .len()
+                == 1
+        );
     }
 
     #[test]

@@ -772,6 +772,9 @@ async fn the_job_list_filters_by_creation_time_and_duration() {
             newest_first(&[0]),
         ),
         ("minDuration=0&status=accepted", vec![]),
+        // A reversed range is empty, not an error.
+        ("minDuration=5&maxDuration=1", vec![]),
+        ("datetime=2026-12-18T10:00:00Z/2026-12-17T10:00:00Z", vec![]),
     ] {
         let list = app.get_json(&format!("/jobs?{query}")).await;
         assert_eq!(ids(&list), expected, "{query}: {list}");
@@ -797,14 +800,9 @@ async fn the_job_list_filters_by_creation_time_and_duration() {
     for (query, named) in [
         ("datetime=yesterday", "datetime"),
         ("datetime=2026-12-18T10:00:00", "datetime"),
-        (
-            "datetime=2026-12-18T10:00:00Z/2026-12-17T10:00:00Z",
-            "datetime",
-        ),
         ("datetime=..", "datetime"),
         ("minDuration=-1", "minDuration"),
         ("maxDuration=soon", "maxDuration"),
-        ("minDuration=5&maxDuration=1", "minDuration"),
     ] {
         let b = assert_problem(
             app.get(&format!("/jobs?{query}")).await,

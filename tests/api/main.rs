@@ -14,6 +14,7 @@ mod captures;
 mod cleanup;
 mod client;
 mod client_retry;
+mod clients;
 mod disk;
 mod docker;
 mod errors;

@@ -42,7 +42,7 @@ async fn served_spec_matches_the_checked_in_file() {
     // The spec documents every resource, and Swagger UI is served offline.
     for path in [
         "/captures",
-        "/processes/{id}/execution",
+        "/processes/restore-tv/execution",
         "/jobs/{id}",
         "/jobs/{id}/results",
         "/jobs/{id}/events",
@@ -273,9 +273,9 @@ async fn operations_are_linked_and_every_link_resolves() {
         }
     }
     for expected in [
-        "execute:201->getStatus",
-        "execute:201->getResults",
-        "execute:201->dismiss",
+        "execute-restore-tv:201->getStatus",
+        "execute-restore-tv:201->getResults",
+        "execute-restore-tv:201->dismiss",
         "getStatus:200->getResults",
         "dismiss:200->getStatus",
         "createCapture:201->getCapture",
@@ -285,7 +285,7 @@ async fn operations_are_linked_and_every_link_resolves() {
             "{expected} missing: {linked:?}"
         );
     }
-    let execute = &doc["paths"]["/processes/{id}/execution"]["post"]["responses"];
+    let execute = &doc["paths"]["/processes/restore-tv/execution"]["post"]["responses"];
     for status in ["413", "415"] {
         assert!(
             execute[status].is_object(),

@@ -1,4 +1,4 @@
-//! The README's commands: the curl walkthrough runs as written against a real server, the
+//! The README's commands: the curl and Python walkthroughs run as written against a real server, the
 //! configuration table lists every `serve` setting, and the Quick start's test command is the
 //! one `.ci/run` runs.
 
@@ -55,6 +55,61 @@ fn curl_walkthrough_runs_as_written() {
         serde_json::from_slice(&std::fs::read(dir.path().join("provenance.json")).unwrap())
             .unwrap();
     assert_eq!(provenance["process"], "restore-tv");
+}
+
+/// The README's Python round trip runs as written (requests and numpy; skipped with a notice
+/// without them, except under `CI=true`, where `.ci/run` installs them).
+#[test]
+fn python_walkthrough_runs_as_written() {
+    let installed = Command::new("python3")
+        .args(["-c", "import requests, numpy"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !installed {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "requests or numpy is missing (.ci/run installs them: pip install requests numpy)"
+        );
+        eprintln!("requests or numpy not installed: the Python walkthrough is skipped");
+        return;
+    }
+    let app = spawn_app(&[]);
+    let f = small();
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("scene");
+    std::fs::create_dir(&scene).unwrap();
+    std::fs::write(scene.join("calibration.json"), &f.calibration).unwrap();
+    std::fs::write(scene.join("blurred.png"), &f.image_png).unwrap();
+    std::fs::write(scene.join("psd.csv"), &f.psd_csv).unwrap();
+    let out = Command::new("python3")
+        .args(["-c", &block("python walkthrough")])
+        .env("SERVER", &app.address)
+        .current_dir(dir.path())
+        .output()
+        .expect("python3 runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        app.log()
+    );
+    assert!(stdout.contains("successful 100"), "{stdout}");
+    // numpy read the grid: 15 x 15 nodes (the default grid), float32, each PSF summing to 1.
+    let line = stdout.lines().find(|l| l.starts_with("psf grid")).unwrap();
+    assert!(line.starts_with("psf grid (15, 15, "), "{line}");
+    assert!(line.contains("float32"), "{line}");
+    let sums: Vec<f64> = line
+        .split("sums ")
+        .nth(1)
+        .unwrap()
+        .split_whitespace()
+        .take(2)
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-4), "{line}");
+    let restored = std::fs::read(dir.path().join("restored.tiff")).unwrap();
+    assert!(restored.starts_with(b"II*\0") || restored.starts_with(b"MM\0*"));
 }
 
 #[test]

@@ -13,7 +13,7 @@ use axum::http::{HeaderMap, StatusCode};
 use axum::response::Response;
 use axum::routing;
 use axum::Router;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use utoipa::ToSchema;
@@ -40,8 +40,10 @@ pub fn router(config: &ServeArgs) -> Router<AppState> {
         .route("/captures/{id}", routing::get(self::get).delete(delete))
 }
 
-/// The parts of a capture upload (for the API description).
-#[derive(ToSchema)]
+/// The parts of a capture upload (for the API description: these three and no other; the
+/// upload is read part by part, not through this type).
+#[derive(ToSchema, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CaptureUpload {
     /// The blurred image, PNG or TIFF (8/16-bit integer or 32-bit float).
     #[schema(value_type = String, format = Binary)]

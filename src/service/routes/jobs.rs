@@ -67,37 +67,44 @@ pub struct JobQuery {
     pub process_id: Option<String>,
     /// Only jobs created at this RFC 3339 instant, or within this interval (`start/end`,
     /// either end `..` or empty for open, bounds included), e.g.
-    /// `2026-12-18T00:00:00Z/..`.
-    #[param(value_type = Option<String>)]
+    /// `2026-12-18T00:00:00Z/..`; an interval that ends before it starts matches no job. (The
+    /// pattern is a subset of what is accepted: any valid RFC 3339 date is.)
+    #[param(value_type = Option<String>, pattern = r"^([1-9][0-9]{3}-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-]([01][0-9]|2[0-3]):[0-5][0-9])|([1-9][0-9]{3}-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-]([01][0-9]|2[0-3]):[0-5][0-9])|\.\.)?/([1-9][0-9]{3}-(0[1-9]|1[0-2])-(0[1-9]|1[0-9]|2[0-8])T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,9})?(Z|[+-]([01][0-9]|2[0-3]):[0-5][0-9])|\.\.)?)$")]
     pub datetime: Option<String>,
     /// Only jobs that have run at least this many seconds (from `started` to `finished`, or
     /// to now while running; a job not yet started has no duration).
     #[serde(rename = "minDuration")]
-    #[param(rename = "minDuration", value_type = Option<f64>, minimum = 0)]
+    #[param(rename = "minDuration", value_type = Option<f64>, minimum = 0, maximum = 1e9)]
     pub min_duration: Option<String>,
-    /// Only jobs that have run at most this many seconds (as `minDuration`).
+    /// Only jobs that have run at most this many seconds (as `minDuration`; a `maxDuration`
+    /// under `minDuration` matches no job).
     #[serde(rename = "maxDuration")]
-    #[param(rename = "maxDuration", value_type = Option<f64>, minimum = 0)]
+    #[param(rename = "maxDuration", value_type = Option<f64>, minimum = 0, maximum = 1e9)]
     pub max_duration: Option<String>,
     /// Page size, 1-1000 (default 100).
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
     /// Jobs to skip (newest first).
+    #[param(minimum = 0)]
     pub offset: Option<i64>,
     /// Response format (OGC API `f`): `json`, the one this list is offered in.
-    #[param(value_type = Option<String>)]
+    #[param(inline, value_type = Option<ListFormat>)]
     pub f: Option<ListFormat>,
 }
 
 /// The formats a list is offered in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum ListFormat {
     Json,
 }
 
-/// The values of a comma-separated list parameter; none when it is absent.
+/// The values of a comma-separated list parameter; none when it is absent or empty.
 fn comma_list(v: Option<&str>) -> Vec<&str> {
-    v.map(|s| s.split(',').collect()).unwrap_or_default()
+    // An empty value is the empty list (form style writes `status=` for it): no filter.
+    v.filter(|s| !s.is_empty())
+        .map(|s| s.split(',').collect())
+        .unwrap_or_default()
 }
 
 /// Longest `datetime` value accepted (two RFC 3339 date-times with nanoseconds and offsets).
@@ -134,13 +141,7 @@ fn created_bounds(v: &str) -> Result<(Option<String>, Option<String>), Problem> 
             }
         },
     };
-    if let (Some(a), Some(b)) = (from, to) {
-        if a.ms > b.ms {
-            return Err(datetime_problem(format!(
-                "the interval '{v}' ends before it starts"
-            )));
-        }
-    }
+    // An interval that ends before it starts holds no instant: it matches no job.
     // Stored stamps are whole milliseconds: a start between two rounds up, an end down.
     let from = from.map(|t| datetime::format_ms(t.ms + i64::from(!t.exact)));
     let to = to.map(|t| datetime::format_ms(t.ms));
@@ -206,15 +207,7 @@ pub async fn list(
     };
     let min_duration_s = duration_bound(q.min_duration.as_deref(), "minDuration")?;
     let max_duration_s = duration_bound(q.max_duration.as_deref(), "maxDuration")?;
-    if let (Some(min), Some(max)) = (min_duration_s, max_duration_s) {
-        if min > max {
-            return Err(Problem::bad_request(
-                "invalid-query",
-                format!("minDuration ({min} s) is over maxDuration ({max} s)"),
-            )
-            .at("query", "minDuration"));
-        }
-    }
+    // minDuration over maxDuration matches no job, as a reversed interval does.
     let types = comma_list(q.kind.as_deref());
     let limit = q.limit.unwrap_or(100);
     if !(1..=1000).contains(&limit) {
@@ -372,8 +365,10 @@ pub async fn results(
 #[utoipa::path(get, path = "/jobs/{id}/results/{name}", operation_id = "getResultFile", tag = "jobs",
     params(("id" = String, Path, description = "job id"), ("name" = String, Path, description = "output name, e.g. psf_grid.npy")),
     responses(
-        (status = 200, description = "the file; ETag is its SHA-256", content_type = "application/octet-stream"),
-        (status = 404, body = Problem, content_type = "application/problem+json"),
+        (status = 200, description = "the file, in its media type (the results document gives each); ETag is its SHA-256", content_type = "application/octet-stream"),
+        (status = 404, description = "no such job or output, or the job is not finished", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "the job failed (the message says why)", body = Problem, content_type = "application/problem+json"),
+        (status = 410, description = "the job was dismissed", body = Problem, content_type = "application/problem+json"),
     ),
     security(("bearer" = [])))]
 pub async fn result_file(
@@ -422,7 +417,12 @@ pub async fn result_file(
 /// and commit, stage timings, PSF grid summary, invalid-sample and fallback counts, warnings.
 #[utoipa::path(get, path = "/jobs/{id}/provenance", operation_id = "getProvenance", tag = "jobs",
     params(("id" = String, Path, description = "job id")),
-    responses((status = 200, body = Object), (status = 404, body = Problem, content_type = "application/problem+json")),
+    responses(
+        (status = 200, body = Object),
+        (status = 404, description = "no such job, or not finished", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "the job failed (the message says why)", body = Problem, content_type = "application/problem+json"),
+        (status = 410, description = "the job was dismissed", body = Problem, content_type = "application/problem+json"),
+    ),
     security(("bearer" = [])))]
 pub async fn provenance(
     State(state): State<AppState>,

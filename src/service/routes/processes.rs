@@ -55,8 +55,9 @@ pub struct ExecuteRequest {
     /// Ignored: results are returned as a document.
     #[serde(default)]
     pub response: Option<String>,
-    /// Queue priority (higher first; FIFO within a priority). Extension.
-    #[serde(default)]
+    /// Queue priority (higher first; FIFO within a priority), -100 to 100. Extension.
+    #[serde(default, deserialize_with = "integral")]
+    #[schema(minimum = -100, maximum = 100)]
     pub priority: i64,
     /// Callback URIs (OGC `callback`): the statusInfo is POSTed to `inProgressUri` when the
     /// job starts, the results document to `successUri` when it succeeds, the statusInfo to
@@ -64,6 +65,22 @@ pub struct ExecuteRequest {
     #[serde(default)]
     #[schema(value_type = Option<Subscriber>)]
     pub subscriber: Option<Value>,
+}
+
+/// The bounds of an execute request's `priority`.
+pub const PRIORITY_BOUNDS: std::ops::RangeInclusive<i64> = -100..=100;
+
+/// An integer as JSON Schema counts one: `3` or `3.0` (any number without a fractional part;
+/// one beyond the i64 range saturates, and the bounds refuse it by name).
+fn integral<'de, D: serde::Deserializer<'de>>(d: D) -> Result<i64, D::Error> {
+    let n = serde_json::Number::deserialize(d)?;
+    if let Some(i) = n.as_i64() {
+        return Ok(i);
+    }
+    match n.as_f64() {
+        Some(f) if f.is_finite() && f.fract() == 0.0 => Ok(f as i64),
+        _ => Err(serde::de::Error::custom(format!("{n} is not an integer"))),
+    }
 }
 
 fn process_or_404(id: &str) -> Result<ProcessId, Problem> {
@@ -114,6 +131,18 @@ pub async fn execute(
     Json(request): Json<ExecuteRequest>,
 ) -> Result<Response, Problem> {
     let process = process_or_404(&id)?;
+    if !PRIORITY_BOUNDS.contains(&request.priority) {
+        return Err(Problem::bad_request(
+            "invalid-input",
+            format!(
+                "priority {} is outside {}..={}",
+                request.priority,
+                PRIORITY_BOUNDS.start(),
+                PRIORITY_BOUNDS.end()
+            ),
+        )
+        .at("body", "priority"));
+    }
     let mut inputs = processes::parse_inputs(process, &request.inputs)?;
     let subscriber = request
         .subscriber
