@@ -1,10 +1,11 @@
-//! Clients no one here wrote, against the real server: schemathesis generates thousands of
-//! requests from the served OpenAPI 3.1 document (every phase, the stateful one following the
-//! document's links from each new job to its status, results, provenance, events and
-//! dismissal) and checks every answer against the document. The Python side is
-//! `tests/clients/schemathesis_run.py` (which states the checks and their one exception); its
-//! report and JUnit file land in `target/ci-artifacts/schemathesis/`. Without schemathesis
-//! installed the test is skipped with a notice, except under `CI=true` (`.ci/run` installs it).
+//! Clients no one here wrote, against the real server. OWSLib makes an OGC API - Processes
+//! round trip with inputs by reference (`tests/clients/owslib_round_trip.py`). Schemathesis
+//! generates thousands of requests from the served OpenAPI 3.1 document (every phase, the
+//! stateful one following the document's links from each new job to its status, results,
+//! provenance, events and dismissal) and checks every answer against the document
+//! (`tests/clients/schemathesis_run.py`, which states the checks and their one exception; its
+//! report and JUnit file land in `target/ci-artifacts/schemathesis/`). Without the Python
+//! packages a test is skipped with a notice, except under `CI=true` (`.ci/run` installs them).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -93,4 +94,43 @@ async fn schemathesis_finds_no_failure_in_2000_cases() {
         String::from_utf8_lossy(&run.stderr)
     );
     assert!(stdout.contains("stateful ✅"), "{stdout}");
+}
+
+/// OWSLib drives a whole round trip as a generic OGC client: landing page, `api()`,
+/// conformance, processes, an asynchronous `restore-tv` whose image and PSD stream are URLs of
+/// a file server the script runs on loopback (allowed here with `--fetch-allow`) and whose
+/// calibration is inline, the job followed through the links it returns, and the results.
+#[tokio::test]
+async fn owslib_runs_a_restoration_given_by_reference() {
+    if !python_has("owslib", "owslib") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let token = create_token(dir.path(), "owslib");
+    let app = spawn_app_in(dir.path(), &["--fetch-allow", "127.0.0.0/8"]).with_token(&token);
+    let files = tempfile::tempdir().unwrap();
+    small().write_files(files.path());
+    let address = app.address.clone();
+    let files_dir = files.path().to_path_buf();
+    let run = tokio::task::spawn_blocking(move || {
+        Command::new("python3")
+            .arg(clients_dir().join("owslib_round_trip.py"))
+            .arg(&address)
+            .args(["--token", &token])
+            .arg("--files")
+            .arg(&files_dir)
+            .output()
+            .expect("python3 runs")
+    })
+    .await
+    .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{stdout}{}\n{}",
+        String::from_utf8_lossy(&run.stderr),
+        app.log()
+    );
+    assert!(stdout.contains("ok   the job succeeds"), "{stdout}");
+    assert!(stdout.contains("0 failed check(s)"), "{stdout}");
 }
