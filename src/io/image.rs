@@ -759,9 +759,60 @@ pub fn encode_image(
     Ok((Written { clipped, warnings }, out.into_inner()))
 }
 
+/// A view of `image` no side of which is over `max_side` pixels: the mean of each
+/// `k` x `k` block (`k` the smallest whole factor that fits; edge blocks are partial), no
+/// metadata, 8-bit (what a browser shows). An image that fits is copied whole.
+pub fn preview(image: &Image, max_side: usize) -> Image {
+    let max_side = max_side.max(1);
+    let k = image.width.max(image.height).div_ceil(max_side).max(1);
+    let (w, h) = (image.width.div_ceil(k), image.height.div_ceil(k));
+    let channels = image
+        .channels
+        .iter()
+        .map(|plane| {
+            let mut sums = vec![0f64; w * h];
+            let mut counts = vec![0u32; w * h];
+            for y in 0..image.height {
+                let row = &plane[y * image.width..(y + 1) * image.width];
+                let out = (y / k) * w;
+                for (x, &v) in row.iter().enumerate() {
+                    if v.is_finite() {
+                        sums[out + x / k] += f64::from(v);
+                        counts[out + x / k] += 1;
+                    }
+                }
+            }
+            sums.iter()
+                .zip(&counts)
+                .map(|(&s, &n)| {
+                    if n > 0 {
+                        (s / f64::from(n)) as f32
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    Image::new(w, h, channels, SampleDepth::U8)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_preview_averages_blocks_to_fit_its_bound() {
+        let plane: Vec<f32> = (0..10 * 4).map(|i| (i % 10) as f32 / 10.0).collect();
+        let image = Image::gray(10, 4, plane, SampleDepth::U16);
+        let small = preview(&image, 4);
+        // k = ceil(10 / 4) = 3: 4 x 2, the last column of blocks one pixel wide.
+        assert_eq!((small.width, small.height), (4, 2));
+        assert_eq!(small.depth, SampleDepth::U8);
+        assert!((small.channels[0][0] - 0.1).abs() < 1e-6);
+        assert!((small.channels[0][3] - 0.9).abs() < 1e-6);
+        assert_eq!(preview(&image, 64).channels, image.channels);
+    }
 
     fn ramp(nch: usize, depth: SampleDepth) -> Image {
         let (w, h) = (7, 5);

@@ -30,9 +30,9 @@ use super::state::AppState;
         calibrations::create, calibrations::get,
         captures::create, captures::get, captures::delete,
         processes::list, processes::get, processes::execute,
-        jobs::list, jobs::get, jobs::results, jobs::result_file, jobs::provenance, jobs::dismiss, jobs::events,
+        jobs::list, jobs::get, jobs::results, jobs::result_file, jobs::provenance, jobs::dismiss, jobs::events, jobs::preview,
     ),
-    components(schemas(Problem, Link, StatusInfo, crate::service::store::JobStatus, crate::service::callbacks::Subscriber)),
+    components(schemas(Problem, Link, StatusInfo, crate::service::store::JobStatus, crate::service::callbacks::Subscriber, jobs::Format, jobs::PreviewImage)),
     modifiers(&BearerAuth, &OperationLinks),
     tags(
         (name = "ogc", description = "OGC API landing page and conformance"),

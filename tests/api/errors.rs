@@ -77,8 +77,9 @@ async fn requests_axum_refuses_get_problems_naming_what_was_wrong() {
         "{b}"
     );
 
-    // A format the job list is not offered in: 400 naming `f`; `f=json` is the list.
-    let b = assert_problem(app.get("/jobs?f=html").await, StatusCode::BAD_REQUEST).await;
+    // A format the job list is not offered in: 400 naming `f`; `f=json` is the list (and
+    // `f=html` the operator page, tests/api/page.rs).
+    let b = assert_problem(app.get("/jobs?f=xml").await, StatusCode::BAD_REQUEST).await;
     assert!(b.to_string().contains("json"), "{b}");
     assert_eq!(app.get("/jobs?f=json").await.status(), StatusCode::OK);
 

@@ -3,7 +3,8 @@
 //! ground station, a generic client or an operator would (`ogc`: the absolute links OGC
 //! clients follow, behind proxies or not, and the OGC exception types). The `client` modules run
 //! `svdeblur client` against it; `readme` runs the README's walkthrough as written; `postgres`
-//! runs servers on a PostgreSQL database (several at once on one).
+//! runs servers on a PostgreSQL database (several at once on one); `page` drives the operator
+//! page in headless Chromium.
 
 mod support;
 
@@ -21,6 +22,7 @@ mod jobs;
 mod ogc;
 mod openapi;
 mod operations;
+mod page;
 mod postgres;
 mod quality;
 mod readme;

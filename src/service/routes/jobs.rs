@@ -1,7 +1,10 @@
 //! Jobs (OGC job-list and dismiss): `GET /jobs`, `GET /jobs/{id}` (with `Retry-After` while not
 //! final), `GET /jobs/{id}/results` and the result files, `GET /jobs/{id}/provenance`,
 //! `DELETE /jobs/{id}` (stops a running job within one solver iteration) and
-//! `GET /jobs/{id}/events` (server-sent progress events until the job is final).
+//! `GET /jobs/{id}/events` (server-sent progress events until the job is final), and
+//! `GET /jobs/{id}/preview/{image}` (the blurred frame or the restored image as a small 8-bit
+//! PNG a browser shows). `GET /jobs?f=html` and `GET /jobs/{id}?f=html` are the operator page
+//! ([`super::page`]).
 
 use std::convert::Infallible;
 use std::time::Duration;
@@ -20,6 +23,9 @@ use tokio::io::AsyncReadExt;
 use utoipa::{IntoParams, ToSchema};
 
 use super::base::BaseUrl;
+use super::page::page_or_api;
+use crate::io::image::{encode_image, preview as preview_image, SampleDepth};
+use crate::pipeline::outputs::RESTORED;
 use crate::service::auth::Station;
 use crate::service::datetime;
 use crate::service::documents::{percent, results_document, Link, StatusInfo};
@@ -35,12 +41,21 @@ const RETRY_AFTER_S: &str = "1";
 /// The job routes.
 pub fn router() -> Router<AppState> {
     Router::new()
-        .route("/jobs", routing::get(list))
-        .route("/jobs/{id}", routing::get(self::get).delete(dismiss))
+        .route(
+            "/jobs",
+            routing::get(list).layer(axum::middleware::from_fn(page_or_api)),
+        )
+        .route(
+            "/jobs/{id}",
+            routing::get(self::get)
+                .delete(dismiss)
+                .layer(axum::middleware::from_fn(page_or_api)),
+        )
         .route("/jobs/{id}/results", routing::get(results))
         .route("/jobs/{id}/results/{name}", routing::get(result_file))
         .route("/jobs/{id}/provenance", routing::get(provenance))
         .route("/jobs/{id}/events", routing::get(events))
+        .route("/jobs/{id}/preview/{image}", routing::get(preview))
 }
 
 /// A page of jobs.
@@ -83,16 +98,39 @@ pub struct JobQuery {
     pub limit: Option<i64>,
     /// Jobs to skip (newest first).
     pub offset: Option<i64>,
-    /// Response format (OGC API `f`): `json`, the one this list is offered in.
-    #[param(value_type = Option<String>)]
-    pub f: Option<ListFormat>,
+    /// Response format (OGC API `f`): `json`, or `html` for the operator page (served
+    /// without a token: the page signs in itself).
+    #[param(value_type = Option<Format>)]
+    pub f: Option<String>,
 }
 
-/// The formats a list is offered in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+/// The formats of the job list and of a job's status: `json`, or `html` for the operator page.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
-pub enum ListFormat {
+pub enum Format {
     Json,
+    Html,
+}
+
+/// An `f` other than the page's (which the page middleware answers) must be `json`.
+fn json_format(f: Option<&str>) -> Result<(), Problem> {
+    match f {
+        None | Some("json") => Ok(()),
+        Some(other) => Err(Problem::bad_request(
+            "invalid-query",
+            format!("f must be json (or html for the operator page), not '{other}'"),
+        )
+        .at("query", "f")),
+    }
+}
+
+/// `GET /jobs/{id}` query.
+#[derive(Debug, Deserialize, IntoParams)]
+pub struct StatusQuery {
+    /// Response format (OGC API `f`): `json`, or `html` for the operator page (served
+    /// without a token: the page signs in itself).
+    #[param(value_type = Option<Format>)]
+    pub f: Option<String>,
 }
 
 /// The values of a comma-separated list parameter; none when it is absent.
@@ -184,9 +222,17 @@ async fn job_or_404(state: &AppState, station: &str, id: &str) -> Result<JobRow,
         .ok_or_else(|| Problem::no_such_job(id))
 }
 
-/// The jobs of the caller's station, newest first.
+/// The jobs of the caller's station, newest first; with `f=html` (or a browser's
+/// `Accept: text/html`) the operator page instead, which needs no token.
 #[utoipa::path(get, path = "/jobs", operation_id = "getJobs", tag = "jobs", params(JobQuery),
-    responses((status = 200, body = JobList), (status = 400, body = Problem, content_type = "application/problem+json")),
+    responses(
+        (status = 200, description = "the job list, or the operator page (`f=html`)", content(
+            (JobList = "application/json"),
+            (String = "text/html"),
+        )),
+        (status = 400, body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "no or an unknown station token", body = Problem, content_type = "application/problem+json"),
+    ),
     security(("bearer" = [])))]
 pub async fn list(
     State(state): State<AppState>,
@@ -194,6 +240,7 @@ pub async fn list(
     base: BaseUrl,
     Query(q): Query<JobQuery>,
 ) -> Result<Json<JobList>, Problem> {
+    json_format(q.f.as_deref())?;
     let statuses = comma_list(q.status.as_deref())
         .into_iter()
         .map(str::parse::<JobStatus>)
@@ -290,11 +337,17 @@ pub async fn list(
     }))
 }
 
-/// The status of a job.
+/// The status of a job; with `f=html` (or a browser's `Accept: text/html`) the operator
+/// page of the job instead, which needs no token.
 #[utoipa::path(get, path = "/jobs/{id}", operation_id = "getStatus", tag = "jobs",
-    params(("id" = String, Path, description = "job id")),
+    params(("id" = String, Path, description = "job id"), StatusQuery),
     responses(
-        (status = 200, description = "status; Retry-After while not final", body = StatusInfo),
+        (status = 200, description = "status; Retry-After while not final. Or the job's operator page (`f=html`)", content(
+            (StatusInfo = "application/json"),
+            (String = "text/html"),
+        )),
+        (status = 400, description = "an `f` other than json or html", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "no or an unknown station token", body = Problem, content_type = "application/problem+json"),
         (status = 404, body = Problem, content_type = "application/problem+json"),
     ),
     security(("bearer" = [])))]
@@ -302,8 +355,10 @@ pub async fn get(
     State(state): State<AppState>,
     Station(station): Station,
     Path(id): Path<String>,
+    Query(q): Query<StatusQuery>,
     base: BaseUrl,
 ) -> Result<Response, Problem> {
+    json_format(q.f.as_deref())?;
     let job = job_or_404(&state, &station, &id).await?;
     let mut response = Json(StatusInfo::of(&job, &base.0)).into_response();
     if !job.status.is_final() {
@@ -529,4 +584,156 @@ pub async fn events(
         }
     });
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
+}
+
+/// Which image of a job a preview shows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum PreviewImage {
+    /// The capture's blurred frame (while the capture is kept).
+    Blurred,
+    /// The restored image (a successful restoration's `restored.tiff`).
+    Restored,
+}
+
+/// Default longest side of a preview, in pixels.
+const PREVIEW_SIDE: u32 = 1024;
+/// Bounds of the `size` of a preview.
+const PREVIEW_SIDES: std::ops::RangeInclusive<u32> = 16..=4096;
+
+/// `GET /jobs/{id}/preview/{image}` query.
+#[derive(Debug, Deserialize, IntoParams)]
+pub struct PreviewQuery {
+    /// Longest side of the preview in pixels, 16-4096 (default 1024). A larger image is
+    /// reduced by a whole factor (block means), a smaller one is kept as it is.
+    #[param(value_type = Option<u32>, minimum = 16, maximum = 4096)]
+    pub size: Option<String>,
+}
+
+/// A browser-viewable rendering of a job's blurred frame or restored image: an 8-bit PNG (gray
+/// or RGB), samples in [0, 1] mapped to 0-255 and clipped, reduced so that no side is over
+/// `size` pixels. The operator page shows the two side by side.
+#[utoipa::path(get, path = "/jobs/{id}/preview/{image}", operation_id = "getPreview", tag = "jobs",
+    params(
+        ("id" = String, Path, description = "job id"),
+        ("image" = PreviewImage, Path, description = "`blurred` (the capture's frame) or `restored` (the restoration's result)"),
+        PreviewQuery,
+    ),
+    responses(
+        (status = 200, description = "an 8-bit PNG at most `size` pixels a side", content_type = "image/png"),
+        (status = 400, description = "an unknown image or a size out of bounds", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "no or an unknown station token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "no such job; its capture was deleted; not finished; or its process restores no image", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "restored: the job failed", body = Problem, content_type = "application/problem+json"),
+        (status = 410, description = "restored: the job was dismissed", body = Problem, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = [])))]
+pub async fn preview(
+    State(state): State<AppState>,
+    Station(station): Station,
+    Path((id, image)): Path<(String, String)>,
+    Query(q): Query<PreviewQuery>,
+) -> Result<Response, Problem> {
+    let image = match image.as_str() {
+        "blurred" => PreviewImage::Blurred,
+        "restored" => PreviewImage::Restored,
+        other => {
+            return Err(Problem::bad_request(
+                "invalid-path",
+                format!("image must be blurred or restored, not '{other}'"),
+            )
+            .at("path", "image"))
+        }
+    };
+    let size = match q.size.as_deref() {
+        None => PREVIEW_SIDE,
+        Some(v) => v
+            .trim()
+            .parse::<u32>()
+            .ok()
+            .filter(|s| PREVIEW_SIDES.contains(s))
+            .ok_or_else(|| {
+                Problem::bad_request(
+                    "invalid-query",
+                    format!(
+                        "size must be a whole number of pixels from {} to {}, not '{v}'",
+                        PREVIEW_SIDES.start(),
+                        PREVIEW_SIDES.end()
+                    ),
+                )
+                .at("query", "size")
+            })?,
+    };
+    let job = job_or_404(&state, &station, &id).await?;
+    let (sha256, name) = match image {
+        PreviewImage::Blurred => {
+            let capture = match &job.capture_id {
+                Some(c) => state.store.capture(&station, c).await?,
+                None => None,
+            };
+            let capture = capture.ok_or_else(|| {
+                Problem::new(
+                    StatusCode::NOT_FOUND,
+                    "not-found",
+                    format!("job '{id}' has no capture any more: it was deleted"),
+                )
+                .at("path", "image")
+            })?;
+            (capture.image_sha256, capture.image_name)
+        }
+        PreviewImage::Restored => {
+            if job.status != JobStatus::Successful {
+                return Err(no_results(&job));
+            }
+            let result = state
+                .store
+                .job_results(&id)
+                .await?
+                .into_iter()
+                .find(|r| r.name == RESTORED.name)
+                .ok_or_else(|| {
+                    Problem::new(
+                        StatusCode::NOT_FOUND,
+                        "not-found",
+                        format!(
+                            "job '{id}' ran '{}', which restores no image",
+                            job.process.id()
+                        ),
+                    )
+                    .at("path", "image")
+                })?;
+            (result.sha256, RESTORED.name.to_string())
+        }
+    };
+    let path = state.blobs.path(&sha256);
+    let limits = state.config.image_limits();
+    // Decoded as an upload is validated: a bounded number at once (memory).
+    let _decoding = state
+        .validation
+        .acquire()
+        .await
+        .expect("semaphore is never closed");
+    let png = tokio::task::spawn_blocking(move || -> crate::Result<Vec<u8>> {
+        let bytes =
+            std::fs::read(&path).map_err(|e| crate::Error::io(format!("reading the {name}"), e))?;
+        let image = crate::io::image::decode_image(&bytes, &name, &limits)?;
+        drop(bytes);
+        let small = preview_image(&image, size as usize);
+        drop(image);
+        let (_, png) = encode_image(&small, false, SampleDepth::U8, "preview")?;
+        Ok(png)
+    })
+    .await
+    .map_err(|e| Problem::internal(format!("preview task: {e}")))??;
+    Ok((
+        [
+            (header::CONTENT_TYPE, HeaderValue::from_static("image/png")),
+            (
+                header::CACHE_CONTROL,
+                HeaderValue::from_static("private, no-cache"),
+            ),
+        ],
+        png,
+    )
+        .into_response())
 }

@@ -9,6 +9,7 @@ pub mod calibrations;
 pub mod captures;
 pub mod jobs;
 pub mod ops;
+pub mod page;
 pub mod processes;
 
 use std::sync::atomic::{AtomicBool, Ordering};
