@@ -94,6 +94,9 @@ function elapsed(job) {
   return ((end - Date.parse(job.started)) / 1000).toFixed(1) + " s";
 }
 
+// An RFC 3339 stamp to the second, for reading.
+const shortTime = (stamp) => stamp.replace("T", " ").replace(/\.\d+/, "");
+
 function setState(el, status) {
   el.textContent = status;
   el.className = "state " + status;
@@ -132,7 +135,7 @@ function updateRow(row, job) {
   row.querySelector(".progress span").textContent = job.progress + " %";
   row.querySelector(".stage").textContent = job.stage || "";
   row.querySelector(".expected").textContent = expected(job);
-  row.querySelector(".created").textContent = job.created.replace("T", " ").replace(/\.\d+/, "");
+  row.querySelector(".created").textContent = shortTime(job.created);
 }
 
 async function refreshList() {
@@ -255,6 +258,7 @@ function docTable(value) {
     span.textContent = value.length ? value.map((v) => docTable(v).textContent).join(", ") : "none";
     return span;
   }
+  if (Object.keys(value).length === 0) return docTable("\u2014");
   const table = document.createElement("table");
   for (const [key, v] of Object.entries(value)) {
     const row = table.insertRow();
@@ -300,9 +304,9 @@ function showStatus(job) {
   $("job-stage").textContent = job.stage || "";
   $("job-expected").textContent = expected(job);
   $("job-message").textContent = job.message || "";
-  $("job-times").textContent = "created " + job.created +
-    (job.started ? ", started " + job.started : "") +
-    (job.finished ? ", finished " + job.finished : "") +
+  $("job-times").textContent = "created " + shortTime(job.created) +
+    (job.started ? ", started " + shortTime(job.started) : "") +
+    (job.finished ? ", finished " + shortTime(job.finished) : "") +
     (job.started ? " (" + elapsed(job) + ")" : "");
   $("dismiss").disabled = job.status === "dismissed";
   if (job.status === "successful") {
