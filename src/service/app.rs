@@ -1,14 +1,15 @@
 //! The server's life, for any `--role`: open the store (`--database`), re-queue the jobs a crash
 //! interrupted (on a database of its own; on a shared one their lease brings them back), sweep
 //! blob files no row knows, start the workers (none on an API node), serve the routes (on a
-//! worker node only health, readiness and metrics) with a periodic maintenance sweep, and on
-//! SIGINT/SIGTERM stop accepting, let running jobs finish within the grace period and re-queue
-//! the rest.
+//! worker node only health, readiness and metrics; request heads checked first, see `head`) with
+//! a periodic maintenance sweep, and on SIGINT/SIGTERM stop accepting, let running jobs finish
+//! within the grace period and re-queue the rest.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
+use axum::serve::ListenerExt;
 use tokio::sync::{watch, Semaphore};
 
 use super::auth::OpenMode;
@@ -199,6 +200,7 @@ pub async fn run(
         let mut stop = stop_rx.clone();
         let router = super::routes::ops::scraper_router(state.clone());
         tokio::spawn(async move {
+            let scraper = super::head::CheckedListener(scraper);
             let serving = axum::serve(scraper, router).with_graceful_shutdown(async move {
                 let _ = stop.changed().await;
             });
@@ -224,6 +226,10 @@ pub async fn run(
         Role::Worker => worker_router(state),
     };
     let app = router.into_make_service_with_connect_info::<SocketAddr>();
+    // Request heads are checked before hyper reads them (`head`), so that a head refused for
+    // its size or form is answered with a problem document too; `tap_io` keeps the peer's
+    // address as the connection info.
+    let listener = super::head::CheckedListener(listener).tap_io(|_| {});
     axum::serve(listener, app)
         .with_graceful_shutdown(async move {
             stop.await;

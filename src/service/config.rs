@@ -125,6 +125,36 @@ pub struct ServeArgs {
     /// list of addresses or CIDR blocks (`10.0.0.0/8,::1`); from any other peer they are ignored.
     #[arg(long, env = "SVDEBLUR_TRUSTED_PROXIES", value_delimiter = ',', value_parser = parse_cidr)]
     pub trusted_proxies: Vec<Cidr>,
+    /// Schemes an input given by reference (`{"href": ...}`) may use, comma-separated: `http`,
+    /// `https` or both (`file` is never fetched).
+    #[arg(long, env = "SVDEBLUR_FETCH_SCHEMES", value_delimiter = ',', default_value = "http,https",
+        value_parser = parse_fetch_scheme)]
+    pub fetch_schemes: Vec<String>,
+    /// Addresses or CIDR blocks (comma-separated) references may reach although they are
+    /// private, loopback, link-local or otherwise reserved, which are refused by default
+    /// (`10.0.0.0/8,fd00::/8`). Checked on the resolved address, at every redirect.
+    #[arg(long, env = "SVDEBLUR_FETCH_ALLOW", value_delimiter = ',', value_parser = parse_cidr)]
+    pub fetch_allow: Vec<Cidr>,
+    /// Longest a reference's connection may take to open, in seconds.
+    #[arg(long, env = "SVDEBLUR_FETCH_CONNECT_TIMEOUT_SECONDS", default_value_t = 10,
+        value_parser = clap::value_parser!(u64).range(1..))]
+    pub fetch_connect_timeout_seconds: u64,
+    /// Longest fetching one reference may take, redirects and body included, in seconds.
+    #[arg(long, env = "SVDEBLUR_FETCH_TIMEOUT_SECONDS", default_value_t = 120,
+        value_parser = clap::value_parser!(u64).range(1..))]
+    pub fetch_timeout_seconds: u64,
+    /// Most redirects followed for one reference (each hop is checked again).
+    #[arg(long, env = "SVDEBLUR_FETCH_MAX_REDIRECTS", default_value_t = 5,
+        value_parser = clap::value_parser!(u64).range(0..=20))]
+    pub fetch_max_redirects: u64,
+}
+
+/// Parses one entry of `--fetch-schemes`.
+pub fn parse_fetch_scheme(s: &str) -> Result<String, String> {
+    match s.trim().to_ascii_lowercase().as_str() {
+        s @ ("http" | "https") => Ok(s.to_string()),
+        other => Err(format!("'{other}': references may use http or https only")),
+    }
 }
 
 /// Longest public URL accepted.

@@ -5,7 +5,9 @@
 //!
 //! Rooms, each owning one thing, from the HTTP layer down:
 //! - `routes` (one module per resource with its `router()`; `routes::router` assembles them),
-//!   `auth` (station tokens), `openapi` (the API definition), `problem` (RFC 9457 errors);
+//!   `auth` (station tokens), `openapi` (the API definition), `problem` (RFC 9457 errors),
+//!   `head` (request heads checked before hyper reads them), `fetch` (inputs given by
+//!   reference);
 //! - `app` (the server's life: start, sweeps, shutdown) and `state` (what handlers reach);
 //! - `worker` (claiming, leases, heartbeats, cancellation, shutdown of jobs), `run` (one job's
 //!   inputs, the dispatch into `pipeline`, its provenance), `callbacks` (OGC subscriber
@@ -27,6 +29,8 @@ pub mod callbacks;
 pub mod config;
 pub mod datetime;
 pub mod documents;
+pub mod fetch;
+pub mod head;
 pub mod local;
 pub mod local_postgres;
 pub mod metrics;

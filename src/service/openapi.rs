@@ -33,7 +33,7 @@ use super::state::AppState;
         jobs::list, jobs::get, jobs::results, jobs::result_file, jobs::provenance, jobs::dismiss, jobs::events,
     ),
     components(schemas(Problem, Link, StatusInfo, crate::service::store::JobStatus, crate::service::callbacks::Subscriber)),
-    modifiers(&BearerAuth, &OperationLinks),
+    modifiers(&BearerAuth, &OperationLinks, &HeadLimits),
     tags(
         (name = "ogc", description = "OGC API landing page and conformance"),
         (name = "data", description = "calibrations and captures"),
@@ -63,6 +63,25 @@ impl Modify for BearerAuth {
                     .build(),
             ),
         );
+    }
+}
+
+/// States the limits on request heads (`head`), which apply to every operation: a head refused
+/// for them is answered before any route, with a problem too.
+struct HeadLimits;
+
+impl Modify for HeadLimits {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use super::head::{MAX_HEADERS, MAX_HEAD_BYTES, MAX_URI_BYTES};
+        let limits = format!(
+            " Any request may also be refused from its head, before any operation: 414 when the \
+             request target is over {MAX_URI_BYTES} bytes, 431 when the head (request line and \
+             header fields) is over {MAX_HEAD_BYTES} bytes or has more than {MAX_HEADERS} header \
+             fields, 400 when the head is malformed (e.g. a NUL byte in a header value); these \
+             answers are problems too, and close the connection."
+        );
+        let description = openapi.info.description.get_or_insert_with(String::new);
+        description.push_str(&limits);
     }
 }
 

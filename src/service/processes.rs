@@ -137,12 +137,203 @@ impl ProcessId {
     }
 }
 
-/// The capture every process works on.
+/// The capture every process works on: a stored one (`capture`), or its files given in the
+/// request (`image`, `psd`, `calibration`, optional `meta`), which the service fetches or reads,
+/// validates as an upload and stores as a capture of the station before it queues the job.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct CaptureInput {
-    /// Id of the capture (POST /captures) to process.
-    capture: String,
+    /// Id of a capture stored by POST /captures; or give image, psd and calibration instead.
+    #[serde(default)]
+    capture: Option<String>,
+    /// The blurred image by reference (PNG or TIFF, at most --max-image-bytes), instead of
+    /// `capture`.
+    #[serde(default)]
+    #[schema(inline)]
+    image: Option<Reference>,
+    /// The PSD stream CSV by reference (at most --max-psd-bytes), instead of `capture`.
+    #[serde(default)]
+    #[schema(inline)]
+    psd: Option<Reference>,
+    /// The calibration of `image`: the id of a stored one (POST /calibrations), a reference to
+    /// its JSON, or the JSON inline; instead of `capture`.
+    #[serde(default)]
+    #[schema(inline)]
+    calibration: Option<CalibrationInput>,
+    /// The capture metadata (exposure window, tolerance, tags: the upload's `meta` without
+    /// `calibration_id`), inline or by reference; optional, with `image`.
+    #[serde(default)]
+    #[schema(inline)]
+    meta: Option<JsonInput>,
+}
+
+/// An input by reference (an OGC qualified input): the service fetches `href`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Reference {
+    /// An http or https URL the service can reach (see the fetch rules in the README).
+    pub href: String,
+    /// The media type, if the client states one (informative: the content decides).
+    #[serde(default, rename = "type", skip_serializing_if = "Option::is_none")]
+    pub media_type: Option<String>,
+    /// Accepted as an OGC link carries it, and ignored.
+    #[serde(default, skip_serializing)]
+    pub rel: Option<String>,
+    /// Accepted as an OGC link carries it, and ignored.
+    #[serde(default, skip_serializing)]
+    pub title: Option<String>,
+    /// Accepted as an OGC link carries it, and ignored.
+    #[serde(default, skip_serializing)]
+    pub hreflang: Option<String>,
+}
+
+/// A JSON input given inline (an OGC qualified value).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields, rename_all = "camelCase")]
+pub struct InlineJson {
+    /// The JSON document itself.
+    #[schema(value_type = Object)]
+    pub value: Value,
+    /// `application/json` if given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub media_type: Option<String>,
+}
+
+/// A JSON input, by reference or inline.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[serde(untagged)]
+pub enum JsonInput {
+    Reference(#[schema(inline)] Reference),
+    Inline(#[schema(inline)] InlineJson),
+}
+
+/// The calibration input: a stored calibration's id, or the JSON by reference or inline.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[serde(untagged)]
+pub enum CalibrationInput {
+    Stored(String),
+    Json(#[schema(inline)] JsonInput),
+}
+
+/// Reads `{"href": ...}` or `{"value": ..., "mediaType": ...}`, saying which form was meant.
+fn json_input<E: serde::de::Error>(value: Value, forms: &str) -> Result<JsonInput, E> {
+    let reading = |r: Result<JsonInput, serde_json::Error>| r.map_err(E::custom);
+    match &value {
+        Value::Object(o) if o.contains_key("href") => {
+            reading(serde_json::from_value::<Reference>(value).map(JsonInput::Reference))
+        }
+        Value::Object(o) if o.contains_key("value") => {
+            let inline: InlineJson = serde_json::from_value(value).map_err(E::custom)?;
+            match inline.media_type.as_deref() {
+                None | Some("application/json") => Ok(JsonInput::Inline(inline)),
+                Some(other) => Err(E::custom(format!(
+                    "mediaType must be application/json, not '{other}'"
+                ))),
+            }
+        }
+        other => Err(E::custom(format!("expected {forms}, not {other}"))),
+    }
+}
+
+impl<'de> Deserialize<'de> for JsonInput {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        json_input(
+            Value::deserialize(d)?,
+            r#"{"href": "https://..."} or {"value": {...}, "mediaType": "application/json"}"#,
+        )
+    }
+}
+
+impl<'de> Deserialize<'de> for CalibrationInput {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        match Value::deserialize(d)? {
+            Value::String(id) if id.is_empty() => Err(serde::de::Error::custom(
+                "a calibration id, not empty",
+            )),
+            Value::String(id) => Ok(CalibrationInput::Stored(id)),
+            other => json_input(
+                other,
+                r#"a calibration id, {"href": "https://..."} or {"value": {...}, "mediaType": "application/json"}"#,
+            )
+            .map(CalibrationInput::Json),
+        }
+    }
+}
+
+/// A capture given in the execute request, to fetch and store before the job is queued.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GivenCapture {
+    pub image: Reference,
+    pub psd: Reference,
+    pub calibration: CalibrationInput,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub meta: Option<JsonInput>,
+}
+
+/// Where an execute request's capture is.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CaptureSource {
+    /// Stored before (`capture`): its id.
+    Stored(String),
+    /// In the request itself.
+    Given(Box<GivenCapture>),
+}
+
+/// Reads the capture inputs: exactly one of `capture` and `image` + `psd` + `calibration`.
+fn capture_source(inputs: &Map<String, Value>) -> Result<CaptureSource, Problem> {
+    const BOTH: &str = "give inputs.capture (a stored capture) or inputs.image, inputs.psd and \
+         inputs.calibration (and optionally inputs.meta), not both";
+    let group: CaptureInput = read_group(inputs, "")?;
+    let given = [
+        ("image", group.image.is_some()),
+        ("psd", group.psd.is_some()),
+        ("calibration", group.calibration.is_some()),
+        ("meta", group.meta.is_some()),
+    ];
+    match group.capture {
+        Some(_) if given.iter().any(|(_, g)| *g) => {
+            let with = given.iter().find(|(_, g)| *g).expect("one is given").0;
+            Err(input_problem(with, BOTH))
+        }
+        Some(id) if id.is_empty() => Err(input_problem(
+            "capture",
+            "inputs.capture must be a capture id, not empty",
+        )),
+        Some(id) => Ok(CaptureSource::Stored(id)),
+        None => match (group.image, group.psd, group.calibration) {
+            (Some(image), Some(psd), Some(calibration)) => {
+                Ok(CaptureSource::Given(Box::new(GivenCapture {
+                    image,
+                    psd,
+                    calibration,
+                    meta: group.meta,
+                })))
+            }
+            (None, None, None) if group.meta.is_none() => Err(input_problem(
+                "capture",
+                "inputs.capture is required (or inputs.image, inputs.psd and inputs.calibration)",
+            )),
+            (image, psd, calibration) => {
+                let missing: Vec<&str> = [
+                    ("image", image.is_none()),
+                    ("psd", psd.is_none()),
+                    ("calibration", calibration.is_none()),
+                ]
+                .iter()
+                .filter(|(_, m)| *m)
+                .map(|(n, _)| *n)
+                .collect();
+                Err(input_problem(
+                    missing[0],
+                    format!(
+                        "inputs.{} missing: a capture given in the request needs inputs.image, \
+                         inputs.psd and inputs.calibration (or give inputs.capture instead)",
+                        missing.join(", inputs.")
+                    ),
+                ))
+            }
+        },
+    }
 }
 
 /// The quality preset input of `restore-tv`.
@@ -265,8 +456,12 @@ fn given_fields(value: &impl Serialize) -> Map<String, Value> {
     }
 }
 
-/// Checks an execute request's `inputs` against the process and resolves them.
-pub fn parse_inputs(process: ProcessId, inputs: &Map<String, Value>) -> Result<JobInputs, Problem> {
+/// Checks an execute request's `inputs` against the process and resolves them; with a capture
+/// given in the request, [`JobInputs::capture`] is empty until it is stored.
+pub fn parse_inputs(
+    process: ProcessId,
+    inputs: &Map<String, Value>,
+) -> Result<(JobInputs, CaptureSource), Problem> {
     let known: Vec<String> = process
         .input_groups()
         .iter()
@@ -281,16 +476,11 @@ pub fn parse_inputs(process: ProcessId, inputs: &Map<String, Value>) -> Result<J
             ),
         ));
     }
-    let capture = match inputs.get("capture") {
-        None => return Err(input_problem("capture", "inputs.capture is required")),
-        Some(_) => read_group::<CaptureInput>(inputs, "")?.capture,
+    let source = capture_source(inputs)?;
+    let capture = match &source {
+        CaptureSource::Stored(id) => id.clone(),
+        CaptureSource::Given(_) => String::new(),
     };
-    if capture.is_empty() {
-        return Err(input_problem(
-            "capture",
-            "inputs.capture must be a capture id, not empty",
-        ));
-    }
     let psf: PsfChoices = read_group(inputs, "")?;
     let mut choices = Choices::for_psf(psf);
     let mut nested = Vec::new();
@@ -319,14 +509,15 @@ pub fn parse_inputs(process: ProcessId, inputs: &Map<String, Value>) -> Result<J
         choices.quality = read_group::<QualityInput>(inputs, "")?.quality;
     }
     let resolved = choices.resolve().map_err(|e| invalid_problem(e, &nested))?;
-    Ok(JobInputs {
+    let inputs = JobInputs {
         capture,
         psf: resolved.psf,
         restore: process.is_restoration().then_some(resolved.restore),
         depth: resolved.depth,
         quality: choices.quality,
         expected_seconds: None,
-    })
+    };
+    Ok((inputs, source))
 }
 
 /// The inputs any process takes, in one object (the `inputs` of the OpenAPI document's execute
@@ -452,7 +643,7 @@ mod tests {
     use super::*;
 
     fn parse(process: ProcessId, inputs: Value) -> Result<JobInputs, Problem> {
-        parse_inputs(process, inputs.as_object().unwrap())
+        parse_inputs(process, inputs.as_object().unwrap()).map(|(inputs, _)| inputs)
     }
 
     /// Every restoration flag of `svdeblur restore` is an input of the restorations, under its
@@ -612,14 +803,21 @@ mod tests {
             names,
             [
                 "background",
+                "calibration",
                 "capture",
                 "composition",
                 "grid",
+                "image",
+                "meta",
                 "model",
+                "psd",
                 "psf_tolerance"
             ]
         );
-        assert_eq!(inputs["capture"]["minOccurs"], 1);
+        // A stored capture, or its files given in the request.
+        assert_eq!(inputs["capture"]["minOccurs"], 0);
+        assert_eq!(inputs["image"]["schema"]["required"], json!(["href"]));
+        assert!(inputs["calibration"]["schema"]["oneOf"].is_array());
         assert_eq!(inputs["grid"]["minOccurs"], 0);
         assert_eq!(inputs["grid"]["schema"]["type"], "integer");
         assert_eq!(
@@ -641,5 +839,75 @@ mod tests {
         assert!(description(ProcessId::RestoreLr, "")["inputs"]
             .get("quality")
             .is_none());
+    }
+
+    #[test]
+    fn a_capture_is_stored_or_given_not_both() {
+        let given = json!({
+            "image": {"href": "https://example.org/frame.tif", "type": "image/tiff"},
+            "psd": {"href": "https://example.org/psd.csv"},
+            "calibration": {"value": {"image": {"width": 4, "height": 4}}, "mediaType": "application/json"},
+            "meta": {"value": {"exposure_start_s": 0.1}},
+        });
+        let (inputs, source) = parse_inputs(ProcessId::Psf, given.as_object().unwrap()).unwrap();
+        assert_eq!(inputs.capture, "");
+        let CaptureSource::Given(g) = source else {
+            panic!("a given capture")
+        };
+        assert_eq!(g.image.media_type.as_deref(), Some("image/tiff"));
+        assert!(matches!(
+            g.calibration,
+            CalibrationInput::Json(JsonInput::Inline(_))
+        ));
+        assert!(matches!(g.meta, Some(JsonInput::Inline(_))));
+        let (_, source) = parse_inputs(
+            ProcessId::Psf,
+            json!({"image": {"href": "h"}, "psd": {"href": "p"}, "calibration": "cal-1"})
+                .as_object()
+                .unwrap(),
+        )
+        .unwrap();
+        let CaptureSource::Given(g) = source else {
+            panic!("a given capture")
+        };
+        assert_eq!(g.calibration, CalibrationInput::Stored("cal-1".into()));
+        for (inputs, location) in [
+            (json!({"capture": "c", "image": {"href": "h"}}), "image"),
+            (
+                json!({"image": {"href": "h"}, "psd": {"href": "p"}}),
+                "calibration",
+            ),
+            (json!({"psd": {"href": "p"}, "calibration": "c"}), "image"),
+            (json!({"meta": {"value": {}}}), "image"),
+            (
+                json!({"image": "h", "psd": {"href": "p"}, "calibration": "c"}),
+                "image",
+            ),
+            (
+                json!({"image": {"href": "h", "x": 1}, "psd": {"href": "p"}, "calibration": "c"}),
+                "image.x",
+            ),
+            (
+                json!({"image": {"href": "h"}, "psd": {"href": "p"}, "calibration": 3}),
+                "calibration",
+            ),
+            (
+                json!({"image": {"href": "h"}, "psd": {"href": "p"}, "calibration": {"value": {}, "mediaType": "text/csv"}}),
+                "calibration",
+            ),
+            (
+                json!({"image": {"href": "h"}, "psd": {"href": "p"}, "calibration": "c", "meta": [1]}),
+                "meta",
+            ),
+        ] {
+            let p = parse(ProcessId::Psf, inputs.clone()).unwrap_err();
+            assert_eq!(p.status, 400);
+            assert_eq!(
+                p.location.as_deref(),
+                Some(location),
+                "{inputs}: {}",
+                p.detail
+            );
+        }
     }
 }

@@ -48,6 +48,10 @@ pub struct InputRecord {
     pub calibration: CalibrationRecord,
     /// The exposure window used.
     pub exposure: Capture,
+    /// Where each input came from when the execute request gave the capture (`image`, `psd`,
+    /// `calibration`, `meta` -> the href fetched, or `inline`); absent for an uploaded capture.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub origins: BTreeMap<String, String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -126,6 +130,7 @@ impl InputRecord {
                 sha256: calibration.sha256.clone(),
             },
             exposure: capture.meta.capture.clone(),
+            origins: capture.meta.origins.clone(),
         }
     }
 }

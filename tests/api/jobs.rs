@@ -421,7 +421,12 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
     let psf = app.get_json("/processes/psf").await;
     assert_eq!(psf["jobControlOptions"][0], "async-execute");
     assert_eq!(psf["inputs"]["grid"]["schema"]["default"], 15);
-    assert_eq!(psf["inputs"]["capture"]["minOccurs"], 1);
+    // A stored capture, or its files given in the request (inputs::).
+    assert_eq!(psf["inputs"]["capture"]["minOccurs"], 0);
+    assert_eq!(
+        psf["inputs"]["image"]["schema"]["properties"]["href"]["type"],
+        "string"
+    );
     assert!(psf["outputs"]["psf_overlay.png"].is_object());
     let tv = app.get_json("/processes/restore-tv").await;
     assert!(tv["inputs"]["options"].is_object() && tv["outputs"]["restored.tiff"].is_object());

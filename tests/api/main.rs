@@ -3,7 +3,8 @@
 //! ground station, a generic client or an operator would (`ogc`: the absolute links OGC
 //! clients follow, behind proxies or not, and the OGC exception types). The `client` modules run
 //! `svdeblur client` against it; `readme` runs the README's walkthrough as written; `postgres`
-//! runs servers on a PostgreSQL database (several at once on one).
+//! runs servers on a PostgreSQL database (several at once on one); `inputs` serves an execute
+//! request's files from a real HTTP server of its own; `heads` writes raw request heads.
 
 mod support;
 
@@ -17,6 +18,8 @@ mod client_retry;
 mod disk;
 mod docker;
 mod errors;
+mod heads;
+mod inputs;
 mod jobs;
 mod ogc;
 mod openapi;

@@ -22,7 +22,7 @@ use crate::service::config::ServeArgs;
 use crate::service::documents::Link;
 use crate::service::problem::{Json, Path, Problem};
 use crate::service::state::AppState;
-use crate::service::store::{CalibrationRow, Created, Inserted};
+use crate::service::store::{CalibrationRow, Created, IdempotencyKey, Inserted};
 
 /// The calibration routes (bodies up to `--max-json-bytes`).
 pub fn router(config: &ServeArgs) -> Router<AppState> {
@@ -94,30 +94,54 @@ pub async fn create(
         Problem::bad_request("invalid-json", format!("the body is not UTF-8: {e}"))
             .at("body", format!("byte {}", e.valid_up_to()))
     })?;
+    let stored = store_calibration(&state, &station, &base, text, key.as_ref()).await?;
+    created_or_replay(stored.inserted, key.as_ref(), stored.location, stored.body)
+}
+
+/// A stored (or replayed) calibration: the insert's outcome, the row, its `Location` and body.
+pub struct StoredCalibration {
+    pub inserted: Inserted,
+    pub row: CalibrationRow,
+    pub location: String,
+    pub body: String,
+}
+
+/// THE calibration commit: reads `text` with the shared calibration reader, checks it against
+/// the image limits and stores it for `station`. `POST /calibrations` and execute requests that
+/// give a calibration by reference or inline both end here.
+pub async fn store_calibration(
+    state: &AppState,
+    station: &str,
+    base: &BaseUrl,
+    text: &str,
+    key: Option<&IdempotencyKey>,
+) -> Result<StoredCalibration, Problem> {
     let calibration = formats::parse_calibration(text, "calibration")?;
     formats::check_calibration_size(&calibration, &state.config.image_limits(), "calibration")?;
     let document = formats::calibration_to_json(&calibration);
     let row = CalibrationRow {
         id: uuid::Uuid::new_v4().to_string(),
-        station,
+        station: station.to_string(),
         sha256: hex::encode(Sha256::digest(document.as_bytes())),
         document,
         created_at: state.store.now().await?,
     };
     let location = base.href(&format!("/calibrations/{}", row.id));
-    let body = serde_json::to_string(&info(&row, &base)).expect("calibration info serialises");
+    let body = serde_json::to_string(&info(&row, base)).expect("calibration info serialises");
     let created = Created {
         location: &location,
         body: &body,
     };
-    let inserted = state
-        .store
-        .insert_calibration(&row, key.as_ref(), created)
-        .await?;
+    let inserted = state.store.insert_calibration(&row, key, created).await?;
     if matches!(inserted, Inserted::New(())) {
         tracing::info!(calibration = %row.id, "calibration stored");
     }
-    created_or_replay(inserted, key.as_ref(), location, body)
+    Ok(StoredCalibration {
+        inserted,
+        row,
+        location,
+        body,
+    })
 }
 
 /// A stored calibration.

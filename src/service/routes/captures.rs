@@ -3,9 +3,13 @@
 //! memory), are validated with the shared readers (`io::formats`, `io::image`; the image is
 //! decoded strip by strip, one upload at a time, after its header passed the limits), then
 //! committed into the blob store with the capture row ([`Blobs::commit`]) before the 201 is
-//! sent. A retried upload with the same `Idempotency-Key` gets the first response back.
+//! sent ([`store_capture`], which an execute request that gives the capture's files by reference
+//! goes through too). A retried upload with the same `Idempotency-Key` gets the first response
+//! back.
 //!
 //! [`Blobs::commit`]: crate::service::blobs::Blobs::commit
+
+use std::collections::BTreeMap;
 
 use axum::extract::multipart::{Field, MultipartError, MultipartRejection};
 use axum::extract::{Multipart, State};
@@ -23,12 +27,14 @@ use super::{created_or_replay, idempotency_key, limited, replay_or_conflict};
 use crate::io::formats::{self, Capture};
 use crate::io::image;
 use crate::service::auth::Station;
-use crate::service::blobs::BlobWriter;
+use crate::service::blobs::{BlobWriter, PendingBlob};
 use crate::service::config::ServeArgs;
 use crate::service::documents::Link;
 use crate::service::problem::{io_problem, Json, Path, Problem};
 use crate::service::state::AppState;
-use crate::service::store::{BlobRef, CaptureDeletion, CaptureMeta, CaptureRow, Created, Inserted};
+use crate::service::store::{
+    BlobRef, CaptureDeletion, CaptureMeta, CaptureRow, Created, IdempotencyKey, Inserted,
+};
 
 /// The capture routes (upload bodies up to `--max-body-bytes`).
 pub fn router(config: &ServeArgs) -> Router<AppState> {
@@ -194,8 +200,8 @@ fn check_parts(
     })
 }
 
-/// Splits `meta` into the calibration id, the exposure window (read by `io::formats`) and tags.
-fn parse_meta(bytes: &[u8]) -> Result<(String, Capture, Map<String, Value>), Problem> {
+/// Splits `meta` into the calibration id and the rest (read by [`capture_meta`]).
+fn parse_meta(bytes: &[u8]) -> Result<(String, Map<String, Value>), Problem> {
     let mut obj: Map<String, Value> = serde_json::from_slice(bytes).map_err(|e| {
         Problem::unprocessable("invalid-meta", format!("meta is not a JSON object: {e}"))
             .at("meta", format!("line {}, column {}", e.line(), e.column()))
@@ -215,6 +221,12 @@ fn parse_meta(bytes: &[u8]) -> Result<(String, Capture, Map<String, Value>), Pro
             ))
         }
     };
+    Ok((calibration_id, obj))
+}
+
+/// Splits a capture's metadata (without its calibration id) into the exposure window (read by
+/// `io::formats`) and the tags.
+fn capture_meta(mut obj: Map<String, Value>) -> Result<(Capture, Map<String, Value>), Problem> {
     let tags = match obj.remove("tags") {
         None => Map::new(),
         Some(Value::Object(t)) => t,
@@ -226,7 +238,156 @@ fn parse_meta(bytes: &[u8]) -> Result<(String, Capture, Map<String, Value>), Pro
         }
     };
     let capture = formats::parse_capture(&Value::Object(obj).to_string(), "meta")?;
-    Ok((calibration_id, capture, tags))
+    Ok((capture, tags))
+}
+
+/// A capture's files, written but not yet stored, and its metadata: what an upload or an
+/// execute request that gives the capture itself hands to [`store_capture`].
+pub struct NewCapture {
+    pub image: PendingBlob,
+    /// The image's file name (the readers tell PNG from TIFF by the content, and name it so).
+    pub image_name: String,
+    pub psd: PendingBlob,
+    pub calibration_id: String,
+    /// The metadata without `calibration_id`: exposure window, tolerance, tags, the rest.
+    pub meta: Map<String, Value>,
+    /// Where each input came from (see `CaptureMeta::origins`).
+    pub origins: BTreeMap<String, String>,
+}
+
+/// A stored (or replayed) capture: the insert's outcome, the row, its `Location` and body.
+pub struct StoredCapture {
+    pub inserted: Inserted,
+    pub row: CaptureRow,
+    pub location: String,
+    pub body: String,
+}
+
+/// THE capture commit: validates the files against the station's calibration with the shared
+/// readers (one validation at a time) and stores them with the capture row owned by `station`
+/// ([`Blobs::commit`]). Uploads and execute requests that give the capture both end here.
+///
+/// [`Blobs::commit`]: crate::service::blobs::Blobs::commit
+pub async fn store_capture(
+    state: &AppState,
+    station: &str,
+    base: &BaseUrl,
+    new: NewCapture,
+    key: Option<&IdempotencyKey>,
+) -> Result<StoredCapture, Problem> {
+    let cfg = &state.config;
+    let NewCapture {
+        image: image_blob,
+        image_name,
+        psd: psd_blob,
+        calibration_id,
+        meta,
+        origins,
+    } = new;
+    let (capture, tags) = capture_meta(meta)?;
+    let calibration = state
+        .store
+        .calibration(station, &calibration_id)
+        .await?
+        .ok_or_else(|| {
+            meta_problem(
+                "calibration_id",
+                format!("no calibration '{calibration_id}'"),
+            )
+        })?;
+    let checked = {
+        let _validating = state
+            .validation
+            .acquire()
+            .await
+            .expect("semaphore is never closed");
+        let limits = cfg.image_limits();
+        let (image_path, psd_path) = (
+            image_blob.path().to_path_buf(),
+            psd_blob.path().to_path_buf(),
+        );
+        let (name, doc, meta) = (
+            image_name.clone(),
+            calibration.document.clone(),
+            capture.clone(),
+        );
+        let tolerance = cfg.window_tolerance_s;
+        tokio::task::spawn_blocking(move || {
+            check_parts(
+                &image_path,
+                &name,
+                &psd_path,
+                &doc,
+                &meta,
+                tolerance,
+                &limits,
+            )
+        })
+        .await
+        .map_err(|e| Problem::internal(format!("validation task: {e}")))??
+    };
+
+    let refs = [
+        BlobRef {
+            sha256: image_blob.sha256.clone(),
+            size: image_blob.size,
+        },
+        BlobRef {
+            sha256: psd_blob.sha256.clone(),
+            size: psd_blob.size,
+        },
+    ];
+    let row = CaptureRow {
+        id: uuid::Uuid::new_v4().to_string(),
+        station: station.to_string(),
+        calibration_id,
+        image_sha256: image_blob.sha256.clone(),
+        image_name,
+        psd_sha256: psd_blob.sha256.clone(),
+        width: checked.width as i64,
+        height: checked.height as i64,
+        channels: checked.channels as i64,
+        samples: checked.samples as i64,
+        meta: CaptureMeta {
+            capture,
+            tags,
+            window_tolerance_s: cfg.window_tolerance_s,
+            origins,
+        },
+        created_at: state.store.now().await?,
+    };
+    let location = base.href(&format!("/captures/{}", row.id));
+    let body = serde_json::to_string(&info(&row, base)).expect("capture info serialises");
+    let created = Created {
+        location: &location,
+        body: &body,
+    };
+    // The blobs become visible with the row that refers to them (see `Blobs::commit`).
+    let pending = vec![image_blob, psd_blob];
+    let inserted = state
+        .blobs
+        .commit(pending, |committed| async {
+            let inserted = match committed {
+                Ok(()) => state
+                    .store
+                    .insert_capture(&row, &refs, key, created)
+                    .await
+                    .map_err(Problem::from),
+                Err(e) => Err(io_problem("storing the upload", &e)),
+            };
+            let recorded = matches!(inserted, Ok(Inserted::New(())));
+            (inserted, recorded)
+        })
+        .await?;
+    if matches!(inserted, Inserted::New(())) {
+        tracing::info!(capture = %row.id, station = %station, "capture stored");
+    }
+    Ok(StoredCapture {
+        inserted,
+        row,
+        location,
+        body,
+    })
 }
 
 /// Upload a capture.
@@ -344,104 +505,17 @@ pub async fn create(
         }
     }
 
-    let (calibration_id, capture, tags) = parse_meta(&meta)?;
-    let calibration = state
-        .store
-        .calibration(&station, &calibration_id)
-        .await?
-        .ok_or_else(|| {
-            meta_problem(
-                "calibration_id",
-                format!("no calibration '{calibration_id}'"),
-            )
-        })?;
-    let checked = {
-        let _validating = state
-            .validation
-            .acquire()
-            .await
-            .expect("semaphore is never closed");
-        let limits = cfg.image_limits();
-        let (image_path, psd_path) = (
-            image_blob.path().to_path_buf(),
-            psd_blob.path().to_path_buf(),
-        );
-        let (name, doc, meta) = (
-            image_name.clone(),
-            calibration.document.clone(),
-            capture.clone(),
-        );
-        let tolerance = cfg.window_tolerance_s;
-        tokio::task::spawn_blocking(move || {
-            check_parts(
-                &image_path,
-                &name,
-                &psd_path,
-                &doc,
-                &meta,
-                tolerance,
-                &limits,
-            )
-        })
-        .await
-        .map_err(|e| Problem::internal(format!("validation task: {e}")))??
-    };
-
-    let refs = [
-        BlobRef {
-            sha256: image_blob.sha256.clone(),
-            size: image_blob.size,
-        },
-        BlobRef {
-            sha256: psd_blob.sha256.clone(),
-            size: psd_blob.size,
-        },
-    ];
-    let row = CaptureRow {
-        id: uuid::Uuid::new_v4().to_string(),
-        station: station.clone(),
-        calibration_id,
-        image_sha256: image_blob.sha256.clone(),
+    let (calibration_id, meta) = parse_meta(&meta)?;
+    let new = NewCapture {
+        image: image_blob,
         image_name,
-        psd_sha256: psd_blob.sha256.clone(),
-        width: checked.width as i64,
-        height: checked.height as i64,
-        channels: checked.channels as i64,
-        samples: checked.samples as i64,
-        meta: CaptureMeta {
-            capture,
-            tags,
-            window_tolerance_s: cfg.window_tolerance_s,
-        },
-        created_at: state.store.now().await?,
+        psd: psd_blob,
+        calibration_id,
+        meta,
+        origins: BTreeMap::new(),
     };
-    let location = base.href(&format!("/captures/{}", row.id));
-    let body = serde_json::to_string(&info(&row, &base)).expect("capture info serialises");
-    let created = Created {
-        location: &location,
-        body: &body,
-    };
-    // The blobs become visible with the row that refers to them (see `Blobs::commit`).
-    let pending = vec![image_blob, psd_blob];
-    let inserted = state
-        .blobs
-        .commit(pending, |committed| async {
-            let inserted = match committed {
-                Ok(()) => state
-                    .store
-                    .insert_capture(&row, &refs, key.as_ref(), created)
-                    .await
-                    .map_err(Problem::from),
-                Err(e) => Err(io_problem("storing the upload", &e)),
-            };
-            let recorded = matches!(inserted, Ok(Inserted::New(())));
-            (inserted, recorded)
-        })
-        .await?;
-    if matches!(inserted, Inserted::New(())) {
-        tracing::info!(capture = %row.id, station = %station, "capture stored");
-    }
-    created_or_replay(inserted, key.as_ref(), location, body)
+    let stored = store_capture(&state, &station, &base, new, key.as_ref()).await?;
+    created_or_replay(stored.inserted, key.as_ref(), stored.location, stored.body)
 }
 
 /// A stored capture.

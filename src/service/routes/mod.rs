@@ -7,6 +7,7 @@
 pub mod base;
 pub mod calibrations;
 pub mod captures;
+pub mod inputs;
 pub mod jobs;
 pub mod ops;
 pub mod processes;

@@ -1,6 +1,7 @@
 //! OGC processes: `GET /processes`, `GET /processes/{id}` and
 //! `POST /processes/{id}/execution`, which validates the inputs and the optional callback
-//! `subscriber`, queues a job and answers 201 with `Location: /jobs/{jobId}` and its
+//! `subscriber`, stores the capture the request gives by reference or inline if it gives one
+//! (`routes::inputs`), queues a job and answers 201 with `Location: /jobs/{jobId}` and its
 //! `statusInfo` (execution is always asynchronous).
 
 use axum::extract::State;
@@ -20,7 +21,7 @@ use crate::service::callbacks::Subscriber;
 use crate::service::config::ServeArgs;
 use crate::service::documents::{Link, StatusInfo};
 use crate::service::problem::{Json, Path, Problem};
-use crate::service::processes::{self, ProcessId};
+use crate::service::processes::{self, CaptureSource, ProcessId};
 use crate::service::state::AppState;
 use crate::service::store::{codec, Inserted, JobRow, NewJob};
 
@@ -44,8 +45,9 @@ pub struct ProcessDocument(pub Value);
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ExecuteRequest {
-    /// Input name -> value, e.g. `{"capture": "<id>", "grid": 15}`; each process takes some of
-    /// these (its description lists which).
+    /// Input name -> value, e.g. `{"capture": "<id>", "grid": 15}`, or the capture's files
+    /// themselves: `{"image": {"href": ...}, "psd": {"href": ...}, "calibration": {"value":
+    /// {...}}}`; each process takes some of these (its description lists which).
     #[schema(schema_with = processes::all_inputs_schema)]
     pub inputs: Map<String, Value>,
     /// Ignored: every output is returned by reference.
@@ -64,6 +66,27 @@ pub struct ExecuteRequest {
     #[serde(default)]
     #[schema(value_type = Option<Subscriber>)]
     pub subscriber: Option<Value>,
+}
+
+/// `value` as JSON text with every object's keys in order, so that the same request spelt
+/// with its keys in another order has the same fingerprint.
+fn canonical_json(value: &Value) -> String {
+    match value {
+        Value::Object(o) => {
+            let mut entries: Vec<(&String, &Value)> = o.iter().collect();
+            entries.sort_by(|a, b| a.0.cmp(b.0));
+            let inner: Vec<String> = entries
+                .into_iter()
+                .map(|(k, v)| format!("{}:{}", Value::from(k.as_str()), canonical_json(v)))
+                .collect();
+            format!("{{{}}}", inner.join(","))
+        }
+        Value::Array(a) => {
+            let inner: Vec<String> = a.iter().map(canonical_json).collect();
+            format!("[{}]", inner.join(","))
+        }
+        other => other.to_string(),
+    }
 }
 
 fn process_or_404(id: &str) -> Result<ProcessId, Problem> {
@@ -98,7 +121,7 @@ pub async fn get(Path(id): Path<String>, base: BaseUrl) -> Result<Json<Value>, P
     request_body = ExecuteRequest,
     responses(
         (status = 201, description = "job queued; Location: /jobs/{jobId}", body = StatusInfo),
-        (status = 400, description = "unknown or invalid input or subscriber URI, or a job whose memory estimate is over the limit (names the input)", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "unknown or invalid input or subscriber URI, a job whose memory estimate is over the limit, or an input given by reference or inline that was refused (scheme, address, remote status, timeout, size) or is invalid (names the input and its pointer, e.g. inputs.image.href)", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "no such process", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "body over --max-json-bytes (a Content-Length over it is refused from the headers)", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "the body is not declared application/json", body = Problem, content_type = "application/problem+json"),
@@ -114,7 +137,7 @@ pub async fn execute(
     Json(request): Json<ExecuteRequest>,
 ) -> Result<Response, Problem> {
     let process = process_or_404(&id)?;
-    let mut inputs = processes::parse_inputs(process, &request.inputs)?;
+    let (mut inputs, source) = processes::parse_inputs(process, &request.inputs)?;
     let subscriber = request
         .subscriber
         .as_ref()
@@ -130,6 +153,11 @@ pub async fn execute(
     if let Some(s) = &subscriber {
         request_text.push_str(&format!(":{}", codec::encode_subscriber(s)));
     }
+    // A capture given in the request: its hrefs and inline values, keys in order.
+    if let CaptureSource::Given(given) = &source {
+        let given = serde_json::to_value(given).expect("inputs serialise");
+        request_text.push_str(&format!(":given:{}", canonical_json(&given)));
+    }
     let fingerprint = hex::encode(Sha256::digest(request_text));
     let key = idempotency_key(&headers, "execution", fingerprint)?;
     if let Some(key) = &key {
@@ -137,8 +165,17 @@ pub async fn execute(
             return replay_or_conflict(first, key);
         }
     }
-    let Some(capture) = state.store.capture(&station, &inputs.capture).await? else {
-        return Err(Problem::unknown_capture(&inputs.capture));
+    let capture = match &source {
+        CaptureSource::Stored(id) => match state.store.capture(&station, id).await? {
+            Some(capture) => capture,
+            None => return Err(Problem::unknown_capture(id)),
+        },
+        CaptureSource::Given(given) => {
+            let capture =
+                super::inputs::store_given_capture(&state, &station, &base, given).await?;
+            inputs.capture = capture.id.clone();
+            capture
+        }
     };
     processes::check_budget(
         &inputs,

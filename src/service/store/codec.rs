@@ -245,6 +245,7 @@ mod tests {
                 .unwrap()
                 .clone(),
             window_tolerance_s: Some(0.002),
+            origins: [("image".to_string(), "https://example.org/f.tif".to_string())].into(),
         };
         let back = decode_meta("c", &encode_meta(&meta)).unwrap();
         assert_eq!(back, meta);

@@ -266,6 +266,10 @@ pub struct CaptureMeta {
     /// its upload was checked with (`None`: no setting, or a row from before it existed).
     #[serde(default)]
     pub window_tolerance_s: Option<f64>,
+    /// Where each input of a capture given in an execute request came from (`image`, `psd`,
+    /// `calibration`, `meta` -> its href, or `inline`); empty for an upload.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub origins: std::collections::BTreeMap<String, String>,
 }
 
 #[derive(Debug, Clone)]
