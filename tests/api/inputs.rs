@@ -311,6 +311,8 @@ async fn references_refused_or_unavailable_name_the_input_and_why() {
         "127.0.0.1/32",
         "--fetch-timeout-seconds",
         "2",
+        "--max-memory-bytes",
+        "1000",
     ]);
     let image = files.url("/files/blurred.png");
     let psd = files.url("/files/stream.csv");
@@ -366,6 +368,13 @@ async fn references_refused_or_unavailable_name_the_input_and_why() {
     assert!(detail(&p).contains("inputs.capture"), "{p}");
     let p = refused(&app, json!({"image": {"href": image}})).await;
     assert_eq!(p["location"], "psd", "{p}");
+    // Valid files, but a job over the memory limit on their frame: named by the image.
+    let p = refused(&app, given(&f, &image, &psd)).await;
+    assert_eq!(p["location"], "image.href", "{p}");
+    assert!(
+        detail(&p).contains("inputs.image.href") && detail(&p).contains("1000 bytes"),
+        "{p}"
+    );
     // No server path in any of it.
     assert!(!detail(&p).contains(app.data_dir.to_str().unwrap()));
 }

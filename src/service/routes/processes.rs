@@ -182,7 +182,16 @@ pub async fn execute(
         capture.width as usize,
         capture.height as usize,
         capture.channels as usize,
-    )?;
+    )
+    .map_err(|p| match (&source, p.location.as_deref()) {
+        // The frame of a capture given in the request is its image's.
+        (CaptureSource::Given(_), Some("capture")) => Problem {
+            location: Some("image.href".into()),
+            detail: p.detail.replacen("inputs.capture", "inputs.image.href", 1),
+            ..p
+        },
+        _ => p,
+    })?;
     if let Some(quality) = inputs.quality {
         inputs.expected_seconds = Some(quality.preset().expected_seconds(
             capture.width as usize,
