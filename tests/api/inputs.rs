@@ -138,17 +138,18 @@ fn given(f: &Fixture, image: &str, psd: &str) -> Value {
     })
 }
 
-/// The finished job's files by name (report.json without its timings).
-async fn outputs(app: &TestApp, job: &str) -> Vec<(String, Vec<u8>)> {
+/// The finished job's files by name, and its report.json without its timings.
+async fn outputs(app: &TestApp, job: &str) -> (Vec<(String, Vec<u8>)>, Value) {
     let done = app.wait_final(job, Duration::from_secs(120)).await;
     assert_eq!(done["status"], "successful", "{done}");
     let results = app.get_json(&format!("/jobs/{job}/results")).await;
     let mut files = Vec::new();
+    let mut report = Value::Null;
     for (name, link) in results.as_object().unwrap() {
         if name == "provenance" {
             continue;
         }
-        let mut bytes = app
+        let bytes = app
             .get(link["href"].as_str().unwrap())
             .await
             .bytes()
@@ -156,14 +157,14 @@ async fn outputs(app: &TestApp, job: &str) -> Vec<(String, Vec<u8>)> {
             .unwrap()
             .to_vec();
         if name == "report.json" {
-            let mut report: Value = serde_json::from_slice(&bytes).unwrap();
+            report = serde_json::from_slice(&bytes).unwrap();
             report.as_object_mut().unwrap().remove("timings");
-            bytes = report.to_string().into_bytes();
+        } else {
+            files.push((name.clone(), bytes));
         }
-        files.push((name.clone(), bytes));
     }
     files.sort();
-    files
+    (files, report)
 }
 
 /// Executes `restore-lr` with `inputs` and returns the 400 problem.
@@ -216,11 +217,18 @@ async fn one_execute_request_by_reference_restores_as_the_upload_does() {
     assert_eq!(status, StatusCode::CREATED, "{first}");
     let fetched = first["jobID"].as_str().unwrap().to_string();
 
-    assert_eq!(
-        outputs(&app, &uploaded).await,
-        outputs(&app, &fetched).await,
-        "the job on the fetched files wrote other outputs than the one on the uploaded files"
-    );
+    // The files byte for byte; the report field by field, its numbers to 1e-9 relative (a
+    // solver diagnostic summed by a parallel reduction may differ in its last bits, as in
+    // `same_outputs`).
+    let (by_upload_files, by_upload_report) = outputs(&app, &uploaded).await;
+    let (fetched_files, fetched_report) = outputs(&app, &fetched).await;
+    let names = |files: &[(String, Vec<u8>)]| files.iter().map(|f| f.0.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&by_upload_files), names(&fetched_files));
+    assert!(names(&fetched_files).contains(&"restored.tiff".to_string()));
+    for ((name, a), (_, b)) in by_upload_files.iter().zip(&fetched_files) {
+        assert!(a == b, "{name}: the job on the fetched files wrote another file than the one on the uploaded files");
+    }
+    crate::same_outputs::assert_same(&by_upload_report, &fetched_report, "report.json");
 
     // Where each input came from, and the same stored files as the upload's.
     let by_upload = app.get_json(&format!("/jobs/{uploaded}/provenance")).await;

@@ -61,7 +61,7 @@ fn without_timings(bytes: &[u8]) -> Value {
 }
 
 /// Fails naming the first field where `a` and `b` differ (numbers: beyond 1e-9 relative).
-fn assert_same(a: &Value, b: &Value, at: &str) {
+pub fn assert_same(a: &Value, b: &Value, at: &str) {
     match (a, b) {
         (Value::Object(x), Value::Object(y)) => {
             let keys = |m: &serde_json::Map<String, Value>| m.keys().cloned().collect::<Vec<_>>();
