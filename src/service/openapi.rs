@@ -36,7 +36,7 @@ use super::state::AppState;
         jobs::list, jobs::get, jobs::results, jobs::result_file, jobs::provenance, jobs::dismiss, jobs::events, jobs::preview,
     ),
     components(schemas(Problem, Link, StatusInfo, crate::service::store::JobStatus, crate::service::callbacks::Subscriber, jobs::Format, jobs::PreviewImage)),
-    modifiers(&BearerAuth, &OperationLinks),
+    modifiers(&BearerAuth, &OperationLinks, &HeadLimits),
     tags(
         (name = "ogc", description = "OGC API landing page and conformance"),
         (name = "data", description = "calibrations and captures"),
@@ -66,6 +66,25 @@ impl Modify for BearerAuth {
                     .build(),
             ),
         );
+    }
+}
+
+/// States the limits on request heads (`head`), which apply to every operation: a head refused
+/// for them is answered before any route, with a problem too.
+struct HeadLimits;
+
+impl Modify for HeadLimits {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use super::head::{MAX_HEADERS, MAX_HEAD_BYTES, MAX_URI_BYTES};
+        let limits = format!(
+            " Any request may also be refused from its head, before any operation: 414 when the \
+             request target is over {MAX_URI_BYTES} bytes, 431 when the head (request line and \
+             header fields) is over {MAX_HEAD_BYTES} bytes or has more than {MAX_HEADERS} header \
+             fields, 400 when the head is malformed (e.g. a NUL byte in a header value); these \
+             answers are problems too, and close the connection."
+        );
+        let description = openapi.info.description.get_or_insert_with(String::new);
+        description.push_str(&limits);
     }
 }
 
@@ -171,6 +190,7 @@ pub fn document() -> serde_json::Value {
     unauthorized_responses(&mut doc);
     idempotency_key_syntax(&mut doc);
     result_files(&mut doc);
+    job_list_values(&mut doc);
     doc
 }
 
@@ -273,6 +293,25 @@ fn unauthorized_responses(doc: &mut Value) {
                 "content": {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
             })
         });
+    }
+}
+
+/// `GET /jobs`: the list parameters hold at least one value each, `type` only `process` and
+/// `processID` only the processes offered (what the handler accepts; another value is a 400).
+fn job_list_values(doc: &mut Value) {
+    let processes: Vec<&str> = ProcessId::ALL.iter().map(|p| p.id()).collect();
+    let params = doc["paths"]["/jobs"]["get"]["parameters"].as_array_mut();
+    for p in params.into_iter().flatten() {
+        let items = match p["name"].as_str() {
+            Some("type") => Some(json!(["process"])),
+            Some("processID") => Some(json!(processes)),
+            Some("status") => None,
+            _ => continue,
+        };
+        p["schema"]["minItems"] = json!(1);
+        if let Some(values) = items {
+            p["schema"]["items"] = json!({"type": "string", "enum": values});
+        }
     }
 }
 

@@ -49,7 +49,14 @@ async fn schemathesis_finds_no_failure_in_2000_cases() {
     let token = create_token(dir.path(), "schemathesis");
     let app = spawn_app_in(
         dir.path(),
-        &["--metrics-token", METRICS_TOKEN, "--workers", "1"],
+        &[
+            "--metrics-token",
+            METRICS_TOKEN,
+            "--workers",
+            "1",
+            "--fetch-timeout-seconds",
+            "5",
+        ],
     )
     .with_token(&token);
     let f = small();
@@ -94,6 +101,10 @@ async fn schemathesis_finds_no_failure_in_2000_cases() {
         String::from_utf8_lossy(&run.stderr)
     );
     assert!(stdout.contains("stateful ✅"), "{stdout}");
+    // The generated executes reached the queue: jobs beyond the one made here exist.
+    let jobs = app.get_json("/jobs?limit=1000").await;
+    let made = jobs["jobs"].as_array().unwrap().len();
+    assert!(made > 10, "schemathesis queued only {made} jobs: {stdout}");
 }
 
 /// OWSLib drives a whole round trip as a generic OGC client: landing page, `api()`,

@@ -155,11 +155,18 @@ async fn upload_execute_poll_results_provenance() {
             .len(),
         1
     );
-    let none = app.get_json("/jobs?processID=restore%20tv&limit=5").await;
+    // A process that is not offered is named, not an empty list.
+    let b = assert_problem(
+        app.get("/jobs?processID=restore%20tv&limit=5").await,
+        StatusCode::BAD_REQUEST,
+    )
+    .await;
+    assert_eq!(b["location"], "processID", "{b}");
+    let none = app.get_json("/jobs?processID=restore-lr&limit=5").await;
     assert_eq!(none["jobs"].as_array().unwrap().len(), 0);
     assert_eq!(
         none["links"][0]["href"],
-        app.url("/jobs?limit=5&offset=0&processID=restore%20tv")
+        app.url("/jobs?limit=5&offset=0&processID=restore-lr")
     );
     let page = app.get_json("/jobs?limit=1").await;
     assert_eq!(page["jobs"].as_array().unwrap().len(), 1);
@@ -339,11 +346,22 @@ async fn the_job_list_takes_the_ogc_type_and_comma_separated_lists() {
         ("processID=psf,restore-tv", both.clone()),
         ("processID=restore-tv,restore-lr", vec![tv.clone()]),
         ("status=running,accepted&processID=psf", vec![]),
-        // Every job here is an OGC process job: other types have none.
-        ("type=wps", vec![]),
     ] {
         let list = app.get_json(&format!("/jobs?{query}")).await;
         assert_eq!(ids(&list), expected, "{query}: {list}");
+    }
+    // Every job here is an OGC process job: another type, or an empty value, is named.
+    for (query, named) in [
+        ("type=wps", "type"),
+        ("status=", "status"),
+        ("type=", "type"),
+    ] {
+        let b = assert_problem(
+            app.get(&format!("/jobs?{query}")).await,
+            StatusCode::BAD_REQUEST,
+        )
+        .await;
+        assert_eq!(b["location"], named, "{query}: {b}");
     }
     // The filter is kept in the paging links.
     let page = app
@@ -421,7 +439,12 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
     let psf = app.get_json("/processes/psf").await;
     assert_eq!(psf["jobControlOptions"][0], "async-execute");
     assert_eq!(psf["inputs"]["grid"]["schema"]["default"], 15);
-    assert_eq!(psf["inputs"]["capture"]["minOccurs"], 1);
+    // A stored capture, or its files given in the request (inputs::).
+    assert_eq!(psf["inputs"]["capture"]["minOccurs"], 0);
+    assert_eq!(
+        psf["inputs"]["image"]["schema"]["properties"]["href"]["type"],
+        "string"
+    );
     assert!(psf["outputs"]["psf_overlay.png"].is_object());
     let tv = app.get_json("/processes/restore-tv").await;
     assert!(tv["inputs"]["options"].is_object() && tv["outputs"]["restored.tiff"].is_object());

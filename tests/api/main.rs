@@ -4,7 +4,8 @@
 //! clients follow, behind proxies or not, and the OGC exception types). The `client` modules run
 //! `svdeblur client` against it; `readme` runs the README's walkthrough as written; `postgres`
 //! runs servers on a PostgreSQL database (several at once on one); `page` drives the operator
-//! page in headless Chromium.
+//! page in headless Chromium; `inputs` serves an execute request's files from a real HTTP
+//! server of its own; `heads` writes raw request heads.
 
 mod support;
 
@@ -19,6 +20,8 @@ mod clients;
 mod disk;
 mod docker;
 mod errors;
+mod heads;
+mod inputs;
 mod jobs;
 mod ogc;
 mod openapi;

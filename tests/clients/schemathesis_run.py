@@ -3,8 +3,9 @@
 Run by tests/api/clients.rs on a server it started with a station token and a metrics token,
 after storing a calibration, a capture and a finished job whose ids it passes here, so that
 generated requests reach real resources: the stateful phase follows the document's links from
-each new job to its status, results, provenance, events and dismissal, and the path ids and
-`inputs.capture` are drawn from the stored ones as well as generated.
+each new job to its status, results, provenance, events and dismissal; the path ids are drawn
+from the stored ones as well as generated, and execute bodies of the stored-capture form name
+the stored capture (schemathesis_hooks.py).
 
 Checks: all of schemathesis's, with one stated rule: a schema-valid request may be refused with
 422 (the body is well formed, its meaning is not: an unknown capture, a calibration whose
@@ -24,6 +25,7 @@ the stateful phase. Usage:
 
 import argparse
 import json
+import os
 import pathlib
 import re
 import subprocess
@@ -86,9 +88,15 @@ values = {values(args.calibration)}
 [dictionaries.results]
 values = ["psf_grid.npy", "psf_grid.json", "psf_overlay.png", "report.json", "restored.tiff"]
 
+# `f=html` is the operator page, served without a token (the page holds no data and signs in
+# itself): the job routes are tested in their JSON form, where the token is required.
+[[operations]]
+include-path-regex = "^/jobs$"
+parameters = {{ "query.f" = "json" }}
+
 [[operations]]
 include-path-regex = "^/jobs/\\\\{{id\\\\}}"
-parameters = {{ "path.id" = {{ dictionary = "jobs", probability = 0.7 }}, "path.name" = {{ dictionary = "results", probability = 0.7 }} }}
+parameters = {{ "path.id" = {{ dictionary = "jobs", probability = 0.7 }}, "path.name" = {{ dictionary = "results", probability = 0.7 }}, "query.f" = "json" }}
 
 [[operations]]
 include-path-regex = "^/captures/\\\\{{id\\\\}}"
@@ -98,9 +106,6 @@ parameters = {{ "path.id" = {{ dictionary = "captures", probability = 0.5 }} }}
 include-path-regex = "^/calibrations/\\\\{{id\\\\}}"
 parameters = {{ "path.id" = {{ dictionary = "calibrations", probability = 0.7 }} }}
 
-[[operations]]
-include-path-regex = "^/processes/[a-z-]+/execution$"
-parameters = {{ "body.inputs.capture" = {{ dictionary = "captures", probability = 0.8 }} }}
 """
     config_path = out / "schemathesis.toml"
     config_path.write_text(config)
@@ -110,7 +115,14 @@ parameters = {{ "body.inputs.capture" = {{ dictionary = "captures", probability 
         "--report", "junit", "--report-dir", str(out),
     ]
     print("$", " ".join(command), flush=True)
-    run = subprocess.run(command, capture_output=True, text=True)
+    # schemathesis_hooks.py points execute bodies at the stored capture.
+    env = dict(os.environ)
+    here = str(pathlib.Path(__file__).resolve().parent)
+    env["PYTHONPATH"] = here + os.pathsep + env.get("PYTHONPATH", "")
+    env["SCHEMATHESIS_HOOKS"] = "schemathesis_hooks"
+    env["SVDEBLUR_STORED_CAPTURE"] = args.capture
+    # Run in the output folder: schemathesis keeps its cache of found failures where it runs.
+    run = subprocess.run(command, capture_output=True, text=True, env=env, cwd=out)
     text = run.stdout + run.stderr
     (out / "schemathesis.txt").write_text(text)
     print(text)

@@ -30,6 +30,7 @@ use crate::service::auth::Station;
 use crate::service::datetime;
 use crate::service::documents::{percent, results_document, Link, StatusInfo};
 use crate::service::problem::{io_problem, Json, Path, Problem, Query};
+use crate::service::processes::ProcessId;
 use crate::service::state::AppState;
 use crate::service::store::{JobFilter, JobRow, JobStatus};
 
@@ -69,14 +70,14 @@ pub struct JobList {
 #[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
 pub struct JobQuery {
-    /// Only jobs of these types (every job here is a `process` job).
+    /// Only jobs of these types: `process`, the one type of job here (another is a 400).
     #[serde(rename = "type")]
     #[param(rename = "type", style = Form, explode = false, value_type = Option<Vec<String>>)]
     pub kind: Option<String>,
     /// Only jobs in one of these statuses.
     #[param(style = Form, explode = false, value_type = Option<Vec<JobStatus>>)]
     pub status: Option<String>,
-    /// Only jobs of one of these processes.
+    /// Only jobs of one of these processes (an unknown process is a 400).
     #[serde(rename = "processID")]
     #[param(rename = "processID", style = Form, explode = false, value_type = Option<Vec<String>>)]
     pub process_id: Option<String>,
@@ -137,12 +138,10 @@ pub struct StatusQuery {
     pub f: Option<String>,
 }
 
-/// The values of a comma-separated list parameter; none when it is absent or empty.
+/// The values of a comma-separated list parameter; none when it is absent (an empty value is
+/// one empty value, which no list parameter takes).
 fn comma_list(v: Option<&str>) -> Vec<&str> {
-    // An empty value is the empty list (form style writes `status=` for it): no filter.
-    v.filter(|s| !s.is_empty())
-        .map(|s| s.split(',').collect())
-        .unwrap_or_default()
+    v.map(|s| s.split(',').collect()).unwrap_or_default()
 }
 
 /// Longest `datetime` value accepted (two RFC 3339 date-times with nanoseconds and offsets).
@@ -248,6 +247,16 @@ pub async fn list(
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| Problem::bad_request("invalid-query", e).at("query", "status"))?;
     let processes = comma_list(q.process_id.as_deref());
+    if let Some(unknown) = processes.iter().find(|p| ProcessId::parse(p).is_none()) {
+        return Err(Problem::bad_request(
+            "invalid-query",
+            format!(
+                "no process '{unknown}' ({})",
+                ProcessId::ALL.map(ProcessId::id).join(", ")
+            ),
+        )
+        .at("query", "processID"));
+    }
     let (created_from, created_to) = match q.datetime.as_deref() {
         Some(v) => created_bounds(v)?,
         None => (None, None),
@@ -256,6 +265,13 @@ pub async fn list(
     let max_duration_s = duration_bound(q.max_duration.as_deref(), "maxDuration")?;
     // minDuration over maxDuration matches no job, as a reversed interval does.
     let types = comma_list(q.kind.as_deref());
+    if let Some(unknown) = types.iter().find(|t| **t != "process") {
+        return Err(Problem::bad_request(
+            "invalid-query",
+            format!("no job type '{unknown}': every job here is a `process` job"),
+        )
+        .at("query", "type"));
+    }
     let limit = q.limit.unwrap_or(100);
     if !(1..=1000).contains(&limit) {
         return Err(Problem::bad_request(
