@@ -24,9 +24,9 @@ fn block(name: &str) -> String {
         .join("\n")
 }
 
-#[test]
-fn curl_walkthrough_runs_as_written() {
-    let app = spawn_app(&[]);
+/// A folder holding `scene/` as `svdeblur simulate --out scene` writes it (calibration.json,
+/// blurred.png, psd.csv), the small capture: where the walkthroughs run.
+fn scene_dir() -> tempfile::TempDir {
     let f = small();
     let dir = tempfile::tempdir().unwrap();
     let scene = dir.path().join("scene");
@@ -34,6 +34,13 @@ fn curl_walkthrough_runs_as_written() {
     std::fs::write(scene.join("calibration.json"), &f.calibration).unwrap();
     std::fs::write(scene.join("blurred.png"), &f.image_png).unwrap();
     std::fs::write(scene.join("psd.csv"), &f.psd_csv).unwrap();
+    dir
+}
+
+#[test]
+fn curl_walkthrough_runs_as_written() {
+    let app = spawn_app(&[]);
+    let dir = scene_dir();
     let out = Command::new("bash")
         .args(["-euo", "pipefail", "-c", &block("walkthrough")])
         .env("SERVER", &app.address)
@@ -74,13 +81,7 @@ fn python_walkthrough_runs_as_written() {
         return;
     }
     let app = spawn_app(&[]);
-    let f = small();
-    let dir = tempfile::tempdir().unwrap();
-    let scene = dir.path().join("scene");
-    std::fs::create_dir(&scene).unwrap();
-    std::fs::write(scene.join("calibration.json"), &f.calibration).unwrap();
-    std::fs::write(scene.join("blurred.png"), &f.image_png).unwrap();
-    std::fs::write(scene.join("psd.csv"), &f.psd_csv).unwrap();
+    let dir = scene_dir();
     let out = Command::new("python3")
         .args(["-c", &block("python walkthrough")])
         .env("SERVER", &app.address)
