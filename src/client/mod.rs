@@ -1,7 +1,9 @@
 //! The ground-station client (`svdeblur client`, and the demo): talks to the service over plain
 //! HTTP and survives a flaky link. Every request, reading its whole answer included, is retried
 //! with exponential backoff on a connection error, a silent link (see [`Backoff::timeout`]), an
-//! answer cut short or a 502/503/504; calibrations, uploads and job starts carry an
+//! answer cut short or a 502/503/504; a 429 (the station is at its limit of unfinished jobs)
+//! waits the server's `Retry-After` and tries again, for up to [`QUEUE_WAIT`], without using up
+//! attempts, since it is the service pacing the station, not a failure. Calibrations, uploads and job starts carry an
 //! `Idempotency-Key` derived from the request's content, so a retry of a request the server did
 //! receive gets the first response back instead of a second capture or job. Downloads go to a
 //! temporary file that takes the result's name only once complete and checked.
@@ -23,6 +25,20 @@ use crate::{Error, Result};
 const POLL: Duration = Duration::from_millis(250);
 /// Longest wait for a connection to the server.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
+/// How long in all a request answered 429 is retried, each time after the server's
+/// `Retry-After` (1 s to 10 min; 10 s when it gives none).
+pub const QUEUE_WAIT: Duration = Duration::from_secs(3600);
+
+/// The wait a 429 answer asks for: its `Retry-After` in seconds, bounded.
+fn retry_after(r: &Response) -> Duration {
+    let seconds = r
+        .headers()
+        .get(reqwest::header::RETRY_AFTER)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .unwrap_or(10);
+    Duration::from_secs(seconds.clamp(1, 600))
+}
 
 /// When an attempt has failed on the link, and how it is retried.
 #[derive(Debug, Clone, Copy)]
@@ -147,12 +163,26 @@ impl Client {
         let mut delay = self.backoff.first_delay;
         let attempts = self.backoff.attempts.max(1);
         let mut attempt = 1;
+        let mut queued_for = Duration::ZERO;
         loop {
             let mut request = build();
             if let Some(t) = &self.token {
                 request = request.bearer_auth(t);
             }
             let problem = match request.send().await {
+                Ok(r) if r.status() == StatusCode::TOO_MANY_REQUESTS && queued_for < QUEUE_WAIT => {
+                    let wait = retry_after(&r);
+                    let detail = r
+                        .json::<Value>()
+                        .await
+                        .ok()
+                        .and_then(|v| v["detail"].as_str().map(str::to_string))
+                        .unwrap_or_else(|| "too many requests".into());
+                    eprintln!("{what}: the server answered 429: {detail}; retrying in {wait:?}");
+                    tokio::time::sleep(wait).await;
+                    queued_for += wait;
+                    continue;
+                }
                 Ok(r) if matches!(r.status().as_u16(), 502..=504) => {
                     format!("the server answered {}", r.status())
                 }

@@ -76,6 +76,12 @@ pub struct ServeArgs {
     /// Largest image side in pixels, checked from the header.
     #[arg(long, env = "SVDEBLUR_MAX_SIDE", default_value_t = 32_768)]
     pub max_side: u32,
+    /// The most unfinished (queued and running) jobs one station may have; an execute beyond
+    /// it is refused with 429 and `Retry-After`. Jobs are claimed fairly between stations
+    /// whatever this is.
+    #[arg(long, env = "SVDEBLUR_STATION_MAX_JOBS", default_value_t = 100,
+        value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    pub station_max_jobs: u32,
     /// A running job whose worker has not reported for this many seconds may be taken over.
     #[arg(long, env = "SVDEBLUR_LEASE_SECONDS", default_value_t = 60)]
     pub lease_seconds: u64,

@@ -42,6 +42,9 @@ pub struct Problem {
     /// Send `WWW-Authenticate: Bearer` (a 401).
     #[serde(skip)]
     pub bearer_challenge: bool,
+    /// Send `Retry-After` with this many seconds (a 429 or 503).
+    #[serde(skip)]
+    pub retry_after: Option<u32>,
 }
 
 /// Where the exception types of OGC API - Processes - Part 1 (Core) 1.0 live.
@@ -77,6 +80,7 @@ impl Problem {
             source: None,
             location: None,
             bearer_challenge: false,
+            retry_after: None,
         }
     }
 
@@ -138,6 +142,21 @@ impl Problem {
     }
 
     /// A server-side failure; the detail is logged and also returned (no secrets are in it).
+    /// 429: the station already has `limit` unfinished jobs; retry after `retry_after` seconds.
+    pub fn station_full(limit: i64, retry_after: u32) -> Self {
+        Problem {
+            retry_after: Some(retry_after),
+            ..Problem::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "too-many-jobs",
+                format!(
+                    "the station has {limit} unfinished (queued or running) jobs, the most it \
+                     may have; retry after {retry_after} s, when one of them has finished"
+                ),
+            )
+        }
+    }
+
     pub fn internal(detail: impl Into<String>) -> Self {
         let detail = detail.into();
         tracing::error!("internal error: {detail}");
@@ -163,6 +182,11 @@ impl IntoResponse for Problem {
             response
                 .headers_mut()
                 .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
+        if let Some(seconds) = self.retry_after {
+            response
+                .headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(seconds));
         }
         response
     }
@@ -239,6 +263,9 @@ impl From<StoreError> for Problem {
             }
             // Only a job insert reports it: the capture went while the execution was checked.
             StoreError::UnknownCapture(id) => Problem::unknown_capture(&id),
+            // The route answers it with its own wait (`Problem::station_full`); this is the
+            // fallback of any other caller.
+            StoreError::StationFull { limit, .. } => Problem::station_full(limit, 1),
             StoreError::Other(m) => Problem::internal(format!("database: {m}")),
         }
     }

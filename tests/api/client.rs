@@ -204,3 +204,73 @@ fn status_of_an_unknown_job_is_an_error_naming_it() {
         "{err}"
     );
 }
+
+/// A station at its job limit: `submit` is answered 429, waits the server's `Retry-After` and
+/// tries again (the same idempotency key) until a slot frees, then finishes as usual.
+#[tokio::test]
+async fn submit_waits_out_a_station_at_its_job_limit() {
+    let app = spawn_app(&["--workers", "1", "--station-max-jobs", "1"]);
+    // A restoration that would hold the worker (and the station's one slot) for minutes.
+    let f = crate::support::fixture(1024, 768, 4000, 40.0);
+    let cal = app.calibration_id(&f.calibration).await;
+    let capture = app
+        .capture_id(&f, serde_json::json!({"calibration_id": cal}))
+        .await;
+    let blocking = app
+        .job_id(
+            "restore-tv",
+            serde_json::json!({"capture": capture, "grid": 64, "options": {"iterations": 100}}),
+        )
+        .await;
+
+    let dir = tempfile::tempdir().unwrap();
+    let files = small().write_files(dir.path());
+    let out = dir.path().join("out");
+    let stderr_path = dir.path().join("stderr");
+    let mut submit = Command::new(binary())
+        .args([
+            "client",
+            "submit",
+            "--server",
+            &app.address,
+            "--process",
+            "psf",
+        ])
+        .args(["--image", p(&files.image), "--psd", p(&files.psd)])
+        .args([
+            "--calibration",
+            p(&files.calibration),
+            "--inputs",
+            r#"{"grid": 3}"#,
+        ])
+        .args(["--out", p(&out)])
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(&stderr_path).unwrap())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    let told = loop {
+        let text = std::fs::read_to_string(&stderr_path).unwrap();
+        if text.contains("answered 429") {
+            break text;
+        }
+        assert!(
+            submit.try_wait().unwrap().is_none(),
+            "submit ended before it was refused: {text}"
+        );
+        assert!(start.elapsed() < Duration::from_secs(120), "{text}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert!(told.contains("retrying in 10s"), "{told}");
+    // The slot frees; the client's next attempt gets it.
+    let r = app.delete(&format!("/jobs/{blocking}")).await;
+    assert_eq!(r.status(), reqwest::StatusCode::OK);
+    let done = tokio::task::spawn_blocking(move || submit.wait_with_output().unwrap())
+        .await
+        .unwrap();
+    let stderr = std::fs::read_to_string(&stderr_path).unwrap();
+    assert!(done.status.success(), "{stderr}");
+    for name in PSF_OUTPUTS {
+        assert!(out.join(name).is_file(), "{name} missing: {stderr}");
+    }
+}

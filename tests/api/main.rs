@@ -33,6 +33,7 @@ mod readme;
 mod refusals;
 mod restart;
 mod same_outputs;
+mod shares;
 mod token_add;
 mod token_revoke;
 mod uploads;

@@ -19,11 +19,12 @@ use super::{idempotency_key, replay_or_conflict};
 use crate::service::auth::Station;
 use crate::service::callbacks::Subscriber;
 use crate::service::config::ServeArgs;
+use crate::service::datetime;
 use crate::service::documents::{Link, StatusInfo};
 use crate::service::problem::{Json, Path, Problem};
 use crate::service::processes::{self, CaptureSource, ProcessId};
 use crate::service::state::AppState;
-use crate::service::store::{codec, Inserted, JobRow, NewJob};
+use crate::service::store::{codec, Inserted, JobFilter, JobRow, JobStatus, NewJob, StoreError};
 
 /// The process routes (execute request bodies up to `--max-json-bytes`).
 pub fn router(config: &ServeArgs) -> Router<AppState> {
@@ -143,6 +144,8 @@ pub async fn get(Path(id): Path<String>, base: BaseUrl) -> Result<Json<Value>, P
         (status = 413, description = "body over --max-json-bytes (a Content-Length over it is refused from the headers)", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "the body is not declared application/json", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "unknown capture; an input given by reference or inline that cannot be fetched or is not a valid file (names the input: inputs.image.href, ...); or Idempotency-Key reused with another body", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "the station already has --station-max-jobs unfinished (queued or running) jobs; nothing was stored. Retry-After: seconds to wait (the median run time of its last finished jobs)", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "seconds to wait before retrying"))),
     ),
     security(("bearer" = [])))]
 pub async fn execute(
@@ -194,6 +197,12 @@ pub async fn execute(
             return replay_or_conflict(first, key);
         }
     }
+    // A station at its limit is told so before anything is fetched or stored; the insert
+    // checks again, atomically.
+    let limit = i64::from(state.config.station_max_jobs);
+    if state.store.unfinished_jobs(&station).await? >= limit {
+        return Err(station_full(&state, &station, limit).await);
+    }
     let capture = match &source {
         CaptureSource::Stored(id) => match state.store.capture(&station, id).await? {
             Some(capture) => capture,
@@ -236,12 +245,25 @@ pub async fn execute(
         inputs,
         priority: request.priority,
         subscriber,
+        max_unfinished: Some(limit),
     };
     let respond = |row: &JobRow| {
         let body = serde_json::to_string(&StatusInfo::of(row, &base.0)).expect("status serialises");
         (base.href(&format!("/jobs/{}", row.id)), body)
     };
-    let (location, body) = match state.store.insert_job(&job, key.as_ref(), &respond).await? {
+    let inserted = match state.store.insert_job(&job, key.as_ref(), &respond).await {
+        Err(StoreError::StationFull { .. }) => {
+            // A retry of a request that was accepted meanwhile is still its replay.
+            if let Some(key) = &key {
+                if let Some(first) = state.store.idempotent_response(&job.station, key).await? {
+                    return replay_or_conflict(first, key);
+                }
+            }
+            return Err(station_full(&state, &job.station, limit).await);
+        }
+        inserted => inserted?,
+    };
+    let (location, body) = match inserted {
         Inserted::Replay(first) => {
             return replay_or_conflict(first, key.as_ref().expect("a replay has a key"))
         }
@@ -270,4 +292,46 @@ pub async fn execute(
         );
     }
     Ok(response)
+}
+
+/// How long a station at its limit should wait, in seconds: the median run time of its last
+/// finished jobs (a slot frees when one of its jobs ends), between 1 s and an hour; 10 s for a
+/// station with no finished job yet.
+async fn retry_after_seconds(state: &AppState, station: &str) -> u32 {
+    let recent = JobFilter {
+        status: vec![JobStatus::Successful, JobStatus::Failed],
+        ..JobFilter::default()
+    };
+    let Ok(jobs) = state.store.list_jobs(station, &recent, 20, 0).await else {
+        return NO_HISTORY_RETRY_S;
+    };
+    let mut seconds: Vec<f64> = jobs
+        .iter()
+        .filter_map(|j| {
+            let started = datetime::parse(j.started_at.as_deref()?).ok()?;
+            let finished = datetime::parse(j.finished_at.as_deref()?).ok()?;
+            Some((finished.ms - started.ms) as f64 / 1000.0)
+        })
+        .collect();
+    if seconds.is_empty() {
+        return NO_HISTORY_RETRY_S;
+    }
+    seconds.sort_by(f64::total_cmp);
+    let median = seconds[seconds.len() / 2];
+    (median.ceil() as u32).clamp(1, 3600)
+}
+
+/// The wait a station at its limit is given before any of its jobs has finished.
+const NO_HISTORY_RETRY_S: u32 = 10;
+
+/// The 429 of a station at its limit of unfinished jobs.
+async fn station_full(state: &AppState, station: &str, limit: i64) -> Problem {
+    let retry = retry_after_seconds(state, station).await;
+    tracing::info!(
+        station,
+        limit,
+        retry_after_s = retry,
+        "execute refused: the station is at its job limit"
+    );
+    Problem::station_full(limit, retry)
 }

@@ -21,10 +21,15 @@ pub const SHORT_KEY_TTL: Duration = Duration::from_millis(200);
 
 /// Stores a calibration and a capture of `STATION`; returns the capture id.
 pub async fn seed_capture(store: &dyn Store, id: &str) -> String {
+    seed_capture_of(store, STATION, id).await
+}
+
+/// Stores a calibration and a capture of `station`; returns the capture id.
+async fn seed_capture_of(store: &dyn Store, station: &str, id: &str) -> String {
     let now = store.now().await.unwrap();
     let calibration = CalibrationRow {
         id: format!("cal-{id}"),
-        station: STATION.into(),
+        station: station.into(),
         sha256: "c".repeat(64),
         document: "{}".into(),
         created_at: now.clone(),
@@ -37,7 +42,10 @@ pub async fn seed_capture(store: &dyn Store, id: &str) -> String {
         .insert_calibration(&calibration, None, created)
         .await
         .unwrap();
-    let capture = capture_row(id, &calibration.id, &now);
+    let capture = CaptureRow {
+        station: station.into(),
+        ..capture_row(id, &calibration.id, &now)
+    };
     let blobs = [BlobRef {
         sha256: capture.image_sha256.clone(),
         size: 1,
@@ -93,6 +101,7 @@ fn new_job(capture: &str, id: &str, priority: i64) -> NewJob {
         },
         capture_id: capture.into(),
         priority,
+        max_unfinished: None,
         subscriber: Some(Subscriber {
             success_uri: "http://127.0.0.1:9/ok".into(),
             in_progress_uri: None,
@@ -234,6 +243,112 @@ pub async fn claim_order_is_priority_then_fifo(store: Arc<dyn Store>) {
         order.push(job.id);
     }
     assert_eq!(order, ["b", "d", "e", "a", "c"]);
+}
+
+/// Queues a job of `station` on `capture` with `priority`, at most `limit` unfinished.
+async fn queue_of(
+    store: &dyn Store,
+    station: &str,
+    capture: &str,
+    id: &str,
+    priority: i64,
+    limit: Option<i64>,
+) -> Result<Inserted<(String, String)>, StoreError> {
+    let job = NewJob {
+        station: station.into(),
+        max_unfinished: limit,
+        ..new_job(capture, id, priority)
+    };
+    store.insert_job(&job, None, &job_response).await
+}
+
+/// Claims are fair between stations: a station with fewer running jobs goes first, stations
+/// otherwise take turns (never served first, then by their last claim), and `priority` orders
+/// only a station's own jobs. Station `a` queues first, `b`'s second job has a high priority.
+pub async fn claims_take_turns_between_stations(store: Arc<dyn Store>) {
+    let store = store.as_ref();
+    let mut captures = std::collections::HashMap::new();
+    for station in ["a", "b", "c"] {
+        let capture = seed_capture_of(store, station, &format!("cap-{station}")).await;
+        captures.insert(station, capture);
+    }
+    for (station, id, priority) in [
+        ("a", "a1", 0),
+        ("a", "a2", 0),
+        ("a", "a3", 0),
+        ("b", "b1", 0),
+        ("b", "b2", 50),
+        ("c", "c1", 0),
+    ] {
+        let done = queue_of(store, station, &captures[station], id, priority, None).await;
+        assert!(matches!(done.unwrap(), Inserted::New(_)));
+    }
+    let mut order = Vec::new();
+    while let Some(job) = claim(store, "w", LEASE).await {
+        order.push(job.id);
+    }
+    assert_eq!(order, ["a1", "b2", "c1", "a2", "b1", "a3"]);
+
+    // With the others finished, the station left alone takes every claim; a finished job
+    // frees its station's share: `c`, with nothing running, comes before `a` again.
+    for id in ["a1", "a2", "a3", "b1", "b2", "c1"] {
+        let outcome = Outcome::Failed {
+            message: "done".into(),
+        };
+        assert!(store.finish_job(id, "w", &outcome).await.unwrap());
+    }
+    for (station, id) in [("a", "a4"), ("a", "a5"), ("c", "c2")] {
+        let done = queue_of(store, station, &captures[station], id, 0, None).await;
+        assert!(matches!(done.unwrap(), Inserted::New(_)));
+    }
+    let first = claim(store, "w", LEASE).await.unwrap();
+    assert_eq!(first.id, "c2", "the station served longest ago goes first");
+    let rest: Vec<String> = [
+        claim(store, "w", LEASE).await,
+        claim(store, "w", LEASE).await,
+    ]
+    .into_iter()
+    .map(|j| j.unwrap().id)
+    .collect();
+    assert_eq!(rest, ["a4", "a5"]);
+}
+
+/// A station's unfinished jobs (queued and running) are limited when the insert asks for it:
+/// the job over the limit is refused and not stored, other stations are not held back, and a
+/// finished job makes room. An unknown capture stays an unknown capture at the limit.
+pub async fn stations_are_held_to_their_limit(store: Arc<dyn Store>) {
+    let store = store.as_ref();
+    let mine = seed_capture_of(store, "a", "cap-a").await;
+    let theirs = seed_capture_of(store, "b", "cap-b").await;
+    for id in ["a1", "a2"] {
+        let done = queue_of(store, "a", &mine, id, 0, Some(2)).await;
+        assert!(matches!(done.unwrap(), Inserted::New(_)));
+    }
+    assert_eq!(store.unfinished_jobs("a").await.unwrap(), 2);
+    match queue_of(store, "a", &mine, "a3", 0, Some(2)).await {
+        Err(StoreError::StationFull { station, limit }) => {
+            assert_eq!((station.as_str(), limit), ("a", 2));
+        }
+        other => panic!("a job over the limit was not refused: {other:?}"),
+    }
+    assert!(store.job("a", "a3").await.unwrap().is_none());
+    assert!(matches!(
+        queue_of(store, "a", "no-such-capture", "a4", 0, Some(2)).await,
+        Err(StoreError::UnknownCapture(_))
+    ));
+    let other = queue_of(store, "b", &theirs, "b1", 0, Some(2)).await;
+    assert!(matches!(other.unwrap(), Inserted::New(_)));
+    // A running job still counts; a finished one does not.
+    let running = claim(store, "w", LEASE).await.unwrap();
+    assert_eq!(running.station, "a");
+    assert_eq!(store.unfinished_jobs("a").await.unwrap(), 2);
+    let outcome = Outcome::Failed {
+        message: "done".into(),
+    };
+    assert!(store.finish_job(&running.id, "w", &outcome).await.unwrap());
+    assert_eq!(store.unfinished_jobs("a").await.unwrap(), 1);
+    let again = queue_of(store, "a", &mine, "a5", 0, Some(2)).await;
+    assert!(matches!(again.unwrap(), Inserted::New(_)));
 }
 
 /// A running job whose worker went silent past the lease is taken over (its old worker can

@@ -98,6 +98,10 @@ pub enum StoreError {
     /// A new job names a capture the station does not have (deleted since it was looked up).
     #[error("no capture '{0}'")]
     UnknownCapture(String),
+    /// A new job would take its station over its limit of unfinished (queued and running)
+    /// jobs ([`NewJob::max_unfinished`]); nothing was stored.
+    #[error("station '{station}' has {limit} unfinished jobs, its limit")]
+    StationFull { station: String, limit: i64 },
     /// Anything else (a bug, a corrupt row, a failed migration).
     #[error("database: {0}")]
     Other(String),
@@ -355,9 +359,13 @@ pub struct NewJob {
     pub process: ProcessId,
     pub inputs: JobInputs,
     pub capture_id: String,
+    /// Orders only this station's own jobs (see [`Store::claim_job`]).
     pub priority: i64,
     /// The OGC callback URIs.
     pub subscriber: Option<Subscriber>,
+    /// The most unfinished (queued and running) jobs its station may have, this one included;
+    /// checked atomically with the insert. `None`: no limit.
+    pub max_unfinished: Option<i64>,
 }
 
 /// What `DELETE /captures/{id}` found.
@@ -488,7 +496,8 @@ pub trait Store: Send + Sync {
 
     /// Queues a job with its idempotency record; `respond` gives the response to record from
     /// the stored row, and is what a new job returns. [`StoreError::UnknownCapture`] when the
-    /// station has no such capture (checked in the same transaction as the insert).
+    /// station has no such capture, [`StoreError::StationFull`] when the job would take the
+    /// station over `job.max_unfinished` (both checked in the same transaction as the insert).
     async fn insert_job(
         &self,
         job: &NewJob,
@@ -511,12 +520,20 @@ pub trait Store: Send + Sync {
     /// A job's output files, by name.
     async fn job_results(&self, id: &str) -> Result<Vec<ResultRow>, StoreError>;
 
-    /// Takes the next job for `worker`: highest priority, then oldest; also a running one whose
-    /// worker stopped heartbeating `lease` ago (at-least-once). Exclusive: two concurrent
-    /// claims never return the same job. A job whose row cannot be decoded (written by another
+    /// Takes the next job for `worker`, fairly between stations: of the claimable jobs, those
+    /// of the station with the fewest running jobs (live ones, heartbeating within `lease`),
+    /// then of the station whose last claim is the oldest (a station never served first, see
+    /// the `station_turns` table; among stations never served, the one whose oldest queued job
+    /// is the oldest); within the station the highest priority, then the oldest.
+    /// So `priority` orders only a station's own jobs, and stations with work take turns.
+    /// Claimable are queued jobs and running ones whose worker stopped heartbeating `lease`
+    /// ago (at-least-once). Exclusive: two concurrent claims never return the same job. A job whose row cannot be decoded (written by another
     /// version, or damaged) is never returned: it is failed with the reason, and the claim
     /// goes on to the next.
     async fn claim_job(&self, worker: &str, lease: Duration) -> Result<Option<JobRow>, StoreError>;
+
+    /// How many of `station`'s jobs are unfinished (queued or running).
+    async fn unfinished_jobs(&self, station: &str) -> Result<i64, StoreError>;
 
     /// Records progress and renews the lease; `false` when the job is no longer this worker's
     /// (dismissed, or reclaimed after a lost lease): the worker must stop it.

@@ -40,6 +40,9 @@ pub const QUEUE_CHANNEL: &str = "svdeblur_jobs";
 /// SQLSTATE codes (PostgreSQL's errcodes appendix) the service answers differently.
 const DISK_FULL: &str = "53100";
 const FOREIGN_KEY_VIOLATION: &str = "23503";
+/// The first key of the transaction lock a station's job inserts take (the second is the
+/// station's hash): two 32-bit keys, a key space apart from every single 64-bit key.
+const STATION_INSERT_LOCK: i32 = 0x5356_4a01;
 
 /// What a PostgreSQL error (SQLSTATE `code`) means to a handler: a full disk; a server that
 /// cannot take the work now (connection exceptions, insufficient resources, shutdown, a lost
@@ -471,6 +474,39 @@ impl Store for PostgresStore {
     ) -> Result<Inserted<(String, String)>, StoreError> {
         let unknown = || StoreError::UnknownCapture(job.capture_id.clone());
         let mut tx = self.pool.begin().await?;
+        if let Some(limit) = job.max_unfinished {
+            // Inserts of one station take turns (until their commit), so no two both count
+            // the station under its limit; other stations' inserts do not wait.
+            sqlx::query("SELECT pg_advisory_xact_lock($1, hashtext($2))")
+                .bind(STATION_INSERT_LOCK)
+                .bind(&job.station)
+                .execute(&mut *tx)
+                .await?;
+            let unfinished: i64 = sqlx::query_scalar(
+                "SELECT count(*) FROM jobs WHERE station = $1 AND status IN ('accepted', 'running')",
+            )
+            .bind(&job.station)
+            .fetch_one(&mut *tx)
+            .await?;
+            if unfinished >= limit {
+                let capture_known: bool = sqlx::query_scalar(
+                    "SELECT EXISTS (SELECT 1 FROM captures WHERE id = $1 AND station = $2)",
+                )
+                .bind(&job.capture_id)
+                .bind(&job.station)
+                .fetch_one(&mut *tx)
+                .await?;
+                tx.rollback().await?;
+                return Err(if capture_known {
+                    StoreError::StationFull {
+                        station: job.station.clone(),
+                        limit,
+                    }
+                } else {
+                    unknown()
+                });
+            }
+        }
         // The capture is checked by the insert (of this station's captures) and by its foreign
         // key, which waits for a deletion in progress (see `delete_capture`).
         let row: Option<Raw> = sqlx::query_as(&format!(
@@ -573,19 +609,32 @@ impl Store for PostgresStore {
             let mut tx = self.pool.begin().await?;
             // The next claimable row, locked; rows another claim holds are skipped, not waited
             // for. A lease ran out by the database's clock.
-            let seq: Option<i64> = sqlx::query_scalar(
-                "SELECT seq FROM jobs \
-                 WHERE (status = 'accepted' AND (not_before IS NULL OR not_before <= clock_timestamp())) \
-                 OR (status = 'running' AND heartbeat_at < clock_timestamp() - $1::float8 * interval '1 millisecond') \
-                 ORDER BY priority DESC, seq LIMIT 1 FOR UPDATE SKIP LOCKED",
+            // Fair between stations (see `Store::claim_job`): fewest live running jobs, then
+            // the oldest turn, then priority and age within the station.
+            let seq: Option<(i64, String)> = sqlx::query_as(
+                "SELECT j.seq, j.station FROM jobs j LEFT JOIN station_turns t ON t.station = j.station \
+                 WHERE (j.status = 'accepted' AND (j.not_before IS NULL OR j.not_before <= clock_timestamp())) \
+                 OR (j.status = 'running' AND j.heartbeat_at < clock_timestamp() - $1::float8 * interval '1 millisecond') \
+                 ORDER BY (SELECT count(*) FROM jobs r WHERE r.station = j.station AND r.status = 'running' \
+                     AND r.heartbeat_at >= clock_timestamp() - $1::float8 * interval '1 millisecond'), \
+                 coalesce(t.turn, 0), \
+                 (SELECT min(q.seq) FROM jobs q WHERE q.station = j.station AND q.status = 'accepted'), \
+                 j.priority DESC, j.seq LIMIT 1 FOR UPDATE OF j SKIP LOCKED",
             )
             .bind(millis(lease))
             .fetch_optional(&mut *tx)
             .await?;
-            let Some(seq) = seq else {
+            let Some((seq, station)) = seq else {
                 tx.commit().await?;
                 return Ok(None);
             };
+            sqlx::query(
+                "INSERT INTO station_turns (station, turn) VALUES ($1, nextval('station_turn')) \
+                 ON CONFLICT (station) DO UPDATE SET turn = EXCLUDED.turn",
+            )
+            .bind(&station)
+            .execute(&mut *tx)
+            .await?;
             let Raw(raw) = sqlx::query_as(&format!(
                 "UPDATE jobs SET status = 'running', worker = $1, heartbeat_at = clock_timestamp(), \
                  attempts = attempts + 1, progress = 0, stage = 'claimed', message = NULL, \
@@ -608,6 +657,15 @@ impl Store for PostgresStore {
                 }
             }
         }
+    }
+
+    async fn unfinished_jobs(&self, station: &str) -> Result<i64, StoreError> {
+        Ok(sqlx::query_scalar(
+            "SELECT count(*) FROM jobs WHERE station = $1 AND status IN ('accepted', 'running')",
+        )
+        .bind(station)
+        .fetch_one(&self.pool)
+        .await?)
     }
 
     async fn heartbeat(
@@ -900,6 +958,16 @@ mod tests {
     #[tokio::test]
     async fn claim_order_is_priority_then_fifo() {
         contract::claim_order_is_priority_then_fifo(fresh().await).await;
+    }
+
+    #[tokio::test]
+    async fn claims_take_turns_between_stations() {
+        contract::claims_take_turns_between_stations(fresh().await).await;
+    }
+
+    #[tokio::test]
+    async fn stations_are_held_to_their_limit() {
+        contract::stations_are_held_to_their_limit(fresh().await).await;
     }
 
     #[tokio::test]

@@ -421,12 +421,15 @@ impl Store for SqliteStore {
         respond: JobResponse<'_>,
     ) -> Result<Inserted<(String, String)>, StoreError> {
         let mut tx = self.pool.begin().await?;
-        // The capture is checked by the insert itself, under the write lock: a deletion racing
-        // the request either happened before (no row: unknown capture) or waits for the job.
+        // The capture and the station's limit are checked by the insert itself, under the
+        // write lock: a deletion racing the request either happened before (no row: unknown
+        // capture) or waits for the job, and no other insert runs between count and insert.
         let row: Option<Raw> = sqlx::query_as(&format!(
             "INSERT INTO jobs (id, station, process, inputs, capture_id, priority, subscriber, \
              status, created_at, updated_at) SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, 'accepted', {NOW}, {NOW} \
              WHERE EXISTS (SELECT 1 FROM captures WHERE id = ?5 AND station = ?2) \
+             AND (?8 IS NULL OR (SELECT count(*) FROM jobs WHERE station = ?2 \
+                 AND status IN ('accepted', 'running')) < ?8) \
              RETURNING {JOB_COLUMNS}"
         ))
         .bind(&job.id)
@@ -436,11 +439,25 @@ impl Store for SqliteStore {
         .bind(&job.capture_id)
         .bind(job.priority)
         .bind(job.subscriber.as_ref().map(codec::encode_subscriber))
+        .bind(job.max_unfinished)
         .fetch_optional(&mut *tx)
         .await?;
         let Some(row) = row else {
+            let capture_known: bool = sqlx::query_scalar(
+                "SELECT EXISTS (SELECT 1 FROM captures WHERE id = ? AND station = ?)",
+            )
+            .bind(&job.capture_id)
+            .bind(&job.station)
+            .fetch_one(&mut *tx)
+            .await?;
             tx.rollback().await?;
-            return Err(StoreError::UnknownCapture(job.capture_id.clone()));
+            return Err(match (capture_known, job.max_unfinished) {
+                (true, Some(limit)) => StoreError::StationFull {
+                    station: job.station.clone(),
+                    limit,
+                },
+                _ => StoreError::UnknownCapture(job.capture_id.clone()),
+            });
         };
         let row = row.decode()?;
         let (location, body) = respond(&row);
@@ -510,22 +527,42 @@ impl Store for SqliteStore {
     async fn claim_job(&self, worker: &str, lease: Duration) -> Result<Option<JobRow>, StoreError> {
         loop {
             let now = now_ms();
+            let stale = now - lease.as_millis() as i64;
+            // One writer at a time (the UPDATE takes the write lock first): the choice, the
+            // claim and the station's new turn are one step.
+            let mut tx = self.pool.begin().await?;
             let raw: Option<Raw> = sqlx::query_as(&format!(
-                "UPDATE jobs SET status = 'running', worker = ?, heartbeat_ms = ?, attempts = attempts + 1, \
+                "UPDATE jobs SET status = 'running', worker = ?1, heartbeat_ms = ?2, attempts = attempts + 1, \
                  progress = 0, stage = 'claimed', message = NULL, started_at = {NOW}, updated_at = {NOW}, \
                  not_before_ms = NULL \
-                 WHERE seq = (SELECT seq FROM jobs \
-                     WHERE (status = 'accepted' AND (not_before_ms IS NULL OR not_before_ms <= ?)) \
-                     OR (status = 'running' AND heartbeat_ms < ?) ORDER BY priority DESC, seq LIMIT 1) \
+                 WHERE seq = (SELECT j.seq FROM jobs j LEFT JOIN station_turns t ON t.station = j.station \
+                     WHERE (j.status = 'accepted' AND (j.not_before_ms IS NULL OR j.not_before_ms <= ?2)) \
+                     OR (j.status = 'running' AND j.heartbeat_ms < ?3) \
+                     ORDER BY (SELECT count(*) FROM jobs r WHERE r.station = j.station \
+                         AND r.status = 'running' AND r.heartbeat_ms >= ?3), \
+                     coalesce(t.turn, 0), \
+                     (SELECT min(q.seq) FROM jobs q WHERE q.station = j.station AND q.status = 'accepted'), \
+                     j.priority DESC, j.seq LIMIT 1) \
                  RETURNING {JOB_COLUMNS}"
             ))
             .bind(worker)
             .bind(now)
-            .bind(now)
-            .bind(now - lease.as_millis() as i64)
-            .fetch_optional(&self.pool)
+            .bind(stale)
+            .fetch_optional(&mut *tx)
             .await?;
-            let Some(Raw(raw)) = raw else { return Ok(None) };
+            let Some(Raw(raw)) = raw else {
+                tx.commit().await?;
+                return Ok(None);
+            };
+            sqlx::query(
+                "INSERT INTO station_turns (station, turn) \
+                 VALUES (?1, (SELECT coalesce(max(turn), 0) + 1 FROM station_turns)) \
+                 ON CONFLICT (station) DO UPDATE SET turn = excluded.turn",
+            )
+            .bind(&raw.station)
+            .execute(&mut *tx)
+            .await?;
+            tx.commit().await?;
             let id = raw.id.clone();
             match codec::decode_job(raw) {
                 Ok(row) => return Ok(Some(row)),
@@ -538,6 +575,15 @@ impl Store for SqliteStore {
                 }
             }
         }
+    }
+
+    async fn unfinished_jobs(&self, station: &str) -> Result<i64, StoreError> {
+        Ok(sqlx::query_scalar(
+            "SELECT count(*) FROM jobs WHERE station = ? AND status IN ('accepted', 'running')",
+        )
+        .bind(station)
+        .fetch_one(&self.pool)
+        .await?)
     }
 
     async fn heartbeat(
@@ -773,6 +819,18 @@ mod tests {
     async fn claim_order_is_priority_then_fifo() {
         let (_dir, store) = fresh().await;
         contract::claim_order_is_priority_then_fifo(store).await;
+    }
+
+    #[tokio::test]
+    async fn claims_take_turns_between_stations() {
+        let (_dir, store) = fresh().await;
+        contract::claims_take_turns_between_stations(store).await;
+    }
+
+    #[tokio::test]
+    async fn stations_are_held_to_their_limit() {
+        let (_dir, store) = fresh().await;
+        contract::stations_are_held_to_their_limit(store).await;
     }
 
     #[tokio::test]
