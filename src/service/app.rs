@@ -113,12 +113,17 @@ pub async fn run(
     );
     std::fs::create_dir_all(&args.data_dir)?;
     let database = args.database()?;
+    // A malformed --blobs is refused before the database is opened.
+    let location = args.blobs()?;
     let store: Arc<dyn Store> = database
         .open(Duration::from_secs(args.idempotency_seconds))
         .await
         .map_err(|e| anyhow::anyhow!("opening the database ({database}): {e}"))?;
     tracing::info!(%database, "database open");
-    let blobs = Blobs::open(&args.data_dir, store.clone())?;
+    let blobs = Blobs::open_location(&args.data_dir, &location, store.clone())
+        .await
+        .map_err(|e| anyhow::anyhow!(e))?;
+    tracing::info!(blobs = %location, "blob store open");
     let open = store.token_count().await? == 0;
     // A worker node serves no station's data: open mode does not concern it.
     if open && args.role != Role::Worker {

@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use clap::Args;
 
+use super::blobs::BlobsLocation;
 use super::store::Database;
 use crate::io::image::ImageLimits;
 
@@ -36,6 +37,12 @@ pub struct ServeArgs {
     /// share it) or `sqlite://PATH`; none is the SQLite file in `--data-dir`.
     #[arg(long, env = "SVDEBLUR_DATABASE_URL", hide_env_values = true)]
     pub database: Option<String>,
+    /// Where blobs (uploads, PSF grids, results) are kept: `s3://BUCKET[/PREFIX]`, an
+    /// S3-compatible object store (credentials, region and endpoint from the `AWS_*`
+    /// environment variables; a local read cache in `--data-dir`); none is the folder in
+    /// `--data-dir`.
+    #[arg(long, env = "SVDEBLUR_BLOBS")]
+    pub blobs: Option<String>,
     /// What this node does: `all` (the API and the workers, one process), `api` (the API, no
     /// workers) or `worker` (the workers, and on `--bind` only /healthz, /readyz and /metrics).
     #[arg(long, env = "SVDEBLUR_ROLE", value_enum, default_value_t = Role::All)]
@@ -274,6 +281,12 @@ impl ServeArgs {
             max_pixels: self.max_pixels,
             max_side: self.max_side,
         }
+    }
+
+    /// The blob store `--blobs` names (the data directory's folder when none).
+    pub fn blobs(&self) -> crate::Result<BlobsLocation> {
+        BlobsLocation::from_url(self.blobs.as_deref())
+            .map_err(|e| crate::Error::input("--blobs", "value", e))
     }
 
     /// The database `--database` names (the data directory's SQLite file when none).

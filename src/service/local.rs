@@ -37,6 +37,17 @@ impl LocalServer {
     /// Starts `binary serve` with `args` on `data_dir` (which may hold a previous run's data);
     /// its log is appended to [`LOG_FILE`] there.
     pub fn start_in(binary: &Path, data_dir: &Path, args: &[&str]) -> Result<Self> {
+        Self::start_with_env(binary, data_dir, args, &[])
+    }
+
+    /// [`LocalServer::start_in`] with the environment variables `env` set too (an object
+    /// store's settings, say).
+    pub fn start_with_env(
+        binary: &Path,
+        data_dir: &Path,
+        args: &[&str],
+        env: &[(&str, String)],
+    ) -> Result<Self> {
         let log_path = data_dir.join(LOG_FILE);
         let log = std::fs::OpenOptions::new()
             .create(true)
@@ -48,6 +59,7 @@ impl LocalServer {
             .arg(data_dir)
             .args(args)
             .env("RUST_LOG", "info")
+            .envs(env.iter().map(|(k, v)| (k, v)))
             .stdout(Stdio::piped())
             .stderr(Stdio::from(log))
             .spawn()

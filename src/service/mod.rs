@@ -33,6 +33,7 @@ pub mod fetch;
 pub mod head;
 pub mod local;
 pub mod local_postgres;
+pub mod local_s3;
 pub mod metrics;
 pub mod openapi;
 pub mod problem;

@@ -40,6 +40,8 @@ use crate::{Error, Result};
 const HEARTBEAT: Duration = Duration::from_millis(500);
 /// How often an idle worker looks for jobs queued by another node without a wake.
 const IDLE_POLL: Duration = Duration::from_secs(1);
+/// How long a job whose inputs the blob store did not give waits before it runs again.
+const BLOB_STORE_RETRY: Duration = Duration::from_secs(30);
 /// Attempts of a job whose outputs do not fit on a full disk before it fails.
 pub const FULL_DISK_ATTEMPTS: i64 = 6;
 /// The longest wait between two attempts on a full disk.
@@ -244,6 +246,27 @@ async fn run_claimed(inner: &Arc<Inner>, worker: &str, job: JobRow) {
             return;
         }
     };
+    // The inputs as local files (an object store's are downloaded into the read cache). A
+    // blob that is gone fails the job where it is opened; a store that does not answer puts
+    // the job back for a while.
+    for sha256 in [&data.capture.psd_sha256, &data.capture.image_sha256] {
+        match inner.blobs.fetch(sha256).await {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                tracing::error!(job = %job.id, blob = %sha256, "fetching an input failed: {e}; re-queueing");
+                let message =
+                    format!("the blob store did not answer ({e}): the job waits in the queue");
+                if let Err(e) = inner
+                    .store
+                    .defer_job(&job.id, worker, BLOB_STORE_RETRY, &message)
+                    .await
+                {
+                    tracing::error!(job = %job.id, "re-queueing the job failed: {e}");
+                }
+                return;
+            }
+            _ => {}
+        }
+    }
 
     let cancel = CancelFlag::new();
     {

@@ -3,7 +3,8 @@
 //! ground station, a generic client or an operator would (`ogc`: the absolute links OGC
 //! clients follow, behind proxies or not, and the OGC exception types). The `client` modules run
 //! `svdeblur client` against it; `readme` runs the README's walkthrough as written; `postgres`
-//! runs servers on a PostgreSQL database (several at once on one); `page` drives the operator
+//! runs servers on a PostgreSQL database (several at once on one); `s3` keeps the blobs in an
+//! S3-compatible object store (moto's server) shared by two nodes; `page` drives the operator
 //! page in headless Chromium; `inputs` serves an execute request's files from a real HTTP
 //! server of its own; `heads` writes raw request heads.
 
@@ -32,6 +33,7 @@ mod quality;
 mod readme;
 mod refusals;
 mod restart;
+mod s3;
 mod same_outputs;
 mod token_add;
 mod token_revoke;

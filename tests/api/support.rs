@@ -53,6 +53,14 @@ pub fn spawn_app_in(data_dir: &Path, extra: &[&str]) -> TestApp {
     test_app(LocalServer::start_in(Path::new(binary()), data_dir, extra).expect("server starts"))
 }
 
+/// Starts `svdeblur serve` on `data_dir` with the environment variables `env` set too.
+pub fn spawn_app_with_env(data_dir: &Path, extra: &[&str], env: &[(&str, String)]) -> TestApp {
+    test_app(
+        LocalServer::start_with_env(Path::new(binary()), data_dir, extra, env)
+            .expect("server starts"),
+    )
+}
+
 /// `svdeblur token create --station NAME --data-dir D`: the printed token.
 pub fn create_token(data_dir: &Path, station: &str) -> String {
     let out = Command::new(binary())

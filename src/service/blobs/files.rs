@@ -4,6 +4,11 @@
 //! renamed into place and the directory fsynced, so a blob is either whole or absent. Identical
 //! content is stored once, which also makes re-run jobs idempotent. Putting a file in place and
 //! deleting one are for [`super::Blobs`] alone, which does both under the blob lock.
+//!
+//! With the folder backend these files are the store itself (`blobs/sha256/`); with an object
+//! store they are its local read cache (`cache/blobs/sha256/`): the same layout, filled by
+//! commits and downloads, valid forever as a blob never changes. Uploads are staged in `tmp/`
+//! either way.
 
 use std::fs::File;
 use std::io::{Read, Write};
@@ -41,7 +46,19 @@ fn fsync_dir(dir: &Path) -> std::io::Result<()> {
 impl BlobFiles {
     /// Creates `data_dir/blobs/sha256` and `data_dir/tmp` (emptying stale temporary files).
     pub fn open(data_dir: &Path) -> std::io::Result<Self> {
-        let root = data_dir.join("blobs").join("sha256");
+        Self::open_at(data_dir, &data_dir.join("blobs").join("sha256"))
+    }
+
+    /// The read cache of an object store: `data_dir/cache/blobs/sha256`, and `data_dir/tmp`.
+    pub fn open_cache(data_dir: &Path) -> std::io::Result<Self> {
+        Self::open_at(
+            data_dir,
+            &data_dir.join("cache").join("blobs").join("sha256"),
+        )
+    }
+
+    fn open_at(data_dir: &Path, root: &Path) -> std::io::Result<Self> {
+        let root = root.to_path_buf();
         let tmp = data_dir.join("tmp");
         std::fs::create_dir_all(&root)?;
         if tmp.exists() {
@@ -82,6 +99,20 @@ impl BlobFiles {
         pending.file.persist(&target).map_err(|e| e.error)?;
         fsync_dir(dir)?;
         fsync_dir(&self.root)
+    }
+
+    /// A new temporary file in `tmp/` (a download on its way into the cache).
+    pub(super) fn temp_file(&self) -> std::io::Result<NamedTempFile> {
+        NamedTempFile::new_in(&self.tmp)
+    }
+
+    /// Puts a downloaded, fsynced temporary file in place as blob `sha256`.
+    pub(super) fn install(&self, file: NamedTempFile, sha256: &str) -> std::io::Result<()> {
+        let target = self.path(sha256);
+        let dir = target.parent().expect("blob paths have a parent");
+        std::fs::create_dir_all(dir)?;
+        file.persist(&target).map_err(|e| e.error)?;
+        Ok(())
     }
 
     /// Copies an existing file (a job output) into a fsynced temporary file and hashes it; the

@@ -458,7 +458,12 @@ pub async fn result_file(
         .into_iter()
         .find(|r| r.name == name)
         .ok_or_else(|| Problem::not_found("result", &name))?;
-    let file = tokio::fs::File::open(state.blobs.path(&result.sha256))
+    let path = state
+        .blobs
+        .fetch(&result.sha256)
+        .await
+        .map_err(|e| io_problem("fetching a result", &e))?;
+    let file = tokio::fs::File::open(path)
         .await
         .map_err(|e| io_problem("opening a result", &e))?;
     let stream = futures_util::stream::unfold(Some(file), |file| async move {
@@ -721,7 +726,11 @@ pub async fn preview(
             (result.sha256, RESTORED.name.to_string())
         }
     };
-    let path = state.blobs.path(&sha256);
+    let path = state
+        .blobs
+        .fetch(&sha256)
+        .await
+        .map_err(|e| io_problem(&format!("fetching the {name}"), &e))?;
     let limits = state.config.image_limits();
     // Decoded as an upload is validated: a bounded number at once (memory).
     let _decoding = state

@@ -6,6 +6,8 @@
 //! [`contract`] tests: [`SqliteStore`] (one node, the default) and [`PostgresStore`] (several
 //! API and worker nodes on one database; the claim is `FOR UPDATE SKIP LOCKED`, idle workers
 //! are woken by `LISTEN`/`NOTIFY`). [`Database`] is the choice between them (`--database`).
+//! The store also holds the blob lock ([`Store::blob_lock`]): the blob store's invariant must
+//! hold for every node on the database, so the lock is the database's.
 
 pub mod codec;
 mod postgres;
@@ -576,6 +578,53 @@ pub trait Store: Send + Sync {
 
     /// Those of `hashes` that have no blob row (files on disk the store does not know).
     async fn unknown_blobs(&self, hashes: &[String]) -> Result<Vec<String>, StoreError>;
+
+    // ---- the blob lock ----
+
+    /// Takes the blob lock (see `service::blobs`) shared or exclusively, waiting for it, for
+    /// every node on this database: SQLite (one node) holds it in process, PostgreSQL as a
+    /// session-level advisory lock on a connection of its own. The lock is released by
+    /// [`BlobLock::release`], or when the guard is dropped.
+    async fn blob_lock(&self, mode: LockMode) -> Result<BlobLock, StoreError>;
+}
+
+/// How [`Store::blob_lock`] takes the blob lock.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LockMode {
+    /// With other shared holders: committing blobs and writing their rows.
+    Shared,
+    /// Alone: deleting blobs.
+    Exclusive,
+}
+
+/// A hold on the blob lock of a backend, released by [`BlobHold::release`] or on drop.
+#[async_trait::async_trait]
+pub(crate) trait BlobHold: Send {
+    /// Releases the lock (a drop releases it too, if less cheaply).
+    async fn release(self: Box<Self>);
+}
+
+/// A hold on the blob lock ([`Store::blob_lock`]): released by [`BlobLock::release`], or when
+/// dropped (even mid-way, e.g. when the task holding it is cancelled).
+pub struct BlobLock(Option<Box<dyn BlobHold>>);
+
+impl BlobLock {
+    pub(crate) fn new(hold: impl BlobHold + 'static) -> Self {
+        BlobLock(Some(Box::new(hold)))
+    }
+
+    /// Releases the lock now.
+    pub async fn release(mut self) {
+        if let Some(hold) = self.0.take() {
+            hold.release().await;
+        }
+    }
+}
+
+impl std::fmt::Debug for BlobLock {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("BlobLock")
+    }
 }
 
 #[cfg(test)]

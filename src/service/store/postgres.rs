@@ -13,14 +13,16 @@
 
 use std::time::Duration;
 
+use sqlx::pool::PoolConnection;
 use sqlx::postgres::{PgConnectOptions, PgListener, PgPool, PgPoolOptions, PgRow};
+use sqlx::Postgres;
 
 use super::codec;
 use super::rows::JOB_COLUMNS;
 use super::{
-    BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
-    JobFilter, JobResponse, JobRow, NewJob, Outcome, QueueWakes, ResultRow, Store, StoreError,
-    StoredResponse,
+    BlobHold, BlobLock, BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created,
+    IdempotencyKey, Inserted, JobFilter, JobResponse, JobRow, LockMode, NewJob, Outcome,
+    QueueWakes, ResultRow, Store, StoreError, StoredResponse,
 };
 
 /// The current UTC time with milliseconds, RFC 3339 (as SQLite's `strftime` writes it).
@@ -71,11 +73,79 @@ const DEFAULT_KEY_TTL: Duration = Duration::from_secs(24 * 3600);
 /// Connections one node keeps open at most (its handlers, workers and sweeps share them).
 const POOL_SIZE: u32 = 10;
 
+/// The key of the blob lock, a session-level advisory lock ("svdblobs" in ASCII).
+const BLOB_LOCK_KEY: i64 = 0x7376_6462_6c6f_6273;
+
+/// Connections one node holds the blob lock on at once, at most: a pool of their own, so
+/// holders waiting for their rows' queries never starve those queries of connections.
+const LOCK_POOL_SIZE: u32 = 16;
+
 /// The database of several nodes: a PostgreSQL server.
 #[derive(Clone)]
 pub struct PostgresStore {
     pool: PgPool,
+    /// The connections the blob lock is held on (each holds it at most once).
+    lock_pool: PgPool,
     key_ttl: Duration,
+}
+
+/// A hold on the blob lock: the advisory lock of [`BLOB_LOCK_KEY`] on one connection of the
+/// lock pool. Released, the connection goes back to the pool unlocked; dropped without a
+/// successful unlock (a cancelled wait, a failed query, a guard dropped by an error path),
+/// the connection is detached from the pool and closed, and the server ends its session and
+/// every lock of it: no connection returns to the pool locked.
+struct PgBlobHold {
+    conn: Option<PoolConnection<Postgres>>,
+    mode: LockMode,
+}
+
+impl PgBlobHold {
+    /// Closes the connection instead of returning it to the pool.
+    fn discard(&mut self) {
+        if let Some(conn) = self.conn.take() {
+            let conn = conn.detach();
+            match tokio::runtime::Handle::try_current() {
+                Ok(runtime) => {
+                    runtime.spawn(async move {
+                        let _ = sqlx::Connection::close(conn).await;
+                    });
+                }
+                // Dropping the connection closes its socket: the session ends all the same.
+                Err(_) => drop(conn),
+            }
+        }
+    }
+}
+
+impl Drop for PgBlobHold {
+    fn drop(&mut self) {
+        self.discard();
+    }
+}
+
+#[async_trait::async_trait]
+impl BlobHold for PgBlobHold {
+    async fn release(mut self: Box<Self>) {
+        let unlock = match self.mode {
+            LockMode::Shared => "SELECT pg_advisory_unlock_shared($1)",
+            LockMode::Exclusive => "SELECT pg_advisory_unlock($1)",
+        };
+        if let Some(conn) = self.conn.as_deref_mut() {
+            let unlocked: Result<bool, _> = sqlx::query_scalar(unlock)
+                .bind(BLOB_LOCK_KEY)
+                .fetch_one(conn)
+                .await;
+            match unlocked {
+                // Back to the pool, holding nothing.
+                Ok(true) => drop(self.conn.take()),
+                Ok(false) => tracing::error!("the blob lock was not held by its connection"),
+                Err(e) => {
+                    tracing::warn!("releasing the blob lock failed (closing its connection): {e}")
+                }
+            }
+        }
+        // Whatever is left is closed by the drop.
+    }
 }
 
 /// The job list's filter after `station = $1` (see `JobFilter`): the status and process lists
@@ -105,11 +175,20 @@ impl PostgresStore {
         let pool = PgPoolOptions::new()
             .max_connections(POOL_SIZE)
             .acquire_timeout(Duration::from_secs(10))
-            .connect_with(options)
+            .connect_with(options.clone())
             .await?;
         sqlx::migrate!("./migrations/postgres").run(&pool).await?;
+        // Holders wait on each other in the database, not for a connection: a long wait here
+        // means as many commits or deletions are in progress on this node.
+        let lock_pool = PgPoolOptions::new()
+            .max_connections(LOCK_POOL_SIZE)
+            .min_connections(0)
+            .idle_timeout(Duration::from_secs(60))
+            .acquire_timeout(Duration::from_secs(600))
+            .connect_lazy_with(options);
         Ok(PostgresStore {
             pool,
+            lock_pool,
             key_ttl: DEFAULT_KEY_TTL,
         })
     }
@@ -224,6 +303,7 @@ impl PostgresStore {
 impl Store for PostgresStore {
     async fn close(&self) {
         self.pool.close().await;
+        self.lock_pool.close().await;
     }
 
     async fn check_writable(&self) -> Result<(), StoreError> {
@@ -821,6 +901,25 @@ impl Store for PostgresStore {
         .await?)
     }
 
+    async fn blob_lock(&self, mode: LockMode) -> Result<BlobLock, StoreError> {
+        // The hold owns the connection before the lock is asked for: a wait that is cancelled
+        // or fails closes the connection, which may have been granted the lock meanwhile.
+        let mut hold = PgBlobHold {
+            conn: Some(self.lock_pool.acquire().await?),
+            mode,
+        };
+        let lock = match mode {
+            LockMode::Shared => "SELECT pg_advisory_lock_shared($1)",
+            LockMode::Exclusive => "SELECT pg_advisory_lock($1)",
+        };
+        let conn = hold
+            .conn
+            .as_deref_mut()
+            .expect("the hold has its connection");
+        sqlx::query(lock).bind(BLOB_LOCK_KEY).execute(conn).await?;
+        Ok(BlobLock::new(hold))
+    }
+
     async fn unknown_blobs(&self, hashes: &[String]) -> Result<Vec<String>, StoreError> {
         Ok(sqlx::query_scalar(
             "SELECT h FROM unnest($1::text[]) WITH ORDINALITY AS u (h, n) \
@@ -895,6 +994,61 @@ mod tests {
         all.sort();
         let expected: Vec<String> = (0..30).map(|i| format!("job-{i:02}")).collect();
         assert_eq!(all, expected, "every job claimed exactly once");
+    }
+
+    /// The blob lock of two stores (two nodes) on one database: shared holds coexist, an
+    /// exclusive hold waits for them and they for it; a guard dropped without its release
+    /// (an error path) and a cancelled wait let the lock go all the same.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn blob_locks_of_two_nodes_exclude_each_other() {
+        let url = tokio::task::spawn_blocking(local_postgres::test_database)
+            .await
+            .unwrap()
+            .unwrap_or_else(|e| panic!("{e}"));
+        let a = PostgresStore::connect(&url).await.unwrap();
+        let b = PostgresStore::connect(&url).await.unwrap();
+        let quiet = Duration::from_millis(300);
+        let soon = Duration::from_secs(10);
+
+        let shared_a = a.blob_lock(LockMode::Shared).await.unwrap();
+        let shared_b = tokio::time::timeout(soon, b.blob_lock(LockMode::Shared))
+            .await
+            .expect("shared holds of two nodes coexist")
+            .unwrap();
+        assert!(
+            tokio::time::timeout(quiet, a.blob_lock(LockMode::Exclusive))
+                .await
+                .is_err(),
+            "an exclusive hold was granted beside shared ones"
+        );
+        shared_a.release().await;
+        // Dropped, not released: its connection is closed, which ends the hold.
+        drop(shared_b);
+        let exclusive = tokio::time::timeout(soon, a.blob_lock(LockMode::Exclusive))
+            .await
+            .expect("the exclusive hold waits only for the holders")
+            .unwrap();
+        assert!(
+            tokio::time::timeout(quiet, b.blob_lock(LockMode::Shared))
+                .await
+                .is_err(),
+            "another node's shared hold was granted during an exclusive one"
+        );
+        drop(exclusive);
+        let again = tokio::time::timeout(soon, b.blob_lock(LockMode::Exclusive))
+            .await
+            .expect("a dropped exclusive hold and a cancelled wait leave the lock free")
+            .unwrap();
+        again.release().await;
+        // The released connections went back to the pool unlocked: both nodes get the lock.
+        for store in [&a, &b, &a, &b] {
+            tokio::time::timeout(soon, store.blob_lock(LockMode::Exclusive))
+                .await
+                .expect("a pooled connection holds no lock")
+                .unwrap()
+                .release()
+                .await;
+        }
     }
 
     #[tokio::test]

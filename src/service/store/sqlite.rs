@@ -7,6 +7,7 @@
 //! `UPDATE ... WHERE seq = (SELECT ...) RETURNING`, atomic because SQLite serialises writers.
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use sqlx::sqlite::{
@@ -17,9 +18,9 @@ use sqlx::sqlite::{
 use super::codec;
 use super::rows::JOB_COLUMNS;
 use super::{
-    BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created, IdempotencyKey, Inserted,
-    JobFilter, JobResponse, JobRow, NewJob, Outcome, QueueWakes, ResultRow, Store, StoreError,
-    StoredResponse,
+    BlobHold, BlobLock, BlobRef, CalibrationRow, CaptureDeletion, CaptureRow, Created,
+    IdempotencyKey, Inserted, JobFilter, JobResponse, JobRow, LockMode, NewJob, Outcome,
+    QueueWakes, ResultRow, Store, StoreError, StoredResponse,
 };
 
 /// `strftime` of the current UTC time with milliseconds, RFC 3339.
@@ -79,6 +80,19 @@ fn now_ms() -> i64 {
 pub struct SqliteStore {
     pool: SqlitePool,
     key_ttl: Duration,
+    /// The blob lock: one process uses a SQLite file, so it is in process.
+    blob_lock: Arc<tokio::sync::RwLock<()>>,
+}
+
+/// A hold on [`SqliteStore`]'s in-process blob lock.
+struct SqliteBlobHold {
+    _shared: Option<tokio::sync::OwnedRwLockReadGuard<()>>,
+    _exclusive: Option<tokio::sync::OwnedRwLockWriteGuard<()>>,
+}
+
+#[async_trait::async_trait]
+impl BlobHold for SqliteBlobHold {
+    async fn release(self: Box<Self>) {}
 }
 
 impl SqliteStore {
@@ -99,6 +113,7 @@ impl SqliteStore {
         Ok(SqliteStore {
             pool,
             key_ttl: DEFAULT_KEY_TTL,
+            blob_lock: Arc::new(tokio::sync::RwLock::new(())),
         })
     }
 
@@ -734,6 +749,20 @@ impl Store for SqliteStore {
         .execute(&self.pool)
         .await?;
         Ok(done.rows_affected())
+    }
+
+    async fn blob_lock(&self, mode: LockMode) -> Result<BlobLock, StoreError> {
+        let lock = self.blob_lock.clone();
+        Ok(BlobLock::new(match mode {
+            LockMode::Shared => SqliteBlobHold {
+                _shared: Some(lock.read_owned().await),
+                _exclusive: None,
+            },
+            LockMode::Exclusive => SqliteBlobHold {
+                _shared: None,
+                _exclusive: Some(lock.write_owned().await),
+            },
+        }))
     }
 
     async fn unknown_blobs(&self, hashes: &[String]) -> Result<Vec<String>, StoreError> {
