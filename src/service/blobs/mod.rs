@@ -574,7 +574,7 @@ mod tests {
         let mut block = Sha256::digest([seed]);
         while out.len() < len {
             out.extend_from_slice(&block);
-            block = Sha256::digest(&block);
+            block = Sha256::digest(block);
         }
         out.truncate(len);
         out
