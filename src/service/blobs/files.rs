@@ -9,6 +9,12 @@
 //! store they are its local read cache (`cache/blobs/sha256/`): the same layout, filled by
 //! commits and downloads, valid forever as a blob never changes. Uploads are staged in `tmp/`
 //! either way.
+//!
+//! Several nodes may share one `--data-dir` (a shared mount), so each process stages in a folder
+//! of its own, `tmp/node-<uuid>/`, and holds an exclusive lock on its `.lock` file for as long as
+//! it runs. A starting node removes the staging folders whose lock it can take (their process is
+//! gone: a crash's leftovers) and keeps those of live nodes; entries of any other form (written
+//! by an earlier version) go once they are an hour old.
 
 use std::fs::File;
 use std::io::{Read, Write};
@@ -22,7 +28,58 @@ use tempfile::NamedTempFile;
 #[derive(Debug, Clone)]
 pub struct BlobFiles {
     root: PathBuf,
+    /// This process's staging folder, `tmp/node-<uuid>`.
     tmp: PathBuf,
+    /// The locked `.lock` file of `tmp`: held while any clone lives.
+    _node_lock: std::sync::Arc<File>,
+}
+
+/// The name of a node's staging folder's lock file.
+const NODE_LOCK: &str = ".lock";
+/// A staging folder whose lock is free is removed only when it is at least this old: a node
+/// takes its lock right after creating it.
+const UNLOCKED_GRACE: Duration = Duration::from_secs(60);
+/// Entries of `tmp/` that are no node's staging folder go when they are this old.
+const FOREIGN_TMP_AGE: Duration = Duration::from_secs(3600);
+
+/// Whether `path` was last modified more than `age` ago.
+fn older_than(path: &Path, age: Duration) -> bool {
+    let modified = std::fs::symlink_metadata(path).and_then(|m| m.modified());
+    modified.is_ok_and(|m| m.elapsed().is_ok_and(|e| e >= age))
+}
+
+/// Removes the staging folders of `tmp` no running process holds, and old foreign entries.
+fn clear_stale_staging(tmp: &Path) -> std::io::Result<()> {
+    for entry in std::fs::read_dir(tmp)? {
+        let path = entry?.path();
+        let is_node = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with("node-"))
+            && path.is_dir();
+        let stale = if is_node {
+            // A folder whose lock can be taken belongs to no running process.
+            older_than(&path, UNLOCKED_GRACE)
+                && match File::open(path.join(NODE_LOCK)) {
+                    Ok(lock) => lock.try_lock().is_ok(),
+                    Err(e) => e.kind() == std::io::ErrorKind::NotFound,
+                }
+        } else {
+            older_than(&path, FOREIGN_TMP_AGE)
+        };
+        if stale {
+            let removed = if path.is_dir() {
+                std::fs::remove_dir_all(&path)
+            } else {
+                std::fs::remove_file(&path)
+            };
+            match removed {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(e),
+                _ => tracing::info!(path = %path.display(), "stale staging files removed"),
+            }
+        }
+    }
+    Ok(())
 }
 
 /// A blob being written: bytes go to a temporary file and into the hash.
@@ -44,7 +101,8 @@ fn fsync_dir(dir: &Path) -> std::io::Result<()> {
 }
 
 impl BlobFiles {
-    /// Creates `data_dir/blobs/sha256` and `data_dir/tmp` (emptying stale temporary files).
+    /// Creates `data_dir/blobs/sha256` and this process's staging folder in `data_dir/tmp`
+    /// (removing those of processes that are gone; see the module documentation).
     pub fn open(data_dir: &Path) -> std::io::Result<Self> {
         Self::open_at(data_dir, &data_dir.join("blobs").join("sha256"))
     }
@@ -59,13 +117,20 @@ impl BlobFiles {
 
     fn open_at(data_dir: &Path, root: &Path) -> std::io::Result<Self> {
         let root = root.to_path_buf();
-        let tmp = data_dir.join("tmp");
+        let staging = data_dir.join("tmp");
         std::fs::create_dir_all(&root)?;
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp)?;
-        }
-        std::fs::create_dir_all(&tmp)?;
-        Ok(BlobFiles { root, tmp })
+        std::fs::create_dir_all(&staging)?;
+        clear_stale_staging(&staging)?;
+        let tmp = staging.join(format!("node-{}", uuid::Uuid::new_v4()));
+        std::fs::create_dir(&tmp)?;
+        let lock = File::create(tmp.join(NODE_LOCK))?;
+        lock.try_lock()
+            .map_err(|e| std::io::Error::other(format!("locking {}: {e}", tmp.display())))?;
+        Ok(BlobFiles {
+            root,
+            tmp,
+            _node_lock: std::sync::Arc::new(lock),
+        })
     }
 
     /// The file of blob `sha256` (which must be a hash this store produced).
@@ -191,5 +256,52 @@ impl PendingBlob {
     /// The temporary file, for validation before the blob is committed.
     pub fn path(&self) -> &Path {
         self.file.path()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Makes `path` look `age` old.
+    fn age(path: &Path, age: Duration) {
+        let then = SystemTime::now() - age;
+        File::open(path).unwrap().set_modified(then).unwrap();
+    }
+
+    /// Nodes sharing one data directory keep each other's staged files; a node that is gone
+    /// leaves its staging folder to the next node that starts, and foreign entries go by age.
+    #[test]
+    fn a_starting_node_keeps_live_nodes_staging_and_clears_the_dead() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = BlobFiles::open(dir.path()).unwrap();
+        let mut staged = first.writer().unwrap();
+        staged.write(b"on its way").unwrap();
+        let staged = staged.finish().unwrap();
+        let first_tmp = first.tmp.clone();
+        age(&first_tmp, Duration::from_secs(7200));
+        let old_foreign = dir.path().join("tmp").join("upload-from-an-old-version");
+        let young_foreign = dir.path().join("tmp").join("something-new");
+        std::fs::write(&old_foreign, b"x").unwrap();
+        std::fs::write(&young_foreign, b"x").unwrap();
+        age(&old_foreign, Duration::from_secs(7200));
+
+        let second = BlobFiles::open(dir.path()).unwrap();
+        assert_ne!(second.tmp, first_tmp);
+        assert!(
+            staged.path().exists(),
+            "a live node's staged file was removed"
+        );
+        assert!(!old_foreign.exists(), "an old foreign entry stayed");
+        assert!(young_foreign.exists(), "a young foreign entry was removed");
+
+        // The first node is gone (its lock released): the next start clears its folder, but
+        // not the second node's.
+        drop(staged);
+        drop(first);
+        age(&first_tmp, Duration::from_secs(7200));
+        let third = BlobFiles::open(dir.path()).unwrap();
+        assert!(!first_tmp.exists(), "a dead node's staging folder stayed");
+        assert!(second.tmp.exists() && third.tmp.exists());
     }
 }
