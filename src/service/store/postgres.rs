@@ -76,6 +76,9 @@ const DEFAULT_KEY_TTL: Duration = Duration::from_secs(24 * 3600);
 /// Connections one node keeps open at most (its handlers, workers and sweeps share them).
 const POOL_SIZE: u32 = 10;
 
+/// The key of the transaction-level advisory lock that makes job claims take turns
+/// ("svdclaim" in ASCII).
+const CLAIM_LOCK_KEY: i64 = 0x7376_6463_6c61_696d;
 /// The key of the blob lock, a session-level advisory lock ("svdblobs" in ASCII).
 const BLOB_LOCK_KEY: i64 = 0x7376_6462_6c6f_6273;
 
@@ -689,17 +692,28 @@ impl Store for PostgresStore {
             let mut tx = self.pool.begin().await?;
             // The next claimable row, locked; rows another claim holds are skipped, not waited
             // for. A lease ran out by the database's clock.
-            // Fair between stations (see `Store::claim_job`): fewest live running jobs, then
-            // the oldest turn, then priority and age within the station.
+            // Claims take turns (until their commit): two at once would both see the same
+            // turns and serve one station twice.
+            sqlx::query("SELECT pg_advisory_xact_lock($1)")
+                .bind(CLAIM_LOCK_KEY)
+                .execute(&mut *tx)
+                .await?;
+            // Fair between stations (see `Store::claim_job`): the station with the fewest live
+            // running jobs, then the oldest turn, then the oldest claimable job; then that
+            // station's highest priority and oldest job. Each aggregate is taken once.
             let seq: Option<(i64, String)> = sqlx::query_as(
-                "SELECT j.seq, j.station FROM jobs j LEFT JOIN station_turns t ON t.station = j.station \
-                 WHERE (j.status = 'accepted' AND (j.not_before IS NULL OR j.not_before <= clock_timestamp())) \
-                 OR (j.status = 'running' AND j.heartbeat_at < clock_timestamp() - $1::float8 * interval '1 millisecond') \
-                 ORDER BY (SELECT count(*) FROM jobs r WHERE r.station = j.station AND r.status = 'running' \
-                     AND r.heartbeat_at >= clock_timestamp() - $1::float8 * interval '1 millisecond'), \
-                 coalesce(t.turn, 0), \
-                 (SELECT min(q.seq) FROM jobs q WHERE q.station = j.station AND q.status = 'accepted'), \
-                 j.priority DESC, j.seq LIMIT 1 FOR UPDATE OF j SKIP LOCKED",
+                "WITH claimable AS (SELECT seq, station, priority FROM jobs \
+                     WHERE (status = 'accepted' AND (not_before IS NULL OR not_before <= clock_timestamp())) \
+                     OR (status = 'running' AND heartbeat_at < clock_timestamp() - $1::float8 * interval '1 millisecond')), \
+                 running AS (SELECT station, count(*) AS n FROM jobs WHERE status = 'running' \
+                     AND heartbeat_at >= clock_timestamp() - $1::float8 * interval '1 millisecond' GROUP BY station), \
+                 next_station AS (SELECT c.station FROM claimable c \
+                     LEFT JOIN running r ON r.station = c.station LEFT JOIN station_turns t ON t.station = c.station \
+                     GROUP BY c.station, r.n, t.turn \
+                     ORDER BY coalesce(r.n, 0), coalesce(t.turn, 0), min(c.seq) LIMIT 1) \
+                 SELECT j.seq, j.station FROM jobs j \
+                 WHERE j.seq IN (SELECT seq FROM claimable WHERE station = (SELECT station FROM next_station)) \
+                 ORDER BY j.priority DESC, j.seq LIMIT 1 FOR UPDATE OF j SKIP LOCKED",
             )
             .bind(millis(lease))
             .fetch_optional(&mut *tx)

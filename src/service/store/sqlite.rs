@@ -550,14 +550,16 @@ impl Store for SqliteStore {
                 "UPDATE jobs SET status = 'running', worker = ?1, heartbeat_ms = ?2, attempts = attempts + 1, \
                  progress = 0, stage = 'claimed', message = NULL, started_at = {NOW}, updated_at = {NOW}, \
                  not_before_ms = NULL \
-                 WHERE seq = (SELECT j.seq FROM jobs j LEFT JOIN station_turns t ON t.station = j.station \
-                     WHERE (j.status = 'accepted' AND (j.not_before_ms IS NULL OR j.not_before_ms <= ?2)) \
-                     OR (j.status = 'running' AND j.heartbeat_ms < ?3) \
-                     ORDER BY (SELECT count(*) FROM jobs r WHERE r.station = j.station \
-                         AND r.status = 'running' AND r.heartbeat_ms >= ?3), \
-                     coalesce(t.turn, 0), \
-                     (SELECT min(q.seq) FROM jobs q WHERE q.station = j.station AND q.status = 'accepted'), \
-                     j.priority DESC, j.seq LIMIT 1) \
+                 WHERE seq = (WITH claimable AS (SELECT seq, station, priority FROM jobs \
+                     WHERE (status = 'accepted' AND (not_before_ms IS NULL OR not_before_ms <= ?2)) \
+                     OR (status = 'running' AND heartbeat_ms < ?3)), \
+                 running AS (SELECT station, count(*) AS n FROM jobs \
+                     WHERE status = 'running' AND heartbeat_ms >= ?3 GROUP BY station), \
+                 next_station AS (SELECT c.station FROM claimable c \
+                     LEFT JOIN running r ON r.station = c.station LEFT JOIN station_turns t ON t.station = c.station \
+                     GROUP BY c.station ORDER BY coalesce(max(r.n), 0), coalesce(max(t.turn), 0), min(c.seq) LIMIT 1) \
+                 SELECT seq FROM claimable WHERE station = (SELECT station FROM next_station) \
+                 ORDER BY priority DESC, seq LIMIT 1) \
                  RETURNING {JOB_COLUMNS}"
             ))
             .bind(worker)
