@@ -89,6 +89,21 @@ enum BenchCommand {
         #[arg(long, conflicts_with_all = ["quick", "scenes"])]
         replot: bool,
     },
+    /// The scale-out path on this machine: a throwaway PostgreSQL server, two API nodes and
+    /// `--workers` worker nodes of this binary; measures claim throughput (with the database
+    /// statements per job), polling latency over both API nodes while the workers compute,
+    /// event delivery latency and result sizes; writes scale-out.{json,md}.
+    ScaleOut {
+        /// Worker nodes (each runs one job at a time).
+        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u64).range(1..=16))]
+        workers: u64,
+        /// Reduced counts (under a minute) instead of the full run.
+        #[arg(long)]
+        quick: bool,
+        /// Output directory.
+        #[arg(long, default_value = "scale-out")]
+        out: PathBuf,
+    },
 }
 
 /// Where the service is and how to reach it.
@@ -841,6 +856,19 @@ pub fn main() -> ExitCode {
                 quick, scenes, out, ..
             },
         } => crate::accuracy::run(scenes, *quick, out).map(|_| ()),
+        Command::Bench {
+            action:
+                BenchCommand::ScaleOut {
+                    workers,
+                    quick,
+                    out,
+                },
+        } => crate::service::bench_nodes::run(&crate::service::bench_nodes::Settings {
+            workers: *workers as usize,
+            quick: *quick,
+            out: out.clone(),
+        })
+        .map(|_| ()),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -76,8 +76,11 @@ pub struct ServeArgs {
     /// Largest image side in pixels, checked from the header.
     #[arg(long, env = "SVDEBLUR_MAX_SIDE", default_value_t = 32_768)]
     pub max_side: u32,
-    /// A running job whose worker has not reported for this many seconds may be taken over.
-    #[arg(long, env = "SVDEBLUR_LEASE_SECONDS", default_value_t = 60)]
+    /// A running job whose worker has not reported for this many seconds may be taken over
+    /// (at least 1: workers report every half second, and 0 would let any claim take over
+    /// every running job).
+    #[arg(long, env = "SVDEBLUR_LEASE_SECONDS", default_value_t = 60,
+        value_parser = clap::value_parser!(u64).range(1..))]
     pub lease_seconds: u64,
     /// A job whose outputs did not fit on a full disk waits this many seconds in the queue
     /// before it runs again, doubling at each further attempt (at most an hour); after

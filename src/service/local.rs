@@ -2,8 +2,9 @@
 //! `svdeblur serve` binary on a random loopback port (`127.0.0.1:0`) with a data directory (a
 //! fresh temporary one unless given), reads the address it prints, and owns the process until
 //! it is dropped. A separate process, not a server inside the caller, so that a test can kill it
-//! without cleanup (`kill -9`), stop it as an operator does (SIGTERM), start it again on the
-//! same data, and a benchmark can read the server's own memory in `/proc`.
+//! without cleanup (`kill -9`), stop it as an operator does (SIGTERM), freeze it (SIGSTOP, until
+//! SIGCONT), start it again on the same data, and a benchmark can read the server's own memory
+//! in `/proc`.
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -16,6 +17,8 @@ pub struct LocalServer {
     /// `http://127.0.0.1:PORT`.
     pub address: String,
     pub data_dir: PathBuf,
+    /// Where its log (standard error) is appended.
+    pub log_path: PathBuf,
     child: Child,
     /// Keeps the data directory alive when the server was given none.
     _dir: Option<tempfile::TempDir>,
@@ -37,7 +40,18 @@ impl LocalServer {
     /// Starts `binary serve` with `args` on `data_dir` (which may hold a previous run's data);
     /// its log is appended to [`LOG_FILE`] there.
     pub fn start_in(binary: &Path, data_dir: &Path, args: &[&str]) -> Result<Self> {
-        let log_path = data_dir.join(LOG_FILE);
+        Self::start_logged(binary, data_dir, &data_dir.join(LOG_FILE), args)
+    }
+
+    /// [`Self::start_in`] with its log appended to `log_path` instead (nodes sharing one data
+    /// directory, each with a log of its own).
+    pub fn start_logged(
+        binary: &Path,
+        data_dir: &Path,
+        log_path: &Path,
+        args: &[&str],
+    ) -> Result<Self> {
+        let log_path = log_path.to_path_buf();
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -73,6 +87,7 @@ impl LocalServer {
         Ok(LocalServer {
             address,
             data_dir: data_dir.to_path_buf(),
+            log_path,
             child,
             _dir: None,
         })
@@ -91,6 +106,26 @@ impl LocalServer {
         self.child
             .wait()
             .map_err(|e| Error::io("waiting for the server", e))?;
+        Ok(())
+    }
+
+    /// SIGSTOP: the process is frozen (its connections stay open, it does nothing) until
+    /// [`Self::resume`].
+    pub fn pause(&self) -> Result<()> {
+        self.signal(libc::SIGSTOP, "pausing the server")
+    }
+
+    /// SIGCONT: a paused process runs on.
+    pub fn resume(&self) -> Result<()> {
+        self.signal(libc::SIGCONT, "resuming the server")
+    }
+
+    fn signal(&self, signal: libc::c_int, what: &str) -> Result<()> {
+        let pid = libc::pid_t::try_from(self.child.id()).expect("a process id fits pid_t");
+        // SAFETY: sends a signal to our own child process, which has not been waited for.
+        if unsafe { libc::kill(pid, signal) } != 0 {
+            return Err(Error::io(what, std::io::Error::last_os_error()));
+        }
         Ok(())
     }
 
@@ -113,7 +148,7 @@ impl LocalServer {
 
     /// What the server has logged so far.
     pub fn log(&self) -> String {
-        std::fs::read_to_string(self.data_dir.join(LOG_FILE)).unwrap_or_default()
+        std::fs::read_to_string(&self.log_path).unwrap_or_default()
     }
 }
 

@@ -12,6 +12,11 @@
 //! thread that lives as long as the process, as the signal follows the spawning thread), and
 //! an exit hook stops it and removes the folder. Without PostgreSQL the call fails saying how
 //! to install it; the tests then fail, never skip.
+//!
+//! A test that stops and restarts its server (a database outage) takes a [`Cluster`] of its own
+//! instead, started the same way on a free port in a temporary folder: [`Cluster::stop`] shuts
+//! it down (PostgreSQL's fast shutdown), [`Cluster::start`] starts it again on the same port and
+//! folder, and dropping it stops it and removes the folder.
 
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -96,6 +101,38 @@ fn start() -> Result<Server, String> {
             psql,
         });
     }
+    let bin = server_binaries()?;
+    let user = run_as()?;
+    let dir = init_cluster(&bin, user)?;
+    // A port picked free can be taken before the server binds it: then another.
+    let mut last = String::new();
+    for _ in 0..3 {
+        let port = free_port()?;
+        match run_postgres(&bin, &dir, port, user, &[]) {
+            Ok(postmaster) => {
+                *CLUSTER.lock().expect("cluster") = Some((postmaster.pid, dir.clone()));
+                // SAFETY: registers a plain function without captures.
+                unsafe {
+                    libc::atexit(stop_cluster);
+                }
+                return Ok(Server {
+                    admin_url: admin_url(port),
+                    psql: bin.join("psql"),
+                });
+            }
+            Err(e) => last = e,
+        }
+    }
+    Err(last)
+}
+
+/// The URL of the `postgres` database of a cluster on loopback `port`, as its superuser.
+fn admin_url(port: u16) -> String {
+    format!("postgres://{USER}@127.0.0.1:{port}/postgres")
+}
+
+/// The folder of PostgreSQL's server binaries, with `initdb`, `postgres` and `psql` in it.
+fn server_binaries() -> Result<PathBuf, String> {
     let bin = find_bin_dir().ok_or_else(|| {
         format!("PostgreSQL's initdb was not found (in /usr/lib/postgresql/*/bin or on PATH): {INSTALL}")
     })?;
@@ -107,7 +144,12 @@ fn start() -> Result<Server, String> {
             ));
         }
     }
-    let user = run_as()?;
+    Ok(bin)
+}
+
+/// A new temporary folder (kept: its owner removes it) holding a new cluster in `data/`, owned
+/// by `user` when given.
+fn init_cluster(bin: &Path, user: Option<(u32, u32)>) -> Result<PathBuf, String> {
     let dir = tempfile::Builder::new()
         .prefix("svdeblur-postgres-")
         .tempdir()
@@ -139,27 +181,14 @@ fn start() -> Result<Server, String> {
         .output()
         .map_err(|e| format!("running {}: {e}", bin.join("initdb").display()))?;
     if !out.status.success() {
+        let _ = std::fs::remove_dir_all(&dir);
         return Err(format!(
             "initdb failed: {}{}",
             String::from_utf8_lossy(&out.stdout),
             String::from_utf8_lossy(&out.stderr)
         ));
     }
-    // A port picked free can be taken before the server binds it: then another.
-    let mut last = String::new();
-    for _ in 0..3 {
-        let port = free_port()?;
-        match run_postgres(&bin, &dir, port, user) {
-            Ok(()) => {
-                return Ok(Server {
-                    admin_url: format!("postgres://{USER}@127.0.0.1:{port}/postgres"),
-                    psql: bin.join("psql"),
-                })
-            }
-            Err(e) => last = e,
-        }
-    }
-    Err(last)
+    Ok(dir)
 }
 
 /// The folder of PostgreSQL's server binaries.
@@ -222,12 +251,56 @@ fn free_port() -> Result<u16, String> {
         .map_err(|e| format!("finding a free loopback port: {e}"))
 }
 
-/// Starts the postmaster on `port` from a thread that lives as long as the process, and
-/// waits until it answers.
-fn run_postgres(bin: &Path, dir: &Path, port: u16, user: Option<(u32, u32)>) -> Result<(), String> {
+/// A postmaster this process started.
+struct Postmaster {
+    pid: libc::pid_t,
+    /// Receives why it exited, once it has.
+    exited: Mutex<std::sync::mpsc::Receiver<String>>,
+}
+
+impl Postmaster {
+    /// Signals the postmaster (`SIGINT`: fast shutdown, `SIGQUIT`: immediate) and waits up
+    /// to a minute for it to exit.
+    fn stop(&self, signal: libc::c_int) -> Result<(), String> {
+        // SAFETY: signals the postmaster this process started and has not seen exit.
+        if unsafe { libc::kill(self.pid, signal) } != 0 {
+            return Err(format!(
+                "signalling postgres ({}): {}",
+                self.pid,
+                std::io::Error::last_os_error()
+            ));
+        }
+        match self
+            .exited
+            .lock()
+            .expect("postmaster")
+            .recv_timeout(Duration::from_secs(60))
+        {
+            Ok(_) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => Ok(()),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => Err(format!(
+                "postgres ({}) did not stop within a minute",
+                self.pid
+            )),
+        }
+    }
+}
+
+/// Starts the postmaster of the cluster in `dir` on `port` (with `settings`, `name=value`
+/// each, besides this module's own) from a thread that lives as long as it does, and waits
+/// until it answers.
+fn run_postgres(
+    bin: &Path,
+    dir: &Path,
+    port: u16,
+    user: Option<(u32, u32)>,
+    settings: &[&str],
+) -> Result<Postmaster, String> {
     let log_path = dir.join(format!("postgres-{port}.log"));
-    let log = std::fs::File::create(&log_path)
-        .map_err(|e| format!("creating {}: {e}", log_path.display()))?;
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .map_err(|e| format!("opening {}: {e}", log_path.display()))?;
     let log_err = log
         .try_clone()
         .map_err(|e| format!("opening {}: {e}", log_path.display()))?;
@@ -241,7 +314,11 @@ fn run_postgres(bin: &Path, dir: &Path, port: u16, user: Option<(u32, u32)>) -> 
         .arg(dir)
         .args(["-c", "listen_addresses=127.0.0.1"])
         .args(["-c", "fsync=off", "-c", "synchronous_commit=off"])
-        .args(["-c", "full_page_writes=off", "-c", "max_connections=300"])
+        .args(["-c", "full_page_writes=off", "-c", "max_connections=300"]);
+    for setting in settings {
+        postgres.arg("-c").arg(setting);
+    }
+    postgres
         .current_dir(dir)
         .stdin(Stdio::null())
         .stdout(Stdio::from(log))
@@ -258,17 +335,16 @@ fn run_postgres(bin: &Path, dir: &Path, port: u16, user: Option<(u32, u32)>) -> 
         });
     }
     let (started, running) = std::sync::mpsc::channel();
+    let (exit_tx, exited) = std::sync::mpsc::channel();
     std::thread::Builder::new()
         .name("svdeblur-postgres".into())
         .spawn(move || match postgres.spawn() {
             Ok(mut child) => {
                 let _ = started.send(Ok(child.id()));
+                // The parent-death signal follows this thread: it waits as long as the
+                // postmaster runs.
                 let status = child.wait();
-                let _ = started.send(Err(format!("postgres exited: {status:?}")));
-                // The parent-death signal follows this thread: it must outlive the tests.
-                loop {
-                    std::thread::park();
-                }
+                let _ = exit_tx.send(format!("postgres exited: {status:?}"));
             }
             Err(e) => {
                 let _ = started.send(Err(format!("starting postgres: {e}")));
@@ -279,35 +355,154 @@ fn run_postgres(bin: &Path, dir: &Path, port: u16, user: Option<(u32, u32)>) -> 
         .recv()
         .map_err(|e| format!("starting postgres: {e}"))??;
     let pid = libc::pid_t::try_from(pid).expect("a process id fits pid_t");
-    *CLUSTER.lock().expect("cluster") = Some((pid, dir.to_path_buf()));
-    // SAFETY: registers a plain function without captures.
-    unsafe {
-        libc::atexit(stop_cluster);
-    }
     let deadline = Instant::now() + Duration::from_secs(60);
     let psql = bin.join("psql");
     loop {
         let ready = Command::new(&psql)
-            .arg(format!("postgres://{USER}@127.0.0.1:{port}/postgres"))
+            .arg(admin_url(port))
             .args(["-qAtc", "SELECT 1"])
             .stdin(Stdio::null())
             .output()
             .is_ok_and(|o| o.status.success());
         if ready {
-            return Ok(());
+            return Ok(Postmaster {
+                pid,
+                exited: Mutex::new(exited),
+            });
         }
         let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
-        if let Ok(Err(exited)) = running.try_recv() {
-            *CLUSTER.lock().expect("cluster") = None;
+        if let Ok(exited) = exited.try_recv() {
             return Err(format!("{exited}; its log:\n{}", log()));
         }
         if Instant::now() > deadline {
+            // SAFETY: signals the postmaster started above, which has not been waited for.
+            unsafe {
+                libc::kill(pid, libc::SIGQUIT);
+            }
             return Err(format!(
                 "postgres did not answer on port {port} within a minute; its log:\n{}",
                 log()
             ));
         }
         std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// A PostgreSQL server of one's own (see the module documentation): its superuser is trusted
+/// on loopback, its data dies with it.
+pub struct Cluster {
+    bin: PathBuf,
+    dir: PathBuf,
+    port: u16,
+    user: Option<(u32, u32)>,
+    settings: Vec<String>,
+    postmaster: Option<Postmaster>,
+}
+
+impl Cluster {
+    /// A new cluster, running on a free loopback port.
+    pub fn create() -> Result<Cluster, String> {
+        Self::create_with(&[])
+    }
+
+    /// [`Cluster::create`] with server settings (`name=value` each, e.g.
+    /// `shared_preload_libraries=pg_stat_statements`), kept across restarts.
+    pub fn create_with(settings: &[&str]) -> Result<Cluster, String> {
+        let bin = server_binaries()?;
+        let user = run_as()?;
+        let dir = init_cluster(&bin, user)?;
+        let mut cluster = Cluster {
+            bin,
+            dir,
+            port: 0,
+            user,
+            settings: settings.iter().map(|s| s.to_string()).collect(),
+            postmaster: None,
+        };
+        // A port picked free can be taken before the server binds it: then another.
+        let mut last = String::new();
+        for _ in 0..3 {
+            cluster.port = free_port()?;
+            match cluster.start() {
+                Ok(()) => return Ok(cluster),
+                Err(e) => last = e,
+            }
+        }
+        Err(last)
+    }
+
+    /// The URL of its `postgres` database, as its superuser.
+    pub fn url(&self) -> String {
+        admin_url(self.port)
+    }
+
+    /// The loopback port it listens on (the same across restarts).
+    pub fn port(&self) -> u16 {
+        self.port
+    }
+
+    /// The folder of its data and logs.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Whether the server runs.
+    pub fn is_running(&self) -> bool {
+        self.postmaster.is_some()
+    }
+
+    /// Stops the server as `pg_ctl stop -m fast` does (SIGINT: open sessions are ended, the
+    /// data is checkpointed) and waits until it has exited. Nothing when it is stopped.
+    pub fn stop(&mut self) -> Result<(), String> {
+        match self.postmaster.take() {
+            Some(postmaster) => postmaster.stop(libc::SIGINT),
+            None => Ok(()),
+        }
+    }
+
+    /// Starts the stopped server again, on the same port and folder, and waits until it
+    /// answers. Nothing when it runs.
+    pub fn start(&mut self) -> Result<(), String> {
+        if self.postmaster.is_some() {
+            return Ok(());
+        }
+        let settings: Vec<&str> = self.settings.iter().map(String::as_str).collect();
+        self.postmaster = Some(run_postgres(
+            &self.bin, &self.dir, self.port, self.user, &settings,
+        )?);
+        Ok(())
+    }
+
+    /// Creates database `name` (a plain identifier): its URL, as the superuser.
+    pub fn create_database(&self, name: &str) -> Result<String, String> {
+        self.psql("postgres", &format!("CREATE DATABASE {name}"))?;
+        Ok(with_database(&self.url(), name))
+    }
+
+    /// Runs `sql` on database `database` with `psql`; its unaligned output, one row a line.
+    pub fn psql(&self, database: &str, sql: &str) -> Result<String, String> {
+        let out = Command::new(self.bin.join("psql"))
+            .arg(with_database(&self.url(), database))
+            .args(["-v", "ON_ERROR_STOP=1", "-qAtc", sql])
+            .stdin(Stdio::null())
+            .output()
+            .map_err(|e| format!("running psql: {e}"))?;
+        if !out.status.success() {
+            return Err(format!(
+                "psql -c {sql:?}: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            ));
+        }
+        Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
+    }
+}
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        if let Some(postmaster) = self.postmaster.take() {
+            let _ = postmaster.stop(libc::SIGQUIT);
+        }
+        let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
 

@@ -3,9 +3,10 @@
 //! ground station, a generic client or an operator would (`ogc`: the absolute links OGC
 //! clients follow, behind proxies or not, and the OGC exception types). The `client` modules run
 //! `svdeblur client` against it; `readme` runs the README's walkthrough as written; `postgres`
-//! runs servers on a PostgreSQL database (several at once on one); `page` drives the operator
-//! page in headless Chromium; `inputs` serves an execute request's files from a real HTTP
-//! server of its own; `heads` writes raw request heads.
+//! runs servers on a PostgreSQL database (several at once on one), `multinode` two API and two
+//! worker nodes on one (fair claims, a worker or API node killed, PostgreSQL restarted); `page`
+//! drives the operator page in headless Chromium; `inputs` serves an execute request's files
+//! from a real HTTP server of its own; `heads` writes raw request heads.
 
 mod support;
 
@@ -23,6 +24,7 @@ mod errors;
 mod heads;
 mod inputs;
 mod jobs;
+mod multinode;
 mod ogc;
 mod openapi;
 mod operations;
