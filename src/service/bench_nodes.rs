@@ -6,7 +6,7 @@
 //!
 //! - **claim throughput**: tiny `psf` jobs (a 64 x 64 capture, grid 3) queued through both API
 //!   nodes while the worker nodes are frozen (SIGSTOP), then run: jobs per second by the database's own
-//!   clock (first start to last finish), with the statements and transactions the database
+//!   clock (first start to last finish), with the statements the database
 //!   served per job, queueing and running apart, and the connections the nodes held;
 //! - **polling latency**: `GET /jobs/{id}` at a fixed rate spread over both API nodes while
 //!   every worker node computes a restoration (p50, p95, p99, max);
@@ -84,7 +84,7 @@ impl Settings {
     /// Restorations queued for the polling phase: enough to keep every worker node busy
     /// through it.
     fn busy_jobs(&self) -> usize {
-        self.workers * if self.quick { 2 } else { 6 }
+        self.workers * if self.quick { 3 } else { 10 }
     }
 }
 
@@ -116,9 +116,8 @@ pub struct Claims {
     /// and while they ran (claims, heartbeats, loads, finishes, the idle workers' polls).
     pub statements_per_job_queue: f64,
     pub statements_per_job_run: f64,
-    /// Committed and rolled-back transactions per job (single statements included).
-    pub transactions_per_job_queue: f64,
-    pub transactions_per_job_run: f64,
+    /// Statements of storing the jobs' one calibration and capture (an upload).
+    pub statements_upload: u64,
     /// The statements of the run phase, most called first (calls, text).
     pub run_statements: Vec<(u64, String)>,
     /// The most connections to the service's database seen at once during the run.
@@ -486,8 +485,8 @@ impl Nodes {
     }
 
     /// The statements the service's database ran since the last reset (the benchmark's own
-    /// excluded), most called first, and the transactions.
-    async fn statements(&self) -> Result<(Vec<(u64, String)>, u64)> {
+    /// excluded), most called first.
+    async fn statements(&self) -> Result<Vec<(u64, String)>> {
         let rows: Vec<(i64, String)> = sqlx::query_as(
             "SELECT calls, query FROM pg_stat_statements \
              WHERE dbid = (SELECT oid FROM pg_database WHERE datname = current_database()) \
@@ -497,38 +496,22 @@ impl Nodes {
         .fetch_all(&self.db)
         .await
         .map_err(|e| Error::service("reading pg_stat_statements", e))?;
-        // Transactions are counted by the statistics collector, which flushes within a second.
-        tokio::time::sleep(Duration::from_millis(1100)).await;
-        let xacts: i64 = sqlx::query_scalar(
-            "SELECT (xact_commit + xact_rollback)::int8 FROM pg_stat_database WHERE datname = current_database()",
-        )
-        .fetch_one(&self.db)
-        .await
-        .map_err(|e| Error::service("reading pg_stat_database", e))?;
-        let rows = rows
+        Ok(rows
             .into_iter()
             .map(|(calls, q)| {
                 let q: String = q.split_whitespace().collect::<Vec<_>>().join(" ");
                 let short: String = q.chars().take(90).collect();
                 (calls.max(0) as u64, short)
             })
-            .collect();
-        Ok((rows, xacts.max(0) as u64))
+            .collect())
     }
 
-    async fn reset_statements(&self) -> Result<u64> {
+    async fn reset_statements(&self) -> Result<()> {
         sqlx::query("SELECT pg_stat_statements_reset()")
             .execute(&self.db)
             .await
             .map_err(|e| Error::service("resetting pg_stat_statements", e))?;
-        tokio::time::sleep(Duration::from_millis(1100)).await;
-        let xacts: i64 = sqlx::query_scalar(
-            "SELECT (xact_commit + xact_rollback)::int8 FROM pg_stat_database WHERE datname = current_database()",
-        )
-        .fetch_one(&self.db)
-        .await
-        .map_err(|e| Error::service("reading pg_stat_database", e))?;
-        Ok(xacts.max(0) as u64)
+        Ok(())
     }
 
     async fn connections(&self) -> Result<u64> {
@@ -573,7 +556,8 @@ async fn measure(settings: &Settings, binary: &Path, load_before: [f64; 3]) -> R
     eprintln!("starting PostgreSQL and the nodes");
     let cluster = Cluster::create_with(&[
         "shared_preload_libraries=pg_stat_statements",
-        "pg_stat_statements.track=all",
+        // The statements the nodes send, not those run inside them (foreign key checks).
+        "pg_stat_statements.track=top",
     ])
     .map_err(bench_error("starting PostgreSQL"))?;
     let url = cluster
@@ -658,10 +642,12 @@ async fn measure(settings: &Settings, binary: &Path, load_before: [f64; 3]) -> R
 
 async fn claim_throughput(settings: &Settings, nodes: &Nodes) -> Result<Claims> {
     let files = capture(64, 200, 3.0);
+    nodes.reset_statements().await?;
     let capture = nodes.upload(0, &files).await?;
+    let statements_upload = nodes.statements().await?.iter().map(|s| s.0).sum();
     let n = settings.claim_jobs();
     eprintln!("queueing {n} psf jobs through 2 API nodes");
-    let before_queue = nodes.reset_statements().await?;
+    nodes.reset_statements().await?;
     let t0 = Instant::now();
     let mut queued = tokio::task::JoinSet::new();
     let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
@@ -685,10 +671,9 @@ async fn claim_throughput(settings: &Settings, nodes: &Nodes) -> Result<Claims> 
         ids.extend(r.map_err(|e| Error::service("queueing", e))??);
     }
     let queue_seconds = t0.elapsed().as_secs_f64();
-    let (queue_statements, after_queue) = nodes.statements().await?;
-    let queue_statements: u64 = queue_statements.iter().map(|s| s.0).sum();
+    let queue_statements: u64 = nodes.statements().await?.iter().map(|s| s.0).sum();
 
-    let before_run = nodes.reset_statements().await?;
+    nodes.reset_statements().await?;
     eprintln!("resuming {} worker nodes", settings.workers);
     for worker in &nodes.workers {
         worker.resume()?;
@@ -705,7 +690,7 @@ async fn claim_throughput(settings: &Settings, nodes: &Nodes) -> Result<Claims> 
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    let (run_statements, after_run) = nodes.statements().await?;
+    let run_statements = nodes.statements().await?;
     let run_total: u64 = run_statements.iter().map(|s| s.0).sum();
 
     // The database's clock: first start to last finish, over the jobs' documents.
@@ -737,8 +722,7 @@ async fn claim_throughput(settings: &Settings, nodes: &Nodes) -> Result<Claims> 
         jobs_per_second_per_worker_node: jobs_per_second / settings.workers as f64,
         statements_per_job_queue: per_job(queue_statements),
         statements_per_job_run: per_job(run_total),
-        transactions_per_job_queue: per_job(after_queue.saturating_sub(before_queue)),
-        transactions_per_job_run: per_job(after_run.saturating_sub(before_run)),
+        statements_upload,
         run_statements: run_statements.into_iter().take(25).collect(),
         peak_connections,
     })
@@ -785,16 +769,16 @@ async fn follow_events(http: reqwest::Client, base: String, id: String) -> Resul
 
 async fn polling_latency(settings: &Settings, nodes: &Nodes) -> Result<(Polling, Events, Sizes)> {
     // Restorations slow enough to keep the worker nodes busy while polled.
-    let size = 384;
+    let size = 1024;
     let files = capture(size, 400, 5.0);
     let capture = nodes.upload(1, &files).await?;
     let jobs = settings.busy_jobs();
-    eprintln!("queueing {jobs} restore-tv jobs on a {size} x {size} capture");
+    eprintln!("queueing {jobs} restore-tv jobs (default settings) on a {size} x {size} capture");
     let mut ids = Vec::new();
     let mut streams = tokio::task::JoinSet::new();
     for i in 0..jobs {
-        // Distinct iteration counts: distinct jobs, all of a few seconds.
-        let inputs = json!({"capture": capture, "iterations": 40 + i % 5});
+        // The default restoration: what the 20 MP reference time was measured with.
+        let inputs = json!({ "capture": capture });
         let id = nodes.execute(i, "restore-tv", inputs).await?;
         streams.spawn(follow_events(
             nodes.http.clone(),
@@ -974,14 +958,14 @@ pub fn markdown(r: &Report) -> String {
         r.worker_nodes,
     );
     out.push_str(&format!(
-        "## Claim throughput\n\n{} jobs, {} on a {}, queued before the worker nodes started.\n\n\
+        "## Claim throughput\n\n{} jobs, {} on a {}, queued while the worker nodes were frozen, then run.\n\n\
          | measure | value |\n|---|---|\n\
          | queued through 2 API nodes (8 at a time) | {:.1} jobs/s ({:.2} s) |\n\
          | run, first start to last finish (database clock) | {:.2} s |\n\
          | completed | {:.1} jobs/s, {:.1} per worker node |\n\
          | statements per job, queueing (execute requests) | {:.1} |\n\
          | statements per job, running (claim to finish, idle polls included) | {:.1} |\n\
-         | transactions per job, queueing / running | {:.1} / {:.1} |\n\
+         | statements of the upload (calibration and capture) | {} |\n\
          | most connections to the database at once | {} |\n\n",
         c.jobs,
         c.process,
@@ -993,8 +977,7 @@ pub fn markdown(r: &Report) -> String {
         c.jobs_per_second_per_worker_node,
         c.statements_per_job_queue,
         c.statements_per_job_run,
-        c.transactions_per_job_queue,
-        c.transactions_per_job_run,
+        c.statements_upload,
         c.peak_connections,
     ));
     out.push_str("Statements of the running phase, most called first:\n\n| calls | per job | statement |\n|---|---|---|\n");
