@@ -372,7 +372,17 @@ impl Nodes {
             &self.binary,
             self.dir.path(),
             &log,
-            &["--database", &self.url, "--role", role, "--workers", "1"],
+            &[
+                "--database",
+                &self.url,
+                "--role",
+                role,
+                "--workers",
+                "1",
+                // One station queues every job of the claim phase at once.
+                "--station-max-jobs",
+                "1000000",
+            ],
         )
     }
 

@@ -35,6 +35,7 @@ mod readme;
 mod refusals;
 mod restart;
 mod same_outputs;
+mod shares;
 mod token_add;
 mod token_revoke;
 mod uploads;
