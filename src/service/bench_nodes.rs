@@ -118,8 +118,11 @@ pub struct Claims {
     pub statements_per_job_run: f64,
     /// Statements of storing the jobs' one calibration and capture (an upload).
     pub statements_upload: u64,
-    /// The statements of the run phase, most called first (calls, text).
-    pub run_statements: Vec<(u64, String)>,
+    /// Milliseconds the database spent executing the run phase's statements, per job.
+    pub database_ms_per_job_run: f64,
+    /// The statements of the run phase, most called first: calls, total milliseconds the
+    /// database spent in them, text.
+    pub run_statements: Vec<(u64, f64, String)>,
     /// The most connections to the service's database seen at once during the run.
     pub peak_connections: u64,
 }
@@ -496,9 +499,9 @@ impl Nodes {
 
     /// The statements the service's database ran since the last reset (the benchmark's own
     /// excluded), most called first.
-    async fn statements(&self) -> Result<Vec<(u64, String)>> {
-        let rows: Vec<(i64, String)> = sqlx::query_as(
-            "SELECT calls, query FROM pg_stat_statements \
+    async fn statements(&self) -> Result<Vec<(u64, f64, String)>> {
+        let rows: Vec<(i64, f64, String)> = sqlx::query_as(
+            "SELECT calls, total_exec_time, query FROM pg_stat_statements \
              WHERE dbid = (SELECT oid FROM pg_database WHERE datname = current_database()) \
              AND query NOT LIKE '%bench_done%' AND query NOT LIKE '%pg_stat%' \
              ORDER BY calls DESC",
@@ -508,10 +511,10 @@ impl Nodes {
         .map_err(|e| Error::service("reading pg_stat_statements", e))?;
         Ok(rows
             .into_iter()
-            .map(|(calls, q)| {
+            .map(|(calls, ms, q)| {
                 let q: String = q.split_whitespace().collect::<Vec<_>>().join(" ");
                 let short: String = q.chars().take(90).collect();
-                (calls.max(0) as u64, short)
+                (calls.max(0) as u64, ms, short)
             })
             .collect())
     }
@@ -702,6 +705,7 @@ async fn claim_throughput(settings: &Settings, nodes: &Nodes) -> Result<Claims> 
     }
     let run_statements = nodes.statements().await?;
     let run_total: u64 = run_statements.iter().map(|s| s.0).sum();
+    let run_ms: f64 = run_statements.iter().map(|s| s.1).sum();
 
     // The database's clock: first start to last finish, over the jobs' documents.
     let (mut first, mut last) = (f64::MAX, f64::MIN);
@@ -733,6 +737,7 @@ async fn claim_throughput(settings: &Settings, nodes: &Nodes) -> Result<Claims> 
         statements_per_job_queue: per_job(queue_statements),
         statements_per_job_run: per_job(run_total),
         statements_upload,
+        database_ms_per_job_run: run_ms / n as f64,
         run_statements: run_statements.into_iter().take(25).collect(),
         peak_connections,
     })
@@ -976,6 +981,7 @@ pub fn markdown(r: &Report) -> String {
          | statements per job, queueing (execute requests) | {:.1} |\n\
          | statements per job, running (claim to finish, idle polls included) | {:.1} |\n\
          | statements of the upload (calibration and capture) | {} |\n\
+         | database time per job, running (statements' execution) | {:.2} ms |\n\
          | most connections to the database at once | {} |\n\n",
         c.jobs,
         c.process,
@@ -988,13 +994,15 @@ pub fn markdown(r: &Report) -> String {
         c.statements_per_job_queue,
         c.statements_per_job_run,
         c.statements_upload,
+        c.database_ms_per_job_run,
         c.peak_connections,
     ));
-    out.push_str("Statements of the running phase, most called first:\n\n| calls | per job | statement |\n|---|---|---|\n");
-    for (calls, q) in c.run_statements.iter().take(12) {
+    out.push_str("Statements of the running phase, most called first (time: the database's, in all):\n\n| calls | per job | ms in all | ms each | statement |\n|---|---|---|---|---|\n");
+    for (calls, ms, q) in c.run_statements.iter().take(12) {
         out.push_str(&format!(
-            "| {calls} | {:.2} | `{}` |\n",
+            "| {calls} | {:.2} | {ms:.0} | {:.3} | `{}` |\n",
             *calls as f64 / c.jobs as f64,
+            ms / (*calls).max(1) as f64,
             q.replace('|', "\\|")
         ));
     }

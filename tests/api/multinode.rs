@@ -371,7 +371,7 @@ fn started(job: &Value) -> String {
 /// once): the job of the k-th highest priority started no later than that of the (k+2)-th.
 fn assert_priority_order(name: &str, jobs: &[(i64, String)]) {
     let mut by_priority = jobs.to_vec();
-    by_priority.sort_by(|a, b| b.0.cmp(&a.0));
+    by_priority.sort_by_key(|j| std::cmp::Reverse(j.0));
     for i in 0..by_priority.len() {
         for j in i + 2..by_priority.len() {
             assert!(
