@@ -40,7 +40,18 @@ impl LocalServer {
     /// Starts `binary serve` with `args` on `data_dir` (which may hold a previous run's data);
     /// its log is appended to [`LOG_FILE`] there.
     pub fn start_in(binary: &Path, data_dir: &Path, args: &[&str]) -> Result<Self> {
-        Self::start_logged(binary, data_dir, &data_dir.join(LOG_FILE), args)
+        Self::start_with_env(binary, data_dir, args, &[])
+    }
+
+    /// [`LocalServer::start_in`] with the environment variables `env` set too (an object
+    /// store's settings, say).
+    pub fn start_with_env(
+        binary: &Path,
+        data_dir: &Path,
+        args: &[&str],
+        env: &[(&str, String)],
+    ) -> Result<Self> {
+        Self::spawn(binary, data_dir, &data_dir.join(LOG_FILE), args, env)
     }
 
     /// [`Self::start_in`] with its log appended to `log_path` instead (nodes sharing one data
@@ -50,6 +61,16 @@ impl LocalServer {
         data_dir: &Path,
         log_path: &Path,
         args: &[&str],
+    ) -> Result<Self> {
+        Self::spawn(binary, data_dir, log_path, args, &[])
+    }
+
+    fn spawn(
+        binary: &Path,
+        data_dir: &Path,
+        log_path: &Path,
+        args: &[&str],
+        env: &[(&str, String)],
     ) -> Result<Self> {
         let log_path = log_path.to_path_buf();
         let log = std::fs::OpenOptions::new()
@@ -62,6 +83,7 @@ impl LocalServer {
             .arg(data_dir)
             .args(args)
             .env("RUST_LOG", "info")
+            .envs(env.iter().map(|(k, v)| (k, v)))
             .stdout(Stdio::piped())
             .stderr(Stdio::from(log))
             .spawn()

@@ -4,7 +4,8 @@
 //! clients follow, behind proxies or not, and the OGC exception types). The `client` modules run
 //! `svdeblur client` against it; `readme` runs the README's walkthrough as written; `postgres`
 //! runs servers on a PostgreSQL database (several at once on one), `multinode` two API and two
-//! worker nodes on one (fair claims, a worker or API node killed, PostgreSQL restarted); `page`
+//! worker nodes on one (fair claims, a worker or API node killed, PostgreSQL restarted); `s3`
+//! keeps the blobs in an S3-compatible object store (moto's server) shared by two nodes; `page`
 //! drives the operator page in headless Chromium; `inputs` serves an execute request's files
 //! from a real HTTP server of its own; `heads` writes raw request heads.
 
@@ -34,6 +35,7 @@ mod quality;
 mod readme;
 mod refusals;
 mod restart;
+mod s3;
 mod same_outputs;
 mod shares;
 mod token_add;
