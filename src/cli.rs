@@ -863,7 +863,7 @@ pub fn main() -> ExitCode {
                     quick,
                     out,
                 },
-        } => crate::service::bench_nodes::run(&crate::service::bench_nodes::Settings {
+        } => crate::scale_out::run(&crate::scale_out::Settings {
             workers: *workers as usize,
             quick: *quick,
             out: out.clone(),

@@ -6,7 +6,8 @@
 //! -> `psf` (rasterise, grid, interpolation) -> `operator` -> `restore` -> `service`.
 //! `io` holds the interchange formats shared by the CLI, the simulator and the service; `charts`
 //! draws (through `plotters`, in an embedded font) the plots of the tracking study and the
-//! accuracy benchmark, the demo's captions and the PSF overlay's insets.
+//! accuracy benchmark, the demo's captions and the PSF overlay's insets. `scale_out` measures
+//! the service's multi-node path (`svdeblur bench scale-out`).
 
 pub mod accuracy;
 pub mod charts;
@@ -23,6 +24,7 @@ pub mod presets;
 pub mod progress;
 pub mod psf;
 pub mod restore;
+pub mod scale_out;
 pub mod sensor;
 pub mod service;
 pub mod simulate;

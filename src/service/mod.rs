@@ -18,14 +18,13 @@
 //!   points at a deleted file), `store` (the database interface, typed rows, their codec; all
 //!   SQL is in its two implementations, SQLite and PostgreSQL), `config` (flags);
 //! - `local` (the server as a child process on a loopback port) and `local_postgres` (a
-//!   throwaway PostgreSQL server), for the tests and benchmarks; `bench_nodes` (`svdeblur bench
-//!   scale-out`: several nodes of this binary on one database, measured).
+//!   throwaway PostgreSQL server), for the tests and benchmarks (`crate::scale_out`, `svdeblur
+//!   bench scale-out`, runs several nodes of this binary on one database).
 //!
 //! Nothing below the HTTP layer imports `routes`.
 
 pub mod app;
 pub mod auth;
-pub mod bench_nodes;
 pub mod blobs;
 pub mod callbacks;
 pub mod config;

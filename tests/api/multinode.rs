@@ -14,10 +14,9 @@
 //!   nodes answer 503 problems meanwhile and reconnect after, and every job acknowledged
 //!   finishes.
 //!
-//! All four nodes start before any file is written to the shared folder (a starting node empties
-//! `DATA_DIR/tmp`, where the others stage uploads and outputs); a worker node that must not claim
-//! yet is frozen (SIGSTOP) and resumed (SIGCONT) instead of started late. Every wait polls with
-//! a deadline; nothing asserts how long anything took.
+//! All four nodes start before any traffic; a worker node that must not claim yet is frozen
+//! (SIGSTOP) and resumed (SIGCONT), so the queue is full when claiming begins. Every wait polls
+//! with a deadline; nothing asserts how long anything took.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -91,9 +90,8 @@ struct Nodes {
 }
 
 impl Nodes {
-    /// Starts the four nodes, all before any file is written to the shared folder: a node
-    /// empties `DATA_DIR/tmp` as it starts, which would delete what another node is writing
-    /// there (an upload or a job's outputs on their way into the blob store).
+    /// Starts the four nodes on one shared data folder (each stages its files in a folder of
+    /// its own under `tmp/`).
     fn start(url: &str, lease: &'static str) -> Nodes {
         let dir = tempfile::tempdir().unwrap();
         let apis = (0..2)

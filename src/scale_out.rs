@@ -1,5 +1,5 @@
 //! `svdeblur bench scale-out`: the service's scale-out path measured on this machine. It starts
-//! a throwaway PostgreSQL server ([`local_postgres::Cluster`], with `pg_stat_statements` loaded
+//! a throwaway PostgreSQL server ([`Cluster`], with `pg_stat_statements` loaded
 //! to count the statements the nodes send), two `--role api` nodes and `--workers` `--role
 //! worker` nodes (one job at a time each) of this very binary on loopback ports, all on one
 //! database and one blob folder, then measures:
@@ -28,13 +28,13 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use serde::Serialize;
 use serde_json::{json, Value};
 
-use super::local::LocalServer;
-use super::local_postgres::Cluster;
 use crate::geometry::Affine;
 use crate::io::formats;
 use crate::io::image::{encode_image, Image, SampleDepth};
 use crate::sensor::calibration::{CalibrationRecord, ImageSize, PsdRecord};
 use crate::sensor::Calibration;
+use crate::service::local::LocalServer;
+use crate::service::local_postgres::Cluster;
 use crate::simulate::render::{psd_stream, warp_integrate, Canvas};
 use crate::{Error, Result};
 
@@ -280,7 +280,9 @@ fn now_ms() -> f64 {
 /// A store timestamp (`YYYY-MM-DDTHH:MM:SS.sssZ`) in milliseconds since 1970.
 fn instant_ms(job: &Value, field: &str) -> Option<f64> {
     let text = job[field].as_str()?;
-    super::datetime::parse(text).ok().map(|i| i.ms as f64)
+    crate::service::datetime::parse(text)
+        .ok()
+        .map(|i| i.ms as f64)
 }
 
 /// A capture of `size` x `size` pixels with three PSDs and `samples` samples (the tests'
@@ -616,9 +618,8 @@ async fn measure(settings: &Settings, binary: &Path, load_before: [f64; 3]) -> R
         let api = nodes.start_node("api", &format!("api-{i}"))?;
         nodes.apis.push(api);
     }
-    // Every node starts before any file is written to the shared folder (a starting node
-    // empties DATA_DIR/tmp, where the others stage uploads and outputs); the worker nodes wait
-    // frozen (SIGSTOP) until the claim phase's queue is full.
+    // Every node starts before any traffic; the worker nodes wait frozen (SIGSTOP) until the
+    // claim phase's queue is full.
     for i in 0..settings.workers {
         let worker = nodes.start_node("worker", &format!("worker-{i}"))?;
         worker.pause()?;
