@@ -50,11 +50,15 @@ async fn a_full_disk_is_a_507_and_nothing_stored_is_lost() {
         b["detail"].as_str().unwrap().contains("disk is full"),
         "{b}"
     );
-    // The partial upload was removed: the space is back and the earlier capture works.
-    assert!(std::fs::read_dir(fs.0.path().join("tmp"))
-        .unwrap()
-        .next()
-        .is_none());
+    // The partial upload was removed: the space is back and the earlier capture works. (The
+    // node's staging folder, `tmp/node-<uuid>/`, holds only its lock file.)
+    let mut staged = Vec::new();
+    for node in std::fs::read_dir(fs.0.path().join("tmp")).unwrap() {
+        for entry in std::fs::read_dir(node.unwrap().path()).unwrap() {
+            staged.push(entry.unwrap().file_name());
+        }
+    }
+    assert_eq!(staged, [".lock"], "files left in the staging folder");
     assert_eq!(
         app.get_json(&format!("/captures/{capture}")).await["psd"]["samples"],
         200
