@@ -138,20 +138,41 @@ impl Fft2 {
     /// Forward transform of a centred `k x k` kernel (zero displacement at index `k/2`) times
     /// `scale`, placed circularly: offset `(dx, dy)` at index `(dx mod nx, dy mod ny)`.
     pub fn forward_kernel(&self, work: &mut Work, kernel: &[f32], k: usize, scale: f32) {
-        let r = k / 2;
-        let (nx, ny) = (self.nx, self.ny);
+        self.forward_kernel_in(work, kernel, k, KernelSupport::full(k), scale)
+    }
+
+    /// [`forward_kernel`](Self::forward_kernel) of a kernel that is zero outside `support`:
+    /// only the support's taps are placed, so the transform need only be as long as the
+    /// support (plus the signal), not the whole `k x k` square.
+    pub fn forward_kernel_in(
+        &self,
+        work: &mut Work,
+        kernel: &[f32],
+        k: usize,
+        support: KernelSupport,
+        scale: f32,
+    ) {
+        let r = (k / 2) as isize;
+        let (nx, ny) = (self.nx as isize, self.ny as isize);
+        assert!(
+            support.width() <= self.nx && support.height() <= self.ny,
+            "the kernel's support must fit the transform"
+        );
+        let lo = support.y0 as isize - r;
         self.forward(work, |y, row| {
-            let dy = if y <= r {
-                y as isize
-            } else {
-                y as isize - ny as isize
-            };
-            if dy.unsigned_abs() > r {
+            // The displacement dy in the support's range that lands on row y.
+            let dy = (y as isize - lo).rem_euclid(ny) + lo;
+            if dy > support.y1 as isize - r {
                 return false;
             }
-            let krow = &kernel[(dy + r as isize) as usize * k..][..k];
-            for (kx, &v) in krow.iter().enumerate() {
-                row[(kx as isize - r as isize).rem_euclid(nx as isize) as usize] = v * scale;
+            let krow = &kernel[(dy + r) as usize * k..][..k];
+            for (kx, &v) in krow
+                .iter()
+                .enumerate()
+                .take(support.x1 + 1)
+                .skip(support.x0)
+            {
+                row[(kx as isize - r).rem_euclid(nx) as usize] = v * scale;
             }
             true
         });
@@ -215,5 +236,57 @@ mod tests {
         for (a, b) in data.iter().zip(&back) {
             assert!((a * 60.0 - b).abs() < 1e-3, "{a} {b}");
         }
+    }
+}
+
+/// The columns `x0..=x1` and rows `y0..=y1` of a `k x k` kernel outside which it is zero: a
+/// motion PSF is a path, far narrower than the square that holds every grid point's kernel
+/// around the common centre.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct KernelSupport {
+    pub x0: usize,
+    pub x1: usize,
+    pub y0: usize,
+    pub y1: usize,
+}
+
+impl KernelSupport {
+    /// The whole `k x k` square.
+    pub fn full(k: usize) -> Self {
+        KernelSupport {
+            x0: 0,
+            x1: k - 1,
+            y0: 0,
+            y1: k - 1,
+        }
+    }
+
+    /// The bounding box of the kernel's non-zero taps (the whole square if none is).
+    pub fn of(kernel: &[f32], k: usize) -> Self {
+        let mut b: Option<KernelSupport> = None;
+        for (y, row) in kernel.chunks(k).enumerate() {
+            for (x, &v) in row.iter().enumerate() {
+                if v != 0.0 {
+                    let s = b.get_or_insert(KernelSupport {
+                        x0: x,
+                        x1: x,
+                        y0: y,
+                        y1: y,
+                    });
+                    s.x0 = s.x0.min(x);
+                    s.x1 = s.x1.max(x);
+                    s.y1 = y;
+                }
+            }
+        }
+        b.unwrap_or_else(|| KernelSupport::full(k))
+    }
+
+    pub fn width(&self) -> usize {
+        self.x1 + 1 - self.x0
+    }
+
+    pub fn height(&self) -> usize {
+        self.y1 + 1 - self.y0
     }
 }

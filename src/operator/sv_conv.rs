@@ -4,7 +4,10 @@
 //! Each grid point is handled on its own window: the support of its alpha_i (the four grid
 //! cells around it) for the source side, that window grown by the PSF radius for the observed
 //! side. The window is transformed with a 2-D FFT sized to hold the full linear convolution (no
-//! wrap-around reaches the pixels read), multiplied by the grid PSF's spectrum, which is
+//! wrap-around reaches the pixels read) with the grid PSF's support, the box of its non-zero
+//! taps ([`KernelSupport`]): a motion PSF is a path, and the common `k x k` square of the grid
+//! (which holds every grid point's path around zero displacement) is often many times larger.
+//! The observed window covers only the displacements that support holds. It is multiplied by the grid PSF's spectrum, which is
 //! computed once when the operator is built, and transformed back. Windows run in parallel
 //! (rayon); a second parallel pass sums the overlapping window results row by row, so results
 //! are deterministic. The weights alpha_i are separable (Eq. 11: products of 1-D hat
@@ -25,6 +28,7 @@
 use std::sync::Mutex;
 
 use super::conv::shifted_axpy;
+use super::fft::KernelSupport;
 use super::{Boundary, Domain, Fft2, LinearOperator, Planner, Work};
 use crate::psf::PsfGrid;
 use rayon::prelude::*;
@@ -177,14 +181,21 @@ impl SvConv {
             for ix in 0..grid.gx() {
                 let (sx0, wx) = support(&grid.grid_x, ix, pad, dw);
                 let (sw, sh) = (wx.len(), wy.len());
+                // The kernel's own support: a window sees light only from the displacements
+                // its PSF holds, so its observed window and transform cover those alone.
+                let support = if direct {
+                    KernelSupport::full(k)
+                } else {
+                    KernelSupport::of(grid.kernel(iy, ix), k)
+                };
                 let (ox0, ow) = clip(
-                    sx0 as isize - (r + pad) as isize,
-                    (sx0 + sw + r) as isize - pad as isize,
+                    (sx0 + support.x0) as isize - (r + pad) as isize,
+                    (sx0 + sw + support.x1) as isize - (r + pad) as isize,
                     width,
                 );
                 let (oy0, oh) = clip(
-                    sy0 as isize - (r + pad) as isize,
-                    (sy0 + sh + r) as isize - pad as isize,
+                    (sy0 + support.y0) as isize - (r + pad) as isize,
+                    (sy0 + sh + support.y1) as isize - (r + pad) as isize,
                     height,
                 );
                 let kernel = if direct {
@@ -192,11 +203,13 @@ impl SvConv {
                         kernel: grid.kernel(iy, ix).to_vec(),
                     }
                 } else {
-                    let fft =
-                        planner.plan(super::fast_len(sw + k - 1), super::fast_len(sh + k - 1));
+                    let fft = planner.plan(
+                        super::fast_len(sw + support.width() - 1),
+                        super::fast_len(sh + support.height() - 1),
+                    );
                     let scale = 1.0 / (fft.nx * fft.ny) as f32;
                     let mut work = Work::default();
-                    fft.forward_kernel(&mut work, grid.kernel(iy, ix), k, scale);
+                    fft.forward_kernel_in(&mut work, grid.kernel(iy, ix), k, support, scale);
                     WindowKernel::Fft {
                         fft,
                         spectrum: work.spec,
@@ -594,6 +607,73 @@ mod tests {
                 assert!(err < 1e-5, "{w}x{h} {b:?} {path:?}: {err}");
             }
         }
+    }
+
+    /// A grid of random kernels that are zero outside a narrow box away from the centre,
+    /// a different box at each grid point (motion paths drifting one way, as a whole-frame
+    /// translation makes them), each summing to 1.
+    fn path_grid(w: usize, h: usize, gx: usize, gy: usize, k: usize, seed: u64) -> PsfGrid {
+        let mut grid = random_grid(w, h, gx, gy, k, seed);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + 100);
+        for kern in grid.kernels.chunks_mut(k * k) {
+            let (x0, y0) = (rng.random_range(0..k), rng.random_range(0..k));
+            let (x1, y1) = (rng.random_range(x0..k), rng.random_range(y0..k));
+            for (y, row) in kern.chunks_mut(k).enumerate() {
+                for (x, v) in row.iter_mut().enumerate() {
+                    if !(x0..=x1).contains(&x) || !(y0..=y1).contains(&y) {
+                        *v = 0.0;
+                    }
+                }
+            }
+            let s: f32 = kern.iter().sum();
+            kern.iter_mut().for_each(|v| *v /= s);
+        }
+        grid
+    }
+
+    #[test]
+    fn windows_transform_only_their_kernels_support() {
+        // Kernels far narrower than the common k x k square, off its centre: the FFT windows
+        // sized to each kernel's support still equal Eq. (5) summed directly, and H* is H's
+        // adjoint, on both boundaries.
+        for (i, &(w, h, gx, gy, k)) in [(40, 30, 3, 4, 15), (37, 29, 4, 3, 21), (16, 20, 1, 2, 11)]
+            .iter()
+            .enumerate()
+        {
+            let grid = path_grid(w, h, gx, gy, k, 30 + i as u64);
+            let narrow = (0..gx * gy)
+                .filter(|&j| {
+                    let s = KernelSupport::of(&grid.kernels[j * k * k..][..k * k], k);
+                    s.width() < k || s.height() < k
+                })
+                .count();
+            assert!(narrow > 0, "the test needs kernels narrower than k");
+            for b in [Boundary::Enlarged, Boundary::Frame] {
+                let op = SvConv::with_path(&grid, b, ConvPath::Fft);
+                let u = random_image(op.domain_len(), 6 + i as u64);
+                let mut z = vec![0.0; op.range_len()];
+                op.apply(&u, &mut z);
+                let err = max_rel_err(&z, &brute_force(&grid, op.pad(), &u));
+                assert!(err < 1e-5, "{w}x{h} k {k} {b:?}: {err}");
+                let dot = dot_test(&op, 40 + i as u64);
+                assert!(dot < 1e-5, "{w}x{h} k {k} {b:?}: dot test {dot}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_kernels_support_is_its_non_zero_box() {
+        let k = 5;
+        let mut kern = vec![0.0f32; k * k];
+        kern[k + 3] = 0.5;
+        kern[3 * k + 1] = 0.5;
+        let s = KernelSupport::of(&kern, k);
+        assert_eq!((s.x0, s.x1, s.y0, s.y1), (1, 3, 1, 3));
+        assert_eq!((s.width(), s.height()), (3, 3));
+        assert_eq!(
+            KernelSupport::of(&vec![0.0; k * k], k),
+            KernelSupport::full(k)
+        );
     }
 
     #[test]
