@@ -631,15 +631,15 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
     let inputs = args.measurements.load_with(calibration)?;
     if let Some(p) = &resolved.preset {
         eprintln!(
-            "quality {}: {} on a {g} x {g} grid, {} iterations; expected about {:.0} s for {} x {} x {} on the reference machine",
+            "quality {}: {} on the grid chosen for PSF tolerance {}, {} iterations; expected about {:.0} s for {} x {} x {} on the reference machine",
             p.quality.as_str(),
+            p.tolerance,
             flag_name(&p.method),
             p.iterations,
             p.expected_seconds(img.width, img.height, img.channels.len()),
             img.width,
             img.height,
             img.channels.len(),
-            g = p.grid,
         );
     }
     let bar = BarProgress::new();

@@ -26,7 +26,7 @@ use crate::pipeline::Method;
 pub enum Quality {
     /// A preview: the cheapest restoration that still removes most of the blur.
     Fast,
-    /// The default restoration (the paper's 15 x 15 grid and TV).
+    /// The default restoration: TV on the grid chosen for PSF tolerance 0.45.
     Balanced,
     /// The most accurate configuration measured, at several times the cost.
     Best,
@@ -36,7 +36,9 @@ pub enum Quality {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Preset {
     pub quality: Quality,
-    pub grid: usize,
+    /// The PSF tolerance the grid is chosen for (`psf::refine`): the grid follows the blur,
+    /// coarse for a gentle translation, fine for a fast roll.
+    pub tolerance: f64,
     pub method: Method,
     /// TV reweighting steps or RL iterations.
     pub iterations: usize,
@@ -58,14 +60,14 @@ impl Quality {
     }
 
     pub fn preset(self) -> Preset {
-        let (grid, method, iterations, seconds_per_megapixel) = match self {
-            Quality::Fast => (9, Method::Tv, 2, 2.1),
-            Quality::Balanced => (15, Method::Tv, 6, 8.0),
-            Quality::Best => (25, Method::Tv, 6, 19.6),
+        let (tolerance, method, iterations, seconds_per_megapixel) = match self {
+            Quality::Fast => (0.6, Method::Tv, 2, 2.1),
+            Quality::Balanced => (crate::pipeline::DEFAULT_PSF_TOLERANCE, Method::Tv, 4, 8.0),
+            Quality::Best => (0.3, Method::Tv, 8, 19.6),
         };
         Preset {
             quality: self,
-            grid,
+            tolerance,
             method,
             iterations,
             seconds_per_megapixel,
@@ -90,7 +92,9 @@ mod tests {
         let [fast, balanced, best] = Quality::ALL.map(Quality::preset);
         assert!(fast.seconds_per_megapixel < balanced.seconds_per_megapixel);
         assert!(balanced.seconds_per_megapixel < best.seconds_per_megapixel);
-        assert_eq!(balanced.grid, crate::pipeline::DEFAULT_GRID);
+        assert_eq!(balanced.tolerance, crate::pipeline::DEFAULT_PSF_TOLERANCE);
+        // Finer grids for more accuracy.
+        assert!(fast.tolerance > balanced.tolerance && balanced.tolerance > best.tolerance);
         // Linear in pixels and channels.
         let one = best.expected_seconds(1000, 1000, 1);
         assert!((one - best.seconds_per_megapixel).abs() < 1e-9);

@@ -12,6 +12,7 @@ use utoipa::openapi::RefOr;
 
 use super::{
     Method, Prior, PsfOptions, RestoreOptions, DEFAULT_ALPHA, DEFAULT_GRID, DEFAULT_LR_PIXEL_TILE,
+    DEFAULT_PSF_TOLERANCE,
 };
 use crate::io::image::SampleDepth;
 use crate::motion::{Composition, MotionModel};
@@ -44,8 +45,8 @@ fn default_alpha() -> f64 {
     DEFAULT_ALPHA
 }
 
-fn default_grid() -> usize {
-    DEFAULT_GRID
+fn default_psf_tolerance() -> f64 {
+    DEFAULT_PSF_TOLERANCE
 }
 
 fn default_tile() -> usize {
@@ -59,18 +60,20 @@ fn default_tile() -> usize {
 )]
 #[serde(deny_unknown_fields)]
 pub struct PsfChoices {
-    /// PSF grid points per side, G x G PSFs (Eq. 9-11); default 15.
+    /// PSF grid points per side, G x G PSFs (Eq. 9-11), fixed; default: chosen from the blur
+    /// for `psf_tolerance`.
     #[arg(long)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schema(minimum = 1, maximum = 64, default = default_grid)]
+    #[schema(minimum = 1, maximum = 64)]
     pub grid: Option<usize>,
-    /// The grid chosen from the blur instead: the largest share of a PSF's weight that the
-    /// bilinear interpolation of Eq. (9)-(11) may misplace midway between grid points (half
-    /// the L1 distance to the exact PSF, 0.001 to 1); the grid is refined until it holds or
-    /// the memory limit stops it. Exclusive with `grid`.
+    /// The grid chosen from the blur: the largest share of a PSF's weight that the bilinear
+    /// interpolation of Eq. (9)-(11) may misplace midway between grid points (half the L1
+    /// distance to the exact PSF, 0.001 to 1); the grid is refined until it holds or the
+    /// memory limit stops it. Exclusive with `grid`; default 0.45 unless `grid` or a quality
+    /// is given.
     #[arg(long)]
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schema(minimum = 0.001, maximum = 1)]
+    #[schema(minimum = 0.001, maximum = 1, default = default_psf_tolerance)]
     pub psf_tolerance: Option<f64>,
     /// Per-instant motion model (section 4); default affine.
     #[arg(long, value_enum)]
@@ -254,7 +257,18 @@ impl Choices {
                 ));
             }
         }
-        let grid = preset.map(|p| p.grid).or(psf.grid).unwrap_or(DEFAULT_GRID);
+        // A fixed grid, or the grid chosen from the blur for the preset's tolerance, the one
+        // given, or the default one.
+        let tolerance = match psf.grid {
+            Some(_) => None,
+            None => Some(
+                preset
+                    .map(|p| p.tolerance)
+                    .or(psf.psf_tolerance)
+                    .unwrap_or(DEFAULT_PSF_TOLERANCE),
+            ),
+        };
+        let grid = psf.grid.unwrap_or(DEFAULT_GRID);
         if !(1..=MAX_GRID).contains(&grid) {
             return Err(invalid(
                 "grid",
@@ -331,7 +345,7 @@ impl Choices {
                 model: psf.model.unwrap_or(psf_defaults.model),
                 composition: psf.composition.unwrap_or(psf_defaults.composition),
                 background: psf.background.unwrap_or(psf_defaults.background),
-                tolerance: psf.psf_tolerance,
+                tolerance,
             },
             restore: RestoreOptions {
                 method,
@@ -449,7 +463,7 @@ mod tests {
         }
         .resolve()
         .unwrap();
-        assert_eq!(chosen.psf.grid, fast.grid);
+        assert_eq!(chosen.psf.tolerance, Some(fast.tolerance));
         assert_eq!(chosen.restore.method, fast.method);
         assert_eq!(chosen.restore.iterations, Some(fast.iterations));
         assert_eq!(chosen.restore.lambda, Some(0.01));
@@ -462,7 +476,31 @@ mod tests {
         }
         .resolve()
         .unwrap();
-        assert_eq!(balanced.psf, PsfOptions::default());
+        let default = Choices::default().resolve().unwrap();
+        assert_eq!(balanced.psf, default.psf);
+        assert_eq!(default.psf.tolerance, Some(DEFAULT_PSF_TOLERANCE));
+        assert_eq!(
+            Some(balanced.restore.iterations.unwrap()),
+            Some(crate::restore::tv::TvOptions::default().max_outer)
+        );
+        assert_eq!(
+            RestoreOptions {
+                iterations: None,
+                ..balanced.restore
+            },
+            default.restore
+        );
+        // A fixed grid is fixed: no tolerance chooses it.
+        let fixed = Choices {
+            psf: PsfChoices {
+                grid: Some(7),
+                ..Default::default()
+            },
+            ..Default::default()
+        }
+        .resolve()
+        .unwrap();
+        assert_eq!((fixed.psf.grid, fixed.psf.tolerance), (7, None));
     }
 
     #[test]
@@ -579,7 +617,11 @@ mod tests {
         let psf = serde_json::to_value(PsfChoices::schema()).unwrap();
         let grid = &psf["properties"]["grid"];
         assert_eq!(grid["maximum"], MAX_GRID, "{grid}");
-        assert_eq!(grid["default"], DEFAULT_GRID, "{grid}");
+        assert!(grid.get("default").is_none(), "{grid}");
+        assert_eq!(
+            psf["properties"]["psf_tolerance"]["default"], DEFAULT_PSF_TOLERANCE,
+            "{psf}"
+        );
         let restore = serde_json::to_value(RestoreChoices::schema()).unwrap();
         assert_eq!(
             restore["properties"]["tile"]["default"],

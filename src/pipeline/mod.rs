@@ -29,8 +29,16 @@ use crate::sensor::background::{BackgroundMode, FrameView};
 use crate::sensor::{Calibration, PsdStream};
 use crate::{Error, Result};
 
-/// Default grid size: the paper's 15 x 15 (more did not help).
+/// Grid size of a run that fixes neither the grid nor a tolerance in the low-level options
+/// ([`PsfOptions::default`]): the paper's 15 x 15. The choices of the CLI and the service
+/// choose the grid from the blur instead ([`DEFAULT_PSF_TOLERANCE`]).
 pub const DEFAULT_GRID: usize = 15;
+
+/// The PSF tolerance of a run that chooses neither a grid, a tolerance nor a preset (the
+/// balanced preset's): the grid is refined until the bilinear interpolation misplaces at most
+/// this share of a PSF's weight midway between grid points. On the reference scenes it gives
+/// 14 x 14 for the natural scene's pan and 27 x 27 for the fast roll (docs/accuracy-vs-time.md).
+pub const DEFAULT_PSF_TOLERANCE: f64 = 0.45;
 
 /// Dwell tolerance of the PSF grid: the largest spread of one dwell point, in pixels, anywhere
 /// on the frame, of the path the grid's PSFs are rasterised from.

@@ -11,6 +11,15 @@
 //! when the estimate changes by less than `tol` (relative) between outer steps, or at the step
 //! cap.
 //!
+//! The defaults ([`TvOptions::default`]) spend the operator applications on the inner solves:
+//! a few reweighting steps of 8 CG iterations each, each solve run to its cap rather than
+//! stopped at a loose residual, and a smoothing `eps` of 0.5 % of full scale. Measured on the
+//! reference scenes (docs/accuracy-vs-time.md), stopping each solve early regularised the
+//! estimate more than lambda did and left it far from the minimiser (many short solves of 4
+//! iterations stopped at a residual of 1e-3: interior RMSE 0.066 on the natural scene; 4 solves
+//! of 8 iterations: 0.057 for 20 % more applications); a larger `eps` conditions the steps
+//! better without blurring what the noise-derived lambda keeps.
+//!
 //! The same scheme minimises `1/2 ||z - H u||^2 + lambda' sum |grad u|^alpha` with `alpha < 1`
 //! (a hyper-Laplacian prior, [`PriorShape::HyperLaplacian`]): the weights become
 //! `alpha (|grad u|^2 + eps^2)^((alpha - 2) / 2)`. The objective is not convex, so the first
@@ -71,11 +80,11 @@ impl Default for TvOptions {
     fn default() -> Self {
         TvOptions {
             lambda: 1e-3,
-            epsilon: 2e-3,
-            max_outer: 6,
-            cg_iterations: 4,
-            cg_tol: 1e-3,
-            tol: 2e-3,
+            epsilon: 5e-3,
+            max_outer: 4,
+            cg_iterations: 8,
+            cg_tol: 1e-4,
+            tol: 1e-4,
             prior: PriorShape::Tv,
         }
     }

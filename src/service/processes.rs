@@ -1000,9 +1000,10 @@ mod tests {
         assert!(inputs["calibration"]["schema"]["oneOf"].is_array());
         assert_eq!(inputs["grid"]["minOccurs"], 0);
         assert_eq!(inputs["grid"]["schema"]["type"], "integer");
+        assert!(inputs["grid"]["schema"].get("default").is_none());
         assert_eq!(
-            inputs["grid"]["schema"]["default"],
-            crate::pipeline::DEFAULT_GRID
+            inputs["psf_tolerance"]["schema"]["default"],
+            crate::pipeline::DEFAULT_PSF_TOLERANCE
         );
         let models: Vec<Value> = <crate::motion::MotionModel as clap::ValueEnum>::value_variants()
             .iter()

@@ -234,7 +234,14 @@ fn presets_are_measured_points_on_the_committed_pareto_front() {
             .iter()
             .find(|r| r["label"] == label.as_str())
             .unwrap_or_else(|| panic!("no row {label}"));
-        assert_eq!(row["grid"], preset.grid, "{label}");
+        // The grid was chosen for the preset's tolerance, and met it.
+        let error = row["psf_error"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{label}: psf_error"));
+        assert!(
+            error <= preset.tolerance,
+            "{label}: interpolation error {error}"
+        );
         assert_eq!(row["iterations"], preset.iterations, "{label}");
         assert_eq!(
             row["method"],
@@ -293,7 +300,9 @@ fn restore_with_a_quality_preset() {
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(p("report.json")).unwrap()).unwrap();
     let fast = Quality::Fast.preset();
-    assert_eq!(report["psf"]["gx"], fast.grid);
+    let chosen = &report["psf"]["choice"];
+    assert_eq!(chosen["tolerance"], fast.tolerance, "{chosen}");
+    assert!(report["psf"]["gx"].as_u64().unwrap() >= 1);
     assert!(report["iterations"].as_u64().unwrap() <= fast.iterations as u64);
     let restored = read_image(&p("restored.png"), &ImageLimits::default()).unwrap();
     let ratio =

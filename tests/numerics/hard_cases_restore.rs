@@ -154,10 +154,11 @@ fn case_01_blur_over_100_px_at_the_corners_is_finite_and_tv_beats_the_blurred_fr
         angle: 0.8,
     };
     let s = scenes::scene(192, m, 0.005, 11);
-    // A 9 x 9 grid: the bilinear interpolation between grid PSFs of a 0.8 rad rotation is
-    // too coarse at 5 x 5 (TV then fits the interpolation error, RMSE 0.21 -> 0.23).
+    // A 13 x 13 grid: the bilinear interpolation between grid PSFs of a 0.8 rad rotation is
+    // too coarse below it for TV solved to convergence, which fits the interpolation error
+    // (5 x 5: RMSE 0.21 -> 0.23; 9 x 9: 0.21 -> 0.18, a ratio of 0.86).
     let stage = PsfStage {
-        grid: PsfGrid::from_dwell(&s.reference.dwell, 192, 192, 9, 9),
+        grid: PsfGrid::from_dwell(&s.reference.dwell, 192, 192, 13, 13),
         ..s.reference.clone()
     };
     assert!(stage.grid.k > 201, "kernel {}", stage.grid.k);
@@ -364,7 +365,10 @@ fn case_07_with(
             .iter()
             .map(|v| (v - 0.37).abs())
             .fold(0.0, f32::max);
-        assert!(d <= 1e-4, "{prior:?}, lambda {lambda:?}: {d}");
+        // Under a spatially-variant blur a constant scene is not exactly a constant frame (the
+        // light a pixel receives depends on its neighbours' PSFs), so the solve, run to its
+        // residual target, leaves the constant by that much (measured 4.7e-4 of 0.37).
+        assert!(d <= 1e-3, "{prior:?}, lambda {lambda:?}: {d}");
     }
 }
 
@@ -409,11 +413,16 @@ fn case_08_a_box_blur_with_spectral_zeros_stops_cleanly_and_reports_the_residual
             "lambda {lambda}, {prior:?}: {its} CG iterations, CG residual {cg:.2e}, data residual {:.2e}",
             r.report.final_residual
         );
-        // 4 reweighting steps of at most 4 CG iterations (the defaults' cap): CG stops at the
-        // cap short of its 1e-3 target, and the report says how far it got.
-        assert!(its <= 4 * 4, "{its}");
+        // 4 reweighting steps of at most the defaults' cap of CG iterations each: CG stops at
+        // its target or at the cap short of it, and the report says how far it got.
+        let defaults = svdeblur::restore::tv::TvOptions::default();
+        let cap = 4 * defaults.cg_iterations;
+        assert!(its <= cap, "{its}");
         assert!(cg.is_finite() && cg < 0.1, "{cg}");
-        assert!(cg <= 1e-3 || its == 16, "{its} iterations, residual {cg}");
+        assert!(
+            cg <= defaults.cg_tol || its == cap,
+            "{its} iterations, residual {cg}"
+        );
         // z - H u is down to the noise (0.002 on a mean of 0.5).
         assert!(
             r.report.final_residual < 0.02,
