@@ -104,6 +104,46 @@ enum BenchCommand {
         #[arg(long, default_value = "scale-out")]
         out: PathBuf,
     },
+    /// What the cost grows with, from 1 to 100 MP: synthetic gray and RGB captures blurred by
+    /// a vibrating roll; times the PSF stage, one operator pair and the default TV restoration
+    /// with each configuration's peak memory (each in a child process), at several kernel
+    /// sizes on the small frames, with the PyLops peer at 4 MP; frames over the memory limit
+    /// are recorded as refused. Writes scaling.{md,csv,png} (`--out docs` regenerates
+    /// docs/scaling.md).
+    Scale {
+        /// 1 and 4 MP, one kernel, one run of each stage, no peer (about 2 minutes).
+        #[arg(long)]
+        quick: bool,
+        /// Frame sizes in megapixels, comma-separated (default 1,4,16,20,100).
+        #[arg(long)]
+        sizes: Option<String>,
+        /// Leave out frames larger than this many megapixels.
+        #[arg(long)]
+        max_mp: Option<f64>,
+        /// Kernel sizes for every frame, comma-separated (default 15,39,101 up to 4 MP and 39
+        /// above).
+        #[arg(long)]
+        kernels: Option<String>,
+        /// Runs of each stage (default 3 up to 4 MP, 1 above; the median is reported).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..=20))]
+        repeats: Option<u64>,
+        /// A TV restoration predicted to take longer than this many seconds (from the same
+        /// kernel's largest measured frame) is recorded as not run.
+        #[arg(long, default_value_t = crate::scaling::DEFAULT_TV_BUDGET_S)]
+        tv_budget_s: f64,
+        /// Do not run the PyLops peer.
+        #[arg(long)]
+        no_peer: bool,
+        /// Output directory.
+        #[arg(long, default_value = "docs")]
+        out: PathBuf,
+    },
+    /// One configuration of `bench scale`, in this process: its JSON measurement on stdout.
+    #[command(hide = true)]
+    ScaleChild {
+        #[arg(long)]
+        spec: String,
+    },
 }
 
 /// Where the service is and how to reach it.
@@ -753,6 +793,66 @@ fn run_blur(args: &BlurArgs) -> Result<()> {
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
+fn run_scale(
+    quick: bool,
+    sizes: Option<&str>,
+    max_mp: Option<f64>,
+    kernels: Option<&str>,
+    repeats: Option<u64>,
+    tv_budget_s: f64,
+    no_peer: bool,
+    out: &std::path::Path,
+) -> Result<()> {
+    use crate::scaling;
+    let sizes = sizes
+        .map(scaling::parse_sizes)
+        .transpose()
+        .map_err(|m| flag_error("--sizes", m))?;
+    let kernels = kernels
+        .map(scaling::parse_kernels)
+        .transpose()
+        .map_err(|m| flag_error("--kernels", m))?;
+    if max_mp.is_some_and(|m| !(m.is_finite() && m > 0.0)) {
+        return Err(flag_error("--max-mp", "must be a positive number".into()));
+    }
+    if !(tv_budget_s.is_finite() && tv_budget_s >= 0.0) {
+        return Err(flag_error(
+            "--tv-budget-s",
+            "must be a number of seconds >= 0".into(),
+        ));
+    }
+    check_dir_out("--out", out)?;
+    let binary = std::env::current_exe()
+        .map_err(|e| Error::io("finding this program's path for its child processes", e))?;
+    let command = std::iter::once("svdeblur".to_string())
+        .chain(std::env::args().skip(1))
+        .collect::<Vec<_>>()
+        .join(" ");
+    let settings = scaling::Settings {
+        out: out.to_path_buf(),
+        quick,
+        sizes,
+        max_mp,
+        kernels,
+        repeats: repeats.map(|r| r as usize),
+        tv_budget_s,
+        peer: !no_peer,
+    };
+    scaling::run(&settings, &binary, command).map(|_| ())
+}
+
+fn run_scale_child(spec: &str) -> Result<()> {
+    let spec: crate::scaling::Spec = serde_json::from_str(spec)
+        .map_err(|e| Error::input("command line", "--spec", e.to_string()))?;
+    let measured = crate::scaling::run_child(&spec)?;
+    println!(
+        "{}",
+        serde_json::to_string(&measured).expect("a measurement serialises")
+    );
+    Ok(())
+}
+
 fn client_runtime() -> Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -869,6 +969,31 @@ pub fn main() -> ExitCode {
             out: out.clone(),
         })
         .map(|_| ()),
+        Command::Bench {
+            action:
+                BenchCommand::Scale {
+                    quick,
+                    sizes,
+                    max_mp,
+                    kernels,
+                    repeats,
+                    tv_budget_s,
+                    no_peer,
+                    out,
+                },
+        } => run_scale(
+            *quick,
+            sizes.as_deref(),
+            *max_mp,
+            kernels.as_deref(),
+            *repeats,
+            *tv_budget_s,
+            *no_peer,
+            out,
+        ),
+        Command::Bench {
+            action: BenchCommand::ScaleChild { spec },
+        } => run_scale_child(spec),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -7,7 +7,8 @@
 //! `io` holds the interchange formats shared by the CLI, the simulator and the service; `charts`
 //! draws (through `plotters`, in an embedded font) the plots of the tracking study and the
 //! accuracy benchmark, the demo's captions and the PSF overlay's insets. `scale_out` measures
-//! the service's multi-node path (`svdeblur bench scale-out`).
+//! the service's multi-node path (`svdeblur bench scale-out`), `scaling` what a restoration
+//! costs from 1 to 100 MP (`svdeblur bench scale`).
 
 pub mod accuracy;
 pub mod charts;
@@ -25,6 +26,7 @@ pub mod progress;
 pub mod psf;
 pub mod restore;
 pub mod scale_out;
+pub mod scaling;
 pub mod sensor;
 pub mod service;
 pub mod simulate;

@@ -78,12 +78,27 @@ def parse_args(argv=None):
                    help="smoke run: sizes 31 only unless --sizes given, 3 repeats, "
                         "3 RL iterations extrapolated to --rl-iterations")
     p.add_argument("--pretty", action="store_true", help="indent the JSON")
+    p.add_argument("--psf-grid", default=None, metavar="DIR",
+                   help="run on an svdeblur PSF grid (DIR/psf_grid.npy and DIR/psf_grid.json, "
+                        "as `svdeblur psf` and `svdeblur bench scale` write them): its kernels, "
+                        "frame size and grid replace --sizes, --image-size and --grid (square "
+                        "frames; the grid positions are rounded to a spacing exact in binary, "
+                        "which PyLops' regular-sampling check needs)")
     args = p.parse_args(argv)
     if args.quick:
         if "--sizes" not in " ".join(sys.argv[1:] if argv is None else argv):
             args.sizes = "31"
         if args.repeats == 0:
             args.repeats = 3
+    if args.psf_grid:
+        with open(os.path.join(args.psf_grid, "psf_grid.json")) as f:
+            meta = json.load(f)
+        if meta["width"] != meta["height"] or len(meta["grid_x"]) != len(meta["grid_y"]):
+            p.error("--psf-grid: only square frames with square grids are supported")
+        args.sizes = str(meta["k"])
+        args.image_size = int(meta["width"])
+        args.grid = len(meta["grid_x"])
+        args.rl_size = int(meta["k"])
     args.sizes = [int(s) for s in str(args.sizes).split(",") if s.strip()]
     for k in args.sizes:
         if k < 1 or k % 2 == 0:
@@ -186,6 +201,21 @@ def grid_positions(n: int, length: int) -> np.ndarray:
     if n <= 1:
         return np.array([(length - 1) / 2.0])
     return (length - 1) * np.arange(n, dtype=np.float64) / (n - 1)
+
+
+def exact_grid_positions(n: int, length: int) -> np.ndarray:
+    """``n`` positions from 0 with a spacing of ``(length-1)/(n-1)`` rounded down to a multiple
+    of 1/64: exact in binary, so ``np.diff`` is constant as PyLops asks (at most 0.016 px per
+    step from svdeblur's ``grid_positions``)."""
+    if n <= 1:
+        return np.array([(length - 1) / 2.0])
+    step = math.floor((length - 1) / (n - 1) * 64.0) / 64.0
+    return step * np.arange(n, dtype=np.float64)
+
+
+def load_psf_grid(directory: str) -> np.ndarray:
+    """The ``(gy, gx, k, k)`` kernels of an svdeblur PSF grid, float32."""
+    return np.load(os.path.join(directory, "psf_grid.npy")).astype(np.float32)
 
 
 def make_image(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -322,7 +352,7 @@ def summarize(ts):
 
 
 def bench_size(k, x, ihx, ihz, args):
-    hs = make_psf_grid(args.grid, k, args.seed)
+    hs = load_psf_grid(args.psf_grid) if args.psf_grid else make_psf_grid(args.grid, k, args.seed)
     t_build, Op = timed(lambda: NonStationaryConvolve2D(
         dims=x.shape, hs=hs, ihx=tuple(ihx), ihz=tuple(ihz), engine="numba",
         dtype="float32"))
@@ -449,8 +479,9 @@ def main():
     args = ARGS
     info = machine_info()
     n = args.image_size
-    ihx = grid_positions(args.grid, n)
-    ihz = grid_positions(args.grid, n)
+    positions = exact_grid_positions if args.psf_grid else grid_positions
+    ihx = positions(args.grid, n)
+    ihz = positions(args.grid, n)
     rng = np.random.default_rng(args.seed)
     x = make_image(n, rng)
 
@@ -512,7 +543,8 @@ def main():
         "problem": {
             "image": [n, n], "dtype": "float32", "grid": [args.grid, args.grid],
             "grid_positions_px": [float(v) for v in ihx],
-            "psf": "normalised anti-aliased curved line segments, seeded",
+            "psf": (f"svdeblur PSF grid {args.psf_grid}" if args.psf_grid
+                    else "normalised anti-aliased curved line segments, seeded"),
             "seed": args.seed, "boundary": "zero outside the frame (same-size output)",
         },
         "numba_threads": numba.get_num_threads(),

@@ -1,6 +1,6 @@
 //! The binary's subcommands as a user runs them, one test binary: `psf`, `restore`, `blur`,
-//! `simulate`, `demo` and `bench accuracy` on files in a temporary folder, checking what they
-//! write and that bad input exits non-zero naming the file, line or field.
+//! `simulate`, `demo`, `bench accuracy` and `bench scale` on files in a temporary folder,
+//! checking what they write and that bad input exits non-zero naming the file, line or field.
 
 mod accuracy;
 mod captures;
@@ -9,5 +9,6 @@ mod psf;
 mod refusals;
 mod restore;
 mod roundtrip;
+mod scale;
 mod sensors;
 mod simulate;
