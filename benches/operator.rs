@@ -3,7 +3,9 @@
 //! 15 ms and 60 ms for H), and of H with every pixel's own PSF from the dwell points
 //! (`PixelPsf`, Eq. 5) on the 512 x 512 heavy-blur capture of the restoration benchmark; and
 //! the crossover between the FFT and direct window convolutions over small kernels, which sets
-//! `DIRECT_MAX_K`. Run: `cargo bench --bench operator`.
+//! `DIRECT_MAX_K`; and one H + H* pair at full-frame sizes (4 MP and 20 MP, 3:2, 15 x 15 grid,
+//! 39 x 39 PSFs, enlarged domain), where the windows no longer fit in cache and the operator
+//! convolves them in cache-sized tiles. Run: `cargo bench --bench operator`.
 
 use svdeblur::simulate::fixtures::scenes;
 
@@ -17,12 +19,17 @@ use svdeblur::psf::grid::grid_positions;
 use svdeblur::psf::PsfGrid;
 
 fn grid(size: usize, g: usize, k: usize) -> PsfGrid {
+    frame_grid(size, size, g, k)
+}
+
+/// A `g` x `g` grid of `k` x `k` box PSFs (each sums to 1) over a `width` x `height` frame.
+fn frame_grid(width: usize, height: usize, g: usize, k: usize) -> PsfGrid {
     let v = 1.0 / (k * k) as f32;
     PsfGrid {
-        width: size,
-        height: size,
-        grid_x: grid_positions(g, size),
-        grid_y: grid_positions(g, size),
+        width,
+        height,
+        grid_x: grid_positions(g, width),
+        grid_y: grid_positions(g, height),
         k,
         kernels: vec![v; g * g * k * k],
     }
@@ -92,5 +99,39 @@ fn bench_pixel_psf(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_operator, bench_paths, bench_pixel_psf);
+/// One H + H* pair (what a CG iteration of TV costs in operator work) on full frames.
+fn bench_full_frame(c: &mut Criterion) {
+    let mut group = c.benchmark_group("sv_conv_pair_grid15_k39");
+    group
+        .sample_size(10)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(Duration::from_secs(10));
+    for (name, w, h) in [("4MP", 2448, 1632), ("20MP", 5472, 3648)] {
+        let op = SvConv::new(&frame_grid(w, h, 15, 39), Boundary::Enlarged);
+        eprintln!(
+            "{name}: operator holds {:.0} MB",
+            op.memory_bytes() as f64 / 1e6
+        );
+        let u: Vec<f32> = (0..op.domain_len())
+            .map(|i| (i % 97) as f32 / 97.0)
+            .collect();
+        let mut z = vec![0.0; op.range_len()];
+        let mut back = vec![0.0; op.domain_len()];
+        group.bench_function(format!("pair_{name}"), |b| {
+            b.iter(|| {
+                op.apply(&u, &mut z);
+                op.adjoint(&z, &mut back);
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(
+    benches,
+    bench_operator,
+    bench_paths,
+    bench_pixel_psf,
+    bench_full_frame
+);
 criterion_main!(benches);

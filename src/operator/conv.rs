@@ -20,7 +20,7 @@ enum Kernel {
     Fft {
         fft: Arc<Fft2>,
         spectrum: Vec<Complex32>,
-        work: Mutex<Work>,
+        work: Box<Mutex<Work>>,
     },
     /// The kernel itself (`k x k`, rows are y).
     Direct(Vec<f32>),
@@ -79,7 +79,7 @@ impl Convolution {
             Kernel::Fft {
                 fft,
                 spectrum,
-                work: Mutex::new(work),
+                work: Box::new(Mutex::new(work)),
             }
         };
         Convolution { domain, k, kernel }

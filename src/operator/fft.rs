@@ -43,8 +43,18 @@ pub struct Fft2 {
 #[derive(Default)]
 pub struct Work {
     pub spec: Vec<Complex32>,
+    /// A second spectrum, for callers summing products of several (the tiled SV convolution).
+    pub acc: Vec<Complex32>,
+    /// Row spectra a caller reuses for several column transforms (the tiled SV convolution).
+    pub rows: Vec<Complex32>,
     /// A real image for callers working in pixel space (the SV convolution's direct path).
     pub image: Vec<f32>,
+    pub scratch: Scratch,
+}
+
+/// The transforms' own buffers (one row, its half spectrum, the plans' scratch).
+#[derive(Default)]
+pub struct Scratch {
     row: Vec<f32>,
     rowc: Vec<Complex32>,
     real_scratch: Vec<Complex32>,
@@ -97,42 +107,63 @@ impl Fft2 {
         self.ncx() * self.ny
     }
 
-    fn prepare(&self, work: &mut Work) {
-        work.spec
-            .resize(self.spectrum_len(), Complex32::new(0.0, 0.0));
-        work.row.resize(self.nx, 0.0);
-        work.rowc.resize(self.ncx(), Complex32::new(0.0, 0.0));
+    fn prepare(&self, scratch: &mut Scratch) {
+        scratch.row.resize(self.nx, 0.0);
+        scratch.rowc.resize(self.ncx(), Complex32::new(0.0, 0.0));
         let real = self.r2c.get_scratch_len().max(self.c2r.get_scratch_len());
-        work.real_scratch.resize(real, Complex32::new(0.0, 0.0));
+        scratch.real_scratch.resize(real, Complex32::new(0.0, 0.0));
         let col = self
             .fwd
             .get_inplace_scratch_len()
             .max(self.inv.get_inplace_scratch_len());
-        work.col_scratch.resize(col, Complex32::new(0.0, 0.0));
+        scratch.col_scratch.resize(col, Complex32::new(0.0, 0.0));
     }
 
     /// Forward transform into `work.spec` (`[kx][y]`). `fill(y, row)` writes row `y` (length
     /// `nx`, zeroed beforehand) and returns false if the row is all zero.
-    pub fn forward(&self, work: &mut Work, mut fill: impl FnMut(usize, &mut [f32]) -> bool) {
-        self.prepare(work);
+    pub fn forward(&self, work: &mut Work, fill: impl FnMut(usize, &mut [f32]) -> bool) {
+        self.forward_rows(&mut work.scratch, &mut work.spec, fill);
+        self.forward_columns(&mut work.scratch, &mut work.spec);
+    }
+
+    /// The first half of [`forward`](Self::forward): the row transforms, into `out` (resized
+    /// to [`spectrum_len`](Self::spectrum_len), layout `[kx][y]`).
+    pub fn forward_rows(
+        &self,
+        scratch: &mut Scratch,
+        out: &mut Vec<Complex32>,
+        mut fill: impl FnMut(usize, &mut [f32]) -> bool,
+    ) {
+        self.prepare(scratch);
+        out.resize(self.spectrum_len(), Complex32::new(0.0, 0.0));
         let (ny, ncx) = (self.ny, self.ncx());
         for y in 0..ny {
-            work.row.iter_mut().for_each(|v| *v = 0.0);
-            if fill(y, &mut work.row) {
+            scratch.row.iter_mut().for_each(|v| *v = 0.0);
+            if fill(y, &mut scratch.row) {
                 self.r2c
-                    .process_with_scratch(&mut work.row, &mut work.rowc, &mut work.real_scratch)
+                    .process_with_scratch(
+                        &mut scratch.row,
+                        &mut scratch.rowc,
+                        &mut scratch.real_scratch,
+                    )
                     .expect("buffer lengths come from the plan");
                 for kx in 0..ncx {
-                    work.spec[kx * ny + y] = work.rowc[kx];
+                    out[kx * ny + y] = scratch.rowc[kx];
                 }
             } else {
                 for kx in 0..ncx {
-                    work.spec[kx * ny + y] = Complex32::new(0.0, 0.0);
+                    out[kx * ny + y] = Complex32::new(0.0, 0.0);
                 }
             }
         }
+    }
+
+    /// The second half of [`forward`](Self::forward): the column transforms of `data`
+    /// (`[kx][y]`, [`spectrum_len`](Self::spectrum_len) values), in place.
+    pub fn forward_columns(&self, scratch: &mut Scratch, data: &mut [Complex32]) {
+        self.prepare(scratch);
         self.fwd
-            .process_with_scratch(&mut work.spec, &mut work.col_scratch);
+            .process_with_scratch(data, &mut scratch.col_scratch);
     }
 
     /// Forward transform of a centred `k x k` kernel (zero displacement at index `k/2`) times
@@ -163,25 +194,49 @@ impl Fft2 {
         &self,
         work: &mut Work,
         rows: impl Iterator<Item = usize>,
+        read: impl FnMut(usize, &[f32]),
+    ) {
+        self.inverse_columns(&mut work.scratch, &mut work.spec);
+        self.inverse_rows(&mut work.scratch, &work.spec, rows, read);
+    }
+
+    /// The first half of [`inverse`](Self::inverse): the column transforms of `data`
+    /// (`[kx][y]`), in place.
+    pub fn inverse_columns(&self, scratch: &mut Scratch, data: &mut [Complex32]) {
+        self.prepare(scratch);
+        self.inv
+            .process_with_scratch(data, &mut scratch.col_scratch);
+    }
+
+    /// The second half of [`inverse`](Self::inverse): the row transforms of the requested rows
+    /// of `data` (`[kx][y]`, left unchanged), each passed to `read(y, row)`.
+    pub fn inverse_rows(
+        &self,
+        scratch: &mut Scratch,
+        data: &[Complex32],
+        rows: impl Iterator<Item = usize>,
         mut read: impl FnMut(usize, &[f32]),
     ) {
+        self.prepare(scratch);
         let (ny, ncx) = (self.ny, self.ncx());
-        self.inv
-            .process_with_scratch(&mut work.spec, &mut work.col_scratch);
         for y in rows {
             for kx in 0..ncx {
-                work.rowc[kx] = work.spec[kx * ny + y];
+                scratch.rowc[kx] = data[kx * ny + y];
             }
             // The DC (and Nyquist) column of a real signal's row transform is real; rounding
             // leaves a tiny imaginary part that realfft would reject.
-            work.rowc[0].im = 0.0;
+            scratch.rowc[0].im = 0.0;
             if self.nx.is_multiple_of(2) {
-                work.rowc[ncx - 1].im = 0.0;
+                scratch.rowc[ncx - 1].im = 0.0;
             }
             self.c2r
-                .process_with_scratch(&mut work.rowc, &mut work.row, &mut work.real_scratch)
+                .process_with_scratch(
+                    &mut scratch.rowc,
+                    &mut scratch.row,
+                    &mut scratch.real_scratch,
+                )
                 .expect("buffer lengths come from the plan");
-            read(y, &work.row);
+            read(y, &scratch.row);
         }
     }
 }

@@ -14,6 +14,7 @@ mod fft;
 pub mod gradient;
 pub mod pixel_psf;
 pub mod sv_conv;
+mod sv_tiled;
 
 pub use compose::{Gram, Sum};
 pub use conv::Convolution;

@@ -25,6 +25,7 @@
 use std::sync::Mutex;
 
 use super::conv::shifted_axpy;
+use super::sv_tiled::{tile_sizes, Tiled, TILE_FFT};
 use super::{Boundary, Domain, Fft2, LinearOperator, Planner, Work};
 use crate::psf::PsfGrid;
 use rayon::prelude::*;
@@ -75,6 +76,62 @@ pub enum ConvPath {
 /// 512 x 512 frame with a 15 x 15 grid (README, Benchmarks).
 pub const DIRECT_MAX_K: usize = 5;
 
+/// Whether the automatic choice convolves `grid` on `domain` in tiles: when the tiles' FFTs
+/// cost less than the windows' by a count of `n log2 n` per transform (`n` its pixels). A
+/// window takes a forward and an inverse transform for `H` and again for `H*`; a tile takes, per
+/// direction, row transforms for each grid column reaching it (each half a transform), column
+/// transforms for each grid point (half) and one whole transform back, with `2 + N / spacing`
+/// grid lines reaching an FFT side `N` on each axis. The tiles' count is scaled by
+/// [`TILE_COST_RATIO`], measured: so the windows lose from about 1.5 MP for a 15 x 15 grid of
+/// 39 x 39 PSFs on, and tiles never pay at 512 x 512 (README, Benchmarks).
+fn tiles_pay(grid: &PsfGrid, domain: &Domain) -> bool {
+    let k = grid.k;
+    let (dw, dh) = domain.size();
+    let fft = |n: usize| n as f64 * (n.max(2) as f64).log2();
+    let side = |nodes: &[f64], len: usize| -> Vec<usize> {
+        (0..nodes.len())
+            .map(|j| super::fast_len(support(nodes, j, domain.pad, len).1.len() + k - 1))
+            .collect()
+    };
+    let (wx, wy) = (side(&grid.grid_x, dw), side(&grid.grid_y, dh));
+    let [_, _, nx, ny] = tile_sizes(dw, dh, TILE_FFT, k);
+    if wx.iter().max().unwrap_or(&0) * wy.iter().max().unwrap_or(&0) <= nx * ny {
+        // Windows no larger than a tile: nothing to gain, and a window's zeros stay exact.
+        return false;
+    }
+    let windows: f64 = wy
+        .iter()
+        .flat_map(|&ny| wx.iter().map(move |&nx| 4.0 * fft(nx * ny)))
+        .sum();
+    let [bx, by, ..] = tile_sizes(dw, dh, TILE_FFT, k);
+    let reach = |n: usize, len: usize, nodes: usize| -> f64 {
+        let spacing = len as f64 / nodes.saturating_sub(1).max(1) as f64;
+        (2.0 + n as f64 / spacing).min(nodes as f64)
+    };
+    let (mx, my) = (reach(nx, dw, wx.len()), reach(ny, dh, wy.len()));
+    let per_tile = 2.0 * (mx / 2.0 + mx * my / 2.0 + 1.0) * fft(nx * ny);
+    let tiles = (dw.div_ceil(bx) * dh.div_ceil(by)) as f64 * per_tile;
+    TILE_COST_RATIO * tiles < windows
+}
+
+/// Measured time of the tiles over their count of [`tiles_pay`], relative to the windows': 0.52
+/// to 0.82 (median 0.62) over 512 x 512 to 5472 x 3648 frames with 15 x 15 grids of 31 to 101
+/// px PSFs, where the count alone put the crossover too late (the windows' larger transforms
+/// run slower per element out of cache).
+pub const TILE_COST_RATIO: f64 = 0.62;
+
+/// The largest source window (both sides) of the grid points at `grid_x` x `grid_y` on `domain`.
+fn largest_window(grid_x: &[f64], grid_y: &[f64], domain: &Domain) -> [usize; 2] {
+    let (dw, dh) = domain.size();
+    let side = |nodes: &[f64], len: usize| -> usize {
+        (0..nodes.len())
+            .map(|j| support(nodes, j, domain.pad, len).1.len())
+            .max()
+            .unwrap_or(len)
+    };
+    [side(grid_x, dw), side(grid_y, dh)]
+}
+
 /// `H` of Eq. (15) from a PSF grid, for a given [`Boundary`].
 pub struct SvConv {
     domain: Domain,
@@ -86,6 +143,8 @@ pub struct SvConv {
     dw: usize,
     dh: usize,
     windows: Vec<Window>,
+    /// The tiled convolution replacing the windows on frames whose windows outgrow the cache.
+    tiled: Option<Tiled>,
     /// One result buffer per window, reused by every application.
     buffers: Mutex<Vec<Vec<f32>>>,
 }
@@ -116,7 +175,7 @@ fn hat(nodes: &[f64], j: usize, v: f64) -> f64 {
 
 /// Source interval `[lo, hi)` (domain pixels, domain length `len`) where node `j`'s hat weight
 /// can be non-zero, and the weights over it.
-fn support(nodes: &[f64], j: usize, pad: usize, len: usize) -> (usize, Vec<f32>) {
+pub(super) fn support(nodes: &[f64], j: usize, pad: usize, len: usize) -> (usize, Vec<f32>) {
     let n = nodes.len();
     let lo = if j == 0 {
         0
@@ -170,6 +229,9 @@ impl SvConv {
             ConvPath::Fft => false,
             ConvPath::Direct => true,
         };
+        if path == ConvPath::Auto && !direct && tiles_pay(grid, &domain) {
+            return Self::tiled(grid, boundary, TILE_FFT);
+        }
         let mut planner = Planner::default();
         let mut windows = Vec::with_capacity(grid.gx() * grid.gy());
         for iy in 0..grid.gy() {
@@ -230,13 +292,69 @@ impl SvConv {
             dw,
             dh,
             windows,
+            tiled: None,
             buffers: Mutex::new(buffers),
+        }
+    }
+
+    /// Builds the operator convolving in tiles with FFTs of about `target` per side
+    /// ([`sv_tiled`](super::sv_tiled)) instead of one FFT per grid-point window.
+    pub fn tiled(grid: &PsfGrid, boundary: Boundary, target: usize) -> Self {
+        let domain = Domain::new(grid.width, grid.height, boundary, grid.radius());
+        let (pad, (dw, dh)) = (domain.pad, domain.size());
+        SvConv {
+            tiled: Some(Tiled::new(grid, &domain, target)),
+            domain,
+            k: grid.k,
+            width: grid.width,
+            height: grid.height,
+            pad,
+            dw,
+            dh,
+            windows: Vec::new(),
+            buffers: Mutex::new(Vec::new()),
         }
     }
 
     /// The domain of the estimate `u` around the frame.
     pub fn domain(&self) -> &Domain {
         &self.domain
+    }
+
+    /// An upper bound of the bytes [`SvConv::new`] holds for a `width` x `height` frame with a
+    /// `g` x `g` grid of `k` x `k` PSFs on the enlarged domain (the larger), and allocates per
+    /// worker when applied on `threads` workers: the spectra and buffers of the windows, or of
+    /// the tiles ([`sv_tiled`](super::sv_tiled)) when those are chosen.
+    pub fn estimated_bytes(width: usize, height: usize, g: usize, k: usize, threads: usize) -> u64 {
+        use crate::psf::grid::grid_positions;
+        let k = k.max(1);
+        let (gx, gy) = (grid_positions(g, width), grid_positions(g, height));
+        let domain = Domain::new(width, height, Boundary::Enlarged, k / 2);
+        let (dw, dh) = domain.size();
+        let spectrum = |nx: usize, ny: usize| ((nx / 2 + 1) * ny * 8) as u64;
+        let (g2, threads) = ((g * g) as u64, threads as u64);
+        let grid = PsfGrid {
+            width,
+            height,
+            grid_x: gx,
+            grid_y: gy,
+            k,
+            kernels: Vec::new(),
+        };
+        if k > DIRECT_MAX_K && tiles_pay(&grid, &domain) {
+            let [bx, by, nx, ny] = tile_sizes(dw, dh, TILE_FFT, k);
+            // The spectra, and per worker three spectra, a tile and a row's plan scratch; the
+            // table of the tiles' rows.
+            let rows = (dh * dw.div_ceil(bx) * 2 * std::mem::size_of::<usize>()) as u64;
+            return g2 * spectrum(nx, ny)
+                + threads * (3 * spectrum(nx, ny) + (bx * by * 4) as u64 + spectrum(nx, 4))
+                + rows;
+        }
+        let [sw, sh] = largest_window(&grid.grid_x, &grid.grid_y, &domain);
+        let (nx, ny) = (super::fast_len(sw + k - 1), super::fast_len(sh + k - 1));
+        // Per window its spectrum (or kernel) and result buffer; per worker a spectrum.
+        let buffer = ((sw + k - 1) * (sh + k - 1) * 4) as u64;
+        g2 * (spectrum(nx, ny) + buffer) + threads * (spectrum(nx, ny) + buffer)
     }
 
     /// Size of the domain (the estimate `u`): the frame grown by the boundary margin.
@@ -254,8 +372,17 @@ impl SvConv {
         (self.width, self.height)
     }
 
+    /// Whether the operator convolves in tiles ([`sv_tiled`](super::sv_tiled)) rather than one
+    /// FFT per grid-point window.
+    pub fn is_tiled(&self) -> bool {
+        self.tiled.is_some()
+    }
+
     /// Bytes held by the precomputed spectra and window buffers.
     pub fn memory_bytes(&self) -> usize {
+        if let Some(t) = &self.tiled {
+            return t.memory_bytes();
+        }
         let spectra: usize = self
             .windows
             .iter()
@@ -440,6 +567,9 @@ impl LinearOperator for SvConv {
     fn apply(&self, u: &[f32], z: &mut [f32]) {
         assert_eq!(u.len(), self.domain_len(), "H: domain length");
         assert_eq!(z.len(), self.range_len(), "H: range length");
+        if let Some(t) = &self.tiled {
+            return t.apply(u, z);
+        }
         let mut buffers = self.buffers.lock().unwrap_or_else(|e| e.into_inner());
         self.windows
             .par_iter()
@@ -466,6 +596,9 @@ impl LinearOperator for SvConv {
     fn adjoint(&self, z: &[f32], u: &mut [f32]) {
         assert_eq!(z.len(), self.range_len(), "H*: range length");
         assert_eq!(u.len(), self.domain_len(), "H*: domain length");
+        if let Some(t) = &self.tiled {
+            return t.adjoint(z, u);
+        }
         let mut buffers = self.buffers.lock().unwrap_or_else(|e| e.into_inner());
         self.windows
             .par_iter()
@@ -633,6 +766,127 @@ mod tests {
         for path in PATHS {
             light_is_conserved(&SvConv::with_path(&grid, Boundary::Enlarged, path), &grid);
         }
+    }
+
+    /// Max relative difference of `H u` and of `H* z` between two operators on one domain.
+    fn max_rel_diff(a: &SvConv, b: &SvConv, seed: u64) -> (f32, f32) {
+        let u = random_image(a.domain_len(), seed);
+        let z = random_image(a.range_len(), seed + 1);
+        let (mut za, mut zb) = (vec![0.0; a.range_len()], vec![0.0; b.range_len()]);
+        a.apply(&u, &mut za);
+        b.apply(&u, &mut zb);
+        let (mut ua, mut ub) = (vec![0.0; a.domain_len()], vec![0.0; b.domain_len()]);
+        a.adjoint(&z, &mut ua);
+        b.adjoint(&z, &mut ub);
+        (max_rel_err(&za, &zb), max_rel_err(&ua, &ub))
+    }
+
+    #[test]
+    fn tiles_equal_whole_windows_for_several_kernels() {
+        // Windows of 2 x 3 grid points over 150 x 110 frames span 75-150 px; tiles of FFT side
+        // 48-64 hold far less, and no frame or domain side is a multiple of the tile side.
+        for (i, &(w, h, gx, gy, k, target)) in [
+            (150, 110, 2, 3, 7, 48),
+            (151, 97, 3, 2, 15, 56),
+            (133, 121, 2, 2, 21, 64),
+            (90, 70, 3, 3, 5, 40),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let grid = random_grid(w, h, gx, gy, k, 30 + i as u64);
+            for b in [Boundary::Enlarged, Boundary::Frame] {
+                let windows = SvConv::with_path(&grid, b, ConvPath::Fft);
+                let tiled = SvConv::tiled(&grid, b, target);
+                let (nx, ny) = tiled.tiled.as_ref().expect("tiled").fft_size();
+                let largest = windows
+                    .windows
+                    .iter()
+                    .filter_map(|w| match &w.kernel {
+                        WindowKernel::Fft { fft, .. } => Some((fft.nx, fft.ny)),
+                        WindowKernel::Direct { .. } => None,
+                    })
+                    .max()
+                    .expect("FFT windows");
+                assert!(
+                    nx < largest.0 && ny < largest.1,
+                    "{nx}x{ny} tiles, windows up to {largest:?}"
+                );
+                let (fwd, adj) = max_rel_diff(&tiled, &windows, 3 + i as u64);
+                assert!(fwd < 1e-5 && adj < 1e-5, "{w}x{h} k{k} {b:?}: {fwd} {adj}");
+            }
+        }
+    }
+
+    #[test]
+    fn tiles_equal_the_brute_force_sv_sum() {
+        let grid = random_grid(70, 52, 3, 2, 9, 21);
+        for b in [Boundary::Enlarged, Boundary::Frame] {
+            let op = SvConv::tiled(&grid, b, 32);
+            let u = random_image(op.domain_len(), 8);
+            let mut z = vec![0.0; op.range_len()];
+            op.apply(&u, &mut z);
+            let err = max_rel_err(&z, &brute_force(&grid, op.pad(), &u));
+            assert!(err < 1e-5, "{b:?}: {err}");
+        }
+    }
+
+    #[test]
+    fn dot_test_holds_with_tiles() {
+        for (i, &(w, h, gx, gy, k, target)) in [
+            (150, 110, 2, 3, 7, 48),
+            (97, 131, 4, 3, 15, 50),
+            (60, 45, 1, 1, 11, 30),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let grid = random_grid(w, h, gx, gy, k, 50 + i as u64);
+            for b in [Boundary::Enlarged, Boundary::Frame] {
+                let op = SvConv::tiled(&grid, b, target);
+                let err = dot_test(&op, 21 + i as u64);
+                assert!(err < 1e-5, "{w}x{h} k{k} {b:?}: {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn full_frames_tile_and_small_frames_keep_whole_windows() {
+        let shape = |w: usize, h: usize, k: usize| {
+            let grid = PsfGrid {
+                width: w,
+                height: h,
+                grid_x: crate::psf::grid::grid_positions(15, w),
+                grid_y: crate::psf::grid::grid_positions(15, h),
+                k,
+                kernels: Vec::new(),
+            };
+            let domain = Domain::new(w, h, Boundary::Enlarged, grid.radius());
+            tiles_pay(&grid, &domain)
+        };
+        assert!(shape(5472, 3648, 39));
+        assert!(!shape(512, 512, 31));
+        assert!(!shape(512, 512, 101));
+    }
+
+    #[test]
+    fn the_memory_estimate_bounds_what_the_operator_holds() {
+        // Frames that keep whole windows and frames that tile (the estimate counts the
+        // per-worker buffers on top of what the operator holds).
+        let mut tiled = Vec::new();
+        for (w, h, g, k) in [(512, 512, 15, 31), (300, 200, 15, 39), (1732, 1155, 15, 39)] {
+            let grid = random_grid(w, h, g, g, k, 1);
+            let op = SvConv::new(&grid, Boundary::Enlarged);
+            let held = op.memory_bytes() as u64;
+            let bound = SvConv::estimated_bytes(w, h, g, k, 1);
+            assert!(held <= bound, "{w}x{h} k{k}: {held} > {bound}");
+            assert!(
+                bound < 4 * held + (1 << 20),
+                "{w}x{h} k{k}: {bound} for {held}"
+            );
+            tiled.push(op.is_tiled());
+        }
+        assert_eq!(tiled, [false, false, true]);
     }
 
     fn light_is_conserved(op: &SvConv, grid: &PsfGrid) {

@@ -82,9 +82,12 @@ pub fn psf_grid_bytes(grid: usize, k: usize) -> u64 {
 
 /// The restoration of a `width` x `height` frame of `channels` with `grid` x `grid` kernels of
 /// `k` x `k`: the solver's frames of the domain enlarged by the kernel, and the operator (for
-/// the grid methods, each of the G x G windows covers two grid cells plus the kernel and keeps
-/// its complex spectrum; lr-pixel over single pixels stores no kernels: it splats the path's
-/// dwell points, which take little, into one accumulation frame per worker thread).
+/// the grid methods, [`SvConv::estimated_bytes`](crate::operator::SvConv::estimated_bytes):
+/// on small frames each of the G x G windows covers two grid cells plus the kernel and keeps its
+/// complex spectrum and result, on large frames the windows are convolved in cache-sized tiles
+/// and only one spectrum per grid point at the tile's FFT size is kept; lr-pixel over single
+/// pixels stores no kernels: it splats the path's dwell points, which take little, into one
+/// accumulation frame per worker thread).
 pub fn restore_bytes(
     width: usize,
     height: usize,
@@ -93,7 +96,7 @@ pub fn restore_bytes(
     k: usize,
     options: &RestoreOptions,
 ) -> u64 {
-    let (w, h, g, k) = (width as u64, height as u64, grid as u64, k as u64);
+    let (w, h, k) = (width as u64, height as u64, k as u64);
     let domain = (w + 2 * k).saturating_mul(h + 2 * k);
     let frames = domain
         .saturating_mul(4)
@@ -108,9 +111,13 @@ pub fn restore_bytes(
             .saturating_mul(4)
             .saturating_mul(rayon::current_num_threads() as u64)
     } else {
-        (2 * w + g * k)
-            .saturating_mul(2 * h + g * k)
-            .saturating_mul(8)
+        crate::operator::SvConv::estimated_bytes(
+            width,
+            height,
+            grid,
+            k as usize,
+            rayon::current_num_threads(),
+        )
     };
     frames.saturating_add(operator)
 }

@@ -30,7 +30,9 @@ fn axpy(y: &mut [f32], a: f64, x: &[f32]) {
 }
 
 /// The vectors of one CG run (residual, preconditioned residual, direction, `A p`), owned by the
-/// caller so that a solver running CG once per outer step allocates them once.
+/// caller so that a solver running CG once per outer step allocates them once. Without a
+/// preconditioner the preconditioned residual is the residual itself and takes no memory (a
+/// frame of the domain less at full frame).
 pub struct CgWork {
     r: Vec<f32>,
     z: Vec<f32>,
@@ -39,11 +41,12 @@ pub struct CgWork {
 }
 
 impl CgWork {
-    /// Work for systems of `n` unknowns.
+    /// Work for systems of `n` unknowns (the preconditioned residual is allocated by the first
+    /// preconditioned run).
     pub fn new(n: usize) -> Self {
         CgWork {
             r: vec![0.0; n],
-            z: vec![0.0; n],
+            z: Vec::new(),
             p: vec![0.0; n],
             q: vec![0.0; n],
         }
@@ -87,18 +90,26 @@ pub fn pcg_with(
         });
     }
     let CgWork { r, z, p, q } = work;
-    for v in [&mut *r, &mut *z, &mut *p, &mut *q] {
+    for v in [&mut *r, &mut *p, &mut *q] {
         v.resize(n, 0.0);
+    }
+    if m.is_some() {
+        z.resize(n, 0.0);
+    } else {
+        *z = Vec::new();
     }
     a.apply(x, r);
     r.par_iter_mut().zip(b).for_each(|(r, &b)| *r = b - *r);
-    let precondition = |r: &[f32], z: &mut [f32]| match m {
-        Some(m) => m.apply(r, z),
-        None => z.copy_from_slice(r),
+    // The preconditioned residual: z = M r, or r itself.
+    let precondition = |r: &'_ [f32], z: &'_ mut Vec<f32>| -> bool {
+        if let Some(m) = m {
+            m.apply(r, z);
+        }
+        m.is_some()
     };
-    precondition(r, z);
-    p.copy_from_slice(z);
-    let mut rz = dot(r, z);
+    let zr: &[f32] = if precondition(r, z) { z } else { r };
+    p.copy_from_slice(zr);
+    let mut rz = dot(r, zr);
     let mut rel = dot(r, r).sqrt() / b_norm;
     if !rel.is_finite() {
         return Err(Error::Numerics(format!(
@@ -130,12 +141,12 @@ pub fn pcg_with(
                 "{stage}: conjugate gradients residual is non-finite at iteration {it}"
             )));
         }
-        precondition(r, z);
-        let rz_new = dot(r, z);
+        let zr: &[f32] = if precondition(r, z) { z } else { r };
+        let rz_new = dot(r, zr);
         let beta = (rz_new / rz) as f32;
         rz = rz_new;
         p.par_iter_mut()
-            .zip(&*z)
+            .zip(zr)
             .for_each(|(p, &z)| *p = z + beta * *p);
     }
     Ok(CgReport {
