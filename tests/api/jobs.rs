@@ -438,7 +438,9 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
     );
     let psf = app.get_json("/processes/psf").await;
     assert_eq!(psf["jobControlOptions"][0], "async-execute");
-    assert_eq!(psf["inputs"]["grid"]["schema"]["default"], 15);
+    // The grid is chosen from the blur unless fixed: the tolerance has the default.
+    assert!(psf["inputs"]["grid"]["schema"].get("default").is_none());
+    assert_eq!(psf["inputs"]["psf_tolerance"]["schema"]["default"], 0.45);
     // A stored capture, or its files given in the request (inputs::).
     assert_eq!(psf["inputs"]["capture"]["minOccurs"], 0);
     assert_eq!(

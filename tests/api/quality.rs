@@ -59,8 +59,8 @@ async fn quality_preset_sets_the_job_and_states_its_expected_time() {
     let provenance = app.get_json(&format!("/jobs/{job}/results")).await;
     let text = provenance.to_string();
     assert!(
-        text.contains(&format!("\"grid\":{}", fast.grid)),
-        "the preset's grid is not in the provenance: {text}"
+        text.contains(&format!("\"tolerance\":{}", fast.tolerance)),
+        "the preset's PSF tolerance is not in the provenance: {text}"
     );
 
     for (inputs, location) in [

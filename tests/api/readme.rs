@@ -96,9 +96,20 @@ fn python_walkthrough_runs_as_written() {
         app.log()
     );
     assert!(stdout.contains("successful 100"), "{stdout}");
-    // numpy read the grid: 15 x 15 nodes (the default grid), float32, each PSF summing to 1.
+    // numpy read the grid: G x G nodes of k x k kernels (the grid chosen from the blur by
+    // default), float32, each PSF summing to 1.
     let line = stdout.lines().find(|l| l.starts_with("psf grid")).unwrap();
-    assert!(line.starts_with("psf grid (15, 15, "), "{line}");
+    let shape: Vec<usize> = line["psf grid (".len()..]
+        .split(')')
+        .next()
+        .unwrap()
+        .split(", ")
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert!(
+        shape.len() == 4 && shape[0] == shape[1] && shape[0] >= 1 && shape[2] == shape[3],
+        "{line}"
+    );
     assert!(line.contains("float32"), "{line}");
     let sums: Vec<f64> = line
         .split("sums ")
