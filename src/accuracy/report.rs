@@ -600,9 +600,12 @@ mod tests {
                     .unwrap_or_else(|| panic!("no tick at {v} s in {ticks:?}"))
                     .1 as f64
             };
-            let decade = px(10.0) - px(1.0);
+            // Pixels per decade from the widest pair of ticks (a scene whose times stay below
+            // 10 s has no tick there); every tick then sits at its logarithm.
+            let (lo, hi) = (ticks[0].0, ticks[ticks.len() - 1].0);
+            let decade = (px(hi) - px(lo)) / (hi / lo).log10();
             assert!(decade > 100.0, "{ticks:?}");
-            for v in [2.0f64, 5.0] {
+            for &(v, _) in ticks.iter() {
                 let expected = px(1.0) + v.log10() * decade;
                 assert!(
                     (px(v) - expected).abs() <= 1.5,
