@@ -191,7 +191,9 @@ fn bench_accuracy_replot_redraws_the_committed_plot_from_its_json() {
     );
     let plot = dir.path().join("accuracy-vs-time.png");
     let drawn = read_image(&plot, &ImageLimits::default()).unwrap();
-    assert_eq!((drawn.width, drawn.height), (2 * 660 + 300, 640));
+    // One panel per scene of the committed results.
+    let scenes = committed_results()["scenes"].as_array().unwrap().len();
+    assert_eq!((drawn.width, drawn.height), (scenes * 660 + 300, 640));
     // The committed plot is this drawing of the committed results.
     assert_eq!(
         std::fs::read(&plot).unwrap(),
