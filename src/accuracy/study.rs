@@ -179,7 +179,7 @@ pub struct Config {
     pub label: String,
     pub psf: PsfOptions,
     pub restore: Option<RestoreOptions>,
-    /// TV: the weight as a multiple of the automatic one ([`pipeline::lambda_from_noise`]).
+    /// TV: the weight as a multiple of the automatic one ([`pipeline::automatic_lambda`]).
     pub lambda_factor: f64,
     /// Run on this variant of the scene instead of the scene itself.
     pub variant: Option<SensorVariant>,
@@ -645,7 +645,11 @@ pub fn run_scene(
                     )?;
                     let mut options = *options;
                     if options.method.is_tv() {
-                        options.lambda = Some(scored.auto_lambda * config.lambda_factor);
+                        // The automatic weight of this model, as the pipeline sets it.
+                        let model = pipeline::model_error_factor(pipeline::model_psf_error(
+                            &options, &stage,
+                        ));
+                        options.lambda = Some(scored.auto_lambda * model * config.lambda_factor);
                     }
                     let restored =
                         pipeline::restore(&sim.blurred, &stage, &options, &NoProgress, &cancel)?;
@@ -729,6 +733,8 @@ struct Scored {
     inputs: Measurements,
     blurred_planes: Vec<Vec<f32>>,
     blurred_interior: f64,
+    /// The noise-derived TV weight of the blurred frame; each model scales it by its PSF
+    /// error ([`pipeline::model_error_factor`]).
     auto_lambda: f64,
 }
 

@@ -24,7 +24,7 @@ use crate::psf::grid::GridSummary;
 use crate::psf::refine::{self, GridChoice};
 use crate::psf::PsfGrid;
 use crate::restore::tv::{self, MeanPsfCirculant, StepPreconditioner, TvOptions};
-use crate::restore::{self, lucy, Solution};
+use crate::restore::{self, lucy, Solution, TvStop};
 use crate::sensor::background::{BackgroundMode, FrameView};
 use crate::sensor::{Calibration, PsdStream};
 use crate::{Error, Result};
@@ -376,7 +376,8 @@ pub struct RestoreOptions {
     pub method: Method,
     /// TV: cap on reweighting steps; RL: iterations. Default per method.
     pub iterations: Option<usize>,
-    /// TV weight; default from the estimated noise level ([`lambda_from_noise`]).
+    /// TV weight; default from the estimated noise level and the PSF grid's interpolation
+    /// error ([`automatic_lambda`]).
     pub lambda: Option<f64>,
     pub boundary: Boundary,
     /// Block size of pixel-wise RL ([`DEFAULT_LR_PIXEL_TILE`]: 1 is the exact per-pixel
@@ -421,6 +422,42 @@ pub fn lambda_from_noise(sigma: f64, scale: f64) -> f64 {
     (0.1 * sigma).max(2e-4 * scale)
 }
 
+/// How much the TV weight grows with the PSF grid's interpolation error beyond the default
+/// tolerance: `1 + MODEL_ERROR_GAIN x` at `x = 1` (every PSF's weight misplaced).
+pub const MODEL_ERROR_GAIN: f64 = 1.5;
+
+/// The factor on the noise-derived TV weight for a model whose PSFs misplace the share
+/// `psf_error` of their weight (the grid's largest interpolation error, `psf::refine`; `None`:
+/// every pixel's own PSF, exact). What the grid misplaces is error in the data the model cannot
+/// explain; TV fits it with artefacts as it fits noise, so a coarser grid needs a larger
+/// weight. Within the default tolerance the factor is 1 (the reference scenes' grids there
+/// restore best at the noise's weight); beyond it the factor grows with the square of the
+/// excess `x = (e - t) / (1 - t)`: `1 + MODEL_ERROR_GAIN x^2`. Measured on the reference scenes'
+/// grid sweeps (docs/accuracy-vs-time.md): a 3 x 3 grid of the starfield (e = 0.82) restores
+/// best at about twice the noise's weight, a 5 x 5 (e = 0.73) at 1 to 1.3 times.
+pub fn model_error_factor(psf_error: Option<f64>) -> f64 {
+    let t = DEFAULT_PSF_TOLERANCE;
+    match psf_error {
+        Some(e) if e > t => {
+            let x = ((e - t) / (1.0 - t)).min(1.0);
+            1.0 + MODEL_ERROR_GAIN * x * x
+        }
+        _ => 1.0,
+    }
+}
+
+/// The PSF interpolation error a method's model carries: the grid's largest, for the methods
+/// on the grid; `None` for every pixel's own PSF.
+pub fn model_psf_error(options: &RestoreOptions, stage: &PsfStage) -> Option<f64> {
+    (dispatch(options).0 == ModelKind::Grid).then_some(stage.choice.error.max)
+}
+
+/// The automatic TV weight of a channel of noise level `sigma` and full scale `scale` restored
+/// through a model of PSF interpolation error `psf_error` ([`model_psf_error`]).
+pub fn automatic_lambda(sigma: f64, scale: f64, psf_error: Option<f64>) -> f64 {
+    lambda_from_noise(sigma, scale) * model_error_factor(psf_error)
+}
+
 /// The timing of choosing or measuring the PSF grid: part of the `psf` stage's, so left out
 /// of sums over the stages.
 pub const PSF_GRID_CHOICE_STAGE: &str = "psf_grid_choice";
@@ -463,6 +500,12 @@ pub struct RestoreReport {
     pub noise_sigma: Vec<f64>,
     /// Outer iterations of the last channel (TV reweighting steps, RL iterations).
     pub iterations: usize,
+    /// TV: why each channel's reweighting stopped.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub tv_stop: Vec<TvStop>,
+    /// TV: each channel's smoothing `eps` of `|grad u|` in its last step (image units).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub tv_smoothing: Vec<f64>,
     /// CG iterations summed over channels (TV).
     pub cg_iterations: usize,
     /// Applications of H with H*, summed over channels.
@@ -554,7 +597,8 @@ pub fn restore(
         };
         let started = Instant::now();
         let noise_sigma = restore::noise_sigma(z, image.width, image.height);
-        let parameters = Parameters::of(solver, z, noise_sigma, options);
+        let psf_error = model_psf_error(options, stage);
+        let parameters = Parameters::of(solver, z, noise_sigma, psf_error, options);
         let pre = preconditioner
             .as_mut()
             .map(|p| p as &mut dyn StepPreconditioner);
@@ -734,7 +778,13 @@ impl Parameters {
     /// The parameters of `solver` for channel `z` of noise level `noise_sigma`: the defaults,
     /// what the options set, and for TV the weight from the noise level unless given and the
     /// smoothing of `|grad u|` in the channel's units.
-    fn of(solver: Solver, z: &[f32], noise_sigma: f64, options: &RestoreOptions) -> Self {
+    fn of(
+        solver: Solver,
+        z: &[f32],
+        noise_sigma: f64,
+        psf_error: Option<f64>,
+        options: &RestoreOptions,
+    ) -> Self {
         let iterations = options.iterations.unwrap_or(DEFAULT_LR_ITERATIONS);
         match solver {
             Solver::Tv => {
@@ -743,9 +793,10 @@ impl Parameters {
                 Parameters::Tv(TvOptions {
                     lambda: options
                         .lambda
-                        .unwrap_or_else(|| lambda_from_noise(noise_sigma, scale)),
+                        .unwrap_or_else(|| automatic_lambda(noise_sigma, scale, psf_error)),
                     // The smoothing of |grad u| is in image units: a multiple of full scale.
                     epsilon: defaults.epsilon * scale,
+                    epsilon_min: defaults.epsilon_min * scale,
                     max_outer: options.iterations.unwrap_or(defaults.max_outer),
                     prior: match options.prior {
                         Prior::Tv => tv::PriorShape::Tv,
@@ -862,6 +913,15 @@ fn assemble(
             100.0 * out_of_range as f64 / total as f64
         ));
     }
+    for (c, channel) in channels.iter().enumerate() {
+        if channel.solution.stop == Some(TvStop::Roughening) {
+            warnings.push(format!(
+                "channel {c}: TV's reweighting stopped after step {}: the next step roughened the estimate (its mean gradient rose, as amplified noise does), so the earlier estimate is returned; the TV weight {:.3e} is likely too small for the noise",
+                channel.solution.iterations,
+                channel.lambda.unwrap_or(f64::NAN)
+            ));
+        }
+    }
     let (res2, z2) = channels
         .iter()
         .fold((0.0, 0.0), |(r, z), c| (r + c.residual.0, z + c.residual.1));
@@ -880,6 +940,11 @@ fn assemble(
         preconditioned: solver == Solver::Tv && options.precondition,
         noise_sigma: channels.iter().map(|c| c.noise_sigma).collect(),
         iterations: last.solution.iterations,
+        tv_stop: channels.iter().filter_map(|c| c.solution.stop).collect(),
+        tv_smoothing: channels
+            .iter()
+            .filter_map(|c| c.solution.smoothing)
+            .collect(),
         cg_iterations: channels.iter().map(|c| c.solution.inner_iterations).sum(),
         operator_pairs: channels.iter().map(|c| c.solution.operator_pairs).sum(),
         final_change: channels

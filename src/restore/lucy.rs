@@ -172,6 +172,8 @@ pub fn lucy_pixelwise(
         rel_change: f64::NAN,
         cg_residual: None,
         prior_weight: None,
+        stop: None,
+        smoothing: None,
     })
 }
 

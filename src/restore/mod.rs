@@ -28,6 +28,23 @@ pub struct Solution {
     /// The weight of the regulariser in its last step, where the solver derives it (the
     /// hyper-Laplacian prior's, matched to TV's weight at the estimate's RMS gradient).
     pub prior_weight: Option<f64>,
+    /// Why TV's reweighting stopped (None for RL).
+    pub stop: Option<TvStop>,
+    /// TV: the smoothing `eps` of `|grad u|` in the last step (image units).
+    pub smoothing: Option<f64>,
+}
+
+/// Why TV's reweighting stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TvStop {
+    /// The estimate changed by less than the tolerance over a step.
+    Converged,
+    /// The step cap was reached.
+    StepCap,
+    /// A step roughened the estimate (its mean `|grad u|` rose): the step was undone, and the
+    /// estimate is the previous step's. The weight is likely too small for the noise.
+    Roughening,
 }
 
 /// `Err(Error::Numerics)` naming `stage` if any value is NaN or infinite.

@@ -20,6 +20,25 @@
 //! of 8 iterations: 0.057 for 20 % more applications); a larger `eps` conditions the steps
 //! better without blurring what the noise-derived lambda keeps.
 //!
+//! Two rules adapt the steps to the scene, both measured on the reference scenes:
+//! - **The smoothing follows the estimate.** From the second step on, `eps` is the median of
+//!   `|grad u|` over the current estimate, kept within `[epsilon_min, epsilon]`. A textured
+//!   scene (median about 1e-2 of full scale) keeps the upper bound, which conditions its steps;
+//!   a sparse scene (a starfield: median about 1e-3) gets the lower one, which keeps its points
+//!   sharp (starfield interior RMSE 0.0043 -> 0.0042 at 4 steps, 0.0043 -> 0.0039 at 15).
+//! - **A roughening estimate stops the reweighting.** Each step fixes the weights from the
+//!   previous estimate. With a weight too small for the noise each step lowers the weight
+//!   where the noise made gradients, and the noise is amplified everywhere: the typical
+//!   (median) pixel's `|grad u|` grows from step to step. So from the third step on, a step
+//!   that raises the median `|grad u|` more than `roughening` (8 %) above the largest of the
+//!   earlier estimates' is undone and the reweighting stops ([`TvStop::Roughening`]): the
+//!   estimate returned is the previous step's (starfield at lambda x 0.1: interior RMSE 0.022
+//!   after 4 steps, 0.014 when stopped). The median, not the mean: sharpened points and edges
+//!   raise the mean `|grad u|` where they are, as a sound restoration does (a mean-based rule
+//!   stopped a starfield test scene after 2 steps at RMSE 0.069 against 0.011 run on). At
+//!   lambda x 0.25 the starfield's median rises less than that, and the rule lets it run on
+//!   (0.0100, against 0.0085 when stopped after its second step).
+//!
 //! The same scheme minimises `1/2 ||z - H u||^2 + lambda' sum |grad u|^alpha` with `alpha < 1`
 //! (a hyper-Laplacian prior, [`PriorShape::HyperLaplacian`]): the weights become
 //! `alpha (|grad u|^2 + eps^2)^((alpha - 2) / 2)`. The objective is not convex, so the first
@@ -38,14 +57,20 @@ use crate::psf::PsfGrid;
 use crate::Result;
 
 use super::cg::{pcg_with, CgOptions, CgWork};
-use super::{check_finite, Solution};
+use super::{check_finite, Solution, TvStop};
 
 /// Parameters of the TV solver.
 #[derive(Debug, Clone, Copy)]
 pub struct TvOptions {
     pub lambda: f64,
-    /// Smoothing of `|grad u|` (image units per pixel).
+    /// Smoothing of `|grad u|` (image units per pixel): the first step's, and the largest.
     pub epsilon: f64,
+    /// The smallest smoothing: from the second step on `eps` is the estimate's median
+    /// `|grad u|` within `[epsilon_min, epsilon]`.
+    pub epsilon_min: f64,
+    /// From the third step on, the relative rise of the mean `|grad u|` above the largest of
+    /// the earlier estimates' that undoes the step and stops the reweighting.
+    pub roughening: f64,
     /// Cap on reweighting steps.
     pub max_outer: usize,
     /// CG iterations per reweighting step (cap) and their relative residual target.
@@ -81,6 +106,8 @@ impl Default for TvOptions {
         TvOptions {
             lambda: 1e-3,
             epsilon: 5e-3,
+            epsilon_min: 2e-3,
+            roughening: 0.08,
             max_outer: 4,
             cg_iterations: 8,
             cg_tol: 1e-4,
@@ -266,6 +293,25 @@ fn rms_gradient(grad: &Gradient, u: &[f32], eps: f64, g: &mut [f32]) -> f64 {
     (sum2 / n as f64 + eps * eps).sqrt()
 }
 
+/// Writes `|grad u|` into the first half of `g` (the gradient's scratch, `2 n`).
+fn gradient_magnitudes(grad: &Gradient, u: &[f32], g: &mut [f32]) {
+    grad.apply(u, g);
+    let n = g.len() / 2;
+    let (m, rest) = g.split_at_mut(n);
+    for (a, b) in m.iter_mut().zip(rest.iter()) {
+        *a = (*a * *a + *b * *b).sqrt();
+    }
+}
+
+/// The median of `values` (reordered).
+fn median(values: &mut [f32]) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mid = values.len() / 2;
+    *values.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1 as f64
+}
+
 /// Restores one channel `z` (frame) with the blur `h` from the start `u0` (on `h`'s domain,
 /// which `grad` is the gradient over), preconditioned by `preconditioner` if given.
 pub fn restore_tv(
@@ -300,6 +346,11 @@ pub fn restore_tv(
     // to TV at the RMS gradient of the first step's estimate.
     let alpha = options.prior.alpha();
     let mut prior_scale: Option<f64> = None;
+    let mut epsilon = options.epsilon;
+    // The largest median |grad u| of the estimates so far, and the last step's relative change.
+    let mut roughness: Option<f64> = None;
+    let mut previous_change = f64::INFINITY;
+    solution.stop = Some(TvStop::StepCap);
     for outer in 0..options.max_outer {
         cancel.check()?;
         progress.update(outer as f64 / options.max_outer as f64, "tv");
@@ -307,10 +358,11 @@ pub fn restore_tv(
             Some(s) => (alpha, s),
             None => (1.0, 1.0),
         };
+        solution.smoothing = Some(epsilon);
         let weights = irls_weights(
             grad,
             &u,
-            options.epsilon,
+            epsilon,
             step_alpha,
             scale,
             &mut g,
@@ -345,13 +397,39 @@ pub fn restore_tv(
         if switching {
             // From the TV estimate on, the prior's weights: lambda' / lambda =
             // g_rms^(1 - alpha) / alpha, g_rms of this estimate.
-            let g_rms = rms_gradient(grad, &u, options.epsilon, &mut g);
+            let g_rms = rms_gradient(grad, &u, epsilon, &mut g);
             prior_scale = Some(g_rms.powf(1.0 - alpha) / alpha);
             solution.prior_weight = Some(options.lambda * g_rms.powf(1.0 - alpha) / alpha);
         }
+        gradient_magnitudes(grad, &u, &mut g);
+        let n_mag = g.len() / 2;
+        // The typical pixel's |grad u|: amplified noise raises it everywhere, sharpened points
+        // and edges only where they are.
+        let typical = median(&mut g[..n_mag]);
+        if let Some(last) = roughness {
+            let floor = (0.1 * options.epsilon_min).max(last);
+            if outer >= 2 && !switching && typical > floor * (1.0 + options.roughening) {
+                // The step amplified the noise: back to the previous estimate.
+                u.copy_from_slice(&previous);
+                solution.iterations = outer;
+                solution.rel_change = previous_change;
+                solution.stop = Some(TvStop::Roughening);
+                break;
+            }
+        }
+        roughness = Some(roughness.map_or(typical, |r| r.max(typical)));
         if solution.rel_change < options.tol && !switching {
+            solution.stop = Some(TvStop::Converged);
             break;
         }
+        // The next step's smoothing: the median |grad u|, bounded. TV's only: the
+        // hyper-Laplacian weights grow as eps^(alpha - 2) on flat ground and already favour
+        // sparse gradients (starfield at alpha 0.5: interior RMSE 0.0044 -> 0.0047 with the
+        // smaller smoothing).
+        if alpha == 1.0 {
+            epsilon = typical.clamp(options.epsilon_min, options.epsilon);
+        }
+        previous_change = solution.rel_change;
         previous.copy_from_slice(&u);
     }
     progress.update(1.0, "tv");
@@ -586,8 +664,10 @@ mod tests {
             ..TvOptions::default()
         };
         let alpha = 0.6;
+        // The majorisation holds for a fixed smoothing: eps stays at its upper bound.
         let hl_options = TvOptions {
             prior: PriorShape::HyperLaplacian { alpha },
+            epsilon_min: tv_options.epsilon,
             ..tv_options
         };
         let run = |o: &TvOptions| tv_from(&op, op.domain(), &z, z.clone(), o);
@@ -618,6 +698,126 @@ mod tests {
         for pair in values.windows(2) {
             assert!(pair[1] <= pair[0] * (1.0 + 1e-5), "{values:?}");
         }
+    }
+
+    #[test]
+    fn a_roughening_estimate_stops_the_reweighting_at_the_previous_step() {
+        // Known answer: the blocky scene, blurred by the model, with noise. At a weight far
+        // below the noise's, every step lowers the weights where the noise made gradients and
+        // the estimate roughens: the rule undoes the step that roughens it and returns the
+        // earlier estimate, which is closer to the truth than running all steps. At the
+        // noise's weight the estimate does not roughen, and the rule changes nothing.
+        let (w, h_) = (48, 40);
+        let (_, op, truth, clean) = blurred_blocks(w, h_, Boundary::Frame);
+        let z = noisy(&clean, 0.02, 7);
+        let run = |o: &TvOptions| tv_from(&op, op.domain(), &z, z.clone(), o);
+        let small = TvOptions {
+            lambda: 0.05 * crate::pipeline::lambda_from_noise(0.02, 1.0),
+            max_outer: 8,
+            tol: 0.0,
+            ..TvOptions::default()
+        };
+        let stopped = run(&small);
+        let unchecked = run(&TvOptions {
+            roughening: f64::INFINITY,
+            ..small
+        });
+        let (e_stopped, e_unchecked) = (rmse(&stopped.u, &truth), rmse(&unchecked.u, &truth));
+        eprintln!(
+            "weight x 0.05: stopped after {} steps ({:?}): RMSE {e_stopped:.4}; all {} steps: {e_unchecked:.4}",
+            stopped.iterations, stopped.stop, unchecked.iterations
+        );
+        assert_eq!(stopped.stop, Some(TvStop::Roughening));
+        assert!(stopped.iterations >= 2 && stopped.iterations < small.max_outer);
+        assert_eq!(unchecked.stop, Some(TvStop::StepCap));
+        assert_eq!(unchecked.iterations, small.max_outer);
+        assert!(
+            e_stopped < 0.8 * e_unchecked,
+            "{e_stopped} vs {e_unchecked}"
+        );
+        // The estimate returned is the previous step's: the same as stopping there.
+        let earlier = run(&TvOptions {
+            max_outer: stopped.iterations,
+            roughening: f64::INFINITY,
+            ..small
+        });
+        assert_eq!(earlier.u, stopped.u);
+
+        let sound = TvOptions {
+            lambda: crate::pipeline::lambda_from_noise(0.02, 1.0),
+            ..small
+        };
+        let s = run(&sound);
+        let s_unchecked = run(&TvOptions {
+            roughening: f64::INFINITY,
+            ..sound
+        });
+        assert_eq!(s.stop, Some(TvStop::StepCap));
+        assert_eq!(s.u, s_unchecked.u);
+    }
+
+    #[test]
+    fn the_smoothing_follows_the_estimates_median_gradient_within_its_bounds() {
+        // A few bright points on a dark sky (a starfield's sparse gradients), blurred by the
+        // model, with noise: its estimate's median |grad u| is far below the default
+        // smoothing, so the later steps smooth by (about) the lower bound, and the result
+        // differs from the fixed smoothing's. A textured scene keeps the upper bound: the same
+        // estimate as with the smoothing fixed. (Whether the smaller smoothing restores a scene
+        // better is measured on the reference scenes, docs/accuracy-vs-time.md.)
+        let (w, h_) = (48, 40);
+        let grid = box_grid(w, h_, 5);
+        let op = SvConv::new(&grid, Boundary::Frame);
+        let mut truth = vec![0.02f32; w * h_];
+        for (x, y) in [(8, 7), (20, 30), (33, 12), (40, 33), (14, 20), (27, 5)] {
+            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                truth[(y + dy) * w + x + dx] = 0.9;
+            }
+        }
+        let mut clean = vec![0.0; w * h_];
+        op.apply(&truth, &mut clean);
+        let z = noisy(&clean, 0.002, 3);
+        let adaptive = TvOptions {
+            lambda: 4.0 * crate::pipeline::lambda_from_noise(0.002, 1.0),
+            max_outer: 10,
+            tol: 0.0,
+            ..TvOptions::default()
+        };
+        let fixed = TvOptions {
+            epsilon_min: adaptive.epsilon,
+            ..adaptive
+        };
+        let sparse = tv_from(&op, op.domain(), &z, z.clone(), &adaptive);
+        let sparse_fixed = tv_from(&op, op.domain(), &z, z.clone(), &fixed);
+        let last = sparse.smoothing.expect("TV reports its smoothing");
+        eprintln!(
+            "points: last smoothing {last:.2e}; RMSE {:.5}, fixed smoothing {:.5}",
+            rmse(&sparse.u, &truth),
+            rmse(&sparse_fixed.u, &truth)
+        );
+        assert!(
+            last < 0.5 * adaptive.epsilon && last >= adaptive.epsilon_min,
+            "{last}"
+        );
+        assert_eq!(sparse_fixed.smoothing, Some(adaptive.epsilon));
+        assert_ne!(sparse.u, sparse_fixed.u);
+
+        let (_, op_b, _, clean_b) = blurred_blocks(w, h_, Boundary::Frame);
+        let texture: Vec<f32> = clean_b
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + 0.1 * ((i % 7) as f32 / 7.0))
+            .collect();
+        let run_b = |o: &TvOptions| tv_from(&op_b, op_b.domain(), &texture, texture.clone(), o);
+        let (textured, textured_fixed) = (run_b(&adaptive), run_b(&fixed));
+        assert_eq!(textured.smoothing, Some(adaptive.epsilon));
+        assert_eq!(textured.u, textured_fixed.u);
+    }
+
+    #[test]
+    fn the_median_is_the_middle_value() {
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&mut [4.0, 1.0, 3.0, 2.0]), 3.0);
+        assert_eq!(median(&mut []), 0.0);
     }
 
     #[test]

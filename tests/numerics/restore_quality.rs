@@ -215,3 +215,93 @@ fn tv_on_every_pixels_own_psf_lands_at_least_as_well_as_on_the_grid() {
         assert!(on_pixels <= on_grid, "{name}: {on_pixels} vs {on_grid}");
     }
 }
+
+#[test]
+fn the_automatic_tv_weight_grows_with_the_grids_interpolation_error() {
+    // The noise's weight within the default PSF tolerance, a larger one for a coarser grid (its
+    // misplaced PSF weight is error in the data the model cannot explain), none for every
+    // pixel's own PSF; and on exact warp-and-integrate blur the coarse grid restores closer to
+    // the truth with it than with the noise's weight alone.
+    use svdeblur::pipeline::{
+        automatic_lambda, lambda_from_noise, model_error_factor, DEFAULT_PSF_TOLERANCE,
+        MODEL_ERROR_GAIN,
+    };
+    use svdeblur::psf::PsfGrid;
+    use svdeblur::restore::{full_scale, noise_sigma};
+
+    assert_eq!(model_error_factor(None), 1.0);
+    assert_eq!(model_error_factor(Some(DEFAULT_PSF_TOLERANCE)), 1.0);
+    assert_eq!(model_error_factor(Some(1.0)), 1.0 + MODEL_ERROR_GAIN);
+    let factors: Vec<f64> = (0..=10)
+        .map(|i| model_error_factor(Some(i as f64 / 10.0)))
+        .collect();
+    assert!(factors.windows(2).all(|p| p[1] >= p[0]), "{factors:?}");
+
+    let s = scene(128, HEAVY, SIGMA, 1);
+    let (w, h) = (s.width, s.height);
+    let z = &s.blurred.channels[0];
+    let noise = lambda_from_noise(noise_sigma(z, w, h), full_scale(z));
+    let blurred = interior_rmse(&s, z);
+    let mut coarse_seen = false;
+    for g in [1, 3, 25] {
+        let grid = PsfGrid::from_dwell(&s.reference.dwell, w, h, g, g);
+        let stage = PsfStage::new(
+            s.reference.trajectory.clone(),
+            s.reference.dwell.clone(),
+            grid,
+            0.0,
+        );
+        let e = stage.choice.error.max;
+        let run = |lambda: Option<f64>| {
+            let options = RestoreOptions {
+                lambda,
+                ..RestoreOptions::default()
+            };
+            restore(
+                &s.blurred,
+                &stage,
+                &options,
+                &NoProgress,
+                &CancelFlag::new(),
+            )
+            .unwrap()
+        };
+        let automatic = run(None);
+        let lambda = automatic.report.lambda.expect("TV reports its weight");
+        let expected = automatic_lambda(noise_sigma(z, w, h), full_scale(z), Some(e));
+        assert!(
+            (lambda - expected).abs() <= 1e-12 * expected,
+            "{lambda} vs {expected}"
+        );
+        let ratio = interior_rmse(&s, &automatic.image.channels[0]) / blurred;
+        eprintln!(
+            "G = {g}: interpolation error {e:.3}, weight x {:.3}, RMSE ratio {ratio:.4}",
+            lambda / noise
+        );
+        if e > DEFAULT_PSF_TOLERANCE + 0.2 {
+            coarse_seen = true;
+            assert!(lambda > 1.1 * noise, "G = {g}: {lambda} vs {noise}");
+            let plain = run(Some(noise));
+            let plain_ratio = interior_rmse(&s, &plain.image.channels[0]) / blurred;
+            eprintln!("G = {g} at the noise's weight: RMSE ratio {plain_ratio:.4}");
+            assert!(ratio < plain_ratio, "G = {g}: {ratio} vs {plain_ratio}");
+        } else if e <= DEFAULT_PSF_TOLERANCE {
+            assert_eq!(lambda, noise);
+        }
+    }
+    assert!(coarse_seen, "no grid coarse enough to test");
+    let pixel = RestoreOptions {
+        method: Method::TvPixel,
+        iterations: Some(1),
+        ..RestoreOptions::default()
+    };
+    let r = restore(
+        &s.blurred,
+        &s.reference,
+        &pixel,
+        &NoProgress,
+        &CancelFlag::new(),
+    )
+    .unwrap();
+    assert_eq!(r.report.lambda, Some(noise));
+}
