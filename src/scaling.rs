@@ -10,9 +10,10 @@
 //! pipeline steps the CLI and the service call, the PSF stage (`pipeline::compute_psf`), builds
 //! a sharp textured starfield, blurs it with the operator of those PSFs and adds read noise, and
 //! times one operator pair (H then H* on one plane, as the TV solver's domain holds it) and the
-//! default TV restoration (`pipeline::restore`). A run whose memory estimate
-//! (`pipeline::budget`) is over the limit is recorded as refused, with the estimate, and not
-//! run; a TV restoration predicted (from the same kernel's largest measured frame, linear in
+//! default TV restoration (`pipeline::restore`; a frame the budget tiles is restored in tiles
+//! there, as for the CLI and the service, and its row's note says so). A run whose memory
+//! estimate (`pipeline::budget`, the tiled path's where the frame is tiled) is over the limit
+//! is recorded as refused, with the estimate, and not run; a TV restoration predicted (from the same kernel's largest measured frame, linear in
 //! samples) to take longer than the TV budget is recorded as not run, with the prediction.
 //!
 //! The PyLops peer (`benches/peers/pylops_sv.py`, `NonStationaryConvolve2D`) runs on the PSF
@@ -177,6 +178,9 @@ pub struct Measured {
     pub estimate_bytes: u64,
     /// The budget's refusal: the restoration was not run.
     pub refused: Option<String>,
+    /// The tiles the restoration ran in (`pipeline::tiles`), if it was tiled.
+    #[serde(default)]
+    pub tiles: Option<String>,
 }
 
 /// How a configuration ended.
@@ -299,9 +303,11 @@ impl Row {
     /// The row of what a child measured; `note` says why TV did not run if it did not.
     pub fn of(spec: &Spec, m: &Measured, note: String) -> Self {
         let refused = m.refused.is_some();
-        let note = match &m.refused {
-            Some(message) => format!("refused by the memory budget: {message}"),
-            None => note,
+        let note = match (&m.refused, &m.tiles) {
+            (Some(message), _) => format!("refused by the memory budget: {message}"),
+            (None, Some(tiles)) if note.is_empty() => tiles.clone(),
+            (None, Some(tiles)) => format!("{tiles}; {note}"),
+            (None, None) => note,
         };
         Row {
             kernel: Some(m.k),
@@ -828,6 +834,12 @@ pub fn run_child(spec: &Spec) -> Result<Measured> {
             let restored = pipeline::restore(&image, &stage, &restore, &NoProgress, &cancel)?;
             m.tv_seconds.push(t.elapsed().as_secs_f64());
             m.tv_operator_pairs = Some(restored.report.operator_pairs);
+            m.tiles = restored.report.tiles.map(|t| {
+                format!(
+                    "restored in {} x {} tiles overlapping by {} px",
+                    t.tiles_x, t.tiles_y, t.overlap_px
+                )
+            });
         }
         m.tv_peak_bytes = PeakMemory::peak_bytes();
     }
@@ -1362,6 +1374,7 @@ mod tests {
             tv_peak_bytes: Some(900_000_000),
             estimate_bytes: 1_200_000_000,
             refused: None,
+            tiles: None,
         }
     }
 

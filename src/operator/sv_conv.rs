@@ -236,9 +236,24 @@ impl SvConv {
         Self::with_path(grid, boundary, ConvPath::Auto)
     }
 
+    /// [`SvConv::new`] planning its transforms with `planner`, whose plans operators of the
+    /// same transform sizes share (the tiles of a frame restored in tiles).
+    pub(crate) fn new_in(grid: &PsfGrid, boundary: Boundary, planner: &mut Planner) -> Self {
+        Self::with_path_in(grid, boundary, ConvPath::Auto, planner)
+    }
+
     /// Builds the operator with the windows convolving by `path`: for FFT windows, plans the
     /// transforms and computes the grid PSFs' spectra once.
     pub fn with_path(grid: &PsfGrid, boundary: Boundary, path: ConvPath) -> Self {
+        Self::with_path_in(grid, boundary, path, &mut Planner::default())
+    }
+
+    fn with_path_in(
+        grid: &PsfGrid,
+        boundary: Boundary,
+        path: ConvPath,
+        planner: &mut Planner,
+    ) -> Self {
         let r = grid.radius();
         let (width, height) = (grid.width, grid.height);
         let domain = Domain::new(width, height, boundary, r);
@@ -250,9 +265,8 @@ impl SvConv {
             ConvPath::Direct => true,
         };
         if path == ConvPath::Auto && !direct && tiles_pay(grid, &domain) {
-            return Self::tiled(grid, boundary, TILE_FFT);
+            return Self::tiled_in(grid, boundary, TILE_FFT, planner);
         }
-        let mut planner = Planner::default();
         let mut windows = Vec::with_capacity(grid.gx() * grid.gy());
         for iy in 0..grid.gy() {
             let (sy0, wy) = support(&grid.grid_y, iy, pad, dh);
@@ -329,10 +343,14 @@ impl SvConv {
     /// Builds the operator convolving in tiles with FFTs of about `target` per side
     /// ([`sv_tiled`](super::sv_tiled)) instead of one FFT per grid-point window.
     pub fn tiled(grid: &PsfGrid, boundary: Boundary, target: usize) -> Self {
+        Self::tiled_in(grid, boundary, target, &mut Planner::default())
+    }
+
+    fn tiled_in(grid: &PsfGrid, boundary: Boundary, target: usize, planner: &mut Planner) -> Self {
         let domain = Domain::new(grid.width, grid.height, boundary, grid.radius());
         let (pad, (dw, dh)) = (domain.pad, domain.size());
         SvConv {
-            tiled: Some(Tiled::new(grid, &domain, target)),
+            tiled: Some(Tiled::new(grid, &domain, target, planner)),
             domain,
             k: grid.k,
             width: grid.width,

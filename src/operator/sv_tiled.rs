@@ -93,13 +93,19 @@ fn clip(a: isize, b: isize, len: usize) -> Option<(usize, usize)> {
 }
 
 impl Tiled {
-    /// The tiled operator of `grid` on `domain` with FFTs of about `target` per side.
-    pub(super) fn new(grid: &PsfGrid, domain: &Domain, target: usize) -> Self {
+    /// The tiled operator of `grid` on `domain` with FFTs of about `target` per side, planned by
+    /// `planner`.
+    pub(super) fn new(
+        grid: &PsfGrid,
+        domain: &Domain,
+        target: usize,
+        planner: &mut Planner,
+    ) -> Self {
         let k = grid.k;
         let (width, height) = (grid.width, grid.height);
         let (pad, (dw, dh)) = (domain.pad, domain.size());
         let [bx, by, nx, ny] = tile_sizes(dw, dh, target, k);
-        let fft = Planner::default().plan(nx, ny);
+        let fft = planner.plan(nx, ny);
         let scale = 1.0 / (fft.nx * fft.ny) as f32;
         let nodes = |g: &[f64], len: usize| -> Vec<Node> {
             (0..g.len())

@@ -10,12 +10,18 @@
 //! grid of G x G kernels of k x k is allocated. The estimates are simple upper bounds of the
 //! large buffers (the kernels, the operator's spectra, the solver's frames), not a measurement.
 //!
+//! A frame whose whole-frame estimate is over the limit, or which has more than
+//! [`TILED_ABOVE_PIXELS`](super::tiles::TILED_ABOVE_PIXELS), is restored in overlapping tiles
+//! (`pipeline::tiles`, TV and grid RL) when that fits: the estimate is then the tiled path's
+//! ([`tiled_restore_bytes`]), with the tile layout it chose ([`Estimate::tiles`]).
+//!
 //! The limit is [`DEFAULT_MAX_MEMORY_BYTES`] unless the environment variable
 //! `SVDEBLUR_MAX_MEMORY_BYTES` sets another (read once, by [`max_memory_bytes`], for the CLI
 //! and the server alike; `svdeblur serve --max-memory-bytes` is the same setting as a flag).
 
 use std::sync::OnceLock;
 
+use super::tiles::{TileLayout, MAX_TILE_PIXELS, TILED_ABOVE_PIXELS};
 use super::{Method, RestoreOptions};
 use crate::{Error, Result};
 
@@ -61,8 +67,11 @@ pub fn max_memory_bytes() -> u64 {
 pub struct Estimate {
     /// The PSF grid's kernels: G x G x k x k x 4 bytes.
     pub psf_grid_bytes: u64,
-    /// The restoration's operator and solver (0 for the PSF alone).
+    /// The restoration's operator and solver (0 for the PSF alone); of the tiled path when
+    /// `tiles` is given.
     pub restore_bytes: u64,
+    /// The tiles the frame is restored in, if it is tiled.
+    pub tiles: Option<TileLayout>,
 }
 
 impl Estimate {
@@ -122,8 +131,81 @@ pub fn restore_bytes(
     frames.saturating_add(operator)
 }
 
+/// The restoration of a `width` x `height` frame of `channels` in the tiles of `layout`: the
+/// largest tile's restoration ([`restore_bytes`] of its size, with the whole grid's points as an
+/// upper bound of the tile's), and beside it, of the whole frame, the input channels, the
+/// blended estimate and the cropped result per channel, the residual's blurred estimate and the
+/// whole frame's operator that scores it.
+pub fn tiled_restore_bytes(
+    width: usize,
+    height: usize,
+    channels: usize,
+    grid: usize,
+    k: usize,
+    options: &RestoreOptions,
+    layout: &TileLayout,
+) -> u64 {
+    let (tw, th) = layout.largest_tile();
+    let tile = restore_bytes(tw, th, channels, grid, k, options);
+    let (w, h, k64) = (width as u64, height as u64, k as u64);
+    let domain = (w + 2 * k64).saturating_mul(h + 2 * k64);
+    let frames = domain
+        .saturating_mul(4)
+        .saturating_mul(3 * channels as u64 + 1);
+    let operator = crate::operator::SvConv::estimated_bytes(
+        width,
+        height,
+        grid,
+        k,
+        rayon::current_num_threads(),
+    );
+    tile.saturating_add(frames).saturating_add(operator)
+}
+
+/// The most tiles per side a layout is searched over.
+const MAX_TILES_PER_SIDE: usize = 64;
+
+/// The layout of the fewest tiles (the squarest among equals) whose largest tile has at most
+/// [`MAX_TILE_PIXELS`] and restores in at most a quarter of `limit` (well within it, beside the
+/// whole-frame buffers), with cores at least four overlaps wide; `None` when none does.
+pub fn tile_layout(
+    width: usize,
+    height: usize,
+    channels: usize,
+    grid: usize,
+    k: usize,
+    options: &RestoreOptions,
+    limit: u64,
+) -> Option<TileLayout> {
+    let mut best: Option<(usize, usize, TileLayout)> = None;
+    for ty in 1..=MAX_TILES_PER_SIDE.min(height.max(1)) {
+        for tx in 1..=MAX_TILES_PER_SIDE.min(width.max(1)) {
+            let layout = TileLayout::new(width, height, tx, ty, k / 2);
+            let count = tx * ty;
+            if count < 2 || best.is_some_and(|(n, ..)| n < count) {
+                continue;
+            }
+            if layout.smallest_core() < 4 * layout.overlap_px {
+                continue;
+            }
+            let (tw, th) = layout.largest_tile();
+            if tw * th > MAX_TILE_PIXELS
+                || restore_bytes(tw, th, channels, grid, k, options) > limit / 4
+            {
+                continue;
+            }
+            let skew = tw.abs_diff(th);
+            if best.is_none_or(|(n, s, _)| count < n || skew < s) {
+                best = Some((count, skew, layout));
+            }
+        }
+    }
+    best.map(|(.., layout)| layout)
+}
+
 /// The estimate of a run on a `width` x `height` frame of `channels` with a `grid` x `grid`
-/// PSF grid of `k` x `k` kernels, restored by `restore` if given.
+/// PSF grid of `k` x `k` kernels, restored by `restore` if given, against the process's limit
+/// ([`estimate_within`]).
 pub fn estimate(
     width: usize,
     height: usize,
@@ -132,11 +214,52 @@ pub fn estimate(
     k: usize,
     restore: Option<&RestoreOptions>,
 ) -> Estimate {
-    Estimate {
-        psf_grid_bytes: psf_grid_bytes(grid, k),
+    estimate_within(
+        width,
+        height,
+        channels,
+        grid,
+        k,
+        restore,
+        max_memory_bytes(),
+    )
+}
+
+/// [`estimate`] against `limit`, which decides the tiling: a TV or grid RL restoration of a
+/// frame of more than [`TILED_ABOVE_PIXELS`], or whose whole-frame estimate is over `limit`, is
+/// estimated in the tiles of [`tile_layout`] when there is such a layout; every other run as
+/// one piece.
+pub fn estimate_within(
+    width: usize,
+    height: usize,
+    channels: usize,
+    grid: usize,
+    k: usize,
+    restore: Option<&RestoreOptions>,
+    limit: u64,
+) -> Estimate {
+    let psf_grid_bytes = psf_grid_bytes(grid, k);
+    let whole = Estimate {
+        psf_grid_bytes,
         restore_bytes: restore
             .map(|r| restore_bytes(width, height, channels, grid, k, r))
             .unwrap_or(0),
+        tiles: None,
+    };
+    let Some(options) = restore else {
+        return whole;
+    };
+    let tileable = matches!(options.method, Method::Tv | Method::Lr);
+    if !tileable || (width * height <= TILED_ABOVE_PIXELS && whole.total() <= limit) {
+        return whole;
+    }
+    match tile_layout(width, height, channels, grid, k, options, limit) {
+        Some(layout) => Estimate {
+            psf_grid_bytes,
+            restore_bytes: tiled_restore_bytes(width, height, channels, grid, k, options, &layout),
+            tiles: Some(layout),
+        },
+        None => whole,
     }
 }
 
@@ -273,6 +396,63 @@ mod tests {
             DEFAULT_MAX_MEMORY_BYTES
         )
         .is_ok());
+    }
+
+    #[test]
+    fn a_100_mp_frame_is_estimated_in_tiles_under_8_gb_and_accepted() {
+        let r = RestoreOptions::default();
+        // The scale benchmark's 100 MP gray frame: a 15 x 15 grid of 39 x 39 PSFs.
+        let (w, h, g, k) = (10_000, 10_000, 15, 39);
+        let whole = restore_bytes(w, h, 1, g, k, &r);
+        let e = estimate_within(w, h, 1, g, k, Some(&r), DEFAULT_MAX_MEMORY_BYTES);
+        let layout = e.tiles.expect("a 100 MP frame is tiled");
+        assert_eq!((layout.tiles_x, layout.tiles_y), (2, 2));
+        assert_eq!(
+            layout.overlap_px,
+            2 * (k / 2) + super::super::tiles::TILE_MARGIN_PX
+        );
+        let (tw, th) = layout.largest_tile();
+        assert!(tw * th <= MAX_TILE_PIXELS, "{tw} x {th}");
+        assert_eq!(
+            e.restore_bytes,
+            tiled_restore_bytes(w, h, 1, g, k, &r, &layout)
+        );
+        assert!(e.total() < 8_000_000_000, "{}", e.total());
+        // Measured: 3.51 GB against 6.95 GB whole (the tile's solver frames, and four frames of
+        // the whole frame: the input, the blended estimate, the result and the residual's).
+        assert!(
+            e.restore_bytes * 5 < whole * 3,
+            "{} vs {whole}",
+            e.restore_bytes
+        );
+        // Accepted under the default limit and under 8 GB alike.
+        assert!(check(e, g, k, DEFAULT_MAX_MEMORY_BYTES).is_ok());
+        let tight = estimate_within(w, h, 1, g, k, Some(&r), 8_000_000_000);
+        assert!(tight.tiles.is_some());
+        assert!(check(tight, g, k, 8_000_000_000).is_ok());
+    }
+
+    #[test]
+    fn frames_that_fit_are_estimated_whole() {
+        let r = RestoreOptions::default();
+        for (w, h, k) in [(512, 512, 157), (4472, 4472, 39), (5472, 3648, 101)] {
+            let e = estimate_within(w, h, 3, 15, k, Some(&r), DEFAULT_MAX_MEMORY_BYTES);
+            assert_eq!(e.tiles, None, "{w} x {h}");
+            assert_eq!(e.restore_bytes, restore_bytes(w, h, 3, 15, k, &r));
+        }
+        // Over the limit, a frame is tiled where tiles fit, and its estimate is the tiles'.
+        let whole = restore_bytes(4472, 4472, 1, 15, 39, &r);
+        let e = estimate_within(4472, 4472, 1, 15, 39, Some(&r), whole / 2);
+        let layout = e.tiles.expect("tiled under half the whole estimate");
+        assert!(layout.tiles_x * layout.tiles_y >= 2);
+        assert!(check(e, 15, 39, whole / 2).is_ok());
+        // The per-pixel methods are never tiled.
+        let pixel = RestoreOptions {
+            method: Method::TvPixel,
+            ..Default::default()
+        };
+        let e = estimate_within(10_000, 10_000, 1, 15, 39, Some(&pixel), u64::MAX);
+        assert_eq!(e.tiles, None);
     }
 
     #[test]

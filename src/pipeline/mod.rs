@@ -7,6 +7,7 @@
 pub mod budget;
 pub mod choices;
 pub mod outputs;
+pub mod tiles;
 
 use std::time::Instant;
 
@@ -484,6 +485,10 @@ pub struct RestoreReport {
     pub clipped_samples: usize,
     pub timings: Vec<StageTiming>,
     pub warnings: Vec<String>,
+    /// The tiles the frame was restored in ([`tiles`]), absent when restored whole: the tile
+    /// grid, the overlap and the cross-fade.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tiles: Option<tiles::TileLayout>,
 }
 
 /// A restored frame (same size, channels and depth as the input) and its report.
@@ -494,8 +499,11 @@ pub struct Restoration {
 }
 
 /// Restores `image` (gray or RGB; the channels share the PSFs) with the PSF stage of the same
-/// capture: validate, build the operator, then per channel estimate the noise and set the
-/// solver's parameters, solve and score the residual, and assemble the report.
+/// capture: validate, check the memory estimate, build the operator, then per channel estimate
+/// the noise and set the solver's parameters, solve and score the residual, and assemble the
+/// report. A frame the memory budget tiles ([`budget::estimate_within`]) is restored in
+/// overlapping tiles one after another ([`tiles`]), with the whole frame's noise estimate and
+/// PSF grid.
 pub fn restore(
     image: &Image,
     stage: &PsfStage,
@@ -506,21 +514,34 @@ pub fn restore(
     let (kind, solver) = dispatch(options);
     validate(image, stage, options, solver)?;
     let grid = &stage.grid;
-    let estimate = budget::estimate(
+    let limit = budget::max_memory_bytes();
+    let estimate = budget::estimate_within(
         image.width,
         image.height,
         image.channels.len(),
         grid.gx().max(grid.gy()),
         grid.k,
         Some(options),
+        limit,
     );
-    budget::check(
-        estimate,
-        grid.gx().max(grid.gy()),
-        grid.k,
-        budget::max_memory_bytes(),
-    )
-    .map_err(|e| Error::input("options", e.field, e.message))?;
+    budget::check(estimate, grid.gx().max(grid.gy()), grid.k, limit)
+        .map_err(|e| Error::input("options", e.field, e.message))?;
+    match estimate.tiles {
+        Some(layout) => tiles::run(image, stage, options, solver, layout, progress, cancel),
+        None => restore_whole(image, stage, options, kind, solver, progress, cancel),
+    }
+}
+
+/// [`restore`] of the frame as one piece, after the checks.
+fn restore_whole(
+    image: &Image,
+    stage: &PsfStage,
+    options: &RestoreOptions,
+    kind: ModelKind,
+    solver: Solver,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<Restoration> {
     let mut timings = vec![
         StageTiming {
             stage: "psf".into(),
@@ -898,6 +919,7 @@ fn assemble(
         clipped_samples: 0,
         timings,
         warnings,
+        tiles: None,
     };
     Restoration {
         // The input's metadata goes with the restored frame (registered to the exposure start).

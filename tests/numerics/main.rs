@@ -8,3 +8,4 @@ mod psf_pipeline;
 mod restore_quality;
 mod sensor_extensions;
 mod simulate_scenes;
+mod tiled_restore;
