@@ -285,6 +285,15 @@ pub fn restore_tiled(
             "the tile layout is for another frame size",
         ));
     }
+    if layout.fade_px.div_ceil(2) > layout.overlap_px
+        || layout.fade_px.div_ceil(2) > layout.smallest_core() / 2
+    {
+        return Err(Error::input(
+            "options",
+            "tiles",
+            "the cross-fade must lie within the overlap and within half a core",
+        ));
+    }
     run(image, stage, options, solver, layout, progress, cancel)
 }
 
