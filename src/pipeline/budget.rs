@@ -105,11 +105,8 @@ pub fn restore_bytes(
     k: usize,
     options: &RestoreOptions,
 ) -> u64 {
-    let (w, h, k) = (width as u64, height as u64, k as u64);
-    let domain = (w + 2 * k).saturating_mul(h + 2 * k);
-    let frames = domain
-        .saturating_mul(4)
-        .saturating_mul(SOLVER_FRAMES + channels as u64);
+    let frames = domain_frames_bytes(width, height, k, SOLVER_FRAMES + channels as u64);
+    let domain = domain_frames_bytes(width, height, k, 1) / 4;
     let pixel = match options.method {
         Method::LrPixel => options.tile <= 1,
         Method::TvPixel => true,
@@ -120,15 +117,24 @@ pub fn restore_bytes(
             .saturating_mul(4)
             .saturating_mul(rayon::current_num_threads() as u64)
     } else {
-        crate::operator::SvConv::estimated_bytes(
-            width,
-            height,
-            grid,
-            k as usize,
-            rayon::current_num_threads(),
-        )
+        grid_operator_bytes(width, height, grid, k)
     };
     frames.saturating_add(operator)
+}
+
+/// `frames` f32 frames of a `width` x `height` frame enlarged by `k` on every side (generously:
+/// the domain is enlarged by the radius).
+fn domain_frames_bytes(width: usize, height: usize, k: usize, frames: u64) -> u64 {
+    let (w, h, k) = (width as u64, height as u64, k as u64);
+    (w + 2 * k)
+        .saturating_mul(h + 2 * k)
+        .saturating_mul(4)
+        .saturating_mul(frames)
+}
+
+/// The grid operator of a `width` x `height` frame on this process's workers.
+fn grid_operator_bytes(width: usize, height: usize, grid: usize, k: usize) -> u64 {
+    crate::operator::SvConv::estimated_bytes(width, height, grid, k, rayon::current_num_threads())
 }
 
 /// The restoration of a `width` x `height` frame of `channels` in the tiles of `layout`: the
@@ -147,19 +153,9 @@ pub fn tiled_restore_bytes(
 ) -> u64 {
     let (tw, th) = layout.largest_tile();
     let tile = restore_bytes(tw, th, channels, grid, k, options);
-    let (w, h, k64) = (width as u64, height as u64, k as u64);
-    let domain = (w + 2 * k64).saturating_mul(h + 2 * k64);
-    let frames = domain
-        .saturating_mul(4)
-        .saturating_mul(3 * channels as u64 + 1);
-    let operator = crate::operator::SvConv::estimated_bytes(
-        width,
-        height,
-        grid,
-        k,
-        rayon::current_num_threads(),
-    );
-    tile.saturating_add(frames).saturating_add(operator)
+    let frames = domain_frames_bytes(width, height, k, 3 * channels as u64 + 1);
+    tile.saturating_add(frames)
+        .saturating_add(grid_operator_bytes(width, height, grid, k))
 }
 
 /// The most tiles per side a layout is searched over.

@@ -542,17 +542,7 @@ fn restore_whole(
     progress: &dyn Progress,
     cancel: &CancelFlag,
 ) -> Result<Restoration> {
-    let mut timings = vec![
-        StageTiming {
-            stage: "psf".into(),
-            seconds: stage.seconds,
-        },
-        // Part of the PSF stage: choosing or measuring the grid.
-        StageTiming {
-            stage: PSF_GRID_CHOICE_STAGE.into(),
-            seconds: stage.choice.seconds,
-        },
-    ];
+    let mut timings = psf_timings(stage);
     progress.update(0.0, "operator");
     let started = Instant::now();
     let model = Model::build(kind, stage, options.boundary);
@@ -598,6 +588,21 @@ fn restore_whole(
     Ok(assemble(
         image, stage, options, solver, &model, channels, timings,
     ))
+}
+
+/// The timings of the PSF stage a restoration's report starts with.
+fn psf_timings(stage: &PsfStage) -> Vec<StageTiming> {
+    vec![
+        StageTiming {
+            stage: "psf".into(),
+            seconds: stage.seconds,
+        },
+        // Part of the PSF stage: choosing or measuring the grid.
+        StageTiming {
+            stage: PSF_GRID_CHOICE_STAGE.into(),
+            seconds: stage.choice.seconds,
+        },
+    ]
 }
 
 /// Which forward model a solver runs on.

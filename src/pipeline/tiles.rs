@@ -23,8 +23,8 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::{
-    assemble, dispatch, score_residual, solve, validate, ChannelResult, Model, ModelKind,
-    Parameters, Restoration, RestoreOptions, Solver, StageTiming, PSF_GRID_CHOICE_STAGE,
+    assemble, dispatch, psf_timings, score_residual, solve, validate, ChannelResult, Model,
+    ModelKind, Parameters, Restoration, RestoreOptions, Solver, StageTiming,
 };
 use crate::io::image::Image;
 use crate::operator::{Domain, Planner, SvConv};
@@ -311,16 +311,7 @@ pub(super) fn run(
     let (w, h, nch) = (image.width, image.height, image.channels.len());
     let frame = Domain::new(w, h, options.boundary, grid.radius());
     let (pad, (dw, dh)) = (frame.pad, frame.size());
-    let mut timings = vec![
-        StageTiming {
-            stage: "psf".into(),
-            seconds: stage.seconds,
-        },
-        StageTiming {
-            stage: PSF_GRID_CHOICE_STAGE.into(),
-            seconds: stage.choice.seconds,
-        },
-    ];
+    let mut timings = psf_timings(stage);
     // The solver's parameters of each channel from the whole frame: one weight for all tiles.
     let started = Instant::now();
     let parameters: Vec<(f64, Parameters)> = image
