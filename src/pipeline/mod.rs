@@ -486,7 +486,11 @@ pub struct RestoreReport {
     pub timings: Vec<StageTiming>,
     pub warnings: Vec<String>,
     /// The tiles the frame was restored in ([`tiles`]), absent when restored whole: the tile
-    /// grid, the overlap and the cross-fade.
+    /// grid, the overlap and the cross-fade. A tiled run's `iterations` is the most any tile
+    /// took, its CG iterations and operator pairs are summed over the tiles, `final_change` and
+    /// `cg_residual` are the largest of any tile, `prior_weight` the last tile's, and
+    /// `operator_memory_bytes` the largest of the tiles' and the whole frame's operator (which
+    /// scores `final_residual` on the whole frame).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tiles: Option<tiles::TileLayout>,
 }
