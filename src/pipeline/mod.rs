@@ -7,6 +7,7 @@
 pub mod budget;
 pub mod choices;
 pub mod outputs;
+pub mod tiles;
 
 use std::time::Instant;
 
@@ -527,6 +528,16 @@ pub struct RestoreReport {
     pub clipped_samples: usize,
     pub timings: Vec<StageTiming>,
     pub warnings: Vec<String>,
+    /// The tiles the frame was restored in ([`tiles`]), absent when restored whole: the tile
+    /// grid, the overlap and the cross-fade. A tiled run's `iterations` is the most any tile
+    /// took, its CG iterations and operator pairs are summed over the tiles, `final_change` and
+    /// `cg_residual` are the largest of any tile, `prior_weight` the last tile's, `tv_stop` a
+    /// channel's `roughening` if any tile's was (else its last tile's), `tv_smoothing` the
+    /// largest of its tiles', and
+    /// `operator_memory_bytes` the largest of the tiles' and the whole frame's operator (which
+    /// scores `final_residual` on the whole frame).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tiles: Option<tiles::TileLayout>,
 }
 
 /// A restored frame (same size, channels and depth as the input) and its report.
@@ -537,8 +548,11 @@ pub struct Restoration {
 }
 
 /// Restores `image` (gray or RGB; the channels share the PSFs) with the PSF stage of the same
-/// capture: validate, build the operator, then per channel estimate the noise and set the
-/// solver's parameters, solve and score the residual, and assemble the report.
+/// capture: validate, check the memory estimate, build the operator, then per channel estimate
+/// the noise and set the solver's parameters, solve and score the residual, and assemble the
+/// report. A frame the memory budget tiles ([`budget::estimate_within`]) is restored in
+/// overlapping tiles one after another ([`tiles`]), with the whole frame's noise estimate and
+/// PSF grid.
 pub fn restore(
     image: &Image,
     stage: &PsfStage,
@@ -549,32 +563,35 @@ pub fn restore(
     let (kind, solver) = dispatch(options);
     validate(image, stage, options, solver)?;
     let grid = &stage.grid;
-    let estimate = budget::estimate(
+    let limit = budget::max_memory_bytes();
+    let estimate = budget::estimate_within(
         image.width,
         image.height,
         image.channels.len(),
         grid.gx().max(grid.gy()),
         grid.k,
         Some(options),
+        limit,
     );
-    budget::check(
-        estimate,
-        grid.gx().max(grid.gy()),
-        grid.k,
-        budget::max_memory_bytes(),
-    )
-    .map_err(|e| Error::input("options", e.field, e.message))?;
-    let mut timings = vec![
-        StageTiming {
-            stage: "psf".into(),
-            seconds: stage.seconds,
-        },
-        // Part of the PSF stage: choosing or measuring the grid.
-        StageTiming {
-            stage: PSF_GRID_CHOICE_STAGE.into(),
-            seconds: stage.choice.seconds,
-        },
-    ];
+    budget::check(estimate, grid.gx().max(grid.gy()), grid.k, limit)
+        .map_err(|e| Error::input("options", e.field, e.message))?;
+    match estimate.tiles {
+        Some(layout) => tiles::run(image, stage, options, solver, layout, progress, cancel),
+        None => restore_whole(image, stage, options, kind, solver, progress, cancel),
+    }
+}
+
+/// [`restore`] of the frame as one piece, after the checks.
+fn restore_whole(
+    image: &Image,
+    stage: &PsfStage,
+    options: &RestoreOptions,
+    kind: ModelKind,
+    solver: Solver,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<Restoration> {
+    let mut timings = psf_timings(stage);
     progress.update(0.0, "operator");
     let started = Instant::now();
     let model = Model::build(kind, stage, options.boundary);
@@ -621,6 +638,21 @@ pub fn restore(
     Ok(assemble(
         image, stage, options, solver, &model, channels, timings,
     ))
+}
+
+/// The timings of the PSF stage a restoration's report starts with.
+fn psf_timings(stage: &PsfStage) -> Vec<StageTiming> {
+    vec![
+        StageTiming {
+            stage: "psf".into(),
+            seconds: stage.seconds,
+        },
+        // Part of the PSF stage: choosing or measuring the grid.
+        StageTiming {
+            stage: PSF_GRID_CHOICE_STAGE.into(),
+            seconds: stage.choice.seconds,
+        },
+    ]
 }
 
 /// Which forward model a solver runs on.
@@ -963,6 +995,7 @@ fn assemble(
         clipped_samples: 0,
         timings,
         warnings,
+        tiles: None,
     };
     Restoration {
         // The input's metadata goes with the restored frame (registered to the exposure start).
