@@ -61,9 +61,9 @@ impl Quality {
 
     pub fn preset(self) -> Preset {
         let (tolerance, method, iterations, seconds_per_megapixel) = match self {
-            Quality::Fast => (0.6, Method::Tv, 2, 1.61),
-            Quality::Balanced => (crate::pipeline::DEFAULT_PSF_TOLERANCE, Method::Tv, 4, 3.73),
-            Quality::Best => (0.3, Method::Tv, 8, 9.91),
+            Quality::Fast => (0.6, Method::Tv, 2, 1.62),
+            Quality::Balanced => (crate::pipeline::DEFAULT_PSF_TOLERANCE, Method::Tv, 4, 4.83),
+            Quality::Best => (0.3, Method::Tv, 8, 10.88),
         };
         Preset {
             quality: self,

@@ -948,7 +948,7 @@ fn assemble(
     for (c, channel) in channels.iter().enumerate() {
         if channel.solution.stop == Some(TvStop::Roughening) {
             warnings.push(format!(
-                "channel {c}: TV's reweighting stopped after step {}: the next step roughened the estimate (its mean gradient rose, as amplified noise does), so the earlier estimate is returned; the TV weight {:.3e} is likely too small for the noise",
+                "channel {c}: TV's reweighting stopped after step {}: the next step roughened the estimate (the upper decile of its gradient rose, as amplified noise makes it), so the earlier estimate is returned; the TV weight {:.3e} is likely too small for the noise",
                 channel.solution.iterations,
                 channel.lambda.unwrap_or(f64::NAN)
             ));

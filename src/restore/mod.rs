@@ -42,8 +42,9 @@ pub enum TvStop {
     Converged,
     /// The step cap was reached.
     StepCap,
-    /// A step roughened the estimate (its mean `|grad u|` rose): the step was undone, and the
-    /// estimate is the previous step's. The weight is likely too small for the noise.
+    /// A step roughened the estimate (the upper decile of its `|grad u|` rose): the step was
+    /// undone, and the estimate is the previous step's. The weight is likely too small for the
+    /// noise.
     Roughening,
 }
 

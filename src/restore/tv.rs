@@ -28,16 +28,24 @@
 //!   sharp (starfield interior RMSE 0.0043 -> 0.0042 at 4 steps, 0.0043 -> 0.0039 at 15).
 //! - **A roughening estimate stops the reweighting.** Each step fixes the weights from the
 //!   previous estimate. With a weight too small for the noise each step lowers the weight
-//!   where the noise made gradients, and the noise is amplified everywhere: the typical
-//!   (median) pixel's `|grad u|` grows from step to step. So from the third step on, a step
-//!   that raises the median `|grad u|` more than `roughening` (8 %) above the largest of the
-//!   earlier estimates' is undone and the reweighting stops ([`TvStop::Roughening`]): the
-//!   estimate returned is the previous step's (starfield at lambda x 0.1: interior RMSE 0.022
-//!   after 4 steps, 0.014 when stopped). The median, not the mean: sharpened points and edges
-//!   raise the mean `|grad u|` where they are, as a sound restoration does (a mean-based rule
-//!   stopped a starfield test scene after 2 steps at RMSE 0.069 against 0.011 run on). At
-//!   lambda x 0.25 the starfield's median rises less than that, and the rule lets it run on
-//!   (0.0100, against 0.0085 when stopped after its second step).
+//!   where the noise made gradients, and the amplified noise raises `|grad u|` over a large
+//!   share of the frame from step to step. So from the third step on, a step that raises the
+//!   upper decile (90th percentile) of `|grad u|` more than `roughening` (15 %) above the
+//!   largest of the earlier estimates' is undone and the reweighting stops
+//!   ([`TvStop::Roughening`]): the estimate returned is the previous step's. The statistic
+//!   is measured on the reference scenes (docs/accuracy-vs-time.md):
+//!   - not the mean: sharpened points and edges raise the mean `|grad u|` where they are, as
+//!     a sound restoration does (a mean-based rule stopped a starfield test scene after 2
+//!     steps at RMSE 0.069 against 0.011 run on);
+//!   - not the median: on a sparse scene the noise is amplified into spikes over a minority
+//!     of the pixels while the flat majority flattens further (the starfield at lambda x
+//!     0.25: from step 2 to 4 the median falls 3.6e-3 -> 3.0e-3 while the upper decile rises
+//!     1.57e-2 -> 2.04e-2), so a median rule let it run on to interior RMSE 0.0100 against
+//!     0.0085 when stopped at step 2;
+//!   - the threshold: the upper decile of a sound restoration still rises while its edges
+//!     sharpen (natural scene at lambda x 0.25: +13.5 % at step 3, and the estimate still
+//!     improves, 0.068 -> 0.063 at step 4), the starfield's amplified noise raises it +17 % at
+//!     lambda x 0.25 and +44 % at x 0.1 (0.022 after 4 steps, 0.014 when stopped).
 //!
 //! The same scheme minimises `1/2 ||z - H u||^2 + lambda' sum |grad u|^alpha` with `alpha < 1`
 //! (a hyper-Laplacian prior, [`PriorShape::HyperLaplacian`]): the weights become
@@ -68,8 +76,8 @@ pub struct TvOptions {
     /// The smallest smoothing: from the second step on `eps` is the estimate's median
     /// `|grad u|` within `[epsilon_min, epsilon]`.
     pub epsilon_min: f64,
-    /// From the third step on, the relative rise of the mean `|grad u|` above the largest of
-    /// the earlier estimates' that undoes the step and stops the reweighting.
+    /// From the third step on, the relative rise of the upper decile of `|grad u|` above the
+    /// largest of the earlier estimates' that undoes the step and stops the reweighting.
     pub roughening: f64,
     /// Cap on reweighting steps.
     pub max_outer: usize,
@@ -107,7 +115,7 @@ impl Default for TvOptions {
             lambda: 1e-3,
             epsilon: 5e-3,
             epsilon_min: 2e-3,
-            roughening: 0.08,
+            roughening: 0.15,
             max_outer: 4,
             cg_iterations: 8,
             cg_tol: 1e-4,
@@ -303,14 +311,23 @@ fn gradient_magnitudes(grad: &Gradient, u: &[f32], g: &mut [f32]) {
     }
 }
 
-/// The median of `values` (reordered).
-fn median(values: &mut [f32]) -> f64 {
+/// The `q` quantile of `values` (reordered), `0 <= q <= 1`: the value of rank
+/// `round((len - 1) q)` (0 when empty).
+fn quantile(values: &mut [f32], q: f64) -> f64 {
     if values.is_empty() {
         return 0.0;
     }
-    let mid = values.len() / 2;
-    *values.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1 as f64
+    let rank = ((values.len() - 1) as f64 * q).round() as usize;
+    *values.select_nth_unstable_by(rank, |a, b| a.total_cmp(b)).1 as f64
 }
+
+/// The median of `values` (reordered): the upper one of an even count.
+fn median(values: &mut [f32]) -> f64 {
+    quantile(values, 0.5)
+}
+
+/// The share of pixels above which the roughening statistic lies: its upper decile.
+const ROUGHENING_QUANTILE: f64 = 0.9;
 
 /// Restores one channel `z` (frame) with the blur `h` from the start `u0` (on `h`'s domain,
 /// which `grad` is the gradient over), preconditioned by `preconditioner` if given.
@@ -347,7 +364,8 @@ pub fn restore_tv(
     let alpha = options.prior.alpha();
     let mut prior_scale: Option<f64> = None;
     let mut epsilon = options.epsilon;
-    // The largest median |grad u| of the estimates so far, and the last step's relative change.
+    // The largest upper decile of |grad u| of the estimates so far, and the last step's
+    // relative change.
     let mut roughness: Option<f64> = None;
     let mut previous_change = f64::INFINITY;
     solution.stop = Some(TvStop::StepCap);
@@ -403,12 +421,14 @@ pub fn restore_tv(
         }
         gradient_magnitudes(grad, &u, &mut g);
         let n_mag = g.len() / 2;
-        // The typical pixel's |grad u|: amplified noise raises it everywhere, sharpened points
-        // and edges only where they are.
+        // The typical pixel's |grad u| sets the smoothing; its upper decile watches for
+        // amplified noise, which raises it over a large share of the frame where sharpened
+        // points and edges raise it only where they are.
         let typical = median(&mut g[..n_mag]);
+        let upper = quantile(&mut g[..n_mag], ROUGHENING_QUANTILE);
         if let Some(last) = roughness {
             let floor = (0.1 * options.epsilon_min).max(last);
-            if outer >= 2 && !switching && typical > floor * (1.0 + options.roughening) {
+            if outer >= 2 && !switching && upper > floor * (1.0 + options.roughening) {
                 // The step amplified the noise: back to the previous estimate.
                 u.copy_from_slice(&previous);
                 solution.iterations = outer;
@@ -417,7 +437,7 @@ pub fn restore_tv(
                 break;
             }
         }
-        roughness = Some(roughness.map_or(typical, |r| r.max(typical)));
+        roughness = Some(roughness.map_or(upper, |r| r.max(upper)));
         if solution.rel_change < options.tol && !switching {
             solution.stop = Some(TvStop::Converged);
             break;
@@ -754,6 +774,72 @@ mod tests {
         });
         assert_eq!(s.stop, Some(TvStop::StepCap));
         assert_eq!(s.u, s_unchecked.u);
+    }
+
+    /// A dark sky with `count` points of varied brightness (2 x 2 px), blurred by a box of
+    /// `k`: a starfield's sparse gradients.
+    fn blurred_points(w: usize, h: usize, k: usize, count: usize) -> (SvConv, Vec<f32>, Vec<f32>) {
+        use rand::{Rng, SeedableRng};
+        let grid = box_grid(w, h, k);
+        let op = SvConv::new(&grid, Boundary::Frame);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut truth = vec![0.02f32; w * h];
+        for _ in 0..count {
+            let (x, y) = (rng.random_range(2..w - 3), rng.random_range(2..h - 3));
+            let v = rng.random_range(0.2f32..0.9);
+            for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                truth[(y + dy) * w + x + dx] = v;
+            }
+        }
+        let mut clean = vec![0.0; w * h];
+        op.apply(&truth, &mut clean);
+        (op, truth, clean)
+    }
+
+    #[test]
+    fn on_sparse_points_the_stop_lets_improving_steps_run_and_stops_the_one_that_worsens() {
+        // Known answer: a dark sky with bright points, blurred by the model, with noise. The
+        // reweighting sharpens the points step after step, which raises |grad u| where they
+        // are: at a tenth of the noise's weight and above, the stop lets every step that
+        // brings the estimate closer run; at a tenth the amplified noise worsens the estimate
+        // from the third step on, and the stop returns the second step's, the closest.
+        let (w, h_) = (96, 80);
+        let (op, truth, clean) = blurred_points(w, h_, 7, 30);
+        let z = noisy(&clean, 0.01, 5);
+        let noise = crate::pipeline::lambda_from_noise(0.01, 1.0);
+        let steps = 6;
+        for factor in [0.1, 0.25, 0.5, 1.0] {
+            let options = TvOptions {
+                lambda: factor * noise,
+                max_outer: steps,
+                tol: 0.0,
+                ..TvOptions::default()
+            };
+            let errors: Vec<f64> = (1..=steps)
+                .map(|k| {
+                    let o = TvOptions {
+                        max_outer: k,
+                        roughening: f64::INFINITY,
+                        ..options
+                    };
+                    rmse(&tv_from(&op, op.domain(), &z, z.clone(), &o).u, &truth)
+                })
+                .collect();
+            let ruled = tv_from(&op, op.domain(), &z, z.clone(), &options);
+            eprintln!(
+                "weight x {factor}: RMSE by step {errors:?}; the stop: {} steps ({:?})",
+                ruled.iterations, ruled.stop
+            );
+            let improving = errors.windows(2).all(|p| p[1] < p[0]);
+            if improving {
+                assert_eq!(ruled.stop, Some(TvStop::StepCap), "weight x {factor}");
+            } else {
+                assert_eq!(ruled.stop, Some(TvStop::Roughening), "weight x {factor}");
+                let best = errors.iter().copied().fold(f64::INFINITY, f64::min);
+                assert_eq!(rmse(&ruled.u, &truth), best, "weight x {factor}");
+            }
+            assert_eq!(improving, factor > 0.1, "weight x {factor}: {errors:?}");
+        }
     }
 
     #[test]

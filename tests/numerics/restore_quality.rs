@@ -305,3 +305,111 @@ fn the_automatic_tv_weight_grows_with_the_grids_interpolation_error() {
     .unwrap();
     assert_eq!(r.report.lambda, Some(noise));
 }
+
+#[test]
+fn amplified_noise_on_the_reference_starfield_stops_the_reweighting_where_its_median_gradient_falls(
+) {
+    // The reference starfield (docs/accuracy-vs-time.md; exact warp-and-integrate blur, known
+    // answer) restored at a quarter of its automatic TV weight: each step amplifies the noise
+    // into spikes over a minority of the pixels while the flat sky flattens further, so the
+    // median |grad u| falls from step to step while its upper decile rises. The stop watches
+    // the upper decile: it undoes the step that raises it and returns an estimate closer to
+    // the truth than running every step. At the automatic weight it does not fire.
+    use svdeblur::accuracy::metrics::interior_rmse;
+    use svdeblur::operator::{Gradient, LinearOperator, SvConv};
+    use svdeblur::pipeline::{automatic_lambda, compute_psf_with_image, Measurements, PsfOptions};
+    use svdeblur::restore::tv::{restore_tv, TvOptions};
+    use svdeblur::restore::{full_scale, noise_sigma, TvStop};
+    use svdeblur::simulate::examples::{write_files, ACCURACY_STARFIELD_SCENE};
+    use svdeblur::simulate::{simulate, LoadedScene};
+
+    let dir = tempfile::tempdir().unwrap();
+    write_files(&[ACCURACY_STARFIELD_SCENE], dir.path()).unwrap();
+    let loaded = LoadedScene::load(&dir.path().join(ACCURACY_STARFIELD_SCENE.0)).unwrap();
+    let sim = simulate(&loaded).unwrap();
+    let inputs = Measurements::new(
+        sim.stream.clone(),
+        sim.calibration.clone(),
+        sim.capture.clone(),
+    );
+    let cancel = CancelFlag::new();
+    let stage = compute_psf_with_image(
+        &inputs,
+        &sim.blurred,
+        &PsfOptions::default(),
+        &NoProgress,
+        &cancel,
+    )
+    .unwrap();
+    let (w, h) = (sim.blurred.width, sim.blurred.height);
+    let (z, truth) = (&sim.blurred.channels[0], &sim.truth.channels[0]);
+    let op = SvConv::new(&stage.grid, Boundary::Enlarged);
+    let grad = Gradient::on(op.domain());
+    let scale = full_scale(z);
+    let automatic = automatic_lambda(noise_sigma(z, w, h), scale, Some(stage.choice.error.max));
+    let defaults = TvOptions::default();
+    let run = |factor: f64, steps: usize, roughening: f64| {
+        let options = TvOptions {
+            lambda: factor * automatic,
+            epsilon: defaults.epsilon * scale,
+            epsilon_min: defaults.epsilon_min * scale,
+            max_outer: steps,
+            roughening,
+            ..defaults
+        };
+        let s = restore_tv(
+            &op,
+            &grad,
+            z,
+            op.extend(z),
+            &options,
+            None,
+            &NoProgress,
+            &cancel,
+        )
+        .unwrap();
+        let error = interior_rmse(&op.crop(&s.u), truth, w, h);
+        (s, error)
+    };
+    // The median and the upper decile of |grad u| over the solver's domain.
+    let spread = |u: &[f32]| {
+        let n = u.len();
+        let mut g = vec![0.0f32; 2 * n];
+        grad.apply(u, &mut g);
+        let mut m: Vec<f32> = (0..n).map(|i| g[i].hypot(g[i + n])).collect();
+        m.sort_unstable_by(f32::total_cmp);
+        let at = |q: f64| m[((n - 1) as f64 * q).round() as usize];
+        (at(0.5), at(0.9))
+    };
+
+    let steps = defaults.max_outer;
+    let (stopped, e_stopped) = run(0.25, steps, defaults.roughening);
+    let (unchecked, e_unchecked) = run(0.25, steps, f64::INFINITY);
+    eprintln!(
+        "weight x 0.25: stopped after {} steps ({:?}): interior RMSE {e_stopped:.5}; all {steps} steps: {e_unchecked:.5}",
+        stopped.iterations, stopped.stop
+    );
+    assert_eq!(stopped.stop, Some(TvStop::Roughening));
+    assert!(stopped.iterations >= 2 && stopped.iterations < steps);
+    assert_eq!(unchecked.stop, Some(TvStop::StepCap));
+    assert!(
+        e_stopped < 0.95 * e_unchecked,
+        "{e_stopped} vs {e_unchecked}"
+    );
+    // What the stop sees: the upper decile rises past its threshold at the step undone, while
+    // the median falls over the steps run on (a median rule would not stop).
+    let at_stop = spread(&stopped.u);
+    let (next, _) = run(0.25, stopped.iterations + 1, f64::INFINITY);
+    let after = spread(&next.u);
+    let last = spread(&unchecked.u);
+    eprintln!(
+        "median, upper decile: at the stop {at_stop:?}, next step {after:?}, all steps {last:?}"
+    );
+    assert!(after.1 > (1.0 + defaults.roughening as f32) * at_stop.1);
+    assert!(last.0 < at_stop.0 && after.0 < at_stop.0);
+
+    let (sound, _) = run(1.0, steps, defaults.roughening);
+    let (sound_unchecked, _) = run(1.0, steps, f64::INFINITY);
+    assert_eq!(sound.stop, Some(TvStop::StepCap));
+    assert_eq!(sound.u, sound_unchecked.u);
+}
