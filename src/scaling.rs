@@ -39,6 +39,7 @@ use crate::io::formats::Capture;
 use crate::io::image::{write_image, Image, SampleDepth};
 use crate::operator::{Boundary, LinearOperator, SvConv};
 use crate::pipeline::{self, budget, Measurements, PsfOptions, RestoreOptions};
+use crate::presets::TimeModel;
 use crate::progress::{CancelFlag, NoProgress};
 use crate::simulate::motion::{Motion, MotionSpec, Term};
 use crate::{Error, Result};
@@ -444,6 +445,35 @@ pub fn main_kernel(rows: &[Row]) -> usize {
     best.0
 }
 
+/// The measurements the default preset's expected time is fitted to
+/// (`presets::BALANCED_TIME`): the kernel of [`main_kernel`] and, for each gray row of it that
+/// measured TV, its megapixels (`width * height / 1e6`) and `psf_seconds + tv_seconds`.
+pub fn default_time_points(rows: &[Row]) -> (usize, Vec<(f64, f64)>) {
+    let kernel = main_kernel(rows);
+    let points = rows
+        .iter()
+        .filter(|r| r.channels == 1 && r.kernel_target == kernel && r.status == Status::Measured)
+        .filter_map(|r| {
+            let seconds = r.psf_seconds? + r.tv_seconds?;
+            Some(((r.width * r.height) as f64 / 1e6, seconds))
+        })
+        .collect();
+    (kernel, points)
+}
+
+/// The default preset's time model fitted to `rows` ([`default_time_points`]) in words: the
+/// kernel, the constant for `src/presets.rs` and the largest error on the rows; `None` without
+/// two frame sizes.
+pub fn default_time_fit(rows: &[Row]) -> Option<(usize, TimeModel, f64)> {
+    let (kernel, points) = default_time_points(rows);
+    let model = TimeModel::fit(&points)?.rounded();
+    let worst = points
+        .iter()
+        .map(|&(p, t)| (model.seconds(p) / t - 1.0).abs())
+        .fold(0.0, f64::max);
+    Some((kernel, model, worst))
+}
+
 /// The TV time of `spec` predicted from the largest measured frame of the same kernel target
 /// (linear in samples), and that frame's size.
 fn predicted_tv(rows: &[Row], spec: &Spec) -> Option<(f64, f64)> {
@@ -576,6 +606,15 @@ pub fn run(settings: &Settings, binary: &Path, command: String) -> Result<Result
         settings.out.display(),
         results.seconds
     );
+    match default_time_fit(&results.rows) {
+        Some((kernel, model, worst)) => eprintln!(
+            "the default preset's expected time from this run (gray, k ~ {kernel}, PSF + TV; \
+             within {:.1} % of every row), for src/presets.rs:\n{}",
+            100.0 * worst,
+            model.source()
+        ),
+        None => eprintln!("too few gray TV rows for the default preset's expected time"),
+    }
     Ok(results)
 }
 
@@ -1098,6 +1137,20 @@ pub fn markdown(results: &Results) -> String {
         PeerResult::Skipped(why) => {
             let _ = writeln!(out, "The peer was {why}.");
         }
+    }
+    if let Some((kernel, model, worst)) = default_time_fit(&results.rows) {
+        let _ = writeln!(
+            out,
+            "\n## The default preset's expected time\n\n\
+             `psf_seconds + tv_seconds` of the gray rows with k ~ {kernel}, against megapixels, \
+             fitted by least squares in relative error: {:.3} s + {:.3} s per MP, within \
+             {:.1} % of every one of those rows. `src/presets.rs` holds it as `BALANCED_TIME` \
+             (the `expectedSeconds` of the `balanced` preset; the others scale it by their \
+             measured ratio, the channels multiply it); a test checks it is this CSV's.",
+            model.fixed_seconds,
+            model.seconds_per_megapixel,
+            100.0 * worst
+        );
     }
     let _ = writeln!(
         out,

@@ -62,7 +62,8 @@ pub struct StatusInfo {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub quality: Option<crate::presets::Quality>,
     /// The preset's expected wall time in seconds for the capture's frame on the reference
-    /// machine of docs/accuracy-vs-time.md (extension).
+    /// machine of docs/scaling.md: the default preset's time fitted to that page's frame sizes,
+    /// scaled by the preset's measured ratio to it and by the channels (extension).
     #[serde(rename = "expectedSeconds", skip_serializing_if = "Option::is_none")]
     pub expected_seconds: Option<f64>,
     pub links: Vec<Link>,
