@@ -138,6 +138,24 @@ enum BenchCommand {
         #[arg(long, default_value = "docs")]
         out: PathBuf,
     },
+    /// One large capture through the service, as a station sends it: a 20 MP 16-bit gray
+    /// capture (`bench scale`'s, built in a child) uploaded to `svdeblur serve` started on a
+    /// loopback port (SQLite store in a temporary folder), a `restore-tv` job with `quality`
+    /// balanced, its results downloaded; times each phase, compares the job's expectedSeconds
+    /// with its run and reads the server's peak resident memory. Writes
+    /// service-bench.{md,json}.
+    Service {
+        /// A 1 MP capture (well under a minute) instead of 20 MP.
+        #[arg(long)]
+        quick: bool,
+        /// The capture's size in megapixels (a square frame), instead of 20 (or 1 with
+        /// `--quick`).
+        #[arg(long)]
+        megapixels: Option<f64>,
+        /// Output directory.
+        #[arg(long, default_value = "service-bench")]
+        out: PathBuf,
+    },
     /// One configuration of `bench scale`, in this process: its JSON measurement on stdout.
     #[command(hide = true)]
     ScaleChild {
@@ -825,10 +843,7 @@ fn run_scale(
     check_dir_out("--out", out)?;
     let binary = std::env::current_exe()
         .map_err(|e| Error::io("finding this program's path for its child processes", e))?;
-    let command = std::iter::once("svdeblur".to_string())
-        .chain(std::env::args().skip(1))
-        .collect::<Vec<_>>()
-        .join(" ");
+    let command = command_line();
     let settings = scaling::Settings {
         out: out.to_path_buf(),
         quick,
@@ -840,6 +855,14 @@ fn run_scale(
         peer: !no_peer,
     };
     scaling::run(&settings, &binary, command).map(|_| ())
+}
+
+/// How this program was run, as a report states it: `svdeblur` and its arguments.
+fn command_line() -> String {
+    std::iter::once("svdeblur".to_string())
+        .chain(std::env::args().skip(1))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 fn run_scale_child(spec: &str) -> Result<()> {
@@ -991,6 +1014,22 @@ pub fn main() -> ExitCode {
             *no_peer,
             out,
         ),
+        Command::Bench {
+            action:
+                BenchCommand::Service {
+                    quick,
+                    megapixels,
+                    out,
+                },
+        } => crate::service_bench::run(
+            &crate::service_bench::Settings {
+                out: out.clone(),
+                quick: *quick,
+                megapixels: *megapixels,
+            },
+            command_line(),
+        )
+        .map(|_| ()),
         Command::Bench {
             action: BenchCommand::ScaleChild { spec },
         } => run_scale_child(spec),

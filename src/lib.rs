@@ -8,7 +8,8 @@
 //! draws (through `plotters`, in an embedded font) the plots of the tracking study and the
 //! accuracy benchmark, the demo's captions and the PSF overlay's insets. `scale_out` measures
 //! the service's multi-node path (`svdeblur bench scale-out`), `scaling` what a restoration
-//! costs from 1 to 100 MP (`svdeblur bench scale`).
+//! costs from 1 to 100 MP (`svdeblur bench scale`), `service_bench` one large capture through
+//! the running service with its memory (`svdeblur bench service`).
 
 pub mod accuracy;
 pub mod charts;
@@ -29,6 +30,7 @@ pub mod scale_out;
 pub mod scaling;
 pub mod sensor;
 pub mod service;
+pub mod service_bench;
 pub mod simulate;
 
 pub use error::{Error, Result};

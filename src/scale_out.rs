@@ -249,7 +249,7 @@ fn bench_error(what: &str) -> impl Fn(String) -> Error + '_ {
 }
 
 /// `/proc/loadavg`'s three averages.
-fn load() -> [f64; 3] {
+pub(crate) fn load() -> [f64; 3] {
     let text = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     let mut v = text
         .split_whitespace()
@@ -278,7 +278,7 @@ fn now_ms() -> f64 {
 }
 
 /// A store timestamp (`YYYY-MM-DDTHH:MM:SS.sssZ`) in milliseconds since 1970.
-fn instant_ms(job: &Value, field: &str) -> Option<f64> {
+pub(crate) fn instant_ms(job: &Value, field: &str) -> Option<f64> {
     let text = job[field].as_str()?;
     crate::service::datetime::parse(text)
         .ok()

@@ -159,6 +159,11 @@ pub struct Spec {
     pub run_tv: bool,
     /// Export the PSF grid here (`psf_grid.npy`, `psf_grid.json`) for the peer.
     pub export_grid: Option<PathBuf>,
+    /// Write the capture's files here instead of timing the operator pair and TV: its
+    /// calibration, PSD stream, capture metadata and 16-bit blurred frame ([`capture_files`]),
+    /// as a station uploads them (`bench service`).
+    #[serde(default)]
+    pub export_capture: Option<PathBuf>,
 }
 
 /// What a child measured (its JSON on stdout).
@@ -419,6 +424,7 @@ pub fn plan(settings: &Settings) -> Vec<Spec> {
                     repeats: repeats.max(1),
                     run_tv: true,
                     export_grid: None,
+                    export_capture: None,
                 });
             }
         }
@@ -490,7 +496,7 @@ fn predicted_tv(rows: &[Row], spec: &Spec) -> Option<(f64, f64)> {
 }
 
 /// The memory estimate of the restoration of `spec`, with the kernel it asks for.
-fn estimate_for(spec: &Spec) -> budget::Estimate {
+pub fn estimate_for(spec: &Spec) -> budget::Estimate {
     budget::estimate(
         spec.width,
         spec.height,
@@ -648,7 +654,7 @@ fn describe(row: &Row) -> String {
 }
 
 /// Runs `spec` in a child process of `binary` (`bench scale-child`) and reads its JSON.
-fn run_in_child(binary: &Path, spec: &Spec) -> std::result::Result<Measured, String> {
+pub fn run_in_child(binary: &Path, spec: &Spec) -> std::result::Result<Measured, String> {
     let json = serde_json::to_string(spec).expect("a spec serialises");
     let output = Command::new(binary)
         .args(["bench", "scale-child", "--spec", &json])
@@ -850,6 +856,10 @@ pub fn run_child(spec: &Spec) -> Result<Measured> {
         return Ok(m);
     }
     let image = blurred(w, h, spec.channels, &stage.grid);
+    if let Some(dir) = &spec.export_capture {
+        write_capture(dir, &inputs, &image)?;
+        return Ok(m);
+    }
 
     PeakMemory::reset();
     {
@@ -883,6 +893,40 @@ pub fn run_child(spec: &Spec) -> Result<Measured> {
         m.tv_peak_bytes = PeakMemory::peak_bytes();
     }
     Ok(m)
+}
+
+/// Where [`run_child`] writes an exported capture in `dir`: the calibration JSON, and the
+/// station's files of the capture (16-bit TIFF, PSD stream CSV, capture metadata JSON).
+pub fn capture_files(dir: &Path) -> (PathBuf, crate::client::CaptureFiles) {
+    (
+        dir.join("calibration.json"),
+        crate::client::CaptureFiles {
+            image: dir.join("blurred.tiff"),
+            psd: dir.join("psd.csv"),
+            capture: Some(dir.join("capture.json")),
+        },
+    )
+}
+
+/// Writes the synthetic capture's files into `dir` ([`capture_files`]).
+fn write_capture(dir: &Path, inputs: &Measurements, image: &Image) -> Result<()> {
+    use crate::io::formats;
+    std::fs::create_dir_all(dir).map_err(|e| io_error(dir, e))?;
+    let (calibration, files) = capture_files(dir);
+    let write =
+        |path: &Path, text: String| std::fs::write(path, text).map_err(|e| io_error(path, e));
+    write(
+        &calibration,
+        formats::calibration_to_json(&inputs.calibration),
+    )?;
+    if let Some(path) = &files.capture {
+        write(path, formats::capture_to_json(&inputs.capture))?;
+    }
+    let psd = std::fs::File::create(&files.psd).map_err(|e| io_error(&files.psd, e))?;
+    let mut psd = std::io::BufWriter::new(psd);
+    formats::write_psd_csv(&inputs.stream, &mut psd)?;
+    std::io::Write::flush(&mut psd).map_err(|e| io_error(&files.psd, e))?;
+    write_image(image, &files.image, SampleDepth::U16).map(|_| ())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1410,6 +1454,7 @@ mod tests {
             repeats: 3,
             run_tv: true,
             export_grid: None,
+            export_capture: None,
         }
     }
 

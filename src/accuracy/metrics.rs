@@ -102,21 +102,42 @@ pub fn ssim(a: &[f32], b: &[f32], width: usize, height: usize) -> f64 {
     sum / mu_a.len() as f64
 }
 
-/// The process's peak resident memory, resettable on Linux (`/proc/self/clear_refs`), so each
-/// benchmark configuration reports its own peak. `None` where the platform does not tell.
+/// The peak resident memory of this process (or of one it started), resettable on Linux
+/// (`/proc/PID/clear_refs`), so each benchmark configuration or stage reports its own peak. `None` where the platform does not tell.
 pub struct PeakMemory;
 
 impl PeakMemory {
     /// Starts a new measurement: the peak becomes the current resident size.
     pub fn reset() {
         // Best effort: where this is not available, `peak_bytes` keeps the lifetime peak.
-        let _ = std::fs::write("/proc/self/clear_refs", "5");
+        let _ = Self::reset_process("self");
     }
 
     /// The peak resident size since the last [`reset`](Self::reset) (`VmHWM`).
     pub fn peak_bytes() -> Option<u64> {
-        let status = std::fs::read_to_string("/proc/self/status").ok()?;
-        let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+        Self::peak_bytes_of("self")
+    }
+
+    /// [`reset`](Self::reset) for the process `pid` (a process id, or `self`), one of ours
+    /// (a server this process started, say); whether it could be reset.
+    pub fn reset_process(pid: &str) -> bool {
+        std::fs::write(format!("/proc/{pid}/clear_refs"), "5").is_ok()
+    }
+
+    /// The peak resident size of the process `pid` since its last reset (`VmHWM`).
+    pub fn peak_bytes_of(pid: &str) -> Option<u64> {
+        Self::status_bytes(pid, "VmHWM:")
+    }
+
+    /// The current resident size of the process `pid` (`VmRSS`).
+    pub fn resident_bytes_of(pid: &str) -> Option<u64> {
+        Self::status_bytes(pid, "VmRSS:")
+    }
+
+    /// A field of `/proc/PID/status` given in kB, in bytes.
+    fn status_bytes(pid: &str, field: &str) -> Option<u64> {
+        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+        let line = status.lines().find(|l| l.starts_with(field))?;
         let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
         Some(kib * 1024)
     }

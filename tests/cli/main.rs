@@ -1,6 +1,6 @@
 //! The binary's subcommands as a user runs them, one test binary: `psf`, `restore`, `blur`,
-//! `simulate`, `demo`, `bench accuracy` and `bench scale` on files in a temporary folder,
-//! checking what they write and that bad input exits non-zero naming the file, line or field.
+//! `simulate`, `demo`, `bench accuracy`, `bench scale` and `bench service` on files in a
+//! temporary folder, checking what they write and that bad input exits non-zero naming the file, line or field.
 
 mod accuracy;
 mod captures;
@@ -11,4 +11,5 @@ mod restore;
 mod roundtrip;
 mod scale;
 mod sensors;
+mod service_bench;
 mod simulate;
