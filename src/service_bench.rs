@@ -109,7 +109,9 @@ pub struct Job {
     /// The restoration's own stages from its report (the provenance's `solver.timings`),
     /// seconds.
     pub solver_timings_s: BTreeMap<String, f64>,
-    /// The memory budget's estimate of the restoration (`pipeline::budget`).
+    /// The memory budget's estimate of the restoration (`pipeline::budget`), for the
+    /// capture's kernel on `bench scale`'s 15 x 15 grid ([`scaling::estimate_for`]; the job
+    /// chooses its grid from the blur, `grid`).
     pub estimate_bytes: u64,
     pub server_peak_bytes: u64,
 }
