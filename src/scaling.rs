@@ -39,6 +39,7 @@ use crate::io::formats::Capture;
 use crate::io::image::{write_image, Image, SampleDepth};
 use crate::operator::{Boundary, LinearOperator, SvConv};
 use crate::pipeline::{self, budget, Measurements, PsfOptions, RestoreOptions};
+use crate::presets::TimeModel;
 use crate::progress::{CancelFlag, NoProgress};
 use crate::simulate::motion::{Motion, MotionSpec, Term};
 use crate::{Error, Result};
@@ -158,6 +159,11 @@ pub struct Spec {
     pub run_tv: bool,
     /// Export the PSF grid here (`psf_grid.npy`, `psf_grid.json`) for the peer.
     pub export_grid: Option<PathBuf>,
+    /// Write the capture's files here instead of timing the operator pair and TV: its
+    /// calibration, PSD stream, capture metadata and 16-bit blurred frame ([`capture_files`]),
+    /// as a station uploads them (`bench service`).
+    #[serde(default)]
+    pub export_capture: Option<PathBuf>,
 }
 
 /// What a child measured (its JSON on stdout).
@@ -418,6 +424,7 @@ pub fn plan(settings: &Settings) -> Vec<Spec> {
                     repeats: repeats.max(1),
                     run_tv: true,
                     export_grid: None,
+                    export_capture: None,
                 });
             }
         }
@@ -444,6 +451,35 @@ pub fn main_kernel(rows: &[Row]) -> usize {
     best.0
 }
 
+/// The measurements the default preset's expected time is fitted to
+/// (`presets::BALANCED_TIME`): the kernel of [`main_kernel`] and, for each gray row of it that
+/// measured TV, its megapixels (`width * height / 1e6`) and `psf_seconds + tv_seconds`.
+pub fn default_time_points(rows: &[Row]) -> (usize, Vec<(f64, f64)>) {
+    let kernel = main_kernel(rows);
+    let points = rows
+        .iter()
+        .filter(|r| r.channels == 1 && r.kernel_target == kernel && r.status == Status::Measured)
+        .filter_map(|r| {
+            let seconds = r.psf_seconds? + r.tv_seconds?;
+            Some(((r.width * r.height) as f64 / 1e6, seconds))
+        })
+        .collect();
+    (kernel, points)
+}
+
+/// The default preset's time model fitted to `rows` ([`default_time_points`]) in words: the
+/// kernel, the constant for `src/presets.rs` and the largest error on the rows; `None` without
+/// two frame sizes.
+pub fn default_time_fit(rows: &[Row]) -> Option<(usize, TimeModel, f64)> {
+    let (kernel, points) = default_time_points(rows);
+    let model = TimeModel::fit(&points)?.rounded();
+    let worst = points
+        .iter()
+        .map(|&(p, t)| (model.seconds(p) / t - 1.0).abs())
+        .fold(0.0, f64::max);
+    Some((kernel, model, worst))
+}
+
 /// The TV time of `spec` predicted from the largest measured frame of the same kernel target
 /// (linear in samples), and that frame's size.
 fn predicted_tv(rows: &[Row], spec: &Spec) -> Option<(f64, f64)> {
@@ -460,7 +496,7 @@ fn predicted_tv(rows: &[Row], spec: &Spec) -> Option<(f64, f64)> {
 }
 
 /// The memory estimate of the restoration of `spec`, with the kernel it asks for.
-fn estimate_for(spec: &Spec) -> budget::Estimate {
+pub fn estimate_for(spec: &Spec) -> budget::Estimate {
     budget::estimate(
         spec.width,
         spec.height,
@@ -576,6 +612,15 @@ pub fn run(settings: &Settings, binary: &Path, command: String) -> Result<Result
         settings.out.display(),
         results.seconds
     );
+    match default_time_fit(&results.rows) {
+        Some((kernel, model, worst)) => eprintln!(
+            "the default preset's expected time from this run (gray, k ~ {kernel}, PSF + TV; \
+             within {:.1} % of every row), for src/presets.rs:\n{}",
+            100.0 * worst,
+            model.source()
+        ),
+        None => eprintln!("too few gray TV rows for the default preset's expected time"),
+    }
     Ok(results)
 }
 
@@ -609,7 +654,7 @@ fn describe(row: &Row) -> String {
 }
 
 /// Runs `spec` in a child process of `binary` (`bench scale-child`) and reads its JSON.
-fn run_in_child(binary: &Path, spec: &Spec) -> std::result::Result<Measured, String> {
+pub fn run_in_child(binary: &Path, spec: &Spec) -> std::result::Result<Measured, String> {
     let json = serde_json::to_string(spec).expect("a spec serialises");
     let output = Command::new(binary)
         .args(["bench", "scale-child", "--spec", &json])
@@ -811,6 +856,10 @@ pub fn run_child(spec: &Spec) -> Result<Measured> {
         return Ok(m);
     }
     let image = blurred(w, h, spec.channels, &stage.grid);
+    if let Some(dir) = &spec.export_capture {
+        write_capture(dir, &inputs, &image)?;
+        return Ok(m);
+    }
 
     PeakMemory::reset();
     {
@@ -844,6 +893,40 @@ pub fn run_child(spec: &Spec) -> Result<Measured> {
         m.tv_peak_bytes = PeakMemory::peak_bytes();
     }
     Ok(m)
+}
+
+/// Where [`run_child`] writes an exported capture in `dir`: the calibration JSON, and the
+/// station's files of the capture (16-bit TIFF, PSD stream CSV, capture metadata JSON).
+pub fn capture_files(dir: &Path) -> (PathBuf, crate::client::CaptureFiles) {
+    (
+        dir.join("calibration.json"),
+        crate::client::CaptureFiles {
+            image: dir.join("blurred.tiff"),
+            psd: dir.join("psd.csv"),
+            capture: Some(dir.join("capture.json")),
+        },
+    )
+}
+
+/// Writes the synthetic capture's files into `dir` ([`capture_files`]).
+fn write_capture(dir: &Path, inputs: &Measurements, image: &Image) -> Result<()> {
+    use crate::io::formats;
+    std::fs::create_dir_all(dir).map_err(|e| io_error(dir, e))?;
+    let (calibration, files) = capture_files(dir);
+    let write =
+        |path: &Path, text: String| std::fs::write(path, text).map_err(|e| io_error(path, e));
+    write(
+        &calibration,
+        formats::calibration_to_json(&inputs.calibration),
+    )?;
+    if let Some(path) = &files.capture {
+        write(path, formats::capture_to_json(&inputs.capture))?;
+    }
+    let psd = std::fs::File::create(&files.psd).map_err(|e| io_error(&files.psd, e))?;
+    let mut psd = std::io::BufWriter::new(psd);
+    formats::write_psd_csv(&inputs.stream, &mut psd)?;
+    std::io::Write::flush(&mut psd).map_err(|e| io_error(&files.psd, e))?;
+    write_image(image, &files.image, SampleDepth::U16).map(|_| ())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1098,6 +1181,20 @@ pub fn markdown(results: &Results) -> String {
         PeerResult::Skipped(why) => {
             let _ = writeln!(out, "The peer was {why}.");
         }
+    }
+    if let Some((kernel, model, worst)) = default_time_fit(&results.rows) {
+        let _ = writeln!(
+            out,
+            "\n## The default preset's expected time\n\n\
+             `psf_seconds + tv_seconds` of the gray rows with k ~ {kernel}, against megapixels, \
+             fitted by least squares in relative error: {:.3} s + {:.3} s per MP, within \
+             {:.1} % of every one of those rows. `src/presets.rs` holds it as `BALANCED_TIME` \
+             (the `expectedSeconds` of the `balanced` preset; the others scale it by their \
+             measured ratio, the channels multiply it); a test checks it is this CSV's.",
+            model.fixed_seconds,
+            model.seconds_per_megapixel,
+            100.0 * worst
+        );
     }
     let _ = writeln!(
         out,
@@ -1357,6 +1454,7 @@ mod tests {
             repeats: 3,
             run_tv: true,
             export_grid: None,
+            export_capture: None,
         }
     }
 
