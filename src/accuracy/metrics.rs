@@ -103,7 +103,8 @@ pub fn ssim(a: &[f32], b: &[f32], width: usize, height: usize) -> f64 {
 }
 
 /// The peak resident memory of this process (or of one it started), resettable on Linux
-/// (`/proc/PID/clear_refs`), so each benchmark configuration or stage reports its own peak. `None` where the platform does not tell.
+/// (`/proc/PID/clear_refs`), so each benchmark configuration or stage reports its own peak.
+/// `None` where the platform does not tell.
 pub struct PeakMemory;
 
 impl PeakMemory {
