@@ -88,12 +88,14 @@ pub struct TimeModel {
     pub seconds_per_megapixel: f64,
 }
 
-/// The default preset's (`balanced`) PSF and TV wall time for one channel against megapixels,
+/// The default preset's (`balanced`) job wall time for one channel against megapixels (the PSF
+/// stage, the TV restoration and writing the job's files),
 /// fitted to the frame-size measurements committed in `docs/scaling.csv` (`svdeblur bench scale
 /// --out docs`, 2-core machine of `docs/scaling.md`): the rows with `channels` 1, status
-/// `measured`, a `tv_seconds` and the kernel run at every frame size (`kernel_target` 39,
-/// `scaling::MAIN_KERNEL`): 1, 4, 16, 20 and 100 MP. Each row's time is `psf_seconds +
-/// tv_seconds`, its size `width * height / 1e6`; the line is the least-squares fit in relative
+/// `measured`, a `tv_seconds`, the kernel run at every frame size (`kernel_target` 39,
+/// `scaling::MAIN_KERNEL`) and at least `scaling::TIME_MODEL_MIN_MP`: 4, 16, 20 and 100 MP
+/// (smaller frames are expected high). Each row's time is `psf_seconds +
+/// tv_seconds + outputs_seconds`, its size `width * height / 1e6`; the line is the least-squares fit in relative
 /// error ([`TimeModel::fit`], through the origin if the free fit would cross zero), rounded
 /// to 3 decimals. The committed run: within 7 % of every one of those rows. `bench scale` prints
 /// this constant, fitted to the run it made, to paste here; a test checks it against the
@@ -274,7 +276,9 @@ mod tests {
             .collect();
         assert!(large.len() >= 3, "{large:?}");
         for row in large {
-            let measured = row.psf_seconds.unwrap_or(0.0) + row.tv_seconds.unwrap_or(0.0);
+            let measured = row.psf_seconds.unwrap_or(0.0)
+                + row.tv_seconds.unwrap_or(0.0)
+                + row.outputs_seconds.unwrap_or(0.0);
             let expected = balanced.expected_seconds(row.width, row.height, 1);
             assert!(
                 (expected / measured - 1.0).abs() <= 0.2,

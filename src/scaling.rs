@@ -176,6 +176,10 @@ pub struct Measured {
     pub psf_seconds: Vec<f64>,
     pub pair_seconds: Vec<f64>,
     pub tv_seconds: Vec<f64>,
+    /// Writing the outputs of the restoration as a service job does (`pipeline::outputs`:
+    /// PSF grid files, the PSF overlay on the blurred frame, the restored image, the report).
+    #[serde(default)]
+    pub outputs_seconds: Vec<f64>,
     pub tv_operator_pairs: Option<usize>,
     pub psf_peak_bytes: Option<u64>,
     pub pair_peak_bytes: Option<u64>,
@@ -218,6 +222,8 @@ pub struct Row {
     pub psf_seconds: Option<f64>,
     pub pair_seconds: Option<f64>,
     pub tv_seconds: Option<f64>,
+    #[serde(default)]
+    pub outputs_seconds: Option<f64>,
     pub tv_operator_pairs: Option<usize>,
     pub psf_peak_bytes: Option<u64>,
     pub pair_peak_bytes: Option<u64>,
@@ -229,7 +235,7 @@ pub struct Row {
 }
 
 /// The CSV's columns, in order.
-pub const CSV_COLUMNS: [&str; 19] = [
+pub const CSV_COLUMNS: [&str; 20] = [
     "megapixels",
     "width",
     "height",
@@ -242,6 +248,7 @@ pub const CSV_COLUMNS: [&str; 19] = [
     "psf_seconds",
     "pair_seconds",
     "tv_seconds",
+    "outputs_seconds",
     "tv_operator_pairs",
     "psf_peak_bytes",
     "pair_peak_bytes",
@@ -281,6 +288,7 @@ impl Row {
             psf_seconds: None,
             pair_seconds: None,
             tv_seconds: None,
+            outputs_seconds: None,
             tv_operator_pairs: None,
             psf_peak_bytes: None,
             pair_peak_bytes: None,
@@ -321,6 +329,7 @@ impl Row {
             psf_seconds: median(&m.psf_seconds),
             pair_seconds: median(&m.pair_seconds),
             tv_seconds: median(&m.tv_seconds),
+            outputs_seconds: median(&m.outputs_seconds),
             tv_operator_pairs: m.tv_operator_pairs,
             psf_peak_bytes: m.psf_peak_bytes,
             pair_peak_bytes: m.pair_peak_bytes,
@@ -451,16 +460,25 @@ pub fn main_kernel(rows: &[Row]) -> usize {
     best.0
 }
 
+/// The smallest frame the default preset's expected time is fitted to, megapixels: below it a
+/// job's time is not linear in pixels with the large frames' slope (1 MP costs about as much per
+/// pixel as 4 MP, 16 MP and up about two thirds of that), and a line through both misses 4 MP
+/// by over 20 %. Smaller frames are expected a little high (1 MP about twice its time, a few
+/// seconds).
+pub const TIME_MODEL_MIN_MP: f64 = 4.0;
+
 /// The measurements the default preset's expected time is fitted to
-/// (`presets::BALANCED_TIME`): the kernel of [`main_kernel`] and, for each gray row of it that
-/// measured TV, its megapixels (`width * height / 1e6`) and `psf_seconds + tv_seconds`.
+/// (`presets::BALANCED_TIME`): the kernel of [`main_kernel`] and, for each gray row of it from
+/// [`TIME_MODEL_MIN_MP`] up that measured TV, its megapixels (`width * height / 1e6`) and `psf_seconds + tv_seconds +
+/// outputs_seconds`: what a job of the default preset takes.
 pub fn default_time_points(rows: &[Row]) -> (usize, Vec<(f64, f64)>) {
     let kernel = main_kernel(rows);
     let points = rows
         .iter()
         .filter(|r| r.channels == 1 && r.kernel_target == kernel && r.status == Status::Measured)
+        .filter(|r| r.megapixels >= TIME_MODEL_MIN_MP)
         .filter_map(|r| {
-            let seconds = r.psf_seconds? + r.tv_seconds?;
+            let seconds = r.psf_seconds? + r.tv_seconds? + r.outputs_seconds?;
             Some(((r.width * r.height) as f64 / 1e6, seconds))
         })
         .collect();
@@ -614,7 +632,7 @@ pub fn run(settings: &Settings, binary: &Path, command: String) -> Result<Result
     );
     match default_time_fit(&results.rows) {
         Some((kernel, model, worst)) => eprintln!(
-            "the default preset's expected time from this run (gray, k ~ {kernel}, PSF + TV; \
+            "the default preset's expected time from this run (gray, k ~ {kernel}, PSF + TV + outputs; \
              within {:.1} % of every row), for src/presets.rs:\n{}",
             100.0 * worst,
             model.source()
@@ -637,11 +655,12 @@ fn describe(row: &Row) -> String {
     let s = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.2} s"));
     match row.status {
         Status::Measured => format!(
-            "k = {}, PSF {}, H+H* {}, TV {}, peak {}{}",
+            "k = {}, PSF {}, H+H* {}, TV {}, outputs {}, peak {}{}",
             row.kernel.unwrap_or(0),
             s(row.psf_seconds),
             s(row.pair_seconds),
             s(row.tv_seconds),
+            s(row.outputs_seconds),
             row.peak_bytes.map_or("-".into(), megabytes),
             if row.note.is_empty() {
                 String::new()
@@ -877,20 +896,37 @@ pub fn run_child(spec: &Spec) -> Result<Measured> {
     m.pair_peak_bytes = PeakMemory::peak_bytes();
 
     if spec.run_tv {
-        PeakMemory::reset();
         for _ in 0..spec.repeats {
+            PeakMemory::reset();
             let t = Instant::now();
             let restored = pipeline::restore(&image, &stage, &restore, &NoProgress, &cancel)?;
             m.tv_seconds.push(t.elapsed().as_secs_f64());
+            m.tv_peak_bytes = m.tv_peak_bytes.max(PeakMemory::peak_bytes());
             m.tv_operator_pairs = Some(restored.report.operator_pairs);
-            m.tiles = restored.report.tiles.map(|t| {
+            m.tiles = restored.report.tiles.as_ref().map(|t| {
                 format!(
                     "restored in {} x {} tiles overlapping by {} px",
                     t.tiles_x, t.tiles_y, t.overlap_px
                 )
             });
+            // The job's files, as the service writes them, into a folder removed after.
+            let dir =
+                tempfile::tempdir().map_err(|e| io_error(Path::new("a temporary folder"), e))?;
+            let run = pipeline::outputs::Run {
+                measurements: &inputs,
+                image: Some(&image),
+                stage: &stage,
+                restoration: Some(restored),
+                depth: None,
+            };
+            let t = Instant::now();
+            pipeline::outputs::write(
+                run,
+                &pipeline::outputs::Destination::in_dir(dir.path()),
+                &NoProgress,
+            )?;
+            m.outputs_seconds.push(t.elapsed().as_secs_f64());
         }
-        m.tv_peak_bytes = PeakMemory::peak_bytes();
     }
     Ok(m)
 }
@@ -1071,6 +1107,52 @@ pub fn csv_text(rows: &[Row]) -> Result<String> {
     Ok(String::from_utf8(bytes).expect("CSV of UTF-8 fields"))
 }
 
+/// The section splitting each default-kernel TV restoration's time between its operator pairs
+/// (the pair's measured time times the pairs the solver applied) and the rest of the solver
+/// (the conjugate gradients' vector operations, the TV weights and gradient term, the noise
+/// estimate and the residual), with the job's output writing beside it; `profile.md` (a
+/// profiler's breakdown, by hand) splits the operator further.
+fn where_the_time_goes(out: &mut String, rows: &[Row]) {
+    let kernel = main_kernel(rows);
+    // A tiled restoration's pairs are of its tiles, not of the frame the pair was timed on.
+    let measured: Vec<&Row> = rows
+        .iter()
+        .filter(|r| r.kernel_target == kernel && r.status == Status::Measured)
+        .filter(|r| r.channels == 1 && !r.note.contains("tiles"))
+        .filter(|r| r.tv_seconds.is_some() && r.pair_seconds.is_some())
+        .collect();
+    if measured.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "\n## Where the time goes\n\n\
+         The gray TV restorations at k ~ {kernel} of the whole frame (a tiled one's pairs are of \
+         its tiles): the operator pairs (one pair's time above, times the pairs the solver \
+         applied) against the rest of the restoration (the conjugate gradients' vectors, the TV \
+         weights and gradient term, the noise estimate, the residual), and the job's files. The \
+         pair is timed apart from the restoration (once above 4 MP), so the split is as close \
+         as the two measurements' load allows. Within the operator, `profile.md` (a profiler's \
+         samples, by hand) splits the FFTs from the operator's own loops.\n\n\
+         | frame | TV | operator pairs | rest of the restoration | outputs |\n\
+         |---|---:|---:|---:|---:|"
+    );
+    for r in measured {
+        let (tv, pair) = (r.tv_seconds.unwrap_or(0.0), r.pair_seconds.unwrap_or(0.0));
+        let pairs = r.tv_operator_pairs.unwrap_or(0) as f64 * pair;
+        let share = |v: f64| format!("{v:.2} s ({:.0} %)", 100.0 * v / tv.max(f64::MIN_POSITIVE));
+        let _ = writeln!(
+            out,
+            "| {} MP | {tv:.2} s | {} | {} | {} |",
+            charts::number(r.megapixels),
+            share(pairs.min(tv)),
+            share((tv - pairs).max(0.0)),
+            r.outputs_seconds
+                .map_or("-".into(), |v| format!("{v:.2} s")),
+        );
+    }
+}
+
 /// The report page.
 pub fn markdown(results: &Results) -> String {
     let m = &results.machine;
@@ -1102,8 +1184,7 @@ pub fn markdown(results: &Results) -> String {
         out,
         "Machine: {} ({} threads), {:.0} GiB RAM; load average {} at the start, {} at the end \
          (other builds share the machine: times are inflated by the load). Measured at commit \
-         `{}` (svdeblur {}): the operator as it was before the work on its speed; later commits \
-         change these numbers. Memory limit (`pipeline::budget`): {}.\n",
+         `{}` (svdeblur {}); later commits change these numbers. Memory limit (`pipeline::budget`): {}.\n",
         m.cpu,
         m.cores,
         m.memory_gib,
@@ -1115,8 +1196,8 @@ pub fn markdown(results: &Results) -> String {
     );
     let _ = writeln!(
         out,
-        "| frame | channels | kernel | status | repeats | PSF stage | H + H* | TV | TV operator pairs | peak memory (PSF / pair / TV) | estimate | note |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|"
+        "| frame | channels | kernel | status | repeats | PSF stage | H + H* | TV | outputs | TV operator pairs | peak memory (PSF / pair / TV) | estimate | note |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     let s = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3} s"));
     let mb = |v: Option<u64>| v.map_or("-".into(), megabytes);
@@ -1124,7 +1205,7 @@ pub fn markdown(results: &Results) -> String {
         let _ =
             writeln!(
             out,
-            "| {} MP ({} x {}) | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} | {} |",
+            "| {} MP ({} x {}) | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} | {} |",
             charts::number(r.megapixels),
             r.width,
             r.height,
@@ -1138,6 +1219,7 @@ pub fn markdown(results: &Results) -> String {
             s(r.psf_seconds),
             s(r.pair_seconds),
             s(r.tv_seconds),
+            s(r.outputs_seconds),
             r.tv_operator_pairs.map_or("-".into(), |n| n.to_string()),
             mb(r.psf_peak_bytes),
             mb(r.pair_peak_bytes),
@@ -1146,6 +1228,7 @@ pub fn markdown(results: &Results) -> String {
             r.note.replace('|', "/"),
         );
     }
+    where_the_time_goes(&mut out, &results.rows);
     let _ = writeln!(out, "\n## Peer: PyLops `NonStationaryConvolve2D`\n");
     match &results.peer {
         PeerResult::Ran(p) => {
@@ -1186,11 +1269,14 @@ pub fn markdown(results: &Results) -> String {
         let _ = writeln!(
             out,
             "\n## The default preset's expected time\n\n\
-             `psf_seconds + tv_seconds` of the gray rows with k ~ {kernel}, against megapixels, \
+             `psf_seconds + tv_seconds + outputs_seconds` (a job: the PSF stage, the \
+             restoration and writing its files) of the gray rows with k ~ {kernel} from {} MP up, \
+             against megapixels, \
              fitted by least squares in relative error: {:.3} s + {:.3} s per MP, within \
              {:.1} % of every one of those rows. `src/presets.rs` holds it as `BALANCED_TIME` \
              (the `expectedSeconds` of the `balanced` preset; the others scale it by their \
              measured ratio, the channels multiply it); a test checks it is this CSV's.",
+            charts::number(TIME_MODEL_MIN_MP),
             model.fixed_seconds,
             model.seconds_per_megapixel,
             100.0 * worst
@@ -1466,6 +1552,7 @@ mod tests {
             psf_seconds: vec![0.03, 0.01, 0.02],
             pair_seconds: vec![0.2, 0.4, 0.3],
             tv_seconds: vec![tv, tv * 2.0, tv / 2.0],
+            outputs_seconds: vec![0.1, 0.3, 0.2],
             tv_operator_pairs: Some(27),
             psf_peak_bytes: Some(50_000_000),
             pair_peak_bytes: Some(300_000_000),
@@ -1595,7 +1682,14 @@ mod tests {
         assert_eq!(peer.ratio(), 50.0);
         let page = markdown(&results(rows, PeerResult::Ran(peer)));
         assert!(page.contains("**50.0x**"), "{page}");
-        assert!(page.contains("| 1 MP (1000 x 1000) | gray | 41 x 41 | measured | 3 | 0.020 s | 0.300 s | 2.000 s | 27 |"), "{page}");
+        assert!(page.contains("| 1 MP (1000 x 1000) | gray | 41 x 41 | measured | 3 | 0.020 s | 0.300 s | 2.000 s | 0.200 s | 27 |"), "{page}");
+        // The split of the restoration's time: 27 pairs of 0.3 s would be more than the 2 s
+        // measured, so the operator takes all of it and nothing is left.
+        assert!(page.contains("## Where the time goes"), "{page}");
+        assert!(
+            page.contains("| 1 MP | 2.00 s | 2.00 s (100 %) | 0.00 s (0 %) | 0.20 s |"),
+            "{page}"
+        );
         assert!(page.contains("TV not run"), "{page}");
         assert!(page.contains("Measured at commit"), "{page}");
         assert!(page.contains("at the end"), "{page}");
@@ -1640,7 +1734,12 @@ mod tests {
         let m = run_child(&s).unwrap();
         assert!((13..=17).contains(&m.k), "k = {}", m.k);
         assert_eq!(m.grid, 15);
-        for v in [&m.psf_seconds, &m.pair_seconds, &m.tv_seconds] {
+        for v in [
+            &m.psf_seconds,
+            &m.pair_seconds,
+            &m.tv_seconds,
+            &m.outputs_seconds,
+        ] {
             assert_eq!(v.len(), 1);
             assert!(v[0] > 0.0);
         }

@@ -747,8 +747,11 @@ pub fn encode_image(
             png::ColorType::Rgb
         };
         let warnings = super::metadata::fill_png_info(meta, &mut info);
-        let encoder =
+        let mut encoder =
             png::Encoder::with_info(&mut out, info).map_err(|e| enc_err(e.to_string()))?;
+        // fdeflate's PNG-tuned compression: several times faster than zlib's default level on a
+        // 20 MP frame, for files somewhat larger.
+        encoder.set_compression(png::Compression::Fast);
         let mut writer = encoder.write_header().map_err(|e| enc_err(e.to_string()))?;
         writer
             .write_image_data(&data)

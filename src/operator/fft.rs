@@ -49,14 +49,22 @@ pub struct Work {
     pub rows: Vec<Complex32>,
     /// A real image for callers working in pixel space (the SV convolution's direct path).
     pub image: Vec<f32>,
+    /// A few columns of a spectrum, transformed and consumed while they stay in L1.
+    pub cols: Vec<Complex32>,
     pub scratch: Scratch,
 }
 
-/// The transforms' own buffers (one row, its half spectrum, the plans' scratch).
+/// Rows transformed together between the row transforms and the transposed spectrum: 8
+/// complex values are one 64-byte cache line of a column.
+const ROW_BATCH: usize = 8;
+
+/// The transforms' own buffers (one row, the half spectra of a batch of rows, the plans'
+/// scratch).
 #[derive(Default)]
 pub struct Scratch {
     row: Vec<f32>,
-    rowc: Vec<Complex32>,
+    /// [`ROW_BATCH`] rows' half spectra, `[row][kx]`.
+    batch: Vec<Complex32>,
     real_scratch: Vec<Complex32>,
     col_scratch: Vec<Complex32>,
 }
@@ -107,9 +115,12 @@ impl Fft2 {
         self.ncx() * self.ny
     }
 
+    #[inline(always)]
     fn prepare(&self, scratch: &mut Scratch) {
         scratch.row.resize(self.nx, 0.0);
-        scratch.rowc.resize(self.ncx(), Complex32::new(0.0, 0.0));
+        scratch
+            .batch
+            .resize(ROW_BATCH * self.ncx(), Complex32::new(0.0, 0.0));
         let real = self.r2c.get_scratch_len().max(self.c2r.get_scratch_len());
         scratch.real_scratch.resize(real, Complex32::new(0.0, 0.0));
         let col = self
@@ -128,6 +139,7 @@ impl Fft2 {
 
     /// The first half of [`forward`](Self::forward): the row transforms, into `out` (resized
     /// to [`spectrum_len`](Self::spectrum_len), layout `[kx][y]`).
+    #[inline(always)]
     pub fn forward_rows(
         &self,
         scratch: &mut Scratch,
@@ -137,22 +149,29 @@ impl Fft2 {
         self.prepare(scratch);
         out.resize(self.spectrum_len(), Complex32::new(0.0, 0.0));
         let (ny, ncx) = (self.ny, self.ncx());
-        for y in 0..ny {
-            scratch.row.iter_mut().for_each(|v| *v = 0.0);
-            if fill(y, &mut scratch.row) {
-                self.r2c
-                    .process_with_scratch(
-                        &mut scratch.row,
-                        &mut scratch.rowc,
-                        &mut scratch.real_scratch,
-                    )
-                    .expect("buffer lengths come from the plan");
-                for kx in 0..ncx {
-                    out[kx * ny + y] = scratch.rowc[kx];
+        let Scratch {
+            row,
+            batch,
+            real_scratch,
+            ..
+        } = scratch;
+        // A batch of rows is transformed, then written out column by column: each column gets
+        // the batch's values side by side (one cache line) instead of one strided value a row.
+        for y0 in (0..ny).step_by(ROW_BATCH) {
+            let rows = ROW_BATCH.min(ny - y0);
+            for (j, spectrum) in batch.chunks_mut(ncx).take(rows).enumerate() {
+                row.iter_mut().for_each(|v| *v = 0.0);
+                if fill(y0 + j, row) {
+                    self.r2c
+                        .process_with_scratch(row, spectrum, real_scratch)
+                        .expect("buffer lengths come from the plan");
+                } else {
+                    spectrum.fill(Complex32::new(0.0, 0.0));
                 }
-            } else {
-                for kx in 0..ncx {
-                    out[kx * ny + y] = Complex32::new(0.0, 0.0);
+            }
+            for (kx, column) in out.chunks_mut(ny).enumerate() {
+                for (j, v) in column[y0..y0 + rows].iter_mut().enumerate() {
+                    *v = batch[j * ncx + kx];
                 }
             }
         }
@@ -160,6 +179,7 @@ impl Fft2 {
 
     /// The second half of [`forward`](Self::forward): the column transforms of `data`
     /// (`[kx][y]`, [`spectrum_len`](Self::spectrum_len) values), in place.
+    #[inline(always)]
     pub fn forward_columns(&self, scratch: &mut Scratch, data: &mut [Complex32]) {
         self.prepare(scratch);
         self.fwd
@@ -223,6 +243,7 @@ impl Fft2 {
 
     /// The first half of [`inverse`](Self::inverse): the column transforms of `data`
     /// (`[kx][y]`), in place.
+    #[inline(always)]
     pub fn inverse_columns(&self, scratch: &mut Scratch, data: &mut [Complex32]) {
         self.prepare(scratch);
         self.inv
@@ -231,6 +252,7 @@ impl Fft2 {
 
     /// The second half of [`inverse`](Self::inverse): the row transforms of the requested rows
     /// of `data` (`[kx][y]`, left unchanged), each passed to `read(y, row)`.
+    #[inline(always)]
     pub fn inverse_rows(
         &self,
         scratch: &mut Scratch,
@@ -240,24 +262,42 @@ impl Fft2 {
     ) {
         self.prepare(scratch);
         let (ny, ncx) = (self.ny, self.ncx());
-        for y in rows {
-            for kx in 0..ncx {
-                scratch.rowc[kx] = data[kx * ny + y];
+        let Scratch {
+            row,
+            batch,
+            real_scratch,
+            ..
+        } = scratch;
+        // The requested rows a batch at a time, gathered column by column (the batch's values
+        // of a column are side by side when the rows are), then each transformed and read.
+        let mut rows = rows.peekable();
+        let mut ys = [0usize; ROW_BATCH];
+        while rows.peek().is_some() {
+            let mut n = 0;
+            while n < ROW_BATCH {
+                match rows.next() {
+                    Some(y) => ys[n] = y,
+                    None => break,
+                }
+                n += 1;
             }
-            // The DC (and Nyquist) column of a real signal's row transform is real; rounding
-            // leaves a tiny imaginary part that realfft would reject.
-            scratch.rowc[0].im = 0.0;
-            if self.nx.is_multiple_of(2) {
-                scratch.rowc[ncx - 1].im = 0.0;
+            for (kx, column) in data.chunks(ny).take(ncx).enumerate() {
+                for (j, &y) in ys[..n].iter().enumerate() {
+                    batch[j * ncx + kx] = column[y];
+                }
             }
-            self.c2r
-                .process_with_scratch(
-                    &mut scratch.rowc,
-                    &mut scratch.row,
-                    &mut scratch.real_scratch,
-                )
-                .expect("buffer lengths come from the plan");
-            read(y, &scratch.row);
+            for (spectrum, &y) in batch.chunks_mut(ncx).zip(&ys[..n]) {
+                // The DC (and Nyquist) column of a real signal's row transform is real;
+                // rounding leaves a tiny imaginary part that realfft would reject.
+                spectrum[0].im = 0.0;
+                if self.nx.is_multiple_of(2) {
+                    spectrum[ncx - 1].im = 0.0;
+                }
+                self.c2r
+                    .process_with_scratch(spectrum, row, real_scratch)
+                    .expect("buffer lengths come from the plan");
+                read(y, row);
+            }
         }
     }
 }

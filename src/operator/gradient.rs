@@ -1,6 +1,12 @@
 //! The discrete image gradient of the TV term, Eq. (7)-(8): forward differences with a zero
 //! difference across the last column/row (Neumann boundary). The range holds the x-differences
 //! plane followed by the y-differences plane; the adjoint is minus the divergence.
+//!
+//! [`GradientGram`] is the TV term's normal operator `D* W D` (one weight per pixel for both
+//! differences) in one pass over the rows: what `Gram::weighted(&gradient, w)` computes, with
+//! the same operations in the same order (so the same values to the bit), reading the estimate
+//! and the weights once instead of writing and reading a gradient of twice the frame three
+//! times. At 20 MP it is one of the largest costs of a conjugate-gradient iteration besides `H`.
 
 use rayon::prelude::*;
 
@@ -75,10 +81,101 @@ impl LinearOperator for Gradient {
     }
 }
 
+/// `D* diag(w, w) D` on a `width` x `height` image, `w` one weight per pixel.
+pub struct GradientGram {
+    pub grad: Gradient,
+    weights: Vec<f32>,
+}
+
+impl GradientGram {
+    /// The operator with every weight 1 (set them with [`Self::weights_mut`]).
+    pub fn new(grad: Gradient) -> Self {
+        GradientGram {
+            weights: vec![1.0; grad.domain_len()],
+            grad,
+        }
+    }
+
+    pub fn weights_mut(&mut self) -> &mut [f32] {
+        &mut self.weights
+    }
+}
+
+impl LinearOperator for GradientGram {
+    fn domain_len(&self) -> usize {
+        self.grad.domain_len()
+    }
+
+    fn range_len(&self) -> usize {
+        self.grad.domain_len()
+    }
+
+    fn apply(&self, u: &[f32], out: &mut [f32]) {
+        let (w, h) = (self.grad.width, self.grad.height);
+        let weights = &self.weights;
+        // The weighted differences as `Gram` forms them: `w (u[x + 1] - u[x])` across a row,
+        // zero across the last column; `w (u[y + 1] - u[y])` down a column, zero below the
+        // last row.
+        let across = |row: &[f32], wr: &[f32], x: usize| -> f32 {
+            if x + 1 < w {
+                (row[x + 1] - row[x]) * wr[x]
+            } else {
+                0.0
+            }
+        };
+        out.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+            let row = &u[y * w..(y + 1) * w];
+            let wr = &weights[y * w..(y + 1) * w];
+            for x in 0..w {
+                let left = if x > 0 { across(row, wr, x - 1) } else { 0.0 };
+                out[x] = left - across(row, wr, x);
+            }
+            if y + 1 < h {
+                let next = &u[(y + 1) * w..(y + 2) * w];
+                for x in 0..w {
+                    out[x] -= (next[x] - row[x]) * wr[x];
+                }
+            }
+            if y > 0 {
+                let above = &u[(y - 1) * w..y * w];
+                let wa = &weights[(y - 1) * w..y * w];
+                for x in 0..w {
+                    out[x] += (row[x] - above[x]) * wa[x];
+                }
+            }
+        });
+    }
+
+    fn adjoint(&self, y: &[f32], x: &mut [f32]) {
+        self.apply(y, x)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::operator::dot_test;
+    use crate::operator::{dot_test, Gram};
+
+    #[test]
+    fn the_fused_gram_is_grams_weighted_gradient_to_the_bit_and_self_adjoint() {
+        for (w, h) in [(1, 1), (1, 6), (7, 1), (7, 5), (33, 18)] {
+            let grad = Gradient {
+                width: w,
+                height: h,
+            };
+            let n = w * h;
+            let weights: Vec<f32> = (0..n).map(|i| 0.1 + ((i * 13) % 7) as f32 * 0.3).collect();
+            let u: Vec<f32> = (0..n).map(|i| ((i * 29) % 17) as f32 / 5.0 - 1.5).collect();
+            let mut fused = GradientGram::new(grad);
+            fused.weights_mut().copy_from_slice(&weights);
+            let gram = Gram::weighted(&grad, weights);
+            let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+            fused.apply(&u, &mut a);
+            gram.apply(&u, &mut b);
+            assert_eq!(a, b, "{w} x {h}");
+            assert!(dot_test(&fused, 5) < 1e-5, "{w} x {h}");
+        }
+    }
 
     #[test]
     fn gradient_passes_the_dot_test() {

@@ -13,6 +13,8 @@ pub mod domain;
 mod fft;
 pub mod gradient;
 pub mod pixel_psf;
+pub mod reduce;
+mod simd;
 pub mod sv_conv;
 mod sv_tiled;
 
@@ -21,8 +23,9 @@ pub use conv::Convolution;
 pub use domain::{Boundary, Domain};
 pub use fft::fast_len;
 pub(crate) use fft::{Fft2, Planner, Work};
-pub use gradient::Gradient;
+pub use gradient::{Gradient, GradientGram};
 pub use pixel_psf::PixelPsf;
+pub use reduce::dot;
 pub use sv_conv::{ConvPath, SvConv, DIRECT_MAX_K};
 
 use rand::{Rng, SeedableRng};
@@ -51,11 +54,6 @@ impl<T: LinearOperator + ?Sized> LinearOperator for &T {
     fn adjoint(&self, y: &[f32], x: &mut [f32]) {
         (**self).adjoint(y, x)
     }
-}
-
-/// Dot product accumulated in f64.
-pub fn dot(a: &[f32], b: &[f32]) -> f64 {
-    a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum()
 }
 
 /// The adjoint test `<A x, y> = <x, A* y>` on uniform random `x`, `y` in [-1, 1] from `seed`;

@@ -27,12 +27,16 @@ use rayon::prelude::*;
 use rustfft::num_complex::Complex32;
 
 use super::sv_conv::support;
-use super::{fast_len, Domain, Fft2, Planner, Work};
+use super::{fast_len, simd, Domain, Fft2, Planner, Work};
 use crate::psf::PsfGrid;
 
 /// The FFT side the tiles are sized for (before rounding to a fast length): the block's
 /// spectrum, its running sum and the PSF's spectrum (3 x 130 KB at 192 x 192) stay in L2.
 pub const TILE_FFT: usize = 192;
+
+/// Spectrum columns handled together between a grid point's weighting, its column transforms
+/// and its product with the PSF's spectrum: 8 columns of a 192-long FFT are 12 KB, in L1.
+const COLUMN_BATCH: usize = 8;
 
 /// One grid line's weights: the domain interval `[lo, lo + w.len())` where its 1-D hat can be
 /// non-zero, and the weights over it.
@@ -186,20 +190,67 @@ impl Tiled {
 
     /// `z = H u`.
     pub(super) fn apply(&self, u: &[f32], z: &mut [f32]) {
+        let wide = simd::wide();
         self.for_each_tile(z, self.width, |x0, y0, w, h, work, out| {
+            #[cfg(target_arch = "x86_64")]
+            if wide {
+                // SAFETY: the processor has AVX2 and FMA (`simd::wide`).
+                return unsafe { self.apply_tile_wide(u, x0, y0, w, h, work, out) };
+            }
             self.apply_tile(u, x0, y0, w, h, work, out)
         });
     }
 
     /// `u = H* z`.
     pub(super) fn adjoint(&self, z: &[f32], u: &mut [f32]) {
+        let wide = simd::wide();
         self.for_each_tile(u, self.dw, |x0, y0, w, h, work, out| {
+            #[cfg(target_arch = "x86_64")]
+            if wide {
+                // SAFETY: the processor has AVX2 and FMA (`simd::wide`).
+                return unsafe { self.adjoint_tile_wide(z, x0, y0, w, h, work, out) };
+            }
             self.adjoint_tile(z, x0, y0, w, h, work, out)
         });
     }
 
+    /// [`Self::apply_tile`] compiled for AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn apply_tile_wide(
+        &self,
+        u: &[f32],
+        x0: usize,
+        y0: usize,
+        w: usize,
+        h: usize,
+        work: &mut Work,
+        out: &mut Vec<f32>,
+    ) {
+        self.apply_tile(u, x0, y0, w, h, work, out)
+    }
+
+    /// [`Self::adjoint_tile`] compiled for AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn adjoint_tile_wide(
+        &self,
+        z: &[f32],
+        x0: usize,
+        y0: usize,
+        w: usize,
+        h: usize,
+        work: &mut Work,
+        out: &mut Vec<f32>,
+    ) {
+        self.adjoint_tile(z, x0, y0, w, h, work, out)
+    }
+
     /// The frame tile `[x0, x0 + w) x [y0, y0 + h)` of `H u`, row-major into `out`.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn apply_tile(
         &self,
         u: &[f32],
@@ -226,15 +277,14 @@ impl Tiled {
             return;
         };
         let Work {
-            spec,
             acc,
             rows,
+            cols,
             scratch,
             ..
         } = work;
         acc.clear();
         acc.resize(n, Complex32::new(0.0, 0.0));
-        spec.resize(n, Complex32::new(0.0, 0.0));
         let gx = self.nodes_x.len();
         for (jx, node_x) in self.nodes_x.iter().enumerate() {
             let Some((xa, xb)) = node_x.overlap(sxa, sxb) else {
@@ -259,21 +309,28 @@ impl Tiled {
                 };
                 let wy = &node_y.w[ya - node_y.lo..yb - node_y.lo];
                 let (a0, a1) = ((ya as isize - s0y) as usize, (yb as isize - s0y) as usize);
-                for (dst, src) in spec.chunks_mut(ny).zip(rows.chunks(ny)) {
-                    dst[..a0]
-                        .iter_mut()
-                        .for_each(|v| *v = Complex32::new(0.0, 0.0));
-                    for ((d, &s), &wy) in dst[a0..a1].iter_mut().zip(&src[a0..a1]).zip(wy) {
-                        *d = s * wy;
-                    }
-                    dst[a1..]
-                        .iter_mut()
-                        .for_each(|v| *v = Complex32::new(0.0, 0.0));
-                }
-                fft.forward_columns(scratch, spec);
                 let kernel = &self.spectra[jy * gx + jx];
-                for ((a, &s), &k) in acc.iter_mut().zip(spec.iter()).zip(kernel) {
-                    *a += s * k;
+                // A few columns at a time, weighted, transformed and multiplied into the sum
+                // while they stay in L1.
+                let batch = COLUMN_BATCH * ny;
+                cols.resize(batch, Complex32::new(0.0, 0.0));
+                for ((src, sum), k) in rows
+                    .chunks(batch)
+                    .zip(acc.chunks_mut(batch))
+                    .zip(kernel.chunks(batch))
+                {
+                    let cols = &mut cols[..src.len()];
+                    for (dst, src) in cols.chunks_mut(ny).zip(src.chunks(ny)) {
+                        dst[..a0].fill(Complex32::new(0.0, 0.0));
+                        for ((d, &s), &wy) in dst[a0..a1].iter_mut().zip(&src[a0..a1]).zip(wy) {
+                            *d = s * wy;
+                        }
+                        dst[a1..].fill(Complex32::new(0.0, 0.0));
+                    }
+                    fft.forward_columns(scratch, cols);
+                    for ((a, &s), &k) in sum.iter_mut().zip(cols.iter()).zip(k) {
+                        *a += s * k;
+                    }
                 }
             }
         }
@@ -285,6 +342,7 @@ impl Tiled {
 
     /// The domain tile `[x0, x0 + w) x [y0, y0 + h)` of `H* z`, row-major into `out`.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn adjoint_tile(
         &self,
         z: &[f32],
@@ -311,8 +369,8 @@ impl Tiled {
         };
         let Work {
             spec,
-            acc,
             rows,
+            cols,
             scratch,
             ..
         } = work;
@@ -327,7 +385,6 @@ impl Tiled {
             true
         });
         fft.forward_columns(scratch, spec);
-        acc.resize(n, Complex32::new(0.0, 0.0));
         let gx = self.nodes_x.len();
         for (jx, node_x) in self.nodes_x.iter().enumerate() {
             let Some((xa, xb)) = node_x.overlap(x0, x0 + w) else {
@@ -341,16 +398,27 @@ impl Tiled {
                     continue;
                 };
                 let kernel = &self.spectra[jy * gx + jx];
-                for ((a, &s), &k) in acc.iter_mut().zip(spec.iter()).zip(kernel) {
-                    *a = s * k.conj();
-                }
-                fft.inverse_columns(scratch, acc);
                 let wy = &node_y.w[ya - node_y.lo..yb - node_y.lo];
                 let (a0, a1) = (ya - y0 + r, yb - y0 + r);
                 (first, last) = (first.min(a0), last.max(a1));
-                for (dst, src) in rows.chunks_mut(ny).zip(acc.chunks(ny)) {
-                    for ((d, &s), &wy) in dst[a0..a1].iter_mut().zip(&src[a0..a1]).zip(wy) {
-                        *d += s * wy;
+                // A few columns at a time, correlated, transformed back and weighted into the
+                // grid column's sum while they stay in L1.
+                let batch = COLUMN_BATCH * ny;
+                cols.resize(batch, Complex32::new(0.0, 0.0));
+                for ((src, sum), k) in spec
+                    .chunks(batch)
+                    .zip(rows.chunks_mut(batch))
+                    .zip(kernel.chunks(batch))
+                {
+                    let cols = &mut cols[..src.len()];
+                    for ((c, &s), &k) in cols.iter_mut().zip(src).zip(k) {
+                        *c = s * k.conj();
+                    }
+                    fft.inverse_columns(scratch, cols);
+                    for (dst, src) in sum.chunks_mut(ny).zip(cols.chunks(ny)) {
+                        for ((d, &s), &wy) in dst[a0..a1].iter_mut().zip(&src[a0..a1]).zip(wy) {
+                            *d += s * wy;
+                        }
                     }
                 }
             }

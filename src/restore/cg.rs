@@ -5,7 +5,7 @@
 
 use rayon::prelude::*;
 
-use crate::operator::{dot, LinearOperator};
+use crate::operator::{dot, reduce, LinearOperator};
 use crate::progress::CancelFlag;
 use crate::{Error, Result};
 
@@ -24,9 +24,25 @@ pub struct CgReport {
     pub rel_residual: f64,
 }
 
-fn axpy(y: &mut [f32], a: f64, x: &[f32]) {
-    let a = a as f32;
-    y.par_iter_mut().zip(x).for_each(|(y, &x)| *y += a * x);
+/// The step of one iteration in one pass: `x += alpha p`, `r -= alpha q`; returns `r . r` (in
+/// the blocks of [`reduce::sum_blocks`], so on any number of threads the same).
+fn step(x: &mut [f32], r: &mut [f32], alpha: f64, p: &[f32], q: &[f32]) -> f64 {
+    let a = alpha as f32;
+    let sums: Vec<f64> = x
+        .par_chunks_mut(reduce::BLOCK)
+        .zip(r.par_chunks_mut(reduce::BLOCK))
+        .zip(p.par_chunks(reduce::BLOCK).zip(q.par_chunks(reduce::BLOCK)))
+        .map(|((x, r), (p, q))| {
+            for (x, &p) in x.iter_mut().zip(p) {
+                *x += a * p;
+            }
+            for (r, &q) in r.iter_mut().zip(q) {
+                *r -= a * q;
+            }
+            reduce::sum4(0..r.len(), |i| r[i] as f64 * r[i] as f64)
+        })
+        .collect();
+    sums.iter().sum()
 }
 
 /// The vectors of one CG run (residual, preconditioned residual, direction, `A p`), owned by the
@@ -132,17 +148,19 @@ pub fn pcg_with(
             break;
         }
         let alpha = rz / pq;
-        axpy(x, alpha, p);
-        axpy(r, -alpha, q);
+        let rr = step(x, r, alpha, p, q);
         it += 1;
-        rel = dot(r, r).sqrt() / b_norm;
+        rel = rr.sqrt() / b_norm;
         if !rel.is_finite() {
             return Err(Error::Numerics(format!(
                 "{stage}: conjugate gradients residual is non-finite at iteration {it}"
             )));
         }
-        let zr: &[f32] = if precondition(r, z) { z } else { r };
-        let rz_new = dot(r, zr);
+        let (zr, rz_new): (&[f32], f64) = if precondition(r, z) {
+            (z, dot(r, z))
+        } else {
+            (r, rr)
+        };
         let beta = (rz_new / rz) as f32;
         rz = rz_new;
         p.par_iter_mut()

@@ -5,7 +5,7 @@
 //! `sqrt(|grad u|^2 + eps^2)`; each outer step fixes the weights `1 / sqrt(|grad u_k|^2 + eps^2)`
 //! from the current estimate and solves `(H* H + lambda D* W D) u = H* z` by conjugate
 //! gradients, warm-started from the current estimate. The system is composed from `H` and the
-//! gradient `D` ([`step_system`]: `Sum(Gram(H), lambda, Gram(D, W))`). A preconditioner, if the
+//! gradient `D` ([`step_system`]: `Sum(Gram(H), lambda, GradientGram(D, W))`). A preconditioner, if the
 //! caller passes one ([`StepPreconditioner`]), is told each step's typical weight; the circulant
 //! system of the grid's mean PSF ([`MeanPsfCirculant`]) is the one the pipeline offers. Stops
 //! when the estimate changes by less than `tol` (relative) between outer steps, or at the step
@@ -57,8 +57,11 @@
 
 use std::sync::Mutex;
 
+use rayon::prelude::*;
+
 use crate::operator::{
-    dot, fast_len, Domain, Fft2, Gradient, Gram, LinearOperator, Planner, Sum, Work,
+    dot, fast_len, reduce, Domain, Fft2, Gradient, GradientGram, Gram, LinearOperator, Planner,
+    Sum, Work,
 };
 use crate::progress::{CancelFlag, Progress};
 use crate::psf::PsfGrid;
@@ -127,7 +130,7 @@ impl Default for TvOptions {
 
 /// The quadratic system of one step of Eq. (8), `H* H + lambda D* W D`, with `W`'s diagonal
 /// (one weight per pixel, shared by the x and y differences) in `system.b`.
-pub type StepSystem<'a> = Sum<Gram<'a>, Gram<'a>>;
+pub type StepSystem<'a> = Sum<Gram<'a>, GradientGram>;
 
 /// [`StepSystem`] from `h` and the gradient `d` on its domain, with the weights all 1 (set them
 /// with `system.b.weights_mut()`).
@@ -137,11 +140,7 @@ pub fn step_system<'a>(h: &'a dyn LinearOperator, d: &'a Gradient, lambda: f32) 
         h.domain_len(),
         "tv: the gradient must be on the blur's domain"
     );
-    Sum::new(
-        Gram::new(h),
-        lambda,
-        Gram::weighted(d, vec![1.0; d.domain_len()]),
-    )
+    Sum::new(Gram::new(h), lambda, GradientGram::new(*d))
 }
 
 /// A preconditioner `M ~ (H* H + lambda D* W D)^-1` of the steps of Eq. (8) (symmetric positive
@@ -269,22 +268,33 @@ fn irls_weights(
     grad.apply(u, g);
     let n = w.len();
     let eps2 = (eps * eps) as f32;
-    let mut sum2 = 0.0f64;
-    if alpha == 1.0 {
+    let (gx, gy) = g.split_at(n);
+    // Each block writes its weights and returns its sum of |grad u|^2 (in block order, so the
+    // same on any number of threads).
+    let mut weigh = |weight: &(dyn Fn(f32) -> f32 + Sync)| -> f64 {
+        let sums: Vec<f64> = w
+            .par_chunks_mut(reduce::BLOCK)
+            .zip(
+                gx.par_chunks(reduce::BLOCK)
+                    .zip(gy.par_chunks(reduce::BLOCK)),
+            )
+            .map(|(w, (gx, gy))| {
+                let m2 = |i: usize| gx[i] * gx[i] + gy[i] * gy[i];
+                for (i, w) in w.iter_mut().enumerate() {
+                    *w = weight(m2(i) + eps2);
+                }
+                reduce::sum4(0..w.len(), |i| m2(i) as f64)
+            })
+            .collect();
+        sums.iter().sum()
+    };
+    let sum2 = if alpha == 1.0 {
         let scale = scale as f32;
-        for i in 0..n {
-            let m2 = g[i] * g[i] + g[i + n] * g[i + n];
-            sum2 += m2 as f64;
-            w[i] = scale / (m2 + eps2).sqrt();
-        }
+        weigh(&|m2| scale / m2.sqrt())
     } else {
         let (power, coefficient) = (((alpha - 2.0) / 2.0) as f32, (scale * alpha) as f32);
-        for i in 0..n {
-            let m2 = g[i] * g[i] + g[i + n] * g[i + n];
-            sum2 += m2 as f64;
-            w[i] = coefficient * (m2 + eps2).powf(power);
-        }
-    }
+        weigh(&|m2| coefficient * m2.powf(power))
+    };
     let rms2 = sum2 / n as f64 + eps * eps;
     Reweighted {
         typical: scale * alpha * rms2.powf((alpha - 2.0) / 2.0),
@@ -295,9 +305,10 @@ fn irls_weights(
 fn rms_gradient(grad: &Gradient, u: &[f32], eps: f64, g: &mut [f32]) -> f64 {
     grad.apply(u, g);
     let n = g.len() / 2;
-    let sum2: f64 = (0..n)
-        .map(|i| (g[i] * g[i] + g[i + n] * g[i + n]) as f64)
-        .sum();
+    let (gx, gy) = g.split_at(n);
+    let sum2 = reduce::sum_blocks(n, |r| {
+        reduce::sum4(r, |i| (gx[i] * gx[i] + gy[i] * gy[i]) as f64)
+    });
     (sum2 / n as f64 + eps * eps).sqrt()
 }
 
@@ -306,9 +317,9 @@ fn gradient_magnitudes(grad: &Gradient, u: &[f32], g: &mut [f32]) {
     grad.apply(u, g);
     let n = g.len() / 2;
     let (m, rest) = g.split_at_mut(n);
-    for (a, b) in m.iter_mut().zip(rest.iter()) {
-        *a = (*a * *a + *b * *b).sqrt();
-    }
+    m.par_iter_mut()
+        .zip(rest.par_iter())
+        .for_each(|(a, b)| *a = (*a * *a + *b * *b).sqrt());
 }
 
 /// The `q` quantile of `values` (reordered), `0 <= q <= 1`: the value of rank
@@ -324,6 +335,25 @@ fn quantile(values: &mut [f32], q: f64) -> f64 {
 /// The median of `values` (reordered): the upper one of an even count.
 fn median(values: &mut [f32]) -> f64 {
     quantile(values, 0.5)
+}
+
+/// The median of `values` and their `q` quantile, `q >= 0.5` (reordered): the quantile is
+/// selected among the values the median's selection left above it.
+fn median_and_quantile(values: &mut [f32], q: f64) -> (f64, f64) {
+    let m = median(values);
+    if values.is_empty() {
+        return (m, m);
+    }
+    let last = values.len() - 1;
+    let (mid, rank) = (
+        (last as f64 * 0.5).round() as usize,
+        (last as f64 * q).round() as usize,
+    );
+    let upper = &mut values[mid..];
+    let q = *upper
+        .select_nth_unstable_by(rank - mid, |a, b| a.total_cmp(b))
+        .1 as f64;
+    (m, q)
 }
 
 /// The share of pixels above which the roughening statistic lies: its upper decile.
@@ -405,11 +435,9 @@ pub fn restore_tv(
         solution.inner_iterations += cg.iterations;
         solution.cg_residual = Some(cg.rel_residual);
         solution.operator_pairs += cg.iterations + 1;
-        let diff: f64 = u
-            .iter()
-            .zip(&previous)
-            .map(|(&a, &b)| ((a - b) as f64).powi(2))
-            .sum();
+        let diff = reduce::sum_blocks(n, |r| {
+            reduce::sum4(r, |i| ((u[i] - previous[i]) as f64).powi(2))
+        });
         solution.rel_change = (diff / dot(&u, &u).max(f64::MIN_POSITIVE)).sqrt();
         let switching = alpha != 1.0 && prior_scale.is_none();
         if switching {
@@ -424,8 +452,7 @@ pub fn restore_tv(
         // The typical pixel's |grad u| sets the smoothing; its upper decile watches for
         // amplified noise, which raises it over a large share of the frame where sharpened
         // points and edges raise it only where they are.
-        let typical = median(&mut g[..n_mag]);
-        let upper = quantile(&mut g[..n_mag], ROUGHENING_QUANTILE);
+        let (typical, upper) = median_and_quantile(&mut g[..n_mag], ROUGHENING_QUANTILE);
         if let Some(last) = roughness {
             let floor = (0.1 * options.epsilon_min).max(last);
             if outer >= 2 && !switching && upper > floor * (1.0 + options.roughening) {
@@ -904,6 +931,12 @@ mod tests {
         assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
         assert_eq!(median(&mut [4.0, 1.0, 3.0, 2.0]), 3.0);
         assert_eq!(median(&mut []), 0.0);
+        for n in [1, 2, 10, 101, 1000] {
+            let mut v: Vec<f32> = (0..n).map(|i| ((i * 7919) % 1009) as f32).collect();
+            let (mut a, mut b) = (v.clone(), v.clone());
+            let want = (median(&mut a), quantile(&mut b, 0.9));
+            assert_eq!(median_and_quantile(&mut v, 0.9), want, "{n}");
+        }
     }
 
     #[test]
