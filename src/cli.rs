@@ -747,10 +747,11 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
         .sum();
     let samples = report.width * report.height * report.channels;
     eprintln!(
-        "{}: {} iterations, {} operator pairs, residual {:.4}, {} of {samples} samples ({:.2} %) clipped when written, {total:.2} s",
+        "{}: {} iterations, {} operator pairs ({:.2} s), residual {:.4}, {} of {samples} samples ({:.2} %) clipped when written, {total:.2} s",
         flag_name(&report.method),
         report.iterations,
         report.operator_pairs,
+        report.operator_seconds,
         report.final_residual,
         report.clipped_samples,
         100.0 * report.clipped_samples as f64 / samples.max(1) as f64,

@@ -181,6 +181,10 @@ pub struct Measured {
     #[serde(default)]
     pub outputs_seconds: Vec<f64>,
     pub tv_operator_pairs: Option<usize>,
+    /// The wall time of the TV restoration's operator applications, timed inside the solver
+    /// (`RestoreReport::operator_seconds`), per repeat.
+    #[serde(default)]
+    pub tv_operator_seconds: Vec<f64>,
     pub psf_peak_bytes: Option<u64>,
     pub pair_peak_bytes: Option<u64>,
     pub tv_peak_bytes: Option<u64>,
@@ -225,6 +229,8 @@ pub struct Row {
     #[serde(default)]
     pub outputs_seconds: Option<f64>,
     pub tv_operator_pairs: Option<usize>,
+    #[serde(default)]
+    pub tv_operator_seconds: Option<f64>,
     pub psf_peak_bytes: Option<u64>,
     pub pair_peak_bytes: Option<u64>,
     pub tv_peak_bytes: Option<u64>,
@@ -235,7 +241,7 @@ pub struct Row {
 }
 
 /// The CSV's columns, in order.
-pub const CSV_COLUMNS: [&str; 20] = [
+pub const CSV_COLUMNS: [&str; 21] = [
     "megapixels",
     "width",
     "height",
@@ -250,6 +256,7 @@ pub const CSV_COLUMNS: [&str; 20] = [
     "tv_seconds",
     "outputs_seconds",
     "tv_operator_pairs",
+    "tv_operator_seconds",
     "psf_peak_bytes",
     "pair_peak_bytes",
     "tv_peak_bytes",
@@ -290,6 +297,7 @@ impl Row {
             tv_seconds: None,
             outputs_seconds: None,
             tv_operator_pairs: None,
+            tv_operator_seconds: None,
             psf_peak_bytes: None,
             pair_peak_bytes: None,
             tv_peak_bytes: None,
@@ -331,6 +339,7 @@ impl Row {
             tv_seconds: median(&m.tv_seconds),
             outputs_seconds: median(&m.outputs_seconds),
             tv_operator_pairs: m.tv_operator_pairs,
+            tv_operator_seconds: median(&m.tv_operator_seconds),
             psf_peak_bytes: m.psf_peak_bytes,
             pair_peak_bytes: m.pair_peak_bytes,
             tv_peak_bytes: m.tv_peak_bytes,
@@ -903,6 +912,7 @@ pub fn run_child(spec: &Spec) -> Result<Measured> {
             m.tv_seconds.push(t.elapsed().as_secs_f64());
             m.tv_peak_bytes = m.tv_peak_bytes.max(PeakMemory::peak_bytes());
             m.tv_operator_pairs = Some(restored.report.operator_pairs);
+            m.tv_operator_seconds.push(restored.report.operator_seconds);
             m.tiles = restored.report.tiles.as_ref().map(|t| {
                 format!(
                     "restored in {} x {} tiles overlapping by {} px",
@@ -1107,19 +1117,19 @@ pub fn csv_text(rows: &[Row]) -> Result<String> {
     Ok(String::from_utf8(bytes).expect("CSV of UTF-8 fields"))
 }
 
-/// The section splitting each default-kernel TV restoration's time between its operator pairs
-/// (the pair's measured time times the pairs the solver applied) and the rest of the solver
-/// (the conjugate gradients' vector operations, the TV weights and gradient term, the noise
-/// estimate and the residual), with the job's output writing beside it; `profile.md` (a
-/// profiler's breakdown, by hand) splits the operator further.
+/// The section splitting each default-kernel TV restoration's time between its operator
+/// applications (timed inside the solver) and the rest of the solver (the conjugate gradients'
+/// vector operations, the TV weights and gradient term, the noise estimate and the residual),
+/// with the pairs times the separately timed pair as a cross-check and the job's output
+/// writing beside it; `profile.md` (a profiler's breakdown, by hand) splits the operator
+/// further.
 fn where_the_time_goes(out: &mut String, rows: &[Row]) {
     let kernel = main_kernel(rows);
-    // A tiled restoration's pairs are of its tiles, not of the frame the pair was timed on.
     let measured: Vec<&Row> = rows
         .iter()
         .filter(|r| r.kernel_target == kernel && r.status == Status::Measured)
-        .filter(|r| r.channels == 1 && !r.note.contains("tiles"))
-        .filter(|r| r.tv_seconds.is_some() && r.pair_seconds.is_some())
+        .filter(|r| r.channels == 1)
+        .filter(|r| r.tv_seconds.is_some() && r.tv_operator_seconds.is_some())
         .collect();
     if measured.is_empty() {
         return;
@@ -1127,26 +1137,35 @@ fn where_the_time_goes(out: &mut String, rows: &[Row]) {
     let _ = writeln!(
         out,
         "\n## Where the time goes\n\n\
-         The gray TV restorations at k ~ {kernel} of the whole frame (a tiled one's pairs are of \
-         its tiles): the operator pairs (one pair's time above, times the pairs the solver \
-         applied) against the rest of the restoration (the conjugate gradients' vectors, the TV \
-         weights and gradient term, the noise estimate, the residual), and the job's files. The \
-         pair is timed apart from the restoration (once above 4 MP), so the split is as close \
-         as the two measurements' load allows. Within the operator, `profile.md` (a profiler's \
-         samples, by hand) splits the FFTs from the operator's own loops.\n\n\
-         | frame | TV | operator pairs | rest of the restoration | outputs |\n\
-         |---|---:|---:|---:|---:|"
+         The gray TV restorations at k ~ {kernel}: the time inside the operator's applications \
+         (H and H*, timed by the solver as it applies them), against the rest of the \
+         restoration (the conjugate gradients' vectors, the TV weights and gradient term, the \
+         noise estimate, the residual), and the job's files. Beside them, the pairs the solver \
+         applied times the pair timed on its own above: a cross-check of the operator's time, \
+         as close as the two measurements' load allows (a tiled restoration's pairs are of its \
+         tiles, smaller than the frame the pair was timed on). Within the operator, \
+         `profile.md` (a profiler's samples, by hand) splits the FFTs from the operator's own \
+         loops.\n\n\
+         | frame | TV | operator, in the solver | rest of the restoration | pairs x pair | outputs |\n\
+         |---|---:|---:|---:|---:|---:|"
     );
     for r in measured {
-        let (tv, pair) = (r.tv_seconds.unwrap_or(0.0), r.pair_seconds.unwrap_or(0.0));
-        let pairs = r.tv_operator_pairs.unwrap_or(0) as f64 * pair;
+        let tv = r.tv_seconds.unwrap_or(0.0);
+        let operator = r.tv_operator_seconds.unwrap_or(0.0);
         let share = |v: f64| format!("{v:.2} s ({:.0} %)", 100.0 * v / tv.max(f64::MIN_POSITIVE));
+        let cross_check = match (r.tv_operator_pairs, r.pair_seconds) {
+            (Some(n), Some(pair)) if !r.note.contains("tiles") => {
+                format!("{n} x {pair:.3} s = {:.2} s", n as f64 * pair)
+            }
+            (Some(n), _) => format!("{n} pairs of tiles"),
+            _ => "-".into(),
+        };
         let _ = writeln!(
             out,
-            "| {} MP | {tv:.2} s | {} | {} | {} |",
+            "| {} MP | {tv:.2} s | {} | {} | {cross_check} | {} |",
             charts::number(r.megapixels),
-            share(pairs.min(tv)),
-            share((tv - pairs).max(0.0)),
+            share(operator),
+            share((tv - operator).max(0.0)),
             r.outputs_seconds
                 .map_or("-".into(), |v| format!("{v:.2} s")),
         );
@@ -1554,6 +1573,7 @@ mod tests {
             tv_seconds: vec![tv, tv * 2.0, tv / 2.0],
             outputs_seconds: vec![0.1, 0.3, 0.2],
             tv_operator_pairs: Some(27),
+            tv_operator_seconds: vec![0.9 * tv, 1.8 * tv, 0.45 * tv],
             psf_peak_bytes: Some(50_000_000),
             pair_peak_bytes: Some(300_000_000),
             tv_peak_bytes: Some(900_000_000),
@@ -1683,11 +1703,13 @@ mod tests {
         let page = markdown(&results(rows, PeerResult::Ran(peer)));
         assert!(page.contains("**50.0x**"), "{page}");
         assert!(page.contains("| 1 MP (1000 x 1000) | gray | 41 x 41 | measured | 3 | 0.020 s | 0.300 s | 2.000 s | 0.200 s | 27 |"), "{page}");
-        // The split of the restoration's time: 27 pairs of 0.3 s would be more than the 2 s
-        // measured, so the operator takes all of it and nothing is left.
+        // The split of the restoration's time: the operator's median 1.8 s of the 2 s, and
+        // 27 pairs of the separately timed 0.3 s beside it.
         assert!(page.contains("## Where the time goes"), "{page}");
         assert!(
-            page.contains("| 1 MP | 2.00 s | 2.00 s (100 %) | 0.00 s (0 %) | 0.20 s |"),
+            page.contains(
+                "| 1 MP | 2.00 s | 1.80 s (90 %) | 0.20 s (10 %) | 27 x 0.300 s = 8.10 s | 0.20 s |"
+            ),
             "{page}"
         );
         assert!(page.contains("TV not run"), "{page}");
@@ -1744,6 +1766,9 @@ mod tests {
             assert!(v[0] > 0.0);
         }
         assert!(m.tv_operator_pairs.unwrap() > 0);
+        // The operator's time inside the restoration is part of it.
+        assert_eq!(m.tv_operator_seconds.len(), 1);
+        assert!(m.tv_operator_seconds[0] > 0.0 && m.tv_operator_seconds[0] < m.tv_seconds[0]);
         assert!(m.tv_peak_bytes.unwrap() > 0 && m.estimate_bytes > 0);
         assert!(m.refused.is_none());
     }

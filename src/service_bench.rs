@@ -100,9 +100,12 @@ pub struct Job {
     pub expected_error: f64,
     /// From the execute request to the client's seeing it final (it polls every 250 ms).
     pub client_seconds: f64,
-    /// The PSF grid (points per side) and the TV solver's operator pairs.
+    /// The PSF grid (points per side), the TV solver's operator pairs and the time inside
+    /// them (the provenance's `solver.operator_seconds`).
     pub grid: usize,
     pub operator_pairs: usize,
+    #[serde(default)]
+    pub operator_seconds: f64,
     /// The run's steps from its provenance (`load_s`, `psf_s`, `restore_write_s`, `store_s`,
     /// ...), seconds.
     pub timings_s: BTreeMap<String, f64>,
@@ -424,6 +427,9 @@ fn job_of(
         client_seconds,
         grid: provenance["psf_grid"]["gx"].as_u64().unwrap_or(0) as usize,
         operator_pairs: provenance["solver"]["operator_pairs"].as_u64().unwrap_or(0) as usize,
+        operator_seconds: provenance["solver"]["operator_seconds"]
+            .as_f64()
+            .unwrap_or(0.0),
         timings_s,
         solver_timings_s,
         estimate_bytes,
@@ -527,7 +533,7 @@ pub fn markdown(r: &Report) -> String {
     let _ = writeln!(
         out,
         "Expected time: the job's `expectedSeconds` {:.1} s against its run of {:.1} s: {:+.1} %. \
-         The run: {} x {} PSF grid, {} operator pairs; its steps (provenance `timings_s`): {}; \
+         The run: {} x {} PSF grid, {} operator pairs taking {:.1} s; its steps (provenance `timings_s`): {}; \
          the restoration's stages: {}. \
          The memory budget's estimate of the restoration: {}; the server's peak over the run: \
          {}.",
@@ -537,6 +543,7 @@ pub fn markdown(r: &Report) -> String {
         j.grid,
         j.grid,
         j.operator_pairs,
+        j.operator_seconds,
         seconds_list(&j.timings_s),
         seconds_list(&j.solver_timings_s),
         megabytes(j.estimate_bytes),

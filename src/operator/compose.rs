@@ -3,9 +3,12 @@
 //! `W = I` unless weights are given) and the weighted sum `A + c B` ([`Sum`]) of two operators
 //! with one domain and one range. The TV step of Eq. (8), `H* H + lambda D* W D`, is
 //! `Sum(Gram(H), lambda, Gram(D, W))`. Each owns the one intermediate vector it needs, allocated
-//! when it is built, so applying it allocates nothing.
+//! when it is built, so applying it allocates nothing. [`Timed`] is an operator itself with a
+//! clock: how much of a solve its applications took, measured inside the solve.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
+use std::time::Instant;
 
 use rayon::prelude::*;
 
@@ -130,6 +133,51 @@ impl<A: LinearOperator, B: LinearOperator> LinearOperator for Sum<A, B> {
     }
 }
 
+/// `A` itself, adding the wall time of each application (`apply` and `adjoint`) to its clock.
+pub struct Timed<'a> {
+    a: &'a dyn LinearOperator,
+    nanos: AtomicU64,
+}
+
+impl<'a> Timed<'a> {
+    pub fn new(a: &'a dyn LinearOperator) -> Self {
+        Timed {
+            a,
+            nanos: AtomicU64::new(0),
+        }
+    }
+
+    /// Seconds spent in the applications so far.
+    pub fn seconds(&self) -> f64 {
+        self.nanos.load(Ordering::Relaxed) as f64 * 1e-9
+    }
+
+    fn time(&self, f: impl FnOnce()) {
+        let t = Instant::now();
+        f();
+        let nanos = u64::try_from(t.elapsed().as_nanos()).unwrap_or(u64::MAX);
+        self.nanos.fetch_add(nanos, Ordering::Relaxed);
+    }
+}
+
+impl LinearOperator for Timed<'_> {
+    fn domain_len(&self) -> usize {
+        self.a.domain_len()
+    }
+
+    fn range_len(&self) -> usize {
+        self.a.range_len()
+    }
+
+    fn apply(&self, x: &[f32], y: &mut [f32]) {
+        self.time(|| self.a.apply(x, y))
+    }
+
+    fn adjoint(&self, y: &[f32], x: &mut [f32]) {
+        self.time(|| self.a.adjoint(y, x))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -173,6 +221,28 @@ mod tests {
                     .sum::<f64>() as f32;
             }
         }
+    }
+
+    #[test]
+    fn timed_is_its_operator_with_a_clock_of_both_directions() {
+        let a = Dense::new(300, 200, 4);
+        let timed = Timed::new(&a);
+        assert_eq!(timed.seconds(), 0.0);
+        assert!(dot_test(&timed, 6) < 1e-5);
+        let after_dot_test = timed.seconds();
+        assert!(after_dot_test > 0.0);
+        let x: Vec<f32> = (0..200).map(|i| (i % 13) as f32 / 13.0).collect();
+        let (mut y, mut expect) = (vec![0.0; 300], vec![0.0; 300]);
+        timed.apply(&x, &mut y);
+        a.apply(&x, &mut expect);
+        assert_eq!(y, expect);
+        let after_apply = timed.seconds();
+        assert!(after_apply > after_dot_test);
+        let (mut back, mut expect) = (vec![0.0; 200], vec![0.0; 200]);
+        timed.adjoint(&y, &mut back);
+        a.adjoint(&y, &mut expect);
+        assert_eq!(back, expect);
+        assert!(timed.seconds() > after_apply);
     }
 
     #[test]

@@ -4,8 +4,8 @@
 //! the [`Domain`] of the estimate both use, `H` with one PSF everywhere (`conv`, one
 //! neighbourhood of pixel-by-pixel Richardson-Lucy), the image gradient of the TV term
 //! (`gradient`), operators composed from operators (`compose`: the normal operator `A* W A` and
-//! sums, from which solvers build their systems for any `H`), and the [`dot_test`] every
-//! operator is checked with.
+//! sums, from which solvers build their systems for any `H`, and an operator timing its own
+//! applications), and the [`dot_test`] every operator is checked with.
 
 pub mod compose;
 pub mod conv;
@@ -18,7 +18,7 @@ mod simd;
 pub mod sv_conv;
 mod sv_tiled;
 
-pub use compose::{Gram, Sum};
+pub use compose::{Gram, Sum, Timed};
 pub use conv::Convolution;
 pub use domain::{Boundary, Domain};
 pub use fft::fast_len;

@@ -511,6 +511,9 @@ pub struct RestoreReport {
     pub cg_iterations: usize,
     /// Applications of H with H*, summed over channels.
     pub operator_pairs: usize,
+    /// Wall time of those applications inside the solver, summed over channels (and tiles):
+    /// the operator's share of the restoration, measured in it.
+    pub operator_seconds: f64,
     /// Relative change of the estimate in the last iteration (largest over channels).
     pub final_change: f64,
     /// `||z - H u|| / ||z||` over all channels.
@@ -979,6 +982,7 @@ fn assemble(
             .collect(),
         cg_iterations: channels.iter().map(|c| c.solution.inner_iterations).sum(),
         operator_pairs: channels.iter().map(|c| c.solution.operator_pairs).sum(),
+        operator_seconds: channels.iter().map(|c| c.solution.operator_seconds).sum(),
         final_change: channels
             .iter()
             .map(|c| c.solution.rel_change)

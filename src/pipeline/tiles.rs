@@ -363,6 +363,7 @@ pub(super) fn run(
             total.iterations = total.iterations.max(solution.iterations);
             total.inner_iterations += solution.inner_iterations;
             total.operator_pairs += solution.operator_pairs;
+            total.operator_seconds += solution.operator_seconds;
             if solution.rel_change.is_finite() {
                 total.rel_change = total.rel_change.max(solution.rel_change);
             }

@@ -1,7 +1,10 @@
 //! Preconditioned conjugate gradients for symmetric positive definite operators, such as the
 //! systems of the TV scheme, Eq. (8). Vectors are f32; inner products accumulate in f64; the
-//! vectors can live in the caller's [`CgWork`] across runs. A breakdown or a non-finite value is
-//! an [`Error::Numerics`] naming the caller's stage and the iteration.
+//! vectors can live in the caller's [`CgWork`] across runs. A run either computes its first
+//! residual `b - A x` (one application of `A`) or starts from the residual a previous run left
+//! in the work, corrected by the caller for what changed ([`Residual::Carried`]): a solver that
+//! reruns CG on a slowly changing system saves one application per run. A breakdown or a
+//! non-finite value is an [`Error::Numerics`] naming the caller's stage and the iteration.
 
 use rayon::prelude::*;
 
@@ -45,6 +48,17 @@ fn step(x: &mut [f32], r: &mut [f32], alpha: f64, p: &[f32], q: &[f32]) -> f64 {
     sums.iter().sum()
 }
 
+/// Where a CG run's first residual `r = b - A x` comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Residual {
+    /// Computed from `x`: one application of `A`.
+    Computed,
+    /// The one in the work ([`CgWork::residual_and_spare`]): the residual the previous run on
+    /// this work ended with (CG's recursively updated one), which the caller has corrected for
+    /// any change of `A` or `b` since. No application of `A`.
+    Carried,
+}
+
 /// The vectors of one CG run (residual, preconditioned residual, direction, `A p`), owned by the
 /// caller so that a solver running CG once per outer step allocates them once. Without a
 /// preconditioner the preconditioned residual is the residual itself and takes no memory (a
@@ -66,6 +80,12 @@ impl CgWork {
             p: vec![0.0; n],
             q: vec![0.0; n],
         }
+    }
+
+    /// The residual the last run ended with (for a [`Residual::Carried`] start, corrected by
+    /// the caller) and a spare vector of the same length (free between runs: the last `A p`).
+    pub fn residual_and_spare(&mut self) -> (&mut [f32], &mut [f32]) {
+        (&mut self.r, &mut self.q)
     }
 }
 
@@ -96,16 +116,38 @@ pub fn pcg_with(
     cancel: &CancelFlag,
     work: &mut CgWork,
 ) -> Result<CgReport> {
+    pcg_from(a, m, b, x, options, stage, cancel, work, Residual::Computed)
+}
+
+/// [`pcg_with`] whose first residual comes from `start`. A [`Residual::Carried`] start needs
+/// the work's residual to be of `b.len()` (left by an earlier run on this work).
+pub fn pcg_from(
+    a: &dyn LinearOperator,
+    m: Option<&dyn LinearOperator>,
+    b: &[f32],
+    x: &mut [f32],
+    options: &CgOptions,
+    stage: &str,
+    cancel: &CancelFlag,
+    work: &mut CgWork,
+    start: Residual,
+) -> Result<CgReport> {
     let n = b.len();
     let b_norm = dot(b, b).sqrt();
+    let CgWork { r, z, p, q } = work;
     if b_norm == 0.0 {
+        // The solution is 0, and so is its residual (for a run carrying it on).
         x.iter_mut().for_each(|v| *v = 0.0);
+        r.clear();
+        r.resize(n, 0.0);
         return Ok(CgReport {
             iterations: 0,
             rel_residual: 0.0,
         });
     }
-    let CgWork { r, z, p, q } = work;
+    if start == Residual::Carried {
+        assert_eq!(r.len(), n, "{stage}: a carried residual of another length");
+    }
     for v in [&mut *r, &mut *p, &mut *q] {
         v.resize(n, 0.0);
     }
@@ -114,8 +156,10 @@ pub fn pcg_with(
     } else {
         *z = Vec::new();
     }
-    a.apply(x, r);
-    r.par_iter_mut().zip(b).for_each(|(r, &b)| *r = b - *r);
+    if start == Residual::Computed {
+        a.apply(x, r);
+        r.par_iter_mut().zip(b).for_each(|(r, &b)| *r = b - *r);
+    }
     // The preconditioned residual: z = M r, or r itself.
     let precondition = |r: &'_ [f32], z: &'_ mut Vec<f32>| -> bool {
         if let Some(m) = m {
@@ -266,6 +310,96 @@ mod tests {
         let b_rep = pcg_with(&a, None, &b, &mut reused, &opts, "t", &cancel, &mut work).unwrap();
         assert_eq!(a_rep, b_rep);
         assert_eq!(fresh, reused);
+    }
+
+    /// Counts its applications of `A`.
+    struct Counted<'a>(&'a dyn LinearOperator, std::sync::atomic::AtomicUsize);
+
+    impl LinearOperator for Counted<'_> {
+        fn domain_len(&self) -> usize {
+            self.0.domain_len()
+        }
+        fn range_len(&self) -> usize {
+            self.0.range_len()
+        }
+        fn apply(&self, x: &[f32], y: &mut [f32]) {
+            self.1.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            self.0.apply(x, y)
+        }
+        fn adjoint(&self, y: &[f32], x: &mut [f32]) {
+            self.apply(y, x)
+        }
+    }
+
+    #[test]
+    fn a_carried_residual_saves_one_application_and_stays_the_true_residual() {
+        // Runs of 5 iterations in turn on one work: carried from the second on, each applies A
+        // once per iteration only, the work's residual stays b - A x, and the runs converge to
+        // the known answer as computed starts do.
+        let tri = Tridiag { n: 200, c: 30.0 };
+        let a = Counted(&tri, Default::default());
+        let truth: Vec<f32> = (0..200).map(|i| ((i as f32) * 0.1).sin()).collect();
+        let mut b = vec![0.0; 200];
+        tri.apply(&truth, &mut b);
+        let opts = CgOptions {
+            max_iter: 5,
+            rel_tol: 1e-6,
+        };
+        let cancel = CancelFlag::new();
+        let (mut carried, mut computed) = (vec![0.0; 200], vec![0.0; 200]);
+        let (mut work, mut other) = (CgWork::new(200), CgWork::new(200));
+        for run in 0..40 {
+            let start = if run == 0 {
+                Residual::Computed
+            } else {
+                Residual::Carried
+            };
+            let before = a.1.load(std::sync::atomic::Ordering::Relaxed);
+            let rep = pcg_from(
+                &a,
+                None,
+                &b,
+                &mut carried,
+                &opts,
+                "t",
+                &cancel,
+                &mut work,
+                start,
+            )
+            .unwrap();
+            let applied = a.1.load(std::sync::atomic::Ordering::Relaxed) - before;
+            let first = usize::from(start == Residual::Computed);
+            assert_eq!(applied, rep.iterations + first, "run {run}: {rep:?}");
+            pcg_with(
+                &tri,
+                None,
+                &b,
+                &mut computed,
+                &opts,
+                "t",
+                &cancel,
+                &mut other,
+            )
+            .unwrap();
+            let mut ax = vec![0.0; 200];
+            tri.apply(&carried, &mut ax);
+            let (r, _) = work.residual_and_spare();
+            let drift = r
+                .iter()
+                .zip(ax.iter().zip(&b))
+                .map(|(r, (ax, b))| (r - (b - ax)).abs())
+                .fold(0.0, f32::max);
+            let b_max = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            assert!(drift <= 1e-5 * b_max, "run {run}: drift {drift} of {b_max}");
+        }
+        for x in [&carried, &computed] {
+            let err = x
+                .iter()
+                .zip(&truth)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(err < 1e-3, "{err}");
+        }
     }
 
     #[test]

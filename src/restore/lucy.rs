@@ -19,7 +19,7 @@ use std::sync::Mutex;
 use rayon::prelude::*;
 
 use crate::motion::DwellPoint;
-use crate::operator::{Boundary, ConvPath, Convolution, LinearOperator, Planner};
+use crate::operator::{Boundary, ConvPath, Convolution, LinearOperator, Planner, Timed};
 use crate::progress::{CancelFlag, Progress};
 use crate::psf::raster::{kernel_radius, rasterize};
 use crate::{Error, Result};
@@ -43,6 +43,8 @@ pub fn lucy(
     progress: &dyn Progress,
     cancel: &CancelFlag,
 ) -> Result<Solution> {
+    let timed = Timed::new(h);
+    let h: &dyn LinearOperator = &timed;
     let z: Vec<f32> = z.iter().map(|&v| v.max(0.0)).collect();
     let mut u: Vec<f32> = u0.into_iter().map(|v| v.max(0.0)).collect();
     let mut norm = vec![0.0f32; h.domain_len()];
@@ -83,6 +85,7 @@ pub fn lucy(
     }
     progress.update(1.0, "lucy");
     solution.u = u;
+    solution.operator_seconds = timed.seconds();
     Ok(solution)
 }
 
@@ -109,7 +112,7 @@ pub fn lucy_pixelwise(
     let tiles: Vec<(usize, usize)> = (0..ty).flat_map(|j| (0..tx).map(move |i| (i, j))).collect();
     let blocks = tiles
         .par_iter()
-        .map(|&(i, j)| -> Result<Vec<f32>> {
+        .map(|&(i, j)| -> Result<(f64, Vec<f32>)> {
             cancel.check()?;
             let (x0, y0) = (i * tile, j * tile);
             let (bw, bh) = (tile.min(width - x0), tile.min(height - y0));
@@ -151,13 +154,14 @@ pub fn lucy_pixelwise(
             let u = h.domain().crop(&sol.u);
             let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             progress.update(n as f64 / tiles.len() as f64, "lucy-pixel");
-            Ok((0..bh)
+            let block: Vec<f32> = (0..bh)
                 .flat_map(|y| u[(y0 - ny0 + y) * nw + x0 - nx0..][..bw].iter().copied())
-                .collect())
+                .collect();
+            Ok((sol.operator_seconds, block))
         })
         .collect::<Result<Vec<_>>>()?;
     let mut out = vec![0.0f32; width * height];
-    for (&(i, j), block) in tiles.iter().zip(&blocks) {
+    for (&(i, j), (_, block)) in tiles.iter().zip(&blocks) {
         let (x0, y0) = (i * tile, j * tile);
         let bw = tile.min(width - x0);
         for (y, row) in block.chunks(bw).enumerate() {
@@ -169,6 +173,7 @@ pub fn lucy_pixelwise(
         iterations,
         inner_iterations: 0,
         operator_pairs: iterations * tiles.len(),
+        operator_seconds: blocks.iter().map(|(seconds, _)| seconds).sum(),
         rel_change: f64::NAN,
         cg_residual: None,
         prior_weight: None,

@@ -19,6 +19,9 @@ pub struct Solution {
     pub inner_iterations: usize,
     /// Applications of `H` together with `H*`.
     pub operator_pairs: usize,
+    /// Wall time of the applications of `H` and `H*` (summed over the blocks of pixel-wise
+    /// Richardson-Lucy, which run in parallel).
+    pub operator_seconds: f64,
     /// Relative change of the estimate over the last iteration.
     pub rel_change: f64,
     /// `||b - A x|| / ||b||` of the last CG solve (TV; None for RL). A system CG cannot

@@ -4,7 +4,10 @@
 //! [`PixelPsf`](crate::operator::PixelPsf)). `|grad u|` is smoothed to
 //! `sqrt(|grad u|^2 + eps^2)`; each outer step fixes the weights `1 / sqrt(|grad u_k|^2 + eps^2)`
 //! from the current estimate and solves `(H* H + lambda D* W D) u = H* z` by conjugate
-//! gradients, warm-started from the current estimate. The system is composed from `H` and the
+//! gradients, warm-started from the current estimate; from the second step on the solve starts
+//! from the residual the previous one ended with, corrected for the new weights by the gradient
+//! term alone ([`Residual::Carried`]), so only the first step spends an operator pair on its
+//! starting residual. The system is composed from `H` and the
 //! gradient `D` ([`step_system`]: `Sum(Gram(H), lambda, GradientGram(D, W))`). A preconditioner, if the
 //! caller passes one ([`StepPreconditioner`]), is told each step's typical weight; the circulant
 //! system of the grid's mean PSF ([`MeanPsfCirculant`]) is the one the pipeline offers. Stops
@@ -61,13 +64,13 @@ use rayon::prelude::*;
 
 use crate::operator::{
     dot, fast_len, reduce, Domain, Fft2, Gradient, GradientGram, Gram, LinearOperator, Planner,
-    Sum, Work,
+    Sum, Timed, Work,
 };
 use crate::progress::{CancelFlag, Progress};
 use crate::psf::PsfGrid;
 use crate::Result;
 
-use super::cg::{pcg_with, CgOptions, CgWork};
+use super::cg::{pcg_from, CgOptions, CgWork, Residual};
 use super::{check_finite, Solution, TvStop};
 
 /// Parameters of the TV solver.
@@ -270,8 +273,14 @@ fn irls_weights(
     let eps2 = (eps * eps) as f32;
     let (gx, gy) = g.split_at(n);
     // Each block writes its weights and returns its sum of |grad u|^2 (in block order, so the
-    // same on any number of threads).
-    let mut weigh = |weight: &(dyn Fn(f32) -> f32 + Sync)| -> f64 {
+    // same on any number of threads). Generic in the weight function, so that it inlines.
+    fn weigh(
+        w: &mut [f32],
+        gx: &[f32],
+        gy: &[f32],
+        eps2: f32,
+        weight: impl Fn(f32) -> f32 + Sync,
+    ) -> f64 {
         let sums: Vec<f64> = w
             .par_chunks_mut(reduce::BLOCK)
             .zip(
@@ -287,13 +296,13 @@ fn irls_weights(
             })
             .collect();
         sums.iter().sum()
-    };
+    }
     let sum2 = if alpha == 1.0 {
         let scale = scale as f32;
-        weigh(&|m2| scale / m2.sqrt())
+        weigh(w, gx, gy, eps2, |m2| scale / m2.sqrt())
     } else {
         let (power, coefficient) = (((alpha - 2.0) / 2.0) as f32, (scale * alpha) as f32);
-        weigh(&|m2| coefficient * m2.powf(power))
+        weigh(w, gx, gy, eps2, |m2| coefficient * m2.powf(power))
     };
     let rms2 = sum2 / n as f64 + eps * eps;
     Reweighted {
@@ -359,6 +368,24 @@ fn median_and_quantile(values: &mut [f32], q: f64) -> (f64, f64) {
 /// The share of pixels above which the roughening statistic lies: its upper decile.
 const ROUGHENING_QUANTILE: f64 = 0.9;
 
+/// Carries a step's residual `r = b - (H* H + lambda D* W D) u` over a change of the weights
+/// `W` to the next step's: `old_term` holds `D* W D u` of the old weights (taken before the
+/// change), `term` is scratch; `r += lambda (D* W_old D u - D* W_new D u)`. The blur is not
+/// applied, which saves the pair each later CG solve would spend on its first residual.
+fn reweigh_residual(
+    d: &GradientGram,
+    lambda: f32,
+    u: &[f32],
+    r: &mut [f32],
+    old_term: &[f32],
+    term: &mut [f32],
+) {
+    d.apply(u, term);
+    r.par_iter_mut()
+        .zip(old_term.par_iter().zip(term.par_iter()))
+        .for_each(|(r, (&old, &new))| *r += lambda * (old - new));
+}
+
 /// Restores one channel `z` (frame) with the blur `h` from the start `u0` (on `h`'s domain,
 /// which `grad` is the gradient over), preconditioned by `preconditioner` if given.
 pub fn restore_tv(
@@ -373,13 +400,16 @@ pub fn restore_tv(
 ) -> Result<Solution> {
     let n = h.domain_len();
     assert_eq!(u0.len(), n, "tv: the start must be on the blur's domain");
+    let timed = Timed::new(h);
+    let h: &dyn LinearOperator = &timed;
     if let Some(p) = preconditioner.as_deref() {
         assert_eq!(p.domain_len(), n, "tv: the preconditioner's domain");
     }
     let mut rhs = vec![0.0f32; n];
     h.adjoint(z, &mut rhs);
     check_finite(&rhs, "tv: H* z")?;
-    let mut system = step_system(h, grad, options.lambda as f32);
+    let lambda = options.lambda as f32;
+    let mut system = step_system(h, grad, lambda);
     let mut cg_work = CgWork::new(n);
     let cg_options = CgOptions {
         max_iter: options.cg_iterations,
@@ -399,6 +429,9 @@ pub fn restore_tv(
     let mut roughness: Option<f64> = None;
     let mut previous_change = f64::INFINITY;
     solution.stop = Some(TvStop::StepCap);
+    // Whether `cg_work` holds the residual of the last solve, carried into the next (the first
+    // solve computes its own: one operator pair).
+    let mut carried = false;
     for outer in 0..options.max_outer {
         cancel.check()?;
         progress.update(outer as f64 / options.max_outer as f64, "tv");
@@ -407,6 +440,12 @@ pub fn restore_tv(
             None => (1.0, 1.0),
         };
         solution.smoothing = Some(epsilon);
+        // The residual the last solve ended with is of the old weights: its gradient term
+        // `lambda D* W D u` before the weights change, subtracted again after.
+        if carried {
+            let (_, old_term) = cg_work.residual_and_spare();
+            system.b.apply(&u, old_term);
+        }
         let weights = irls_weights(
             grad,
             &u,
@@ -419,8 +458,17 @@ pub fn restore_tv(
         if let Some(p) = preconditioner.as_deref_mut() {
             p.set_weight(options.lambda * weights.typical);
         }
+        if carried {
+            let (r, old_term) = cg_work.residual_and_spare();
+            reweigh_residual(&system.b, lambda, &u, r, old_term, &mut g[..n]);
+        }
         let stage = format!("tv step {}", outer + 1);
-        let cg = pcg_with(
+        let start = if carried {
+            Residual::Carried
+        } else {
+            Residual::Computed
+        };
+        let cg = pcg_from(
             &system,
             preconditioner.as_deref().map(|p| p as &dyn LinearOperator),
             &rhs,
@@ -429,12 +477,14 @@ pub fn restore_tv(
             &stage,
             cancel,
             &mut cg_work,
+            start,
         )?;
         check_finite(&u, &stage)?;
         solution.iterations = outer + 1;
         solution.inner_iterations += cg.iterations;
         solution.cg_residual = Some(cg.rel_residual);
-        solution.operator_pairs += cg.iterations + 1;
+        solution.operator_pairs += cg.iterations + usize::from(start == Residual::Computed);
+        carried = true;
         let diff = reduce::sum_blocks(n, |r| {
             reduce::sum4(r, |i| ((u[i] - previous[i]) as f64).powi(2))
         });
@@ -481,6 +531,7 @@ pub fn restore_tv(
     }
     progress.update(1.0, "tv");
     solution.u = u;
+    solution.operator_seconds = timed.seconds();
     Ok(solution)
 }
 
@@ -612,6 +663,82 @@ mod tests {
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f32::max);
         assert!(worst < 1e-6, "{worst}");
+    }
+
+    /// `b - A u` for `A` the step system.
+    fn residual(system: &StepSystem, b: &[f32], u: &[f32]) -> Vec<f32> {
+        let mut au = vec![0.0; b.len()];
+        system.apply(u, &mut au);
+        b.iter().zip(&au).map(|(b, a)| b - a).collect()
+    }
+
+    #[test]
+    fn a_residual_carried_over_new_weights_is_the_new_systems_residual() {
+        // The residual of the old weights, corrected by the gradient term alone, against the
+        // residual of the new system computed through the blur.
+        let (w, h) = (40, 30);
+        let (_, op, truth, z) = blurred_blocks(w, h, Boundary::Enlarged);
+        let grad = Gradient::on(op.domain());
+        let n = op.domain_len();
+        let mut b = vec![0.0; n];
+        op.adjoint(&z, &mut b);
+        let lambda = 0.05;
+        let mut system = step_system(&op, &grad, lambda);
+        let mut g = vec![0.0; 2 * n];
+        let u: Vec<f32> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + 0.02 * ((i * 31 % 17) as f32 - 8.0) / 8.0)
+            .collect();
+        irls_weights(&grad, &u, 0.05, 1.0, 1.0, &mut g, system.b.weights_mut());
+        let mut r = residual(&system, &b, &u);
+        let mut old_term = vec![0.0; n];
+        system.b.apply(&u, &mut old_term);
+        // New weights: another smoothing and the hyper-Laplacian's shape.
+        irls_weights(&grad, &u, 0.01, 0.7, 2.0, &mut g, system.b.weights_mut());
+        reweigh_residual(&system.b, lambda, &u, &mut r, &old_term, &mut g[..n]);
+        let expect = residual(&system, &b, &u);
+        let scale = expect.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let worst = r
+            .iter()
+            .zip(&expect)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(scale > 0.0 && worst <= 1e-5 * scale, "{worst} of {scale}");
+        // And the weights did change the residual: the carry is not a no-op.
+        let before = residual(
+            &{
+                let mut s = step_system(&op, &grad, lambda);
+                irls_weights(&grad, &u, 0.05, 1.0, 1.0, &mut g, s.b.weights_mut());
+                s
+            },
+            &b,
+            &u,
+        );
+        let moved = before
+            .iter()
+            .zip(&expect)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(moved > 100.0 * worst, "{moved} against {worst}");
+    }
+
+    #[test]
+    fn only_the_first_step_spends_a_pair_on_its_residual() {
+        // Every step runs (tol 0, no roughening stop); the pairs are the CG iterations and
+        // the first step's starting residual.
+        let (w, h) = (40, 30);
+        let (_, op, _, z) = blurred_blocks(w, h, Boundary::Enlarged);
+        let options = TvOptions {
+            lambda: 1e-3,
+            tol: 0.0,
+            roughening: f64::INFINITY,
+            ..TvOptions::default()
+        };
+        let s = tv_from(&op, op.domain(), &z, op.extend(&z), &options);
+        assert_eq!(s.iterations, options.max_outer);
+        assert!(s.inner_iterations > options.max_outer, "{s:?}");
+        assert_eq!(s.operator_pairs, s.inner_iterations + 1);
     }
 
     /// The blocky scene of a `w` x `h` frame on the domain of `boundary` and its noise-free

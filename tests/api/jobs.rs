@@ -505,6 +505,9 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
             provenance["solver"]["operator_pairs"].as_u64().unwrap() > 0,
             "{provenance}"
         );
+        // The time inside the operator's applications, measured by the solver.
+        let seconds = provenance["solver"]["operator_seconds"].as_f64().unwrap();
+        assert!(seconds > 0.0 && seconds.is_finite(), "{provenance}");
     }
 }
 

@@ -63,6 +63,11 @@ fn the_quick_service_run_reports_every_phase_and_the_servers_memory() {
     assert!((j.expected_seconds - expected).abs() < 1e-9, "{j:?}");
     assert!((j.expected_error - (j.expected_seconds / j.run_seconds - 1.0)).abs() < 1e-9);
     assert!(j.grid > 0 && j.operator_pairs > 0, "{j:?}");
+    // The operator's time, measured in the solver, is part of the run.
+    assert!(
+        j.operator_seconds > 0.0 && j.operator_seconds < j.run_seconds,
+        "{j:?}"
+    );
     assert!(
         j.timings_s.contains_key("psf_s") && j.timings_s.contains_key("load_s"),
         "{j:?}"
