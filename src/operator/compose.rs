@@ -2,8 +2,9 @@
 //! the weighted Gram operator `A* W A` ([`Gram`], the normal operator of a least-squares term,
 //! `W = I` unless weights are given) and the weighted sum `A + c B` ([`Sum`]) of two operators
 //! with one domain and one range. The TV step of Eq. (8), `H* H + lambda D* W D`, is
-//! `Sum(Gram(H), lambda, Gram(D, W))`. Each owns the one intermediate vector it needs, allocated
-//! when it is built, so applying it allocates nothing. [`Timed`] is an operator itself with a
+//! `Sum(Gram(H), lambda, Gram(D, W))` in value; its solver fuses the sum's second term into
+//! the first's result (`restore::tv::StepSystem`). Each owns the one intermediate vector it
+//! needs, allocated when it is built, so applying it allocates nothing. [`Timed`] is an operator itself with a
 //! clock: how much of a solve its applications took, measured inside the solve.
 
 use std::sync::atomic::{AtomicU64, Ordering};

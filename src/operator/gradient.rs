@@ -10,7 +10,7 @@
 
 use rayon::prelude::*;
 
-use super::{Domain, LinearOperator};
+use super::{reduce, Domain, LinearOperator};
 
 /// Forward differences on a `width` x `height` image.
 #[derive(Debug, Clone, Copy)]
@@ -101,16 +101,10 @@ impl GradientGram {
     }
 }
 
-impl LinearOperator for GradientGram {
-    fn domain_len(&self) -> usize {
-        self.grad.domain_len()
-    }
-
-    fn range_len(&self) -> usize {
-        self.grad.domain_len()
-    }
-
-    fn apply(&self, u: &[f32], out: &mut [f32]) {
+impl GradientGram {
+    /// Row `y` of `D* W D u` into `out` (`width` values).
+    #[inline(always)]
+    fn row(&self, u: &[f32], y: usize, out: &mut [f32]) {
         let (w, h) = (self.grad.width, self.grad.height);
         let weights = &self.weights;
         // The weighted differences as `Gram` forms them: `w (u[x + 1] - u[x])` across a row,
@@ -123,27 +117,70 @@ impl LinearOperator for GradientGram {
                 0.0
             }
         };
-        out.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
-            let row = &u[y * w..(y + 1) * w];
-            let wr = &weights[y * w..(y + 1) * w];
+        let row = &u[y * w..(y + 1) * w];
+        let wr = &weights[y * w..(y + 1) * w];
+        for x in 0..w {
+            let left = if x > 0 { across(row, wr, x - 1) } else { 0.0 };
+            out[x] = left - across(row, wr, x);
+        }
+        if y + 1 < h {
+            let next = &u[(y + 1) * w..(y + 2) * w];
             for x in 0..w {
-                let left = if x > 0 { across(row, wr, x - 1) } else { 0.0 };
-                out[x] = left - across(row, wr, x);
+                out[x] -= (next[x] - row[x]) * wr[x];
             }
-            if y + 1 < h {
-                let next = &u[(y + 1) * w..(y + 2) * w];
-                for x in 0..w {
-                    out[x] -= (next[x] - row[x]) * wr[x];
-                }
+        }
+        if y > 0 {
+            let above = &u[(y - 1) * w..y * w];
+            let wa = &weights[(y - 1) * w..y * w];
+            for x in 0..w {
+                out[x] += (row[x] - above[x]) * wa[x];
             }
-            if y > 0 {
-                let above = &u[(y - 1) * w..y * w];
-                let wa = &weights[(y - 1) * w..y * w];
-                for x in 0..w {
-                    out[x] += (row[x] - above[x]) * wa[x];
-                }
-            }
-        });
+        }
+    }
+
+    /// `out += c D* W D u` in one pass over the rows (each row formed in a row's buffer, in
+    /// cache), returning `u . out` of the sum when `dot` is set (0 otherwise): the curvature
+    /// `p . A p` conjugate gradients needs, without another pass over the two frames. The
+    /// rows' sums are added in row order, so the same on any number of threads.
+    pub fn add_to(&self, u: &[f32], out: &mut [f32], c: f32, dot: bool) -> f64 {
+        let w = self.grad.width;
+        let sums: Vec<f64> = out
+            .par_chunks_mut(w)
+            .enumerate()
+            .map_init(
+                || vec![0.0f32; w],
+                |term, (y, out)| {
+                    self.row(u, y, term);
+                    for (o, &t) in out.iter_mut().zip(term.iter()) {
+                        *o += c * t;
+                    }
+                    if dot {
+                        let row = &u[y * w..(y + 1) * w];
+                        reduce::sum4(0..w, |x| row[x] as f64 * out[x] as f64)
+                    } else {
+                        0.0
+                    }
+                },
+            )
+            .collect();
+        sums.iter().sum()
+    }
+}
+
+impl LinearOperator for GradientGram {
+    fn domain_len(&self) -> usize {
+        self.grad.domain_len()
+    }
+
+    fn range_len(&self) -> usize {
+        self.grad.domain_len()
+    }
+
+    fn apply(&self, u: &[f32], out: &mut [f32]) {
+        let w = self.grad.width;
+        out.par_chunks_mut(w)
+            .enumerate()
+            .for_each(|(y, out)| self.row(u, y, out));
     }
 
     fn adjoint(&self, y: &[f32], x: &mut [f32]) {
@@ -174,6 +211,39 @@ mod tests {
             gram.apply(&u, &mut b);
             assert_eq!(a, b, "{w} x {h}");
             assert!(dot_test(&fused, 5) < 1e-5, "{w} x {h}");
+        }
+    }
+
+    #[test]
+    fn adding_the_term_is_apply_then_a_scaled_sum_to_the_bit_and_its_dot_is_u_dot_out() {
+        for (w, h) in [(1, 1), (7, 5), (33, 18)] {
+            let grad = Gradient {
+                width: w,
+                height: h,
+            };
+            let n = w * h;
+            let mut fused = GradientGram::new(grad);
+            fused
+                .weights_mut()
+                .iter_mut()
+                .enumerate()
+                .for_each(|(i, v)| *v = 0.2 + (i % 5) as f32);
+            let u: Vec<f32> = (0..n).map(|i| ((i * 31) % 19) as f32 / 7.0 - 1.0).collect();
+            let start: Vec<f32> = (0..n).map(|i| (i % 3) as f32 - 0.7).collect();
+            let mut term = vec![0.0; n];
+            fused.apply(&u, &mut term);
+            let expect: Vec<f32> = start.iter().zip(&term).map(|(s, t)| s + 0.3 * t).collect();
+            let mut out = start.clone();
+            let d = fused.add_to(&u, &mut out, 0.3, true);
+            assert_eq!(out, expect, "{w} x {h}");
+            let reference = crate::operator::dot(&u, &out);
+            assert!(
+                (d - reference).abs() <= 1e-9 * reference.abs().max(1.0),
+                "{d} {reference}"
+            );
+            let mut again = start.clone();
+            assert_eq!(fused.add_to(&u, &mut again, 0.3, false), 0.0);
+            assert_eq!(again, expect);
         }
     }
 

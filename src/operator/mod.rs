@@ -38,6 +38,13 @@ pub trait LinearOperator: Sync {
     fn apply(&self, x: &[f32], y: &mut [f32]);
     /// `x = A* y` (`x` is overwritten).
     fn adjoint(&self, y: &[f32], x: &mut [f32]);
+    /// `y = A x`, returning `x . y` (what conjugate gradients asks of its system each
+    /// iteration); an operator that can form the product in the pass that writes `y` overrides
+    /// it to save a pass over both vectors.
+    fn apply_dot(&self, x: &[f32], y: &mut [f32]) -> f64 {
+        self.apply(x, y);
+        dot(x, y)
+    }
 }
 
 /// A reference to an operator is the operator (so compositions can hold either).
@@ -53,6 +60,9 @@ impl<T: LinearOperator + ?Sized> LinearOperator for &T {
     }
     fn adjoint(&self, y: &[f32], x: &mut [f32]) {
         (**self).adjoint(y, x)
+    }
+    fn apply_dot(&self, x: &[f32], y: &mut [f32]) -> f64 {
+        (**self).apply_dot(x, y)
     }
 }
 

@@ -901,11 +901,10 @@ fn score_residual(model: &Model, u: &[f32], z: &[f32]) -> (f64, f64) {
     let h = model.operator();
     let mut hu = vec![0.0f32; h.range_len()];
     h.apply(u, &mut hu);
-    let res2 = hu
-        .iter()
-        .zip(z)
-        .map(|(a, b)| ((a - b) as f64).powi(2))
-        .sum::<f64>();
+    use crate::operator::reduce;
+    let res2 = reduce::sum_blocks(hu.len(), |r| {
+        reduce::sum4(r, |i| ((hu[i] - z[i]) as f64).powi(2))
+    });
     (res2, crate::operator::dot(z, z))
 }
 

@@ -179,8 +179,7 @@ pub fn pcg_from(
     let mut it = 0;
     while it < options.max_iter && rel > options.rel_tol {
         cancel.check()?;
-        a.apply(p, q);
-        let pq = dot(p, q);
+        let pq = a.apply_dot(p, q);
         if !(pq.is_finite() && rz.is_finite()) {
             return Err(Error::Numerics(format!(
                 "{stage}: conjugate gradients produced a non-finite value at iteration {}",

@@ -7,8 +7,8 @@
 //! gradients, warm-started from the current estimate; from the second step on the solve starts
 //! from the residual the previous one ended with, corrected for the new weights by the gradient
 //! term alone ([`Residual::Carried`]), so only the first step spends an operator pair on its
-//! starting residual. The system is composed from `H` and the
-//! gradient `D` ([`step_system`]: `Sum(Gram(H), lambda, GradientGram(D, W))`). A preconditioner, if the
+//! starting residual. The system is composed from `H` and the gradient `D` ([`step_system`]:
+//! `Gram(H)` with `lambda GradientGram(D, W)` added in one pass). A preconditioner, if the
 //! caller passes one ([`StepPreconditioner`]), is told each step's typical weight; the circulant
 //! system of the grid's mean PSF ([`MeanPsfCirculant`]) is the one the pipeline offers. Stops
 //! when the estimate changes by less than `tol` (relative) between outer steps, or at the step
@@ -64,7 +64,7 @@ use rayon::prelude::*;
 
 use crate::operator::{
     dot, fast_len, reduce, Domain, Fft2, Gradient, GradientGram, Gram, LinearOperator, Planner,
-    Sum, Timed, Work,
+    Timed, Work,
 };
 use crate::progress::{CancelFlag, Progress};
 use crate::psf::PsfGrid;
@@ -132,8 +132,39 @@ impl Default for TvOptions {
 }
 
 /// The quadratic system of one step of Eq. (8), `H* H + lambda D* W D`, with `W`'s diagonal
-/// (one weight per pixel, shared by the x and y differences) in `system.b`.
-pub type StepSystem<'a> = Sum<Gram<'a>, GradientGram>;
+/// (one weight per pixel, shared by the x and y differences) in `b`: `Gram(H)` and the TV
+/// term added into its result in one pass ([`GradientGram::add_to`]), which also forms the
+/// `p . A p` conjugate gradients asks for. The same values as `Sum(Gram(H), lambda,
+/// GradientGram)`, without its frame of scratch.
+pub struct StepSystem<'a> {
+    pub a: Gram<'a>,
+    pub b: GradientGram,
+    lambda: f32,
+}
+
+impl LinearOperator for StepSystem<'_> {
+    fn domain_len(&self) -> usize {
+        self.a.domain_len()
+    }
+
+    fn range_len(&self) -> usize {
+        self.a.range_len()
+    }
+
+    fn apply(&self, x: &[f32], y: &mut [f32]) {
+        self.a.apply(x, y);
+        self.b.add_to(x, y, self.lambda, false);
+    }
+
+    fn adjoint(&self, y: &[f32], x: &mut [f32]) {
+        self.apply(y, x)
+    }
+
+    fn apply_dot(&self, x: &[f32], y: &mut [f32]) -> f64 {
+        self.a.apply(x, y);
+        self.b.add_to(x, y, self.lambda, true)
+    }
+}
 
 /// [`StepSystem`] from `h` and the gradient `d` on its domain, with the weights all 1 (set them
 /// with `system.b.weights_mut()`).
@@ -143,7 +174,11 @@ pub fn step_system<'a>(h: &'a dyn LinearOperator, d: &'a Gradient, lambda: f32) 
         h.domain_len(),
         "tv: the gradient must be on the blur's domain"
     );
-    Sum::new(Gram::new(h), lambda, GradientGram::new(*d))
+    StepSystem {
+        a: Gram::new(h),
+        b: GradientGram::new(*d),
+        lambda,
+    }
 }
 
 /// A preconditioner `M ~ (H* H + lambda D* W D)^-1` of the steps of Eq. (8) (symmetric positive
@@ -663,6 +698,22 @@ mod tests {
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f32::max);
         assert!(worst < 1e-6, "{worst}");
+        // The same values to the bit as the sum of the two terms composed by `Sum`, and the
+        // curvature it returns is x . A x.
+        let mut gradient_term = GradientGram::new(grad);
+        gradient_term.weights_mut().copy_from_slice(&weights);
+        let sum = crate::operator::Sum::new(Gram::new(&op), 0.2, gradient_term);
+        let mut composed = vec![0.0; n];
+        sum.apply(&x, &mut composed);
+        assert_eq!(got, composed);
+        let mut again = vec![0.0; n];
+        let curvature = system.apply_dot(&x, &mut again);
+        assert_eq!(again, got);
+        let reference = dot(&x, &got);
+        assert!(
+            (curvature - reference).abs() <= 1e-9 * reference.abs(),
+            "{curvature}"
+        );
     }
 
     /// `b - A u` for `A` the step system.
