@@ -102,25 +102,22 @@ pub fn pcg(
     cancel: &CancelFlag,
 ) -> Result<CgReport> {
     let mut work = CgWork::new(b.len());
-    pcg_with(a, m, b, x, options, stage, cancel, &mut work)
+    pcg_from(
+        a,
+        m,
+        b,
+        x,
+        options,
+        stage,
+        cancel,
+        &mut work,
+        Residual::Computed,
+    )
 }
 
-/// [`pcg`] in the caller's `work` (resized to `b.len()` if needed).
-pub fn pcg_with(
-    a: &dyn LinearOperator,
-    m: Option<&dyn LinearOperator>,
-    b: &[f32],
-    x: &mut [f32],
-    options: &CgOptions,
-    stage: &str,
-    cancel: &CancelFlag,
-    work: &mut CgWork,
-) -> Result<CgReport> {
-    pcg_from(a, m, b, x, options, stage, cancel, work, Residual::Computed)
-}
-
-/// [`pcg_with`] whose first residual comes from `start`. A [`Residual::Carried`] start needs
-/// the work's residual to be of `b.len()` (left by an earlier run on this work).
+/// [`pcg`] in the caller's `work` (resized to `b.len()` if needed), its first residual from
+/// `start`. A [`Residual::Carried`] start needs the work's residual to be of `b.len()` (left by
+/// an earlier run on this work).
 pub fn pcg_from(
     a: &dyn LinearOperator,
     m: Option<&dyn LinearOperator>,
@@ -292,7 +289,7 @@ mod tests {
         let mut work = CgWork::new(7);
         let mut other = vec![0.0; 7];
         let small = Tridiag { n: 7, c: 2.0 };
-        pcg_with(
+        pcg_from(
             &small,
             None,
             &[1.0; 7],
@@ -301,12 +298,24 @@ mod tests {
             "t",
             &CancelFlag::new(),
             &mut work,
+            Residual::Computed,
         )
         .unwrap();
         let (mut fresh, mut reused) = (vec![0.0; 200], vec![0.0; 200]);
         let cancel = CancelFlag::new();
         let a_rep = pcg(&a, None, &b, &mut fresh, &opts, "t", &cancel).unwrap();
-        let b_rep = pcg_with(&a, None, &b, &mut reused, &opts, "t", &cancel, &mut work).unwrap();
+        let b_rep = pcg_from(
+            &a,
+            None,
+            &b,
+            &mut reused,
+            &opts,
+            "t",
+            &cancel,
+            &mut work,
+            Residual::Computed,
+        )
+        .unwrap();
         assert_eq!(a_rep, b_rep);
         assert_eq!(fresh, reused);
     }
@@ -369,7 +378,7 @@ mod tests {
             let applied = a.1.load(std::sync::atomic::Ordering::Relaxed) - before;
             let first = usize::from(start == Residual::Computed);
             assert_eq!(applied, rep.iterations + first, "run {run}: {rep:?}");
-            pcg_with(
+            pcg_from(
                 &tri,
                 None,
                 &b,
@@ -378,6 +387,7 @@ mod tests {
                 "t",
                 &cancel,
                 &mut other,
+                Residual::Computed,
             )
             .unwrap();
             let mut ax = vec![0.0; 200];
