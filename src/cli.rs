@@ -751,7 +751,7 @@ fn run_restore(args: &RestoreArgs) -> Result<()> {
         flag_name(&report.method),
         report.iterations,
         report.operator_pairs,
-        report.operator_seconds,
+        report.operator_seconds(),
         report.final_residual,
         report.clipped_samples,
         100.0 * report.clipped_samples as f64 / samples.max(1) as f64,

@@ -912,7 +912,8 @@ pub fn run_child(spec: &Spec) -> Result<Measured> {
             m.tv_seconds.push(t.elapsed().as_secs_f64());
             m.tv_peak_bytes = m.tv_peak_bytes.max(PeakMemory::peak_bytes());
             m.tv_operator_pairs = Some(restored.report.operator_pairs);
-            m.tv_operator_seconds.push(restored.report.operator_seconds);
+            m.tv_operator_seconds
+                .push(restored.report.operator_seconds());
             m.tiles = restored.report.tiles.as_ref().map(|t| {
                 format!(
                     "restored in {} x {} tiles overlapping by {} px",

@@ -101,7 +101,7 @@ pub struct Job {
     /// From the execute request to the client's seeing it final (it polls every 250 ms).
     pub client_seconds: f64,
     /// The PSF grid (points per side), the TV solver's operator pairs and the time inside
-    /// them (the provenance's `solver.operator_seconds`).
+    /// them (the provenance's solver timing `solver_operator`).
     pub grid: usize,
     pub operator_pairs: usize,
     #[serde(default)]
@@ -408,7 +408,7 @@ fn job_of(
                 .collect()
         })
         .unwrap_or_default();
-    let solver_timings_s = provenance["solver"]["timings"]
+    let solver_timings_s: BTreeMap<String, f64> = provenance["solver"]["timings"]
         .as_array()
         .map(|stages| {
             stages
@@ -427,8 +427,9 @@ fn job_of(
         client_seconds,
         grid: provenance["psf_grid"]["gx"].as_u64().unwrap_or(0) as usize,
         operator_pairs: provenance["solver"]["operator_pairs"].as_u64().unwrap_or(0) as usize,
-        operator_seconds: provenance["solver"]["operator_seconds"]
-            .as_f64()
+        operator_seconds: solver_timings_s
+            .get(crate::pipeline::SOLVER_OPERATOR_STAGE)
+            .copied()
             .unwrap_or(0.0),
         timings_s,
         solver_timings_s,

@@ -463,6 +463,11 @@ pub fn automatic_lambda(sigma: f64, scale: f64, psf_error: Option<f64>) -> f64 {
 /// of sums over the stages.
 pub const PSF_GRID_CHOICE_STAGE: &str = "psf_grid_choice";
 
+/// The timing of the solver's operator applications (`H` and `H*`, timed as the solver makes
+/// them, summed over channels and tiles): part of the solver's stage, like the grid choice is
+/// of the PSF stage's.
+pub const SOLVER_OPERATOR_STAGE: &str = "solver_operator";
+
 /// Wall time of one stage.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct StageTiming {
@@ -473,7 +478,7 @@ pub struct StageTiming {
 impl StageTiming {
     /// Whether the stage's time is its own (not part of another stage's).
     pub fn is_own(&self) -> bool {
-        self.stage != PSF_GRID_CHOICE_STAGE
+        self.stage != PSF_GRID_CHOICE_STAGE && self.stage != SOLVER_OPERATOR_STAGE
     }
 }
 
@@ -509,11 +514,9 @@ pub struct RestoreReport {
     pub tv_smoothing: Vec<f64>,
     /// CG iterations summed over channels (TV).
     pub cg_iterations: usize,
-    /// Applications of H with H*, summed over channels.
+    /// Applications of H with H*, summed over channels (their time: the `timings` stage
+    /// [`SOLVER_OPERATOR_STAGE`], [`RestoreReport::operator_seconds`]).
     pub operator_pairs: usize,
-    /// Wall time of those applications inside the solver, summed over channels (and tiles):
-    /// the operator's share of the restoration, measured in it.
-    pub operator_seconds: f64,
     /// Relative change of the estimate in the last iteration (largest over channels).
     pub final_change: f64,
     /// `||z - H u|| / ||z||` over all channels.
@@ -541,6 +544,18 @@ pub struct RestoreReport {
     /// scores `final_residual` on the whole frame).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tiles: Option<tiles::TileLayout>,
+}
+
+impl RestoreReport {
+    /// The wall time of the solver's operator applications (the [`SOLVER_OPERATOR_STAGE`]
+    /// timing; 0 if absent).
+    pub fn operator_seconds(&self) -> f64 {
+        self.timings
+            .iter()
+            .filter(|t| t.stage == SOLVER_OPERATOR_STAGE)
+            .map(|t| t.seconds)
+            .sum()
+    }
 }
 
 /// A restored frame (same size, channels and depth as the input) and its report.
@@ -925,9 +940,13 @@ fn assemble(
     solver: Solver,
     model: &Model,
     channels: Vec<ChannelResult>,
-    timings: Vec<StageTiming>,
+    mut timings: Vec<StageTiming>,
 ) -> Restoration {
     let (w, h, nch) = (image.width, image.height, channels.len());
+    timings.push(StageTiming {
+        stage: SOLVER_OPERATOR_STAGE.into(),
+        seconds: channels.iter().map(|c| c.solution.operator_seconds).sum(),
+    });
     let mut warnings = stage.trajectory.report.warnings.clone();
     // What reading the image left out (an alpha channel, unreadable metadata).
     warnings.extend(image.metadata.warnings.iter().cloned());
@@ -981,7 +1000,6 @@ fn assemble(
             .collect(),
         cg_iterations: channels.iter().map(|c| c.solution.inner_iterations).sum(),
         operator_pairs: channels.iter().map(|c| c.solution.operator_pairs).sum(),
-        operator_seconds: channels.iter().map(|c| c.solution.operator_seconds).sum(),
         final_change: channels
             .iter()
             .map(|c| c.solution.rel_change)

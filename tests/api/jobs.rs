@@ -505,9 +505,19 @@ async fn processes_are_described_and_every_restoration_runs_end_to_end() {
             provenance["solver"]["operator_pairs"].as_u64().unwrap() > 0,
             "{provenance}"
         );
-        // The time inside the operator's applications, measured by the solver.
-        let seconds = provenance["solver"]["operator_seconds"].as_f64().unwrap();
-        assert!(seconds > 0.0 && seconds.is_finite(), "{provenance}");
+        // The time inside the operator's applications, measured by the solver: a timing of
+        // its own, part of the solver's.
+        let timing = |stage: &str| {
+            provenance["solver"]["timings"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|t| t["stage"] == stage)
+                .map(|t| t["seconds"].as_f64().unwrap())
+        };
+        let operator = timing(svdeblur::pipeline::SOLVER_OPERATOR_STAGE).unwrap();
+        let solver = timing(method).unwrap();
+        assert!(operator > 0.0 && operator <= solver, "{provenance}");
     }
 }
 
