@@ -110,10 +110,12 @@ pub fn lucy_pixelwise(
     let done = std::sync::atomic::AtomicUsize::new(0);
     let planner = Mutex::new(Planner::default());
     let tiles: Vec<(usize, usize)> = (0..ty).flat_map(|j| (0..tx).map(move |i| (i, j))).collect();
+    let started = std::time::Instant::now();
     let blocks = tiles
         .par_iter()
-        .map(|&(i, j)| -> Result<(f64, Vec<f32>)> {
+        .map(|&(i, j)| -> Result<((f64, f64), Vec<f32>)> {
             cancel.check()?;
+            let block_started = std::time::Instant::now();
             let (x0, y0) = (i * tile, j * tile);
             let (bw, bh) = (tile.min(width - x0), tile.min(height - y0));
             // Neighbourhood: the block grown by the PSF radius, clipped to the frame.
@@ -157,9 +159,15 @@ pub fn lucy_pixelwise(
             let block: Vec<f32> = (0..bh)
                 .flat_map(|y| u[(y0 - ny0 + y) * nw + x0 - nx0..][..bw].iter().copied())
                 .collect();
-            Ok((sol.operator_seconds, block))
+            let seconds = block_started.elapsed().as_secs_f64();
+            Ok(((sol.operator_seconds, seconds), block))
         })
         .collect::<Result<Vec<_>>>()?;
+    // The blocks run in parallel: the operator's share of their summed time, of the wall time.
+    let (operator, busy) = blocks
+        .iter()
+        .fold((0.0, 0.0), |(o, b), ((op, all), _)| (o + op, b + all));
+    let operator_seconds = started.elapsed().as_secs_f64() * operator / busy.max(f64::MIN_POSITIVE);
     let mut out = vec![0.0f32; width * height];
     for (&(i, j), (_, block)) in tiles.iter().zip(&blocks) {
         let (x0, y0) = (i * tile, j * tile);
@@ -173,7 +181,7 @@ pub fn lucy_pixelwise(
         iterations,
         inner_iterations: 0,
         operator_pairs: iterations * tiles.len(),
-        operator_seconds: blocks.iter().map(|(seconds, _)| seconds).sum(),
+        operator_seconds,
         rel_change: f64::NAN,
         cg_residual: None,
         prior_weight: None,

@@ -19,8 +19,8 @@ pub struct Solution {
     pub inner_iterations: usize,
     /// Applications of `H` together with `H*`.
     pub operator_pairs: usize,
-    /// Wall time of the applications of `H` and `H*` (summed over the blocks of pixel-wise
-    /// Richardson-Lucy, which run in parallel).
+    /// Wall time of the applications of `H` and `H*` (for pixel-wise Richardson-Lucy, whose
+    /// blocks run in parallel: the operator's share of the blocks' time, of the wall time).
     pub operator_seconds: f64,
     /// Relative change of the estimate over the last iteration.
     pub rel_change: f64,
