@@ -169,11 +169,7 @@ impl Fft2 {
                     spectrum.fill(Complex32::new(0.0, 0.0));
                 }
             }
-            for (kx, column) in out.chunks_mut(ny).enumerate() {
-                for (j, v) in column[y0..y0 + rows].iter_mut().enumerate() {
-                    *v = batch[j * ncx + kx];
-                }
-            }
+            super::simd::rows_to_columns(batch, ncx, rows, out, ny, y0);
         }
     }
 
@@ -281,11 +277,7 @@ impl Fft2 {
                 }
                 n += 1;
             }
-            for (kx, column) in data.chunks(ny).take(ncx).enumerate() {
-                for (j, &y) in ys[..n].iter().enumerate() {
-                    batch[j * ncx + kx] = column[y];
-                }
-            }
+            super::simd::columns_to_rows(data, ny, ncx, &ys[..n], batch);
             for (spectrum, &y) in batch.chunks_mut(ncx).zip(&ys[..n]) {
                 // The DC (and Nyquist) column of a real signal's row transform is real;
                 // rounding leaves a tiny imaginary part that realfft would reject.

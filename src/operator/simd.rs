@@ -6,6 +6,12 @@
 //! is compiled for them too) and calls it when [`wide`] says the processor has them. The FFTs
 //! choose their instructions inside `rustfft`. Results may differ from the 128-bit code's by
 //! the rounding of fused multiply-adds, not more.
+//!
+//! The loops LLVM vectorises poorly are written here with AVX2 and FMA intrinsics, each with
+//! its plain loop for other processors: the complex products (`fmaddsub` on duplicated real
+//! and imaginary parts, where the compiler's own code separates the parts with twice the
+//! shuffles), complex-by-real weighting, and the transposes between the row transforms and
+//! the columns (blocks of 4 x 4 complex values instead of one value at a time).
 
 /// Whether this processor runs AVX2 and FMA (the standard library caches the answer).
 #[inline(always)]
@@ -17,5 +23,410 @@ pub(crate) fn wide() -> bool {
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
+    }
+}
+
+use rustfft::num_complex::Complex32;
+
+/// `acc[i] += s[i] * k[i]` over the shortest of the three.
+#[inline(always)]
+pub(crate) fn mul_add(acc: &mut [Complex32], s: &[Complex32], k: &[Complex32]) {
+    #[cfg(target_arch = "x86_64")]
+    if wide() {
+        // SAFETY: the processor has AVX2 and FMA.
+        return unsafe { avx::mul_add(acc, s, k) };
+    }
+    for ((a, &s), &k) in acc.iter_mut().zip(s).zip(k) {
+        *a += s * k;
+    }
+}
+
+/// `out[i] = s[i] * conj(k[i])` over the shortest of the three.
+#[inline(always)]
+pub(crate) fn mul_conj(out: &mut [Complex32], s: &[Complex32], k: &[Complex32]) {
+    #[cfg(target_arch = "x86_64")]
+    if wide() {
+        // SAFETY: the processor has AVX2 and FMA.
+        return unsafe { avx::mul_conj(out, s, k) };
+    }
+    for ((o, &s), &k) in out.iter_mut().zip(s).zip(k) {
+        *o = s * k.conj();
+    }
+}
+
+/// `a[i] *= k[i]` (`conj`: `a[i] *= conj(k[i])`) over the shorter of the two.
+#[inline(always)]
+pub(crate) fn mul_assign(a: &mut [Complex32], k: &[Complex32], conj: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if wide() {
+        // SAFETY: the processor has AVX2 and FMA.
+        return unsafe {
+            if conj {
+                avx::mul_assign::<true>(a, k)
+            } else {
+                avx::mul_assign::<false>(a, k)
+            }
+        };
+    }
+    for (a, &k) in a.iter_mut().zip(k) {
+        *a *= if conj { k.conj() } else { k };
+    }
+}
+
+/// `out[i] = s[i] * w[i]` (real weights) over the shortest of the three.
+#[inline(always)]
+pub(crate) fn scale(out: &mut [Complex32], s: &[Complex32], w: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if wide() {
+        // SAFETY: the processor has AVX2 and FMA.
+        return unsafe { avx::scale::<false>(out, s, w) };
+    }
+    for ((o, &s), &w) in out.iter_mut().zip(s).zip(w) {
+        *o = s * w;
+    }
+}
+
+/// `acc[i] += s[i] * w[i]` (real weights) over the shortest of the three.
+#[inline(always)]
+pub(crate) fn scale_add(acc: &mut [Complex32], s: &[Complex32], w: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if wide() {
+        // SAFETY: the processor has AVX2 and FMA.
+        return unsafe { avx::scale::<true>(acc, s, w) };
+    }
+    for ((a, &s), &w) in acc.iter_mut().zip(s).zip(w) {
+        *a += s * w;
+    }
+}
+
+/// Writes `rows` rows of `batch` (`[row][kx]`, `ncx` per row) into the columns of `out`
+/// (`[kx][y]`, `ny` per column) at rows `y0..y0 + rows`.
+#[inline(always)]
+pub(crate) fn rows_to_columns(
+    batch: &[Complex32],
+    ncx: usize,
+    rows: usize,
+    out: &mut [Complex32],
+    ny: usize,
+    y0: usize,
+) {
+    assert!(batch.len() >= rows * ncx && out.len() >= ncx * ny && y0 + rows <= ny);
+    let mut kx0 = 0;
+    #[cfg(target_arch = "x86_64")]
+    if wide() && rows.is_multiple_of(4) {
+        // SAFETY: the processor has AVX2; the bounds are asserted above.
+        kx0 = unsafe { avx::rows_to_columns(batch, ncx, rows, out, ny, y0) };
+    }
+    for kx in kx0..ncx {
+        for (j, v) in out[kx * ny + y0..][..rows].iter_mut().enumerate() {
+            *v = batch[j * ncx + kx];
+        }
+    }
+}
+
+/// Reads rows `ys` of the columns of `data` (`[kx][y]`, `ny` per column, `ncx` columns) into
+/// the rows of `batch` (`[row][kx]`, `ncx` per row).
+#[inline(always)]
+pub(crate) fn columns_to_rows(
+    data: &[Complex32],
+    ny: usize,
+    ncx: usize,
+    ys: &[usize],
+    batch: &mut [Complex32],
+) {
+    assert!(batch.len() >= ys.len() * ncx && data.len() >= ncx * ny);
+    assert!(ys.iter().all(|&y| y < ny));
+    let mut kx0 = 0;
+    #[cfg(target_arch = "x86_64")]
+    {
+        let consecutive = ys.windows(2).all(|p| p[1] == p[0] + 1);
+        if wide() && consecutive && ys.len().is_multiple_of(4) {
+            // SAFETY: the processor has AVX2; the rows are consecutive and in bounds.
+            kx0 = unsafe { avx::columns_to_rows(data, ny, ncx, ys[0], ys.len(), batch) };
+        }
+    }
+    for kx in kx0..ncx {
+        let column = &data[kx * ny..][..ny];
+        for (j, &y) in ys.iter().enumerate() {
+            batch[j * ncx + kx] = column[y];
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    //! The AVX2 and FMA bodies: four complex values to a 256-bit register, interleaved
+    //! (re, im); products by `fmaddsub` on the real and imaginary parts duplicated.
+    use std::arch::x86_64::*;
+
+    use rustfft::num_complex::Complex32;
+
+    /// `s * k` (`CONJ`: `s * conj(k)`) of four complex values.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn product<const CONJ: bool>(s: __m256, k: __m256) -> __m256 {
+        let (kr, ki) = (_mm256_moveldup_ps(k), _mm256_movehdup_ps(k));
+        let swapped = _mm256_mul_ps(_mm256_permute_ps(s, 0b1011_0001), ki);
+        if CONJ {
+            _mm256_fmsubadd_ps(s, kr, swapped)
+        } else {
+            _mm256_fmaddsub_ps(s, kr, swapped)
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn mul_add(acc: &mut [Complex32], s: &[Complex32], k: &[Complex32]) {
+        let n = acc.len().min(s.len()).min(k.len());
+        let (a, sp, kp) = (
+            acc.as_mut_ptr() as *mut f32,
+            s.as_ptr() as *const f32,
+            k.as_ptr() as *const f32,
+        );
+        let mut i = 0;
+        while i + 4 <= n {
+            let p = product::<false>(
+                _mm256_loadu_ps(sp.add(2 * i)),
+                _mm256_loadu_ps(kp.add(2 * i)),
+            );
+            _mm256_storeu_ps(
+                a.add(2 * i),
+                _mm256_add_ps(_mm256_loadu_ps(a.add(2 * i)), p),
+            );
+            i += 4;
+        }
+        for j in i..n {
+            acc[j] += s[j] * k[j];
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn mul_conj(out: &mut [Complex32], s: &[Complex32], k: &[Complex32]) {
+        let n = out.len().min(s.len()).min(k.len());
+        let (o, sp, kp) = (
+            out.as_mut_ptr() as *mut f32,
+            s.as_ptr() as *const f32,
+            k.as_ptr() as *const f32,
+        );
+        let mut i = 0;
+        while i + 4 <= n {
+            let p = product::<true>(
+                _mm256_loadu_ps(sp.add(2 * i)),
+                _mm256_loadu_ps(kp.add(2 * i)),
+            );
+            _mm256_storeu_ps(o.add(2 * i), p);
+            i += 4;
+        }
+        for j in i..n {
+            out[j] = s[j] * k[j].conj();
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn mul_assign<const CONJ: bool>(a: &mut [Complex32], k: &[Complex32]) {
+        let n = a.len().min(k.len());
+        let (ap, kp) = (a.as_mut_ptr() as *mut f32, k.as_ptr() as *const f32);
+        let mut i = 0;
+        while i + 4 <= n {
+            let p = product::<CONJ>(
+                _mm256_loadu_ps(ap.add(2 * i)),
+                _mm256_loadu_ps(kp.add(2 * i)),
+            );
+            _mm256_storeu_ps(ap.add(2 * i), p);
+            i += 4;
+        }
+        for j in i..n {
+            a[j] *= if CONJ { k[j].conj() } else { k[j] };
+        }
+    }
+
+    /// `out = s * w` (`ADD`: `out += s * w`), real weights `w`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn scale<const ADD: bool>(out: &mut [Complex32], s: &[Complex32], w: &[f32]) {
+        let n = out.len().min(s.len()).min(w.len());
+        let (o, sp, wp) = (
+            out.as_mut_ptr() as *mut f32,
+            s.as_ptr() as *const f32,
+            w.as_ptr(),
+        );
+        // Each weight twice, for the real and the imaginary part.
+        let pairs = _mm256_setr_epi32(0, 0, 1, 1, 2, 2, 3, 3);
+        let mut i = 0;
+        while i + 4 <= n {
+            let w4 = _mm256_castps128_ps256(_mm_loadu_ps(wp.add(i)));
+            let w8 = _mm256_permutevar8x32_ps(w4, pairs);
+            let v = _mm256_loadu_ps(sp.add(2 * i));
+            let r = if ADD {
+                _mm256_fmadd_ps(v, w8, _mm256_loadu_ps(o.add(2 * i)))
+            } else {
+                _mm256_mul_ps(v, w8)
+            };
+            _mm256_storeu_ps(o.add(2 * i), r);
+            i += 4;
+        }
+        for j in i..n {
+            if ADD {
+                out[j] += s[j] * w[j];
+            } else {
+                out[j] = s[j] * w[j];
+            }
+        }
+    }
+
+    /// Transposes the 4 x 4 complex values in `r` (four rows of four).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn transpose4(r: [__m256d; 4]) -> [__m256d; 4] {
+        let t0 = _mm256_unpacklo_pd(r[0], r[1]);
+        let t1 = _mm256_unpackhi_pd(r[0], r[1]);
+        let t2 = _mm256_unpacklo_pd(r[2], r[3]);
+        let t3 = _mm256_unpackhi_pd(r[2], r[3]);
+        [
+            _mm256_permute2f128_pd(t0, t2, 0x20),
+            _mm256_permute2f128_pd(t1, t3, 0x20),
+            _mm256_permute2f128_pd(t0, t2, 0x31),
+            _mm256_permute2f128_pd(t1, t3, 0x31),
+        ]
+    }
+
+    /// [`super::rows_to_columns`] in blocks of 4 x 4 for `rows` a multiple of 4; returns the
+    /// first column left to the caller.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn rows_to_columns(
+        batch: &[Complex32],
+        ncx: usize,
+        rows: usize,
+        out: &mut [Complex32],
+        ny: usize,
+        y0: usize,
+    ) -> usize {
+        let (b, o) = (batch.as_ptr() as *const f64, out.as_mut_ptr() as *mut f64);
+        let mut kx = 0;
+        while kx + 4 <= ncx {
+            for j in (0..rows).step_by(4) {
+                let r = [0, 1, 2, 3].map(|i| _mm256_loadu_pd(b.add((j + i) * ncx + kx)));
+                for (i, c) in transpose4(r).into_iter().enumerate() {
+                    _mm256_storeu_pd(o.add((kx + i) * ny + y0 + j), c);
+                }
+            }
+            kx += 4;
+        }
+        kx
+    }
+
+    /// [`super::columns_to_rows`] in blocks of 4 x 4 for the `rows` consecutive rows from `y0`,
+    /// `rows` a multiple of 4; returns the first column left to the caller.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn columns_to_rows(
+        data: &[Complex32],
+        ny: usize,
+        ncx: usize,
+        y0: usize,
+        rows: usize,
+        batch: &mut [Complex32],
+    ) -> usize {
+        let (d, b) = (data.as_ptr() as *const f64, batch.as_mut_ptr() as *mut f64);
+        let mut kx = 0;
+        while kx + 4 <= ncx {
+            for j in (0..rows).step_by(4) {
+                let c = [0, 1, 2, 3].map(|i| _mm256_loadu_pd(d.add((kx + i) * ny + y0 + j)));
+                for (i, r) in transpose4(c).into_iter().enumerate() {
+                    _mm256_storeu_pd(b.add((j + i) * ncx + kx), r);
+                }
+            }
+            kx += 4;
+        }
+        kx
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn complex(n: usize, seed: u64) -> Vec<Complex32> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|_| Complex32::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)))
+            .collect()
+    }
+
+    fn close(a: &[Complex32], b: &[Complex32]) {
+        assert_eq!(a.len(), b.len());
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).norm() < 1e-6, "{i}: {x} against {y}");
+        }
+    }
+
+    #[test]
+    fn the_products_are_the_complex_arithmetics() {
+        // Lengths with and without a remainder past the last four.
+        for n in [0, 3, 4, 13, 97] {
+            let (s, k, a) = (complex(n, 1), complex(n, 2), complex(n, 3));
+            let w: Vec<f32> = complex(n, 4).iter().map(|c| c.re).collect();
+            let mut acc = a.clone();
+            mul_add(&mut acc, &s, &k);
+            let expect: Vec<_> = (0..n).map(|i| a[i] + s[i] * k[i]).collect();
+            close(&acc, &expect);
+            for conj in [false, true] {
+                let mut prod = s.clone();
+                mul_assign(&mut prod, &k, conj);
+                let expect: Vec<_> = (0..n)
+                    .map(|i| s[i] * if conj { k[i].conj() } else { k[i] })
+                    .collect();
+                close(&prod, &expect);
+            }
+            let mut out = vec![Complex32::new(9.0, 9.0); n];
+            mul_conj(&mut out, &s, &k);
+            close(
+                &out,
+                &(0..n).map(|i| s[i] * k[i].conj()).collect::<Vec<_>>(),
+            );
+            scale(&mut out, &s, &w);
+            close(&out, &(0..n).map(|i| s[i] * w[i]).collect::<Vec<_>>());
+            let mut acc = a.clone();
+            scale_add(&mut acc, &s, &w);
+            close(
+                &acc,
+                &(0..n).map(|i| a[i] + s[i] * w[i]).collect::<Vec<_>>(),
+            );
+        }
+    }
+
+    #[test]
+    fn rows_and_columns_trade_places_exactly() {
+        // 8 and 6 rows (the wide path and the plain one), column counts with a remainder.
+        for (rows, ncx, ny, y0) in [(8, 97, 40, 16), (8, 12, 8, 0), (6, 13, 20, 3), (4, 5, 9, 5)] {
+            let batch = complex(rows * ncx, 5);
+            let mut out = complex(ncx * ny, 6);
+            let before = out.clone();
+            rows_to_columns(&batch, ncx, rows, &mut out, ny, y0);
+            for kx in 0..ncx {
+                for y in 0..ny {
+                    let expect = if (y0..y0 + rows).contains(&y) {
+                        batch[(y - y0) * ncx + kx]
+                    } else {
+                        before[kx * ny + y]
+                    };
+                    assert_eq!(out[kx * ny + y], expect, "{rows} rows: ({kx}, {y})");
+                }
+            }
+            // And back, from consecutive rows and from rows out of order.
+            let ys: Vec<usize> = (y0..y0 + rows).collect();
+            let mut back = vec![Complex32::new(0.0, 0.0); rows * ncx];
+            columns_to_rows(&out, ny, ncx, &ys, &mut back);
+            assert_eq!(back, batch);
+            let shuffled: Vec<usize> = ys.iter().rev().copied().collect();
+            columns_to_rows(&out, ny, ncx, &shuffled, &mut back);
+            for (j, &y) in shuffled.iter().enumerate() {
+                assert_eq!(back[j * ncx..][..ncx], batch[(y - y0) * ncx..][..ncx]);
+            }
+        }
     }
 }

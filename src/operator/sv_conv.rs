@@ -164,7 +164,7 @@ pub struct SvConv {
     dh: usize,
     windows: Vec<Window>,
     /// The tiled convolution replacing the windows on frames whose windows outgrow the cache.
-    tiled: Option<Tiled>,
+    tiled: Option<Box<Tiled>>,
     /// One result buffer per window, reused by every application.
     buffers: Mutex<Vec<Vec<f32>>>,
 }
@@ -350,7 +350,7 @@ impl SvConv {
         let domain = Domain::new(grid.width, grid.height, boundary, grid.radius());
         let (pad, (dw, dh)) = (domain.pad, domain.size());
         SvConv {
-            tiled: Some(Tiled::new(grid, &domain, target, planner)),
+            tiled: Some(Box::new(Tiled::new(grid, &domain, target, planner))),
             domain,
             k: grid.k,
             width: grid.width,
@@ -477,10 +477,7 @@ impl SvConv {
             }
             true
         });
-        work.spec
-            .iter_mut()
-            .zip(spectrum)
-            .for_each(|(a, b)| *a *= b);
+        super::simd::mul_assign(&mut work.spec, spectrum, false);
         let base_y = win.oy0 as isize + self.pad as isize - win.sy0 as isize;
         let base_x = win.ox0 as isize + self.pad as isize - win.sx0 as isize;
         let rows = (0..win.oh).map(|j| (base_y + j as isize).rem_euclid(ny as isize) as usize);
@@ -515,10 +512,7 @@ impl SvConv {
             row[..src.len() - first].copy_from_slice(&src[first..]);
             true
         });
-        work.spec
-            .iter_mut()
-            .zip(spectrum)
-            .for_each(|(a, b)| *a *= b.conj());
+        super::simd::mul_assign(&mut work.spec, spectrum, true);
         fft.inverse(work, 0..win.sh, |y, row| {
             let wy = win.wy[y];
             let dst = &mut out[y * win.sw..(y + 1) * win.sw];
@@ -928,6 +922,65 @@ mod tests {
                 );
                 let (fwd, adj) = max_rel_diff(&tiled, &windows, 3 + i as u64);
                 assert!(fwd < 1e-5 && adj < 1e-5, "{w}x{h} k{k} {b:?}: {fwd} {adj}");
+            }
+        }
+    }
+
+    /// [`random_grid`] with every kernel zero outside a 3 x 4 box beside the centre.
+    fn narrow_grid(w: usize, h: usize, gx: usize, gy: usize, k: usize, seed: u64) -> PsfGrid {
+        let mut grid = random_grid(w, h, gx, gy, k, seed);
+        let r = k / 2;
+        for kern in grid.kernels.chunks_mut(k * k) {
+            for (y, row) in kern.chunks_mut(k).enumerate() {
+                for (x, v) in row.iter_mut().enumerate() {
+                    if !(r - 1..=r + 1).contains(&y) || !(r..=r + 3).contains(&x) {
+                        *v = 0.0;
+                    }
+                }
+            }
+            let s: f32 = kern.iter().sum();
+            kern.iter_mut().for_each(|v| *v /= s);
+        }
+        grid
+    }
+
+    #[test]
+    fn tiles_grow_by_the_supports_reaching_them_and_still_equal_whole_windows() {
+        // Path kernels, each zero outside its own box off the centre, and kernels narrow
+        // everywhere: a tile is grown by the box of the supports of the grid points reaching
+        // it, not by k - 1, and H and H* still equal the windows' exact linear convolutions.
+        for (i, &(w, h, gx, gy, k, target)) in [
+            (150, 110, 3, 3, 15, 48),
+            (151, 97, 4, 3, 21, 56),
+            (133, 121, 2, 2, 11, 40),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let seed = 60 + i as u64;
+            for (narrow, grid) in [
+                (false, path_grid(w, h, gx, gy, k, seed)),
+                (true, narrow_grid(w, h, gx, gy, k, seed)),
+            ] {
+                for b in [Boundary::Enlarged, Boundary::Frame] {
+                    let windows = SvConv::with_path(&grid, b, ConvPath::Fft);
+                    let tiled = SvConv::tiled(&grid, b, target);
+                    let (fwd, adj) = max_rel_diff(&tiled, &windows, 7 + i as u64);
+                    assert!(fwd < 1e-5 && adj < 1e-5, "{w}x{h} k{k} {b:?}: {fwd} {adj}");
+                    let dot = dot_test(&tiled, 70 + i as u64);
+                    assert!(dot < 1e-5, "{w}x{h} k{k} {b:?}: dot test {dot}");
+                    if narrow {
+                        // The same frame with kernels filling the square takes more tiles.
+                        let square = random_grid(w, h, gx, gy, k, seed);
+                        let full = SvConv::tiled(&square, b, target);
+                        let count = |op: &SvConv| op.tiled.as_ref().expect("tiled").tile_counts();
+                        let ([a, b_], [c, d]) = (count(&tiled), count(&full));
+                        assert!(
+                            a < c && b_ < d,
+                            "{w}x{h} k{k}: {a}, {b_} tiles against {c}, {d}"
+                        );
+                    }
+                }
             }
         }
     }

@@ -2,9 +2,9 @@
 //! frames whose grid-point windows are too large for one FFT each to stay in cache (at 20 MP a
 //! 15 x 15 grid's window is about 800 x 560 pixels, 1.8 MB of spectrum, against 512 KB of L2).
 //!
-//! `H`: the frame is cut into tiles of `bx x by` pixels. A tile's value is read from the source
-//! pixels under it grown by the kernel (`bx + k - 1` by `by + k - 1`), so one FFT of
-//! `nx x ny >= (bx + k - 1) x (by + k - 1)` holds the tile's pixels free of wrap-around
+//! `H`: the frame is cut into tiles. A `w x h` tile's value is read from the source pixels
+//! under it grown by the kernels reaching it (at most `w + k - 1` by `h + k - 1`), so one FFT
+//! of `nx x ny` holding that block holds the tile's pixels free of wrap-around
 //! (overlap-save). For each grid point whose weights `alpha_i` reach that source block, the
 //! weighted block is transformed and multiplied by the grid PSF's spectrum at the tile's FFT
 //! size; the products are summed in frequency space and one inverse transform gives the tile.
@@ -16,16 +16,26 @@
 //! correlation is column-transformed back, weighted by its `wy`, and summed per grid column,
 //! whose row transforms back are shared likewise before the `wx` weights.
 //!
-//! Each tile is written by one task, bands of tiles run in parallel (rayon) and the grid points
+//! A motion PSF is a path: its non-zero taps fill a box ([`KernelSupport`]) often far smaller
+//! than the grid's common `k x k` square, which holds every grid point's path. So the tiles are
+//! not all of one size: the frame is cut into bands of rows and each band into tiles, each as
+//! large as the transform holds once grown by the box of the supports of the grid points
+//! reaching it (with the zero displacement), rather than by `k - 1`. Under a roll the boxes are
+//! narrow in `x` along the rows through the centre and in `y` along its columns, and at 20 MP
+//! the tiles are about a sixth fewer than with the square's overlap.
+//!
+//! Each tile is written by one task, the tiles run in parallel (rayon) and the grid points
 //! of a tile are summed in a fixed order, so results are deterministic; nothing of the frame's
 //! size is held besides the input and the output, and the spectra are one per grid point at
 //! the tile's FFT size.
 
+use std::ops::Range;
 use std::sync::Arc;
 
 use rayon::prelude::*;
 use rustfft::num_complex::Complex32;
 
+use super::fft::KernelSupport;
 use super::sv_conv::support;
 use super::{fast_len, simd, Domain, Fft2, Planner, Work};
 use crate::psf::PsfGrid;
@@ -56,13 +66,6 @@ impl Node {
 /// The tiled operator of a PSF grid over a [`Domain`].
 pub(super) struct Tiled {
     fft: Arc<Fft2>,
-    /// Tile size; the FFT is at least the tile grown by `k - 1` on each axis.
-    bx: usize,
-    by: usize,
-    k: usize,
-    /// Kernel index of zero displacement (`k / 2`); `k - 1 - r` is the tile's offset in its
-    /// source block.
-    r: usize,
     width: usize,
     height: usize,
     pad: usize,
@@ -72,6 +75,78 @@ pub(super) struct Tiled {
     nodes_y: Vec<Node>,
     /// Grid PSF `(iy, ix)`'s spectrum at `iy * gx + ix`, `[kx][y]`, divided by `nx * ny`.
     spectra: Vec<Vec<Complex32>>,
+    /// The frame's tiles (`H`) and the domain's (`H*`).
+    frame_tiles: Layout,
+    domain_tiles: Layout,
+}
+
+/// One tile: its pixels `[x0, x0 + w) x [y0, y0 + h)` (of the frame for `H`, of the domain for
+/// `H*`) and where they sit in the tile's transform.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Tile {
+    x0: usize,
+    y0: usize,
+    w: usize,
+    h: usize,
+    /// Index in the transform of the tile's first column and row: for `H` the largest
+    /// displacement of the supports reaching it, for `H*` the largest negative one.
+    lead: [usize; 2],
+    /// Columns and rows of the block read under the tile: the tile grown by the supports' box.
+    span: [usize; 2],
+}
+
+/// An image cut into bands of rows and each band into tiles.
+struct Layout {
+    tiles: Vec<Tile>,
+    /// Each band's first row, its height and its tiles (left to right) in `tiles`.
+    bands: Vec<(usize, usize, Range<usize>)>,
+}
+
+/// Cuts `[0, len)` into consecutive parts, the part starting at `at` at most `longest(at)`
+/// long: as few parts as the greedy cut needs, evened out (each part no longer than an even
+/// share of what is left), so that no thin part is left at the end.
+fn cut(len: usize, longest: impl Fn(usize) -> usize) -> Vec<(usize, usize)> {
+    let (mut count, mut at) = (0, 0);
+    while at < len {
+        at += longest(at).clamp(1, len - at);
+        count += 1;
+    }
+    let (mut parts, mut at) = (Vec::with_capacity(count), 0);
+    while at < len {
+        let even = (len - at).div_ceil(count.saturating_sub(parts.len()).max(1));
+        let part = longest(at).min(even).clamp(1, len - at);
+        parts.push((at, part));
+        at += part;
+    }
+    parts
+}
+
+/// The largest `n` in `[1, max]` for which `fits(n)` holds, `fits` holding up to some `n` and
+/// not beyond (1 if it holds nowhere).
+fn largest(max: usize, fits: impl Fn(usize) -> bool) -> usize {
+    let (mut lo, mut hi) = (1, max.max(1));
+    if fits(hi) {
+        return hi;
+    }
+    while hi - lo > 1 {
+        let mid = (lo + hi) / 2;
+        if fits(mid) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    lo
+}
+
+/// The nodes whose weights reach `[a, b)` (signed domain pixels): consecutive, since the
+/// nodes' intervals are ordered.
+fn reaching(nodes: &[Node], a: isize, b: isize) -> Range<usize> {
+    let reaches = |n: &Node| (n.lo as isize) < b && ((n.lo + n.w.len()) as isize) > a;
+    match nodes.iter().position(reaches) {
+        Some(first) => first..first + nodes[first..].iter().take_while(|n| reaches(n)).count(),
+        None => 0..0,
+    }
 }
 
 /// Tile side for a domain side `len`, FFT side target `target` and kernel `k`: the longest
@@ -96,6 +171,99 @@ fn clip(a: isize, b: isize, len: usize) -> Option<(usize, usize)> {
     (lo < hi).then_some((lo, hi))
 }
 
+/// What a layout of tiles is cut by: the grid's nodes on both axes, its kernels' supports
+/// (`iy * gx + ix`) and the transform's size.
+struct Shapes<'a> {
+    nodes_x: &'a [Node],
+    nodes_y: &'a [Node],
+    supports: &'a [KernelSupport],
+    /// Kernel index of zero displacement.
+    r: usize,
+    n: [usize; 2],
+}
+
+/// Tile start positions that [`Shapes::layout`] bounds a band's supports over together.
+const LAYOUT_STEP: usize = 8;
+
+impl Shapes<'_> {
+    /// The box of the supports of the grid points reaching `[x.0, x.1) x [y.0, y.1)` (signed
+    /// domain pixels), grown to hold the zero displacement, so that a tile's place in its
+    /// transform is never negative.
+    fn union(&self, x: [isize; 2], y: [isize; 2]) -> KernelSupport {
+        let gx = self.nodes_x.len();
+        let r = self.r;
+        let mut s = KernelSupport {
+            x0: r,
+            x1: r,
+            y0: r,
+            y1: r,
+        };
+        for iy in reaching(self.nodes_y, y[0], y[1]) {
+            for ix in reaching(self.nodes_x, x[0], x[1]) {
+                let k = &self.supports[iy * gx + ix];
+                (s.x0, s.x1) = (s.x0.min(k.x0), s.x1.max(k.x1));
+                (s.y0, s.y1) = (s.y0.min(k.y0), s.y1.max(k.y1));
+            }
+        }
+        s
+    }
+
+    /// Tiles over a `len[0] x len[1]` image: a tile `[x0, x0 + w)` (and likewise in `y`) is
+    /// reached by the grid points over the domain pixels `[x0 + grow[0], x0 + w + grow[1])`,
+    /// each tile is as large as the transform holds once grown by the box of their supports,
+    /// and `lead(box)` places the tile in its transform. A band's height holds the boxes of
+    /// every tile it could have.
+    fn layout(
+        &self,
+        len: [usize; 2],
+        grow: [isize; 2],
+        lead: impl Fn(&KernelSupport) -> [usize; 2],
+    ) -> Layout {
+        let [nx, ny] = self.n;
+        let range = |at: usize, l: usize| [at as isize + grow[0], (at + l) as isize + grow[1]];
+        // Every tile of a band starts in one of these steps and is at most `nx` wide.
+        let windows: Vec<[isize; 2]> = (0..len[0])
+            .step_by(LAYOUT_STEP)
+            .map(|x| range(x, LAYOUT_STEP + nx))
+            .collect();
+        let (mut tiles, mut bands) = (Vec::new(), Vec::new());
+        let heights = cut(len[1], |y0| {
+            largest(ny.min(len[1] - y0), |h| {
+                let y = range(y0, h);
+                windows
+                    .iter()
+                    .all(|&x| h + self.union(x, y).height() <= ny + 1)
+            })
+        });
+        for (y0, h) in heights {
+            let y = range(y0, h);
+            let first = tiles.len();
+            let widths = cut(len[0], |x0| {
+                largest(nx.min(len[0] - x0), |w| {
+                    w + self.union(range(x0, w), y).width() <= nx + 1
+                })
+            });
+            for (x0, w) in widths {
+                let s = self.union(range(x0, w), y);
+                assert!(
+                    w + s.width() <= nx + 1 && h + s.height() <= ny + 1,
+                    "a tile outgrew its transform"
+                );
+                tiles.push(Tile {
+                    x0,
+                    y0,
+                    w,
+                    h,
+                    lead: lead(&s),
+                    span: [w + s.width() - 1, h + s.height() - 1],
+                });
+            }
+            bands.push((y0, h, first..tiles.len()));
+        }
+        Layout { tiles, bands }
+    }
+}
+
 impl Tiled {
     /// The tiled operator of `grid` on `domain` with FFTs of about `target` per side, planned by
     /// `planner`.
@@ -108,7 +276,9 @@ impl Tiled {
         let k = grid.k;
         let (width, height) = (grid.width, grid.height);
         let (pad, (dw, dh)) = (domain.pad, domain.size());
-        let [bx, by, nx, ny] = tile_sizes(dw, dh, target, k);
+        // The transform holds a tile of the square's overlap; tiles reached by narrower
+        // supports grow within it.
+        let [_, _, nx, ny] = tile_sizes(dw, dh, target, k);
         let fft = planner.plan(nx, ny);
         let scale = 1.0 / (fft.nx * fft.ny) as f32;
         let nodes = |g: &[f64], len: usize| -> Vec<Node> {
@@ -120,28 +290,49 @@ impl Tiled {
                 .collect()
         };
         let mut spectra = Vec::with_capacity(grid.gx() * grid.gy());
+        let mut supports = Vec::with_capacity(grid.gx() * grid.gy());
         let mut work = Work::default();
         for iy in 0..grid.gy() {
             for ix in 0..grid.gx() {
                 fft.forward_kernel(&mut work, grid.kernel(iy, ix), k, scale);
                 spectra.push(work.spec.clone());
+                supports.push(KernelSupport::of(grid.kernel(iy, ix), k));
             }
         }
+        let (nodes_x, nodes_y) = (nodes(&grid.grid_x, dw), nodes(&grid.grid_y, dh));
+        let r = k / 2;
+        let shapes = Shapes {
+            nodes_x: &nodes_x,
+            nodes_y: &nodes_y,
+            supports: &supports,
+            r,
+            n: [fft.nx, fft.ny],
+        };
+        // A frame tile reads the domain under it grown by at most the kernel's radius; a
+        // domain tile's value takes the weights of the grid points over it alone.
+        let (p, ri) = (pad as isize, r as isize);
+        let frame_tiles =
+            shapes.layout([width, height], [p - ri, p + ri], |s| [s.x1 - r, s.y1 - r]);
+        let domain_tiles = shapes.layout([dw, dh], [0, 0], |s| [r - s.x0, r - s.y0]);
         Tiled {
-            bx,
-            by,
-            k,
-            r: k / 2,
             width,
             height,
             pad,
             dw,
             dh,
-            nodes_x: nodes(&grid.grid_x, dw),
-            nodes_y: nodes(&grid.grid_y, dh),
+            nodes_x,
+            nodes_y,
             spectra,
             fft,
+            frame_tiles,
+            domain_tiles,
         }
+    }
+
+    /// The number of tiles of `H` and of `H*`.
+    #[cfg(test)]
+    pub(super) fn tile_counts(&self) -> [usize; 2] {
+        [self.frame_tiles.tiles.len(), self.domain_tiles.tiles.len()]
     }
 
     /// Bytes of the grid PSFs' spectra.
@@ -155,124 +346,98 @@ impl Tiled {
         (self.fft.nx, self.fft.ny)
     }
 
-    /// Runs `tile(x0, y0, w, h, work, out)` on every tile of a `width`-wide image `image`
-    /// (tiles of `bx x by`), each filling its `w x h` pixels in `out` (a per-thread buffer),
-    /// which are then copied into the tile's rows of `image`.
+    /// Runs `tile(t, work, out)` on every tile `t` of `layout` over a `width`-wide image
+    /// `image`, each filling its `w x h` pixels in `out` (a per-thread buffer), which are then
+    /// copied into the tile's rows of `image`.
     fn for_each_tile(
         &self,
         image: &mut [f32],
         width: usize,
-        tile: impl Fn(usize, usize, usize, usize, &mut Work, &mut Vec<f32>) + Sync,
+        layout: &Layout,
+        tile: impl Fn(&Tile, &mut Work, &mut Vec<f32>) + Sync,
     ) {
-        let (bx, by) = (self.bx, self.by);
-        let tiles_x = width.div_ceil(bx);
-        let tiles_y = (image.len() / width).div_ceil(by);
         // Each tile's rows, as disjoint slices of the image.
-        let mut rows: Vec<Vec<&mut [f32]>> = (0..tiles_x * tiles_y).map(|_| Vec::new()).collect();
-        for (y, row) in image.chunks_mut(width).enumerate() {
-            for (tx, part) in row.chunks_mut(bx).enumerate() {
-                rows[(y / by) * tiles_x + tx].push(part);
+        let mut rows: Vec<Vec<&mut [f32]>> = layout.tiles.iter().map(|_| Vec::new()).collect();
+        let mut bands = layout.bands.iter().peekable();
+        for (y, mut row) in image.chunks_mut(width).enumerate() {
+            while bands.next_if(|&&(y0, h, _)| y >= y0 + h).is_some() {}
+            let Some((_, _, tiles)) = bands.peek() else {
+                break;
+            };
+            for t in tiles.clone() {
+                let (part, rest) = row.split_at_mut(layout.tiles[t].w);
+                rows[t].push(part);
+                row = rest;
             }
         }
-        rows.into_par_iter()
-            .enumerate()
-            .for_each_init(Work::default, |work, (t, mut dst)| {
-                let (x0, y0) = ((t % tiles_x) * bx, (t / tiles_x) * by);
-                let (w, h) = (dst[0].len(), dst.len());
+        rows.into_par_iter().zip(&layout.tiles).for_each_init(
+            Work::default,
+            |work, (mut dst, t)| {
                 let mut out = std::mem::take(&mut work.image);
-                tile(x0, y0, w, h, work, &mut out);
-                for (d, s) in dst.iter_mut().zip(out.chunks(w)) {
+                tile(t, work, &mut out);
+                for (d, s) in dst.iter_mut().zip(out.chunks(t.w)) {
                     d.copy_from_slice(s);
                 }
                 work.image = out;
-            });
+            },
+        );
     }
 
     /// `z = H u`.
     pub(super) fn apply(&self, u: &[f32], z: &mut [f32]) {
         let wide = simd::wide();
-        self.for_each_tile(z, self.width, |x0, y0, w, h, work, out| {
+        self.for_each_tile(z, self.width, &self.frame_tiles, |t, work, out| {
             #[cfg(target_arch = "x86_64")]
             if wide {
                 // SAFETY: the processor has AVX2 and FMA (`simd::wide`).
-                return unsafe { self.apply_tile_wide(u, x0, y0, w, h, work, out) };
+                return unsafe { self.apply_tile_wide(u, t, work, out) };
             }
-            self.apply_tile(u, x0, y0, w, h, work, out)
+            self.apply_tile(u, t, work, out)
         });
     }
 
     /// `u = H* z`.
     pub(super) fn adjoint(&self, z: &[f32], u: &mut [f32]) {
         let wide = simd::wide();
-        self.for_each_tile(u, self.dw, |x0, y0, w, h, work, out| {
+        self.for_each_tile(u, self.dw, &self.domain_tiles, |t, work, out| {
             #[cfg(target_arch = "x86_64")]
             if wide {
                 // SAFETY: the processor has AVX2 and FMA (`simd::wide`).
-                return unsafe { self.adjoint_tile_wide(z, x0, y0, w, h, work, out) };
+                return unsafe { self.adjoint_tile_wide(z, t, work, out) };
             }
-            self.adjoint_tile(z, x0, y0, w, h, work, out)
+            self.adjoint_tile(z, t, work, out)
         });
     }
 
     /// [`Self::apply_tile`] compiled for AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn apply_tile_wide(
-        &self,
-        u: &[f32],
-        x0: usize,
-        y0: usize,
-        w: usize,
-        h: usize,
-        work: &mut Work,
-        out: &mut Vec<f32>,
-    ) {
-        self.apply_tile(u, x0, y0, w, h, work, out)
+    unsafe fn apply_tile_wide(&self, u: &[f32], t: &Tile, work: &mut Work, out: &mut Vec<f32>) {
+        self.apply_tile(u, t, work, out)
     }
 
     /// [`Self::adjoint_tile`] compiled for AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn adjoint_tile_wide(
-        &self,
-        z: &[f32],
-        x0: usize,
-        y0: usize,
-        w: usize,
-        h: usize,
-        work: &mut Work,
-        out: &mut Vec<f32>,
-    ) {
-        self.adjoint_tile(z, x0, y0, w, h, work, out)
+    unsafe fn adjoint_tile_wide(&self, z: &[f32], t: &Tile, work: &mut Work, out: &mut Vec<f32>) {
+        self.adjoint_tile(z, t, work, out)
     }
 
-    /// The frame tile `[x0, x0 + w) x [y0, y0 + h)` of `H u`, row-major into `out`.
-    #[allow(clippy::too_many_arguments)]
+    /// The frame tile `t` of `H u`, row-major into `out`.
     #[inline(always)]
-    fn apply_tile(
-        &self,
-        u: &[f32],
-        x0: usize,
-        y0: usize,
-        w: usize,
-        h: usize,
-        work: &mut Work,
-        out: &mut Vec<f32>,
-    ) {
+    fn apply_tile(&self, u: &[f32], t: &Tile, work: &mut Work, out: &mut Vec<f32>) {
         let fft = &*self.fft;
         let (ny, n) = (fft.ny, fft.spectrum_len());
-        let lead = self.k - 1 - self.r;
+        let (x0, y0, w, h, [lead_x, lead_y]) = (t.x0, t.y0, t.w, t.h, t.lead);
         // Array index a of the source block is domain pixel s0 + a; frame pixel o is at
         // index o - x0 + lead.
-        let s0x = (x0 + self.pad) as isize - lead as isize;
-        let s0y = (y0 + self.pad) as isize - lead as isize;
+        let s0x = (x0 + self.pad) as isize - lead_x as isize;
+        let s0y = (y0 + self.pad) as isize - lead_y as isize;
         out.clear();
         out.resize(w * h, 0.0);
         let (Some((sxa, sxb)), Some((sya, syb))) = (
-            clip(s0x, s0x + (w + self.k - 1) as isize, self.dw),
-            clip(s0y, s0y + (h + self.k - 1) as isize, self.dh),
+            clip(s0x, s0x + t.span[0] as isize, self.dw),
+            clip(s0y, s0y + t.span[1] as isize, self.dh),
         ) else {
             return;
         };
@@ -322,48 +487,35 @@ impl Tiled {
                     let cols = &mut cols[..src.len()];
                     for (dst, src) in cols.chunks_mut(ny).zip(src.chunks(ny)) {
                         dst[..a0].fill(Complex32::new(0.0, 0.0));
-                        for ((d, &s), &wy) in dst[a0..a1].iter_mut().zip(&src[a0..a1]).zip(wy) {
-                            *d = s * wy;
-                        }
+                        simd::scale(&mut dst[a0..a1], &src[a0..a1], wy);
                         dst[a1..].fill(Complex32::new(0.0, 0.0));
                     }
                     fft.forward_columns(scratch, cols);
-                    for ((a, &s), &k) in sum.iter_mut().zip(cols.iter()).zip(k) {
-                        *a += s * k;
-                    }
+                    simd::mul_add(sum, cols, k);
                 }
             }
         }
         fft.inverse_columns(scratch, acc);
-        fft.inverse_rows(scratch, acc, lead..lead + h, |a, row| {
-            out[(a - lead) * w..][..w].copy_from_slice(&row[lead..lead + w]);
+        fft.inverse_rows(scratch, acc, lead_y..lead_y + h, |a, row| {
+            out[(a - lead_y) * w..][..w].copy_from_slice(&row[lead_x..lead_x + w]);
         });
     }
 
-    /// The domain tile `[x0, x0 + w) x [y0, y0 + h)` of `H* z`, row-major into `out`.
-    #[allow(clippy::too_many_arguments)]
+    /// The domain tile `t` of `H* z`, row-major into `out`.
     #[inline(always)]
-    fn adjoint_tile(
-        &self,
-        z: &[f32],
-        x0: usize,
-        y0: usize,
-        w: usize,
-        h: usize,
-        work: &mut Work,
-        out: &mut Vec<f32>,
-    ) {
+    fn adjoint_tile(&self, z: &[f32], t: &Tile, work: &mut Work, out: &mut Vec<f32>) {
         let fft = &*self.fft;
-        let (ny, n, r) = (fft.ny, fft.spectrum_len(), self.r);
+        let (ny, n) = (fft.ny, fft.spectrum_len());
+        let (x0, y0, w, h, [lead_x, lead_y]) = (t.x0, t.y0, t.w, t.h, t.lead);
         // Array index a of the observed block is frame pixel q0 + a; domain pixel d is at
-        // index d - x0 + r.
-        let q0x = x0 as isize - (self.pad + r) as isize;
-        let q0y = y0 as isize - (self.pad + r) as isize;
+        // index d - x0 + lead.
+        let q0x = x0 as isize - (self.pad + lead_x) as isize;
+        let q0y = y0 as isize - (self.pad + lead_y) as isize;
         out.clear();
         out.resize(w * h, 0.0);
         let (Some((oxa, oxb)), Some((oya, oyb))) = (
-            clip(q0x, q0x + (w + self.k - 1) as isize, self.width),
-            clip(q0y, q0y + (h + self.k - 1) as isize, self.height),
+            clip(q0x, q0x + t.span[0] as isize, self.width),
+            clip(q0y, q0y + t.span[1] as isize, self.height),
         ) else {
             return;
         };
@@ -399,7 +551,7 @@ impl Tiled {
                 };
                 let kernel = &self.spectra[jy * gx + jx];
                 let wy = &node_y.w[ya - node_y.lo..yb - node_y.lo];
-                let (a0, a1) = (ya - y0 + r, yb - y0 + r);
+                let (a0, a1) = (ya - y0 + lead_y, yb - y0 + lead_y);
                 (first, last) = (first.min(a0), last.max(a1));
                 // A few columns at a time, correlated, transformed back and weighted into the
                 // grid column's sum while they stay in L1.
@@ -411,14 +563,10 @@ impl Tiled {
                     .zip(kernel.chunks(batch))
                 {
                     let cols = &mut cols[..src.len()];
-                    for ((c, &s), &k) in cols.iter_mut().zip(src).zip(k) {
-                        *c = s * k.conj();
-                    }
+                    simd::mul_conj(cols, src, k);
                     fft.inverse_columns(scratch, cols);
                     for (dst, src) in sum.chunks_mut(ny).zip(cols.chunks(ny)) {
-                        for ((d, &s), &wy) in dst[a0..a1].iter_mut().zip(&src[a0..a1]).zip(wy) {
-                            *d += s * wy;
-                        }
+                        simd::scale_add(&mut dst[a0..a1], &src[a0..a1], wy);
                     }
                 }
             }
@@ -428,11 +576,42 @@ impl Tiled {
             let wx = &node_x.w[xa - node_x.lo..xb - node_x.lo];
             let (c0, c1) = (xa - x0, xb - x0);
             fft.inverse_rows(scratch, rows, first..last, |a, row| {
-                let dst = &mut out[(a - r) * w..][c0..c1];
-                for ((d, &s), &wx) in dst.iter_mut().zip(&row[c0 + r..c1 + r]).zip(wx) {
+                let dst = &mut out[(a - lead_y) * w..][c0..c1];
+                let src = &row[c0 + lead_x..c1 + lead_x];
+                for ((d, &s), &wx) in dst.iter_mut().zip(src).zip(wx) {
                     *d += s * wx;
                 }
             });
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cut_takes_the_fewest_parts_and_evens_them_out() {
+        // At most 10 long: 4 parts, not 10 + 10 + 10 + 3.
+        assert_eq!(cut(33, |_| 10), [(0, 9), (9, 8), (17, 8), (25, 8)]);
+        // Longer parts allowed further on: the greedy cut's count, each part within its bound.
+        let parts = cut(50, |at| if at < 20 { 6 } else { 30 });
+        assert_eq!(parts.len(), 5, "{parts:?}");
+        let mut at = 0;
+        for &(start, len) in &parts {
+            assert_eq!(start, at);
+            assert!(len <= if start < 20 { 6 } else { 30 }, "{parts:?}");
+            at += len;
+        }
+        assert_eq!(at, 50);
+        assert_eq!(cut(0, |_| 5), []);
+    }
+
+    #[test]
+    fn the_largest_fitting_size_is_found() {
+        assert_eq!(largest(100, |n| n <= 37), 37);
+        assert_eq!(largest(100, |_| true), 100);
+        assert_eq!(largest(100, |_| false), 1);
+        assert_eq!(largest(1, |n| n <= 1), 1);
     }
 }

@@ -27,18 +27,15 @@ pub struct CgReport {
     pub rel_residual: f64,
 }
 
-/// The step of one iteration in one pass: `x += alpha p`, `r -= alpha q`; returns `r . r` (in
-/// the blocks of [`reduce::sum_blocks`], so on any number of threads the same).
-fn step(x: &mut [f32], r: &mut [f32], alpha: f64, p: &[f32], q: &[f32]) -> f64 {
+/// The residual's step of one iteration in one pass: `r -= alpha q`; returns `r . r` (in the
+/// blocks of [`reduce::sum_blocks`], so on any number of threads the same). The estimate's step
+/// `x += alpha p` waits for the next direction's pass ([`advance`]), which reads `p` anyway.
+fn residual_step(r: &mut [f32], alpha: f64, q: &[f32]) -> f64 {
     let a = alpha as f32;
-    let sums: Vec<f64> = x
+    let sums: Vec<f64> = r
         .par_chunks_mut(reduce::BLOCK)
-        .zip(r.par_chunks_mut(reduce::BLOCK))
-        .zip(p.par_chunks(reduce::BLOCK).zip(q.par_chunks(reduce::BLOCK)))
-        .map(|((x, r), (p, q))| {
-            for (x, &p) in x.iter_mut().zip(p) {
-                *x += a * p;
-            }
+        .zip(q.par_chunks(reduce::BLOCK))
+        .map(|(r, q)| {
             for (r, &q) in r.iter_mut().zip(q) {
                 *r -= a * q;
             }
@@ -46,6 +43,23 @@ fn step(x: &mut [f32], r: &mut [f32], alpha: f64, p: &[f32], q: &[f32]) -> f64 {
         })
         .collect();
     sums.iter().sum()
+}
+
+/// The estimate's step and the next direction in one pass: `x += alpha p`, then (with `next`)
+/// `p = z + beta p`.
+fn advance(x: &mut [f32], p: &mut [f32], alpha: f64, next: Option<(&[f32], f32)>) {
+    let a = alpha as f32;
+    match next {
+        Some((z, beta)) => {
+            x.par_iter_mut()
+                .zip(p.par_iter_mut().zip(z))
+                .for_each(|(x, (p, &z))| {
+                    *x += a * *p;
+                    *p = z + beta * *p;
+                })
+        }
+        None => x.par_iter_mut().zip(&*p).for_each(|(x, &p)| *x += a * p),
+    }
 }
 
 /// Where a CG run's first residual `r = b - A x` comes from.
@@ -188,13 +202,17 @@ pub fn pcg_from(
             break;
         }
         let alpha = rz / pq;
-        let rr = step(x, r, alpha, p, q);
+        let rr = residual_step(r, alpha, q);
         it += 1;
         rel = rr.sqrt() / b_norm;
         if !rel.is_finite() {
             return Err(Error::Numerics(format!(
                 "{stage}: conjugate gradients residual is non-finite at iteration {it}"
             )));
+        }
+        if it >= options.max_iter || rel <= options.rel_tol {
+            advance(x, p, alpha, None);
+            break;
         }
         let (zr, rz_new): (&[f32], f64) = if precondition(r, z) {
             (z, dot(r, z))
@@ -203,9 +221,7 @@ pub fn pcg_from(
         };
         let beta = (rz_new / rz) as f32;
         rz = rz_new;
-        p.par_iter_mut()
-            .zip(zr)
-            .for_each(|(p, &z)| *p = z + beta * *p);
+        advance(x, p, alpha, Some((zr, beta)));
     }
     Ok(CgReport {
         iterations: it,
