@@ -31,45 +31,59 @@ use rustfft::num_complex::Complex32;
 /// `acc[i] += s[i] * k[i]` over the shortest of the three.
 #[inline(always)]
 pub(crate) fn mul_add(acc: &mut [Complex32], s: &[Complex32], k: &[Complex32]) {
-    #[cfg(target_arch = "x86_64")]
-    if wide() {
-        // SAFETY: the processor has AVX2 and FMA.
-        return unsafe { avx::mul_add(acc, s, k) };
-    }
-    for ((a, &s), &k) in acc.iter_mut().zip(s).zip(k) {
-        *a += s * k;
-    }
+    let n = acc.len().min(s.len()).min(k.len());
+    // SAFETY: `n` values of each; `acc` and `s` are distinct borrows.
+    unsafe { products::<false, true>(acc.as_mut_ptr(), s.as_ptr(), k.as_ptr(), n) }
 }
 
 /// `out[i] = s[i] * conj(k[i])` over the shortest of the three.
 #[inline(always)]
 pub(crate) fn mul_conj(out: &mut [Complex32], s: &[Complex32], k: &[Complex32]) {
-    #[cfg(target_arch = "x86_64")]
-    if wide() {
-        // SAFETY: the processor has AVX2 and FMA.
-        return unsafe { avx::mul_conj(out, s, k) };
-    }
-    for ((o, &s), &k) in out.iter_mut().zip(s).zip(k) {
-        *o = s * k.conj();
-    }
+    let n = out.len().min(s.len()).min(k.len());
+    // SAFETY: `n` values of each; `out` and `s` are distinct borrows.
+    unsafe { products::<true, false>(out.as_mut_ptr(), s.as_ptr(), k.as_ptr(), n) }
 }
 
 /// `a[i] *= k[i]` (`conj`: `a[i] *= conj(k[i])`) over the shorter of the two.
 #[inline(always)]
 pub(crate) fn mul_assign(a: &mut [Complex32], k: &[Complex32], conj: bool) {
+    let n = a.len().min(k.len());
+    let a = a.as_mut_ptr();
+    // SAFETY: `n` values of each; each value of `a` is read before it is written.
+    unsafe {
+        if conj {
+            products::<true, false>(a, a, k.as_ptr(), n)
+        } else {
+            products::<false, false>(a, a, k.as_ptr(), n)
+        }
+    }
+}
+
+/// `out[i] = s[i] * k[i]` (`CONJ`: `s[i] * conj(k[i])`; `ADD`: added into `out[i]`) for `i` in
+/// `0..n`, with AVX2 and FMA where the processor has them. `out` may be `s` itself.
+///
+/// # Safety
+/// `out`, `s` and `k` must each hold `n` values; `out` may alias `s` but not `k`.
+#[inline(always)]
+unsafe fn products<const CONJ: bool, const ADD: bool>(
+    out: *mut Complex32,
+    s: *const Complex32,
+    k: *const Complex32,
+    n: usize,
+) {
+    let mut done = 0;
     #[cfg(target_arch = "x86_64")]
     if wide() {
-        // SAFETY: the processor has AVX2 and FMA.
-        return unsafe {
-            if conj {
-                avx::mul_assign::<true>(a, k)
-            } else {
-                avx::mul_assign::<false>(a, k)
-            }
-        };
+        // SAFETY: the processor has AVX2 and FMA; the caller's bounds.
+        done = unsafe { avx::products::<CONJ, ADD>(out, s, k, n) };
     }
-    for (a, &k) in a.iter_mut().zip(k) {
-        *a *= if conj { k.conj() } else { k };
+    for i in done..n {
+        // SAFETY: `i < n`; `s[i]` is read before `out[i]` is written.
+        unsafe {
+            let kv = *k.add(i);
+            let p = *s.add(i) * if CONJ { kv.conj() } else { kv };
+            *out.add(i) = if ADD { *out.add(i) + p } else { p };
+        }
     }
 }
 
@@ -174,72 +188,32 @@ mod avx {
         }
     }
 
+    /// [`super::products`] four values at a time; returns how many it did (the rest, fewer
+    /// than four, are the caller's).
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn mul_add(acc: &mut [Complex32], s: &[Complex32], k: &[Complex32]) {
-        let n = acc.len().min(s.len()).min(k.len());
-        let (a, sp, kp) = (
-            acc.as_mut_ptr() as *mut f32,
-            s.as_ptr() as *const f32,
-            k.as_ptr() as *const f32,
-        );
-        let mut i = 0;
-        while i + 4 <= n {
-            let p = product::<false>(
-                _mm256_loadu_ps(sp.add(2 * i)),
-                _mm256_loadu_ps(kp.add(2 * i)),
-            );
-            _mm256_storeu_ps(
-                a.add(2 * i),
-                _mm256_add_ps(_mm256_loadu_ps(a.add(2 * i)), p),
-            );
-            i += 4;
-        }
-        for j in i..n {
-            acc[j] += s[j] * k[j];
-        }
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn mul_conj(out: &mut [Complex32], s: &[Complex32], k: &[Complex32]) {
-        let n = out.len().min(s.len()).min(k.len());
-        let (o, sp, kp) = (
-            out.as_mut_ptr() as *mut f32,
-            s.as_ptr() as *const f32,
-            k.as_ptr() as *const f32,
-        );
-        let mut i = 0;
-        while i + 4 <= n {
-            let p = product::<true>(
-                _mm256_loadu_ps(sp.add(2 * i)),
-                _mm256_loadu_ps(kp.add(2 * i)),
-            );
-            _mm256_storeu_ps(o.add(2 * i), p);
-            i += 4;
-        }
-        for j in i..n {
-            out[j] = s[j] * k[j].conj();
-        }
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn mul_assign<const CONJ: bool>(a: &mut [Complex32], k: &[Complex32]) {
-        let n = a.len().min(k.len());
-        let (ap, kp) = (a.as_mut_ptr() as *mut f32, k.as_ptr() as *const f32);
+    pub(super) unsafe fn products<const CONJ: bool, const ADD: bool>(
+        out: *mut Complex32,
+        s: *const Complex32,
+        k: *const Complex32,
+        n: usize,
+    ) -> usize {
+        let (o, sp, kp) = (out as *mut f32, s as *const f32, k as *const f32);
         let mut i = 0;
         while i + 4 <= n {
             let p = product::<CONJ>(
-                _mm256_loadu_ps(ap.add(2 * i)),
+                _mm256_loadu_ps(sp.add(2 * i)),
                 _mm256_loadu_ps(kp.add(2 * i)),
             );
-            _mm256_storeu_ps(ap.add(2 * i), p);
+            let p = if ADD {
+                _mm256_add_ps(_mm256_loadu_ps(o.add(2 * i)), p)
+            } else {
+                p
+            };
+            _mm256_storeu_ps(o.add(2 * i), p);
             i += 4;
         }
-        for j in i..n {
-            a[j] *= if CONJ { k[j].conj() } else { k[j] };
-        }
+        i
     }
 
     /// `out = s * w` (`ADD`: `out += s * w`), real weights `w`.
