@@ -86,9 +86,15 @@ pub const DIRECT_MAX_K: usize = 5;
 /// direction, row transforms for each grid column reaching it (each half a transform), column
 /// transforms for each grid point (half) and one whole transform back, with `2 + N / spacing`
 /// grid lines reaching an FFT side `N` on each axis. The tiles' count is scaled by
-/// [`TILE_COST_RATIO`], measured: so the windows lose from about 1.5 MP for a 15 x 15 grid of
-/// 39 x 39 PSFs on, and tiles never pay at 512 x 512 (README, Benchmarks).
+/// [`TILE_COST_RATIO`], measured: so the windows lose from between 1 and 2 MP for a 15 x 15
+/// grid of 39 x 39 PSFs on, and tiles never pay at 512 x 512 (README, Benchmarks).
 fn tiles_pay(grid: &PsfGrid, domain: &Domain) -> bool {
+    counted(grid, domain).is_some_and(|(windows, tiles)| TILE_COST_RATIO * tiles < windows)
+}
+
+/// The counts of [`tiles_pay`] for `grid` on `domain`: the windows' and the tiles' (unscaled);
+/// `None` when no window is larger than a tile.
+fn counted(grid: &PsfGrid, domain: &Domain) -> Option<(f64, f64)> {
     let k = grid.k;
     let (dw, dh) = domain.size();
     let fft = |n: usize| n as f64 * (n.max(2) as f64).log2();
@@ -120,7 +126,7 @@ fn tiles_pay(grid: &PsfGrid, domain: &Domain) -> bool {
     let [_, _, nx, ny] = tile_sizes(dw, dh, TILE_FFT, k);
     if sizes.iter().max().copied().unwrap_or(0) <= nx * ny {
         // Windows no larger than a tile: nothing to gain, and a window's zeros stay exact.
-        return false;
+        return None;
     }
     let windows: f64 = sizes.iter().map(|&n| 4.0 * fft(n)).sum();
     let [bx, by, ..] = tile_sizes(dw, dh, TILE_FFT, k);
@@ -131,14 +137,15 @@ fn tiles_pay(grid: &PsfGrid, domain: &Domain) -> bool {
     let (mx, my) = (reach(nx, dw, sx.len()), reach(ny, dh, sy.len()));
     let per_tile = 2.0 * (mx / 2.0 + mx * my / 2.0 + 1.0) * fft(nx * ny);
     let tiles = (dw.div_ceil(bx) * dh.div_ceil(by)) as f64 * per_tile;
-    TILE_COST_RATIO * tiles < windows
+    Some((windows, tiles))
 }
 
-/// Measured time of the tiles over their count of [`tiles_pay`], relative to the windows': 0.52
-/// to 0.82 (median 0.62) over 512 x 512 to 5472 x 3648 frames with 15 x 15 grids of 31 to 101
-/// px PSFs, where the count alone put the crossover too late (the windows' larger transforms
-/// run slower per element out of cache).
-pub const TILE_COST_RATIO: f64 = 0.62;
+/// Measured time of the tiles over their count of [`tiles_pay`], relative to the windows': 0.30
+/// to 0.64 (median 0.56) over 1 to 20 MP frames with 15 x 15 grids of 15 to 101 px PSFs (each
+/// zero outside a box of 0.6 of its side, as motion paths are), the tiles' transforms at side
+/// 128: the count alone puts the crossover too late (the windows' larger transforms run slower
+/// per element out of cache). docs/profile.md has the measurement.
+pub const TILE_COST_RATIO: f64 = 0.56;
 
 /// The largest source window (both sides) of the grid points at `grid_x` x `grid_y` on `domain`.
 fn largest_window(grid_x: &[f64], grid_y: &[f64], domain: &Domain) -> [usize; 2] {

@@ -37,15 +37,15 @@ use rustfft::num_complex::Complex32;
 
 use super::fft::KernelSupport;
 use super::sv_conv::support;
-use super::{fast_len, simd, Domain, Fft2, Planner, Work};
+use super::{simd, Domain, Fft2, Planner, Work};
 use crate::psf::PsfGrid;
 
 /// The FFT side the tiles are sized for (before rounding to a fast length): the block's
 /// spectrum, its running sum and the PSF's spectrum (3 x 130 KB at 192 x 192) stay in L2.
-pub const TILE_FFT: usize = 192;
+pub const TILE_FFT: usize = 128;
 
 /// Spectrum columns handled together between a grid point's weighting, its column transforms
-/// and its product with the PSF's spectrum: 8 columns of a 192-long FFT are 12 KB, in L1.
+/// and its product with the PSF's spectrum: 8 columns of a 128-long FFT are 8 KB, in L1.
 const COLUMN_BATCH: usize = 8;
 
 /// One grid line's weights: the domain interval `[lo, lo + w.len())` where its 1-D hat can be
@@ -161,7 +161,30 @@ fn tile_side(len: usize, target: usize, k: usize) -> usize {
 /// `target` and kernel `k`.
 pub(super) fn tile_sizes(dw: usize, dh: usize, target: usize, k: usize) -> [usize; 4] {
     let (bx, by) = (tile_side(dw, target, k), tile_side(dh, target, k));
-    [bx, by, fast_len(bx + k - 1), fast_len(by + k - 1)]
+    [bx, by, tile_len(bx + k - 1), tile_len(by + k - 1)]
+}
+
+/// The smallest `2^a 3^b >= n` (`a >= 1`): the transform lengths rustfft runs fastest. The
+/// windows' [`fast_len`](super::fast_len) admits factors of 5 and 7 to fit each window closely;
+/// the tiles' transform is chosen once and run for every tile, and a tile of 126 (2 x 3^2 x
+/// 7) ran at half the speed of one of 128.
+fn tile_len(n: usize) -> usize {
+    let mut m = n.max(2);
+    loop {
+        let mut r = m / 2;
+        if m.is_multiple_of(2) {
+            while r.is_multiple_of(2) {
+                r /= 2;
+            }
+            while r.is_multiple_of(3) {
+                r /= 3;
+            }
+            if r == 1 {
+                return m;
+            }
+        }
+        m += 1;
+    }
 }
 
 /// Clips `[a, b)` (signed) to `[0, len)`; `None` if empty.
@@ -605,6 +628,15 @@ mod tests {
         }
         assert_eq!(at, 50);
         assert_eq!(cut(0, |_| 5), []);
+    }
+
+    #[test]
+    fn tile_transforms_have_factors_two_and_three_only() {
+        assert_eq!(tile_len(1), 2);
+        assert_eq!(tile_len(125), 128);
+        assert_eq!(tile_len(129), 144);
+        assert_eq!(tile_len(163), 192);
+        assert_eq!(tile_len(201), 216);
     }
 
     #[test]
