@@ -5,7 +5,7 @@
 //! results). The expected time of a job comes from the frame-size measurements of `svdeblur
 //! bench scale` (`docs/scaling.csv`): the default preset's time against pixels is a line fitted
 //! to them ([`BALANCED_TIME`]; the small-frame figure of the accuracy run overstates large
-//! frames about twice), the other presets cost their measured ratio to the default, and the
+//! frames about five times), the other presets cost their measured ratio to the default, and the
 //! channels are restored in turn. A preset is applied to the choices of a run in one place,
 //! `pipeline::choices`.
 
@@ -97,12 +97,12 @@ pub struct TimeModel {
 /// (smaller frames are expected high). Each row's time is `psf_seconds +
 /// tv_seconds + outputs_seconds`, its size `width * height / 1e6`; the line is the least-squares fit in relative
 /// error ([`TimeModel::fit`], through the origin if the free fit would cross zero), rounded
-/// to 3 decimals. The committed run: within 9.6 % of every one of those rows. `bench scale` prints
+/// to 3 decimals. The committed run: within 4.8 % of every one of those rows. `bench scale` prints
 /// this constant, fitted to the run it made, to paste here; a test checks it against the
 /// committed CSV.
 pub const BALANCED_TIME: TimeModel = TimeModel {
-    fixed_seconds: 0.314,
-    seconds_per_megapixel: 1.071,
+    fixed_seconds: 0.740,
+    seconds_per_megapixel: 0.831,
 };
 
 impl TimeModel {
