@@ -40,8 +40,11 @@ use super::sv_conv::support;
 use super::{simd, Domain, Fft2, Planner, Work};
 use crate::psf::PsfGrid;
 
-/// The FFT side the tiles are sized for (before rounding to a fast length): the block's
-/// spectrum, its running sum and the PSF's spectrum (3 x 130 KB at 192 x 192) stay in L2.
+/// The FFT side the tiles are sized for (before rounding up to a length of factors 2 and 3,
+/// `tile_len`): the block's spectrum, its running sum and the PSF's spectrum (3 x 66 KB at
+/// 128 x 128) stay in L2 with room for the frame's rows. With the tiles grown by their kernels'
+/// supports rather than by `k - 1`, 128 ran the 20 MP restoration faster than 192
+/// (docs/profile.md).
 pub const TILE_FFT: usize = 128;
 
 /// Spectrum columns handled together between a grid point's weighting, its column transforms
