@@ -300,6 +300,18 @@ mod tests {
         drop(staged);
         drop(first);
         age(&first_tmp, Duration::from_secs(7200));
+        // A process that another test spawns meanwhile shares the lock's descriptor from its
+        // fork until its exec closes it: wait (a bounded while) for the lock to be free, as it
+        // is once the node's process is gone.
+        let lock = first_tmp.join(NODE_LOCK);
+        let free = (0..500).any(|_| {
+            let free = File::open(&lock).unwrap().try_lock().is_ok();
+            if !free {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            free
+        });
+        assert!(free, "a dropped node's lock stayed taken for 5 s");
         let third = BlobFiles::open(dir.path()).unwrap();
         assert!(!first_tmp.exists(), "a dead node's staging folder stayed");
         assert!(second.tmp.exists() && third.tmp.exists());
