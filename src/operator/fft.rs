@@ -12,11 +12,16 @@ use rustfft::{Fft, FftPlanner};
 
 /// Smallest even size `>= n` whose prime factors are 2, 3, 5 and 7 (fast in rustfft).
 pub fn fast_len(n: usize) -> usize {
+    smooth_len(n, &[2, 3, 5, 7])
+}
+
+/// Smallest even size `>= n` whose prime factors are all in `primes`.
+pub(super) fn smooth_len(n: usize, primes: &[usize]) -> usize {
     let mut m = n.max(2);
     loop {
         if m.is_multiple_of(2) {
             let mut r = m;
-            for p in [2, 3, 5, 7] {
+            for &p in primes {
                 while r.is_multiple_of(p) {
                     r /= p;
                 }

@@ -167,27 +167,12 @@ pub(super) fn tile_sizes(dw: usize, dh: usize, target: usize, k: usize) -> [usiz
     [bx, by, tile_len(bx + k - 1), tile_len(by + k - 1)]
 }
 
-/// The smallest `2^a 3^b >= n` (`a >= 1`): the transform lengths rustfft runs fastest. The
+/// The smallest even `2^a 3^b >= n`: the transform lengths rustfft runs fastest. The
 /// windows' [`fast_len`](super::fast_len) admits factors of 5 and 7 to fit each window closely;
 /// the tiles' transform is chosen once and run for every tile, and a tile of 126 (2 x 3^2 x
 /// 7) ran at half the speed of one of 128.
 fn tile_len(n: usize) -> usize {
-    let mut m = n.max(2);
-    loop {
-        let mut r = m / 2;
-        if m.is_multiple_of(2) {
-            while r.is_multiple_of(2) {
-                r /= 2;
-            }
-            while r.is_multiple_of(3) {
-                r /= 3;
-            }
-            if r == 1 {
-                return m;
-            }
-        }
-        m += 1;
-    }
+    super::fft::smooth_len(n, &[2, 3])
 }
 
 /// Clips `[a, b)` (signed) to `[0, len)`; `None` if empty.
