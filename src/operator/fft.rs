@@ -1,12 +1,18 @@
 //! Planned 2-D real FFTs on small windows, shared by the SV convolution (one window per grid
-//! point, Eq. 15/19) and the circulant preconditioner. Rows are transformed with `realfft`
-//! (real to half spectrum), then columns with `rustfft`; the spectrum is stored transposed,
-//! `[kx][y]`, so the column transforms run on contiguous memory. Rows known to be zero are not
-//! transformed, and the inverse transforms only the rows the caller reads.
+//! point, Eq. 15/19) and the circulant preconditioner. Rows are transformed two at a time, one
+//! as the real and one as the imaginary part of one complex transform, and parted into their
+//! half spectra by the symmetry of a real signal's spectrum; then the columns. Both are
+//! `rustfft`'s. The spectrum is stored transposed, `[kx][y]`, so the column transforms run on
+//! contiguous memory. Rows known to be zero are not transformed, and the inverse transforms only
+//! the rows the caller reads.
+//!
+//! Two rows in one complex transform rather than each in a real one (`realfft`, which runs a
+//! complex transform of half the length and a pass of twiddles): at the tiles' 128 the twiddle
+//! pass cost more than the half-length transform itself, and the pairs' parting is a few adds
+//! per value without twiddles (docs/profile.md).
 
 use std::sync::Arc;
 
-use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 use rustfft::num_complex::Complex32;
 use rustfft::{Fft, FftPlanner};
 
@@ -34,12 +40,13 @@ pub(super) fn smooth_len(n: usize, primes: &[usize]) -> usize {
     }
 }
 
-/// A planned `nx` x `ny` real 2-D transform (unnormalised in both directions).
+/// A planned `nx` x `ny` real 2-D transform (unnormalised in both directions), `nx` even.
 pub struct Fft2 {
     pub nx: usize,
     pub ny: usize,
-    r2c: Arc<dyn RealToComplex<f32>>,
-    c2r: Arc<dyn ComplexToReal<f32>>,
+    /// Complex transforms of length `nx`, each of two real rows.
+    rows_fwd: Arc<dyn Fft<f32>>,
+    rows_inv: Arc<dyn Fft<f32>>,
     fwd: Arc<dyn Fft<f32>>,
     inv: Arc<dyn Fft<f32>>,
 }
@@ -63,20 +70,21 @@ pub struct Work {
 /// complex values are one 64-byte cache line of a column.
 const ROW_BATCH: usize = 8;
 
-/// The transforms' own buffers (one row, the half spectra of a batch of rows, the plans'
-/// scratch).
+/// The transforms' own buffers (two rows, their complex transform, the half spectra of a
+/// batch of rows, the plans' scratch).
 #[derive(Default)]
 pub struct Scratch {
     row: Vec<f32>,
+    row_b: Vec<f32>,
+    pair: Vec<Complex32>,
     /// [`ROW_BATCH`] rows' half spectra, `[row][kx]`.
     batch: Vec<Complex32>,
-    real_scratch: Vec<Complex32>,
+    row_scratch: Vec<Complex32>,
     col_scratch: Vec<Complex32>,
 }
 
 /// Plans shared across windows of equal size.
 pub struct Planner {
-    real: RealFftPlanner<f32>,
     complex: FftPlanner<f32>,
     cache: Vec<Arc<Fft2>>,
 }
@@ -84,7 +92,6 @@ pub struct Planner {
 impl Default for Planner {
     fn default() -> Self {
         Planner {
-            real: RealFftPlanner::new(),
             complex: FftPlanner::new(),
             cache: Vec::new(),
         }
@@ -92,15 +99,20 @@ impl Default for Planner {
 }
 
 impl Planner {
+    /// The `nx` x `ny` transform; `nx` must be even (every size comes from [`smooth_len`]).
     pub fn plan(&mut self, nx: usize, ny: usize) -> Arc<Fft2> {
+        assert!(
+            nx >= 2 && nx.is_multiple_of(2),
+            "a 2-D real transform's rows must be of even length, not {nx}"
+        );
         if let Some(p) = self.cache.iter().find(|p| p.nx == nx && p.ny == ny) {
             return p.clone();
         }
         let p = Arc::new(Fft2 {
             nx,
             ny,
-            r2c: self.real.plan_fft_forward(nx),
-            c2r: self.real.plan_fft_inverse(nx),
+            rows_fwd: self.complex.plan_fft_forward(nx),
+            rows_inv: self.complex.plan_fft_inverse(nx),
             fwd: self.complex.plan_fft_forward(ny),
             inv: self.complex.plan_fft_inverse(ny),
         });
@@ -123,11 +135,16 @@ impl Fft2 {
     #[inline(always)]
     fn prepare(&self, scratch: &mut Scratch) {
         scratch.row.resize(self.nx, 0.0);
+        scratch.row_b.resize(self.nx, 0.0);
+        scratch.pair.resize(self.nx, Complex32::new(0.0, 0.0));
         scratch
             .batch
             .resize(ROW_BATCH * self.ncx(), Complex32::new(0.0, 0.0));
-        let real = self.r2c.get_scratch_len().max(self.c2r.get_scratch_len());
-        scratch.real_scratch.resize(real, Complex32::new(0.0, 0.0));
+        let rows = self
+            .rows_fwd
+            .get_inplace_scratch_len()
+            .max(self.rows_inv.get_inplace_scratch_len());
+        scratch.row_scratch.resize(rows, Complex32::new(0.0, 0.0));
         let col = self
             .fwd
             .get_inplace_scratch_len()
@@ -156,23 +173,46 @@ impl Fft2 {
         let (ny, ncx) = (self.ny, self.ncx());
         let Scratch {
             row,
+            row_b,
+            pair,
             batch,
-            real_scratch,
+            row_scratch,
             ..
         } = scratch;
-        // A batch of rows is transformed, then written out column by column: each column gets
-        // the batch's values side by side (one cache line) instead of one strided value a row.
+        // A batch of rows is transformed, two rows a transform, then written out column by
+        // column: each column gets the batch's values side by side (one cache line) instead of
+        // one strided value a row.
         for y0 in (0..ny).step_by(ROW_BATCH) {
             let rows = ROW_BATCH.min(ny - y0);
-            for (j, spectrum) in batch.chunks_mut(ncx).take(rows).enumerate() {
-                row.iter_mut().for_each(|v| *v = 0.0);
-                if fill(y0 + j, row) {
-                    self.r2c
-                        .process_with_scratch(row, spectrum, real_scratch)
-                        .expect("buffer lengths come from the plan");
-                } else {
-                    spectrum.fill(Complex32::new(0.0, 0.0));
+            for (j, spectra) in batch.chunks_mut(2 * ncx).take(rows.div_ceil(2)).enumerate() {
+                let y = y0 + 2 * j;
+                let (a, b) = spectra.split_at_mut(ncx);
+                row.fill(0.0);
+                let has_a = fill(y, row);
+                let has_b = y + 1 < y0 + rows && {
+                    row_b.fill(0.0);
+                    fill(y + 1, row_b)
+                };
+                if !has_a && !has_b {
+                    spectra.fill(Complex32::new(0.0, 0.0));
+                    continue;
                 }
+                // A row said to be zero is made so, whatever its fill left in it.
+                for (r, has) in [(&mut *row, has_a), (&mut *row_b, has_b)] {
+                    if !has {
+                        r.fill(0.0);
+                    }
+                }
+                for ((z, &re), &im) in pair.iter_mut().zip(&*row).zip(&*row_b) {
+                    *z = Complex32::new(re, im);
+                }
+                self.rows_fwd.process_with_scratch(pair, row_scratch);
+                let b = if y + 1 < y0 + rows {
+                    Some(&mut b[..ncx])
+                } else {
+                    None
+                };
+                super::simd::part_rows(pair, a, b);
             }
             super::simd::rows_to_columns(batch, ncx, rows, out, ny, y0);
         }
@@ -265,12 +305,15 @@ impl Fft2 {
         let (ny, ncx) = (self.ny, self.ncx());
         let Scratch {
             row,
+            row_b,
+            pair,
             batch,
-            real_scratch,
+            row_scratch,
             ..
         } = scratch;
         // The requested rows a batch at a time, gathered column by column (the batch's values
-        // of a column are side by side when the rows are), then each transformed and read.
+        // of a column are side by side when the rows are), then transformed two at a time and
+        // read.
         let mut rows = rows.peekable();
         let mut ys = [0usize; ROW_BATCH];
         while rows.peek().is_some() {
@@ -283,17 +326,17 @@ impl Fft2 {
                 n += 1;
             }
             super::simd::columns_to_rows(data, ny, ncx, &ys[..n], batch);
-            for (spectrum, &y) in batch.chunks_mut(ncx).zip(&ys[..n]) {
-                // The DC (and Nyquist) column of a real signal's row transform is real;
-                // rounding leaves a tiny imaginary part that realfft would reject.
-                spectrum[0].im = 0.0;
-                if self.nx.is_multiple_of(2) {
-                    spectrum[ncx - 1].im = 0.0;
+            for (spectra, ys) in batch.chunks(2 * ncx).zip(ys[..n].chunks(2)) {
+                let (a, b) = spectra.split_at(ncx);
+                super::simd::join_rows(a, (ys.len() == 2).then_some(&b[..ncx]), pair);
+                self.rows_inv.process_with_scratch(pair, row_scratch);
+                for ((z, re), im) in pair.iter().zip(row.iter_mut()).zip(row_b.iter_mut()) {
+                    (*re, *im) = (z.re, z.im);
                 }
-                self.c2r
-                    .process_with_scratch(spectrum, row, real_scratch)
-                    .expect("buffer lengths come from the plan");
-                read(y, row);
+                read(ys[0], row);
+                if let Some(&y) = ys.get(1) {
+                    read(y, row_b);
+                }
             }
         }
     }
@@ -309,6 +352,82 @@ mod tests {
         assert_eq!(fast_len(97), 98);
         assert_eq!(fast_len(101), 108);
         assert_eq!(fast_len(128), 128);
+    }
+
+    /// `sum_x,y v[y][x] e^(-2 pi i (kx x / nx + ky y / ny))`, directly.
+    fn dft(v: &[f32], nx: usize, ny: usize, kx: usize, ky: usize) -> (f64, f64) {
+        let (mut re, mut im) = (0.0, 0.0);
+        for y in 0..ny {
+            for x in 0..nx {
+                let t = -2.0
+                    * std::f64::consts::PI
+                    * ((kx * x) as f64 / nx as f64 + (ky * y) as f64 / ny as f64);
+                re += v[y * nx + x] as f64 * t.cos();
+                im += v[y * nx + x] as f64 * t.sin();
+            }
+        }
+        (re, im)
+    }
+
+    #[test]
+    fn rows_transformed_in_pairs_give_the_direct_transform_and_back() {
+        // Odd and even row counts (a row left without a partner), rows said to be zero with
+        // something left in them, and an odd number of rows read back in any order.
+        for (nx, ny) in [(10, 5), (8, 9), (6, 4), (128, 12)] {
+            let mut planner = Planner::default();
+            let f = planner.plan(nx, ny);
+            let zero_rows = |y: usize| y % 3 == 1;
+            let v: Vec<f32> = (0..nx * ny)
+                .map(|i| {
+                    if zero_rows(i / nx) {
+                        0.0
+                    } else {
+                        ((i * 37) % 11) as f32 - 5.0
+                    }
+                })
+                .collect();
+            let mut work = Work::default();
+            f.forward(&mut work, |y, row| {
+                if zero_rows(y) {
+                    row.fill(9.0);
+                    return false;
+                }
+                row.copy_from_slice(&v[y * nx..][..nx]);
+                true
+            });
+            for kx in 0..f.ncx() {
+                for ky in 0..ny {
+                    let (re, im) = dft(&v, nx, ny, kx, ky);
+                    let s = work.spec[kx * ny + ky];
+                    let tol = 1e-4 * (nx * ny) as f64;
+                    assert!(
+                        (s.re as f64 - re).abs() < tol && (s.im as f64 - im).abs() < tol,
+                        "{nx}x{ny} ({kx}, {ky}): {s} against {re} {im}"
+                    );
+                }
+            }
+            let wanted: Vec<usize> = (0..ny).rev().step_by(2).collect();
+            let mut read = vec![false; ny];
+            f.inverse(&mut work, wanted.iter().copied(), |y, row| {
+                read[y] = true;
+                for (x, &r) in row.iter().enumerate() {
+                    let want = v[y * nx + x] * (nx * ny) as f32;
+                    assert!(
+                        (r - want).abs() < 1e-3 * (nx * ny) as f32,
+                        "{nx}x{ny} ({x}, {y})"
+                    );
+                }
+            });
+            for y in 0..ny {
+                assert_eq!(read[y], wanted.contains(&y), "{nx}x{ny} row {y}");
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "even length")]
+    fn rows_of_odd_length_are_refused() {
+        Planner::default().plan(9, 4);
     }
 
     #[test]

@@ -6,7 +6,9 @@
 //! differences) in one pass over the rows: what `Gram::weighted(&gradient, w)` computes, with
 //! the same operations in the same order (so the same values to the bit), reading the estimate
 //! and the weights once instead of writing and reading a gradient of twice the frame three
-//! times. At 20 MP it is one of the largest costs of a conjugate-gradient iteration besides `H`.
+//! times. At 20 MP it is one of the largest costs of a conjugate-gradient iteration besides `H`,
+//! so its rows are written as loops over slices of one length, which vectorise, and compiled
+//! for AVX2 where the processor has it (the same operations, so the same values).
 
 use rayon::prelude::*;
 
@@ -110,56 +112,111 @@ impl GradientGram {
         // The weighted differences as `Gram` forms them: `w (u[x + 1] - u[x])` across a row,
         // zero across the last column; `w (u[y + 1] - u[y])` down a column, zero below the
         // last row.
-        let across = |row: &[f32], wr: &[f32], x: usize| -> f32 {
-            if x + 1 < w {
-                (row[x + 1] - row[x]) * wr[x]
-            } else {
-                0.0
-            }
-        };
         let row = &u[y * w..(y + 1) * w];
         let wr = &weights[y * w..(y + 1) * w];
-        for x in 0..w {
-            let left = if x > 0 { across(row, wr, x - 1) } else { 0.0 };
-            out[x] = left - across(row, wr, x);
+        let out = &mut out[..w];
+        // out[x] = d[x - 1] - d[x] with d[x] = (row[x + 1] - row[x]) wr[x], d[-1] = d[w - 1] =
+        // 0: the ends apart, the interior in slices of one length, which vectorise.
+        if w == 1 {
+            out[0] = 0.0;
+        } else {
+            out[0] = 0.0 - (row[1] - row[0]) * wr[0];
+            let n = w - 2;
+            let (a, b, c) = (&row[..n], &row[1..n + 1], &row[2..]);
+            let (wl, wh) = (&wr[..n], &wr[1..n + 1]);
+            for (i, o) in out[1..n + 1].iter_mut().enumerate() {
+                *o = (b[i] - a[i]) * wl[i] - (c[i] - b[i]) * wh[i];
+            }
+            out[w - 1] = (row[w - 1] - row[w - 2]) * wr[w - 2] - 0.0;
         }
         if y + 1 < h {
             let next = &u[(y + 1) * w..(y + 2) * w];
-            for x in 0..w {
-                out[x] -= (next[x] - row[x]) * wr[x];
+            for ((o, (&n, &r)), &wr) in out.iter_mut().zip(next.iter().zip(row)).zip(wr) {
+                *o -= (n - r) * wr;
             }
         }
         if y > 0 {
             let above = &u[(y - 1) * w..y * w];
             let wa = &weights[(y - 1) * w..y * w];
-            for x in 0..w {
-                out[x] += (row[x] - above[x]) * wa[x];
+            for ((o, (&r, &a)), &wa) in out.iter_mut().zip(row.iter().zip(above)).zip(wa) {
+                *o += (r - a) * wa;
             }
         }
     }
 
-    /// `out += c D* W D u` in one pass over the rows (each row formed in a row's buffer, in
-    /// cache), returning `u . out` of the sum when `dot` is set (0 otherwise): the curvature
-    /// `p . A p` conjugate gradients needs, without another pass over the two frames. The
-    /// rows' sums are added in row order, so the same on any number of threads.
-    pub fn add_to(&self, u: &[f32], out: &mut [f32], c: f32, dot: bool) -> f64 {
+    /// One row `y` of [`add_to`](Self::add_to): `out += c (D* W D u)[row y]`, with `term` a
+    /// row of scratch; returns the row's `u . out` if `dot`.
+    #[inline(always)]
+    fn add_row(
+        &self,
+        u: &[f32],
+        y: usize,
+        term: &mut [f32],
+        out: &mut [f32],
+        c: f32,
+        dot: bool,
+    ) -> f64 {
         let w = self.grad.width;
+        self.row(u, y, term);
+        for (o, &t) in out.iter_mut().zip(term.iter()) {
+            *o += c * t;
+        }
+        if dot {
+            reduce::products4(&u[y * w..(y + 1) * w], out)
+        } else {
+            0.0
+        }
+    }
+
+    /// [`Self::add_row`] compiled for AVX2 and FMA (the same operations in the same order, so
+    /// the same values).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn add_row_wide(
+        &self,
+        u: &[f32],
+        y: usize,
+        term: &mut [f32],
+        out: &mut [f32],
+        c: f32,
+        dot: bool,
+    ) -> f64 {
+        self.add_row(u, y, term, out, c, dot)
+    }
+
+    /// [`Self::row`] compiled for AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row_wide(&self, u: &[f32], y: usize, out: &mut [f32]) {
+        self.row(u, y, out)
+    }
+
+    /// [`Self::row`], wide where the processor allows.
+    #[inline(always)]
+    fn row_any(&self, wide: bool, u: &[f32], y: usize, out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if wide {
+            // SAFETY: the processor has AVX2 and FMA (`simd::wide`).
+            return unsafe { self.row_wide(u, y, out) };
+        }
+        let _ = wide;
+        self.row(u, y, out)
+    }
+
+    pub fn add_to(&self, u: &[f32], out: &mut [f32], c: f32, dot: bool) -> f64 {
+        let (w, wide) = (self.grad.width, super::simd::wide());
         let sums: Vec<f64> = out
             .par_chunks_mut(w)
             .enumerate()
             .map_init(
                 || vec![0.0f32; w],
                 |term, (y, out)| {
-                    self.row(u, y, term);
-                    for (o, &t) in out.iter_mut().zip(term.iter()) {
-                        *o += c * t;
+                    #[cfg(target_arch = "x86_64")]
+                    if wide {
+                        // SAFETY: the processor has AVX2 and FMA (`simd::wide`).
+                        return unsafe { self.add_row_wide(u, y, term, out, c, dot) };
                     }
-                    if dot {
-                        let row = &u[y * w..(y + 1) * w];
-                        reduce::sum4(0..w, |x| row[x] as f64 * out[x] as f64)
-                    } else {
-                        0.0
-                    }
+                    self.add_row(u, y, term, out, c, dot)
                 },
             )
             .collect();
@@ -177,10 +234,10 @@ impl LinearOperator for GradientGram {
     }
 
     fn apply(&self, u: &[f32], out: &mut [f32]) {
-        let w = self.grad.width;
+        let (w, wide) = (self.grad.width, super::simd::wide());
         out.par_chunks_mut(w)
             .enumerate()
-            .for_each(|(y, out)| self.row(u, y, out));
+            .for_each(|(y, out)| self.row_any(wide, u, y, out));
     }
 
     fn adjoint(&self, y: &[f32], x: &mut [f32]) {

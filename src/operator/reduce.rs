@@ -39,10 +39,47 @@ pub fn sum4(range: std::ops::Range<usize>, g: impl Fn(usize) -> f64) -> f64 {
     (acc[0] + acc[1]) + (acc[2] + acc[3])
 }
 
+/// `sum_i a[i] b[i]` in f64 over the shorter of the two: the same sums, in the same order, as
+/// `sum4(0..n, |i| a[i] as f64 * b[i] as f64)`, in vector registers (AVX2 where the processor
+/// has it; the sum's order, not the instructions, fixes its bits).
+#[inline(always)]
+pub fn products4(a: &[f32], b: &[f32]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if super::simd::wide() {
+        // SAFETY: the processor has AVX2 and FMA.
+        return unsafe { products4_wide(a, b) };
+    }
+    products4_plain(a, b)
+}
+
+/// [`products4`] compiled for AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn products4_wide(a: &[f32], b: &[f32]) -> f64 {
+    products4_plain(a, b)
+}
+
+#[inline(always)]
+fn products4_plain(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (a[..n].chunks_exact(4), b[..n].chunks_exact(4));
+    let (rest_a, rest_b) = (a.remainder(), b.remainder());
+    let mut acc = [0.0f64; 4];
+    for (x, y) in a.zip(b) {
+        for j in 0..4 {
+            acc[j] += x[j] as f64 * y[j] as f64;
+        }
+    }
+    for (j, (&x, &y)) in rest_a.iter().zip(rest_b).enumerate() {
+        acc[j] += x as f64 * y as f64;
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3])
+}
+
 /// Dot product accumulated in f64, in parallel blocks ([`sum_blocks`]).
 pub fn dot(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len(), "dot: lengths");
-    sum_blocks(a.len(), |r| sum4(r, |i| a[i] as f64 * b[i] as f64))
+    sum_blocks(a.len(), |r| products4(&a[r.clone()], &b[r]))
 }
 
 #[cfg(test)]
@@ -68,6 +105,19 @@ mod tests {
                 .unwrap()
                 .install(|| dot(&a, &b));
             assert_eq!(d.to_bits(), one.to_bits(), "{n}: one thread");
+        }
+    }
+
+    #[test]
+    fn products4_is_sum4_of_the_products_to_the_bit() {
+        for n in [0, 1, 3, 4, 7, 64, 4510] {
+            let a: Vec<f32> = (0..n)
+                .map(|i| ((i * 37) % 101) as f32 / 7.3 - 6.0)
+                .collect();
+            let b: Vec<f32> = (0..n).map(|i| ((i * 11) % 53) as f32 / 3.1 - 8.0).collect();
+            let want = sum4(0..n, |i| a[i] as f64 * b[i] as f64);
+            assert_eq!(products4(&a, &b).to_bits(), want.to_bits(), "{n}");
+            assert_eq!(products4_plain(&a, &b).to_bits(), want.to_bits(), "{n}");
         }
     }
 

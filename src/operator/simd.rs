@@ -167,6 +167,76 @@ pub(crate) fn columns_to_rows(
     }
 }
 
+/// The half spectra `a` and `b` (`n / 2 + 1` values each) of the rows whose values were the
+/// real and the imaginary parts of the transformed `z` (`n` values, `n` even): a real row's
+/// spectrum is conjugate-symmetric, so `A[k] = (Z[k] + conj Z[n - k]) / 2` and `B[k] = (Z[k] -
+/// conj Z[n - k]) / 2i`. Without `b`, the imaginary row was zero and only `a` is written.
+#[inline(always)]
+pub(crate) fn part_rows(z: &[Complex32], a: &mut [Complex32], b: Option<&mut [Complex32]>) {
+    let n = z.len();
+    let h = n / 2;
+    assert!(
+        n.is_multiple_of(2) && a.len() == h + 1,
+        "half spectra of an even row"
+    );
+    let mirror = |k: usize| z[(n - k) % n].conj();
+    match b {
+        Some(b) => {
+            assert_eq!(b.len(), h + 1, "half spectra of an even row");
+            let mut done = 1;
+            #[cfg(target_arch = "x86_64")]
+            if wide() {
+                // SAFETY: the processor has AVX2 and FMA; the lengths are checked above.
+                done = unsafe { avx::part_rows(z, a, b) };
+            }
+            for k in (0..1).chain(done..h + 1) {
+                let (s, m) = (z[k], mirror(k));
+                let (sum, diff) = (s + m, s - m);
+                a[k] = Complex32::new(0.5 * sum.re, 0.5 * sum.im);
+                b[k] = Complex32::new(0.5 * diff.im, -0.5 * diff.re);
+            }
+        }
+        None => {
+            for (k, a) in a.iter_mut().enumerate() {
+                let sum = z[k] + mirror(k);
+                *a = Complex32::new(0.5 * sum.re, 0.5 * sum.im);
+            }
+        }
+    }
+}
+
+/// The full spectrum `z` (`n` values, `n` even) of the complex row whose real part has the
+/// half spectrum `a` and whose imaginary part has `b` (zero without `b`), `n / 2 + 1` values
+/// each: `Z[k] = A[k] + i B[k]` and `Z[n - k] = conj A[k] + i conj B[k]`. The zero and Nyquist
+/// frequencies of a real row are real; their imaginary parts, rounding's, are dropped.
+#[inline(always)]
+pub(crate) fn join_rows(a: &[Complex32], b: Option<&[Complex32]>, z: &mut [Complex32]) {
+    let n = z.len();
+    let h = n / 2;
+    assert!(
+        n.is_multiple_of(2) && a.len() == h + 1,
+        "half spectra of an even row"
+    );
+    let zero = Complex32::new(0.0, 0.0);
+    let mut done = 1;
+    if let Some(b) = b {
+        assert_eq!(b.len(), h + 1, "half spectra of an even row");
+        #[cfg(target_arch = "x86_64")]
+        if wide() {
+            // SAFETY: the processor has AVX2 and FMA; the lengths are checked above.
+            done = unsafe { avx::join_rows(a, b, z) };
+        }
+    }
+    let b_at = |k: usize| b.map_or(zero, |b| b[k]);
+    z[0] = Complex32::new(a[0].re, b_at(0).re);
+    z[h] = Complex32::new(a[h].re, b_at(h).re);
+    for k in done..h {
+        let (a, b) = (a[k], b_at(k));
+        z[k] = Complex32::new(a.re - b.im, a.im + b.re);
+        z[n - k] = Complex32::new(a.re + b.im, b.re - a.im);
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx {
     //! The AVX2 and FMA bodies: four complex values to a 256-bit register, interleaved
@@ -248,6 +318,84 @@ mod avx {
                 out[j] = s[j] * w[j];
             }
         }
+    }
+
+    /// Four complex values in reverse order.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn reverse(v: __m256) -> __m256 {
+        _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(v), 0b00_01_10_11))
+    }
+
+    /// The sign bits of the imaginary parts (`IMAGINARY`) or of the real parts.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn signs<const IMAGINARY: bool>() -> __m256 {
+        if IMAGINARY {
+            _mm256_setr_ps(0.0, -0.0, 0.0, -0.0, 0.0, -0.0, 0.0, -0.0)
+        } else {
+            _mm256_setr_ps(-0.0, 0.0, -0.0, 0.0, -0.0, 0.0, -0.0, 0.0)
+        }
+    }
+
+    /// [`super::part_rows`] for `k` from 1, four at a time; returns the first `k` left to the
+    /// caller (`z` even, `a` and `b` of `z.len() / 2 + 1`).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn part_rows(
+        z: &[Complex32],
+        a: &mut [Complex32],
+        b: &mut [Complex32],
+    ) -> usize {
+        let (n, h) = (z.len(), z.len() / 2);
+        let (zp, ap, bp) = (
+            z.as_ptr() as *const f32,
+            a.as_mut_ptr() as *mut f32,
+            b.as_mut_ptr() as *mut f32,
+        );
+        let (half, imaginary) = (_mm256_set1_ps(0.5), signs::<true>());
+        let mut k = 1;
+        while k + 4 <= h {
+            let s = _mm256_loadu_ps(zp.add(2 * k));
+            // conj Z[n - k], ..., conj Z[n - k - 3].
+            let m = _mm256_xor_ps(reverse(_mm256_loadu_ps(zp.add(2 * (n - k - 3)))), imaginary);
+            let (sum, diff) = (_mm256_add_ps(s, m), _mm256_sub_ps(s, m));
+            _mm256_storeu_ps(ap.add(2 * k), _mm256_mul_ps(half, sum));
+            // diff / 2i = (diff.im, -diff.re) / 2.
+            let swapped = _mm256_xor_ps(_mm256_permute_ps(diff, 0b1011_0001), imaginary);
+            _mm256_storeu_ps(bp.add(2 * k), _mm256_mul_ps(half, swapped));
+            k += 4;
+        }
+        k
+    }
+
+    /// [`super::join_rows`] for `k` from 1, four at a time (and their mirrors); returns the
+    /// first `k` left to the caller (`z` even, `a` and `b` of `z.len() / 2 + 1`).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn join_rows(a: &[Complex32], b: &[Complex32], z: &mut [Complex32]) -> usize {
+        let (n, h) = (z.len(), z.len() / 2);
+        let (ap, bp, zp) = (
+            a.as_ptr() as *const f32,
+            b.as_ptr() as *const f32,
+            z.as_mut_ptr() as *mut f32,
+        );
+        let (imaginary, real) = (signs::<true>(), signs::<false>());
+        let mut k = 1;
+        while k + 4 <= h {
+            let av = _mm256_loadu_ps(ap.add(2 * k));
+            // i B = (-B.im, B.re).
+            let ib = _mm256_xor_ps(
+                _mm256_permute_ps(_mm256_loadu_ps(bp.add(2 * k)), 0b1011_0001),
+                real,
+            );
+            _mm256_storeu_ps(zp.add(2 * k), _mm256_add_ps(av, ib));
+            // Z[n - k] = conj(A - i B), stored from Z[n - k - 3] up.
+            let mirror = _mm256_xor_ps(_mm256_sub_ps(av, ib), imaginary);
+            _mm256_storeu_ps(zp.add(2 * (n - k - 3)), reverse(mirror));
+            k += 4;
+        }
+        k
     }
 
     /// Transposes the 4 x 4 complex values in `r` (four rows of four).
@@ -335,6 +483,42 @@ mod tests {
         assert_eq!(a.len(), b.len());
         for (i, (x, y)) in a.iter().zip(b).enumerate() {
             assert!((x - y).norm() < 1e-6, "{i}: {x} against {y}");
+        }
+    }
+
+    #[test]
+    fn rows_parted_and_joined_are_the_symmetric_sums() {
+        // Lengths with and without a remainder past the last four, as the plain loops do.
+        for n in [2usize, 6, 10, 16, 18, 128, 144] {
+            let h = n / 2;
+            let z = complex(n, n as u64);
+            let mirror = |k: usize| z[(n - k) % n].conj();
+            let mut a = vec![Complex32::default(); h + 1];
+            let mut b = vec![Complex32::default(); h + 1];
+            part_rows(&z, &mut a, Some(&mut b));
+            let i = Complex32::new(0.0, 1.0);
+            let want_a: Vec<Complex32> = (0..=h).map(|k| (z[k] + mirror(k)) * 0.5).collect();
+            let want_b: Vec<Complex32> = (0..=h).map(|k| (z[k] - mirror(k)) / (2.0 * i)).collect();
+            close(&a, &want_a);
+            close(&b, &want_b);
+            let mut only = vec![Complex32::default(); h + 1];
+            part_rows(&z, &mut only, None);
+            close(&only, &want_a);
+            let (a, b) = (complex(h + 1, 7), complex(h + 1, 8));
+            let mut joined = vec![Complex32::default(); n];
+            for b in [Some(&b[..]), None] {
+                join_rows(&a, b, &mut joined);
+                let b_at = |k: usize| b.map_or(Complex32::default(), |b| b[k]);
+                let want: Vec<Complex32> = (0..n)
+                    .map(|k| match k {
+                        0 => Complex32::new(a[0].re, b_at(0).re),
+                        k if k == h => Complex32::new(a[h].re, b_at(h).re),
+                        k if k < h => a[k] + i * b_at(k),
+                        k => a[n - k].conj() + i * b_at(n - k).conj(),
+                    })
+                    .collect();
+                close(&joined, &want);
+            }
         }
     }
 

@@ -357,15 +357,15 @@ impl Tiled {
         (self.fft.nx, self.fft.ny)
     }
 
-    /// Runs `tile(t, work, out)` on every tile `t` of `layout` over a `width`-wide image
-    /// `image`, each filling its `w x h` pixels in `out` (a per-thread buffer), which are then
-    /// copied into the tile's rows of `image`.
+    /// Runs `tile(t, work, rows)` on every tile `t` of `layout` over a `width`-wide image
+    /// `image`, each writing its `h` rows of `w` pixels, `rows` (disjoint slices of the image)
+    /// in place.
     fn for_each_tile(
         &self,
         image: &mut [f32],
         width: usize,
         layout: &Layout,
-        tile: impl Fn(&Tile, &mut Work, &mut Vec<f32>) + Sync,
+        tile: impl Fn(&Tile, &mut Work, &mut [&mut [f32]]) + Sync,
     ) {
         // Each tile's rows, as disjoint slices of the image.
         let mut rows: Vec<Vec<&mut [f32]>> = layout.tiles.iter().map(|_| Vec::new()).collect();
@@ -381,17 +381,9 @@ impl Tiled {
                 row = rest;
             }
         }
-        rows.into_par_iter().zip(&layout.tiles).for_each_init(
-            Work::default,
-            |work, (mut dst, t)| {
-                let mut out = std::mem::take(&mut work.image);
-                tile(t, work, &mut out);
-                for (d, s) in dst.iter_mut().zip(out.chunks(t.w)) {
-                    d.copy_from_slice(s);
-                }
-                work.image = out;
-            },
-        );
+        rows.into_par_iter()
+            .zip(&layout.tiles)
+            .for_each_init(Work::default, |work, (mut dst, t)| tile(t, work, &mut dst));
     }
 
     /// `z = H u`.
@@ -423,20 +415,26 @@ impl Tiled {
     /// [`Self::apply_tile`] compiled for AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn apply_tile_wide(&self, u: &[f32], t: &Tile, work: &mut Work, out: &mut Vec<f32>) {
+    unsafe fn apply_tile_wide(&self, u: &[f32], t: &Tile, work: &mut Work, out: &mut [&mut [f32]]) {
         self.apply_tile(u, t, work, out)
     }
 
     /// [`Self::adjoint_tile`] compiled for AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn adjoint_tile_wide(&self, z: &[f32], t: &Tile, work: &mut Work, out: &mut Vec<f32>) {
+    unsafe fn adjoint_tile_wide(
+        &self,
+        z: &[f32],
+        t: &Tile,
+        work: &mut Work,
+        out: &mut [&mut [f32]],
+    ) {
         self.adjoint_tile(z, t, work, out)
     }
 
-    /// The frame tile `t` of `H u`, row-major into `out`.
+    /// The frame tile `t` of `H u` into its rows `out`.
     #[inline(always)]
-    fn apply_tile(&self, u: &[f32], t: &Tile, work: &mut Work, out: &mut Vec<f32>) {
+    fn apply_tile(&self, u: &[f32], t: &Tile, work: &mut Work, out: &mut [&mut [f32]]) {
         let fft = &*self.fft;
         let (ny, n) = (fft.ny, fft.spectrum_len());
         let (x0, y0, w, h, [lead_x, lead_y]) = (t.x0, t.y0, t.w, t.h, t.lead);
@@ -444,12 +442,14 @@ impl Tiled {
         // index o - x0 + lead.
         let s0x = (x0 + self.pad) as isize - lead_x as isize;
         let s0y = (y0 + self.pad) as isize - lead_y as isize;
-        out.clear();
-        out.resize(w * h, 0.0);
+        // Every row is written below, unless no source pixel is under the tile.
         let (Some((sxa, sxb)), Some((sya, syb))) = (
             clip(s0x, s0x + t.span[0] as isize, self.dw),
             clip(s0y, s0y + t.span[1] as isize, self.dh),
         ) else {
+            for row in out.iter_mut() {
+                row.fill(0.0);
+            }
             return;
         };
         let Work {
@@ -508,13 +508,13 @@ impl Tiled {
         }
         fft.inverse_columns(scratch, acc);
         fft.inverse_rows(scratch, acc, lead_y..lead_y + h, |a, row| {
-            out[(a - lead_y) * w..][..w].copy_from_slice(&row[lead_x..lead_x + w]);
+            out[a - lead_y].copy_from_slice(&row[lead_x..lead_x + w]);
         });
     }
 
-    /// The domain tile `t` of `H* z`, row-major into `out`.
+    /// The domain tile `t` of `H* z` into its rows `out`.
     #[inline(always)]
-    fn adjoint_tile(&self, z: &[f32], t: &Tile, work: &mut Work, out: &mut Vec<f32>) {
+    fn adjoint_tile(&self, z: &[f32], t: &Tile, work: &mut Work, out: &mut [&mut [f32]]) {
         let fft = &*self.fft;
         let (ny, n) = (fft.ny, fft.spectrum_len());
         let (x0, y0, w, h, [lead_x, lead_y]) = (t.x0, t.y0, t.w, t.h, t.lead);
@@ -522,8 +522,9 @@ impl Tiled {
         // index d - x0 + lead.
         let q0x = x0 as isize - (self.pad + lead_x) as isize;
         let q0y = y0 as isize - (self.pad + lead_y) as isize;
-        out.clear();
-        out.resize(w * h, 0.0);
+        for row in out.iter_mut() {
+            row.fill(0.0);
+        }
         let (Some((oxa, oxb)), Some((oya, oyb))) = (
             clip(q0x, q0x + t.span[0] as isize, self.width),
             clip(q0y, q0y + t.span[1] as isize, self.height),
@@ -587,7 +588,7 @@ impl Tiled {
             let wx = &node_x.w[xa - node_x.lo..xb - node_x.lo];
             let (c0, c1) = (xa - x0, xb - x0);
             fft.inverse_rows(scratch, rows, first..last, |a, row| {
-                let dst = &mut out[(a - lead_y) * w..][c0..c1];
+                let dst = &mut out[a - lead_y][c0..c1];
                 let src = &row[c0 + lead_x..c1 + lead_x];
                 for ((d, &s), &wx) in dst.iter_mut().zip(src).zip(wx) {
                     *d += s * wx;

@@ -39,7 +39,7 @@ fn residual_step(r: &mut [f32], alpha: f64, q: &[f32]) -> f64 {
             for (r, &q) in r.iter_mut().zip(q) {
                 *r -= a * q;
             }
-            reduce::sum4(0..r.len(), |i| r[i] as f64 * r[i] as f64)
+            reduce::products4(r, r)
         })
         .collect();
     sums.iter().sum()
