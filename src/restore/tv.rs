@@ -366,38 +366,75 @@ fn gradient_magnitudes(grad: &Gradient, u: &[f32], g: &mut [f32]) {
         .for_each(|(a, b)| *a = (*a * *a + *b * *b).sqrt());
 }
 
-/// The `q` quantile of `values` (reordered), `0 <= q <= 1`: the value of rank
-/// `round((len - 1) q)` (0 when empty).
-fn quantile(values: &mut [f32], q: f64) -> f64 {
-    if values.is_empty() {
-        return 0.0;
-    }
-    let rank = ((values.len() - 1) as f64 * q).round() as usize;
-    *values.select_nth_unstable_by(rank, |a, b| a.total_cmp(b)).1 as f64
+/// The rank of the `q` quantile among `len > 0` values, `0 <= q <= 1`: `round((len - 1) q)`.
+fn rank_of(len: usize, q: f64) -> usize {
+    ((len - 1) as f64 * q).round() as usize
 }
 
-/// The median of `values` (reordered): the upper one of an even count.
-fn median(values: &mut [f32]) -> f64 {
-    quantile(values, 0.5)
+/// A key of `v` whose unsigned order is [`f32::total_cmp`]'s.
+fn order_key(v: f32) -> u32 {
+    let bits = v.to_bits();
+    if bits >> 31 == 1 {
+        !bits
+    } else {
+        bits | 1 << 31
+    }
 }
 
-/// The median of `values` and their `q` quantile, `q >= 0.5` (reordered): the quantile is
-/// selected among the values the median's selection left above it.
-fn median_and_quantile(values: &mut [f32], q: f64) -> (f64, f64) {
-    let m = median(values);
+/// The values of `ranks` (in [`f32::total_cmp`] order) among `values` (not empty), in parallel
+/// passes rather than one thread's selection over the frame: a histogram of the keys' top 16
+/// bits ([`order_key`]) finds the bin each rank falls in, and each value is selected among its
+/// bin's values alone (at 20 MP about a hundredth of the frame). The same values as
+/// `select_nth_unstable` on the whole.
+fn order_statistics<const N: usize>(values: &[f32], ranks: [usize; N]) -> [f32; N] {
+    const BINS: usize = 1 << 16;
+    const CHUNK: usize = 1 << 20;
+    let bin = |v: f32| (order_key(v) >> 16) as usize;
+    let histogram = values
+        .par_chunks(CHUNK)
+        .map(|chunk| {
+            let mut h = vec![0u64; BINS];
+            for &v in chunk {
+                h[bin(v)] += 1;
+            }
+            h
+        })
+        .reduce(
+            || vec![0u64; BINS],
+            |mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+                a
+            },
+        );
+    ranks.map(|rank| {
+        let (mut below, mut at) = (0u64, BINS - 1);
+        for (b, &count) in histogram.iter().enumerate() {
+            if below + count > rank as u64 {
+                at = b;
+                break;
+            }
+            below += count;
+        }
+        let mut inside: Vec<f32> = values
+            .par_iter()
+            .copied()
+            .filter(|&v| bin(v) == at)
+            .collect();
+        *inside
+            .select_nth_unstable_by(rank - below as usize, |a, b| a.total_cmp(b))
+            .1
+    })
+}
+
+/// The median of `values` (the upper one of an even count) and their `q` quantile, each the
+/// value of rank [`rank_of`] (0 when empty).
+fn median_and_quantile(values: &[f32], q: f64) -> (f64, f64) {
     if values.is_empty() {
-        return (m, m);
+        return (0.0, 0.0);
     }
-    let last = values.len() - 1;
-    let (mid, rank) = (
-        (last as f64 * 0.5).round() as usize,
-        (last as f64 * q).round() as usize,
-    );
-    let upper = &mut values[mid..];
-    let q = *upper
-        .select_nth_unstable_by(rank - mid, |a, b| a.total_cmp(b))
-        .1 as f64;
-    (m, q)
+    let n = values.len();
+    let [m, q] = order_statistics(values, [rank_of(n, 0.5), rank_of(n, q)]);
+    (m as f64, q as f64)
 }
 
 /// The share of pixels above which the roughening statistic lies: its upper decile.
@@ -537,7 +574,7 @@ pub fn restore_tv(
         // The typical pixel's |grad u| sets the smoothing; its upper decile watches for
         // amplified noise, which raises it over a large share of the frame where sharpened
         // points and edges raise it only where they are.
-        let (typical, upper) = median_and_quantile(&mut g[..n_mag], ROUGHENING_QUANTILE);
+        let (typical, upper) = median_and_quantile(&g[..n_mag], ROUGHENING_QUANTILE);
         if let Some(last) = roughness {
             let floor = (0.1 * options.epsilon_min).max(last);
             if outer >= 2 && !switching && upper > floor * (1.0 + options.roughening) {
@@ -1104,16 +1141,36 @@ mod tests {
         assert_eq!(textured.u, textured_fixed.u);
     }
 
+    /// The `q` quantile of `values` by one selection over them all.
+    fn selected(values: &[f32], q: f64) -> f64 {
+        let (mut v, rank) = (values.to_vec(), rank_of(values.len(), q));
+        *v.select_nth_unstable_by(rank, |a, b| a.total_cmp(b)).1 as f64
+    }
+
     #[test]
-    fn the_median_is_the_middle_value() {
-        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(median(&mut [4.0, 1.0, 3.0, 2.0]), 3.0);
-        assert_eq!(median(&mut []), 0.0);
-        for n in [1, 2, 10, 101, 1000] {
-            let mut v: Vec<f32> = (0..n).map(|i| ((i * 7919) % 1009) as f32).collect();
-            let (mut a, mut b) = (v.clone(), v.clone());
-            let want = (median(&mut a), quantile(&mut b, 0.9));
-            assert_eq!(median_and_quantile(&mut v, 0.9), want, "{n}");
+    fn the_median_and_quantile_are_the_values_of_their_ranks() {
+        assert_eq!(median_and_quantile(&[3.0, 1.0, 2.0], 0.9), (2.0, 3.0));
+        assert_eq!(median_and_quantile(&[4.0, 1.0, 3.0, 2.0], 0.5), (3.0, 3.0));
+        assert_eq!(median_and_quantile(&[], 0.9), (0.0, 0.0));
+        // Many equal values, both signs and zeros of both signs, values one bin apart and
+        // more values than one histogram's chunk: the same values as one selection.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for n in [1, 2, 10, 101, 1000, 3 * (1 << 20) + 7] {
+            let v: Vec<f32> = (0..n)
+                .map(|i| match i % 5 {
+                    0 => 0.25,
+                    1 => -0.0,
+                    2 => rng.random_range(-1.0f32..1.0),
+                    3 => 1e-3 * rng.random_range(0.0f32..1.0),
+                    _ => f32::from_bits(0x3e80_0000 + (i as u32 % 300)),
+                })
+                .collect();
+            for q in [0.0, 0.1, 0.5, 0.9, 1.0] {
+                let (m, upper) = median_and_quantile(&v, q);
+                assert_eq!(m, selected(&v, 0.5), "{n} median");
+                assert_eq!(upper, selected(&v, q), "{n} quantile {q}");
+            }
         }
     }
 
