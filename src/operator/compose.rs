@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use super::LinearOperator;
+use super::{reuse_buffer, LinearOperator};
 
 /// `A* W A` for an operator `A` and a diagonal `W` on its range (self-adjoint; positive
 /// semi-definite for non-negative weights).
@@ -46,6 +46,21 @@ impl<'a> Gram<'a> {
             weights,
             scratch: Mutex::new(vec![0.0; a.range_len()]),
         }
+    }
+
+    /// `A* A` with `A x` formed in `scratch` ([`reuse_buffer`]: its memory kept where it holds
+    /// `A`'s range), which [`Self::into_scratch`] gives back for the next Gram.
+    pub fn with_scratch(a: &'a dyn LinearOperator, scratch: Vec<f32>) -> Self {
+        Gram {
+            a,
+            weights: Vec::new(),
+            scratch: Mutex::new(reuse_buffer(scratch, a.range_len())),
+        }
+    }
+
+    /// The vector `A x` was formed in.
+    pub fn into_scratch(self) -> Vec<f32> {
+        self.scratch.into_inner().unwrap_or_else(|e| e.into_inner())
     }
 
     /// The diagonal of `W` (one block), to be changed in place between applications.

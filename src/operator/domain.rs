@@ -47,6 +47,25 @@ impl Domain {
             .collect()
     }
 
+    /// [`Self::crop`] in `u`'s own memory: each frame row moved to its place (every row moves
+    /// towards the start, so none is overwritten before it is moved), the rest cut off.
+    pub fn crop_owned(&self, mut u: Vec<f32>) -> Vec<f32> {
+        let (p, dw) = (self.pad, self.size().0);
+        assert_eq!(
+            u.len(),
+            dw * self.size().1,
+            "crop: an estimate off the domain"
+        );
+        let w = self.width;
+        for y in 0..self.height {
+            let from = (y + p) * dw + p;
+            u.copy_within(from..from + w, y * w);
+        }
+        u.truncate(w * self.height);
+        u.shrink_to_fit();
+        u
+    }
+
     /// Extends a frame image onto the domain by repeating its edge pixels.
     pub fn extend(&self, z: &[f32]) -> Vec<f32> {
         let p = self.pad as isize;
@@ -61,5 +80,31 @@ impl Domain {
             }
         }
         u
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_crop_in_the_estimates_own_memory_is_the_crop() {
+        for (w, h, pad) in [(7, 5, 3), (6, 4, 0), (1, 1, 2), (9, 2, 1)] {
+            let domain = Domain {
+                width: w,
+                height: h,
+                pad,
+            };
+            let (dw, dh) = domain.size();
+            let u: Vec<f32> = (0..dw * dh).map(|i| i as f32 * 0.5 - 3.0).collect();
+            let expect = domain.crop(&u);
+            assert_eq!(expect.len(), w * h);
+            let pointer = u.as_ptr();
+            let got = domain.crop_owned(u);
+            assert_eq!(got, expect, "{w} x {h}, pad {pad}");
+            if pad == 0 {
+                assert_eq!(got.as_ptr(), pointer, "nothing to cut: the same memory");
+            }
+        }
     }
 }

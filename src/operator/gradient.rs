@@ -12,7 +12,7 @@
 
 use rayon::prelude::*;
 
-use super::{reduce, Domain, LinearOperator};
+use super::{reduce, reuse_buffer, Domain, LinearOperator};
 
 /// Forward differences on a `width` x `height` image.
 #[derive(Debug, Clone, Copy)]
@@ -26,6 +26,30 @@ impl Gradient {
     pub fn on(domain: &Domain) -> Self {
         let (width, height) = domain.size();
         Gradient { width, height }
+    }
+
+    /// Row `y` of `|grad u|^2` into `out` (`width` values): the squares of the row's x and y
+    /// differences as [`apply`](LinearOperator::apply) forms them, added (the same values as
+    /// `gx * gx + gy * gy` from its planes), without writing the two planes.
+    #[inline(always)]
+    pub fn squared_row(&self, u: &[f32], y: usize, out: &mut [f32]) {
+        let (w, h) = (self.width, self.height);
+        let row = &u[y * w..(y + 1) * w];
+        let out = &mut out[..w];
+        if y + 1 < h {
+            let next = &u[(y + 1) * w..(y + 2) * w];
+            for ((o, &n), &r) in out.iter_mut().zip(next).zip(row) {
+                let d = n - r;
+                *o = d * d;
+            }
+        } else {
+            out.fill(0.0);
+        }
+        // Across the row; the last column's difference is 0.
+        for ((o, &b), &a) in out.iter_mut().zip(&row[1..]).zip(row) {
+            let d = b - a;
+            *o += d * d;
+        }
     }
 }
 
@@ -98,8 +122,23 @@ impl GradientGram {
         }
     }
 
+    /// The operator with its weights in `weights` ([`reuse_buffer`]: the memory, and what it
+    /// holds, kept where it holds the domain; else all 0), to be set before it is applied;
+    /// [`Self::into_weights`] gives the vector back for the next.
+    pub fn with_weights(grad: Gradient, weights: Vec<f32>) -> Self {
+        GradientGram {
+            weights: reuse_buffer(weights, grad.domain_len()),
+            grad,
+        }
+    }
+
     pub fn weights_mut(&mut self) -> &mut [f32] {
         &mut self.weights
+    }
+
+    /// The weights' vector.
+    pub fn into_weights(self) -> Vec<f32> {
+        self.weights
     }
 }
 
@@ -301,6 +340,27 @@ mod tests {
             let mut again = start.clone();
             assert_eq!(fused.add_to(&u, &mut again, 0.3, false), 0.0);
             assert_eq!(again, expect);
+        }
+    }
+
+    #[test]
+    fn squared_rows_are_the_planes_squares_summed_to_the_bit() {
+        for (w, h) in [(1, 1), (1, 6), (7, 1), (7, 5), (33, 18)] {
+            let grad = Gradient {
+                width: w,
+                height: h,
+            };
+            let n = w * h;
+            let u: Vec<f32> = (0..n).map(|i| ((i * 37) % 23) as f32 / 3.0 - 2.9).collect();
+            let mut g = vec![0.0; 2 * n];
+            grad.apply(&u, &mut g);
+            let (gx, gy) = g.split_at(n);
+            let expect: Vec<f32> = (0..n).map(|i| gx[i] * gx[i] + gy[i] * gy[i]).collect();
+            let mut got = vec![f32::NAN; n];
+            for (y, row) in got.chunks_mut(w).enumerate() {
+                grad.squared_row(&u, y, row);
+            }
+            assert_eq!(got, expect, "{w} x {h}");
         }
     }
 

@@ -47,6 +47,20 @@ pub trait LinearOperator: Sync {
     }
 }
 
+/// `buffer` as a vector of `n` values for a caller to overwrite: its own memory where it holds
+/// `n` values (what it held stays, new entries 0), else a fresh zeroed vector, whose pages the
+/// system maps when first written. Solvers that run one after another on frames of one size
+/// (the channels of an image, the tiles of a frame) pass their vectors on with it, so that
+/// each run after the first works in memory already mapped rather than faulting a frame's
+/// pages in afresh and unmapping them after.
+pub fn reuse_buffer(mut buffer: Vec<f32>, n: usize) -> Vec<f32> {
+    if buffer.capacity() < n {
+        return vec![0.0; n];
+    }
+    buffer.resize(n, 0.0);
+    buffer
+}
+
 /// A reference to an operator is the operator (so compositions can hold either).
 impl<T: LinearOperator + ?Sized> LinearOperator for &T {
     fn domain_len(&self) -> usize {

@@ -11,6 +11,7 @@ pub mod tiles;
 
 use std::time::Instant;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::io::formats::Capture;
@@ -624,6 +625,7 @@ fn restore_whole(
     let nch = image.channels.len();
     let mut solving = std::time::Duration::ZERO;
     let mut channels = Vec::with_capacity(nch);
+    let mut work = SolveWork::default();
     for (c, z) in image.channels.iter().enumerate() {
         let sub = SubProgress {
             parent: progress,
@@ -637,10 +639,10 @@ fn restore_whole(
         let pre = preconditioner
             .as_mut()
             .map(|p| p as &mut dyn StepPreconditioner);
-        let solution = solve(&model, &parameters, stage, z, pre, &sub, cancel)?;
+        let solution = solve(&mut work, &model, &parameters, stage, z, pre, &sub, cancel)?;
         restore::check_finite(&solution.u, "restoration")?;
         solving += started.elapsed();
-        let residual = score_residual(&model, &solution.u, z);
+        let residual = score_residual(&mut work, &model, &solution.u, z);
         channels.push(ChannelResult {
             noise_sigma,
             lambda: parameters.lambda(),
@@ -648,6 +650,8 @@ fn restore_whole(
             residual,
         });
     }
+    // Its frames are free before the restored frame is assembled.
+    drop(work);
     timings.push(StageTiming {
         stage: options.method.as_str().to_string(),
         seconds: solving.as_secs_f64(),
@@ -876,6 +880,7 @@ impl Parameters {
 
 /// Solves for channel `z`; the estimate is on the model's domain.
 fn solve(
+    work: &mut SolveWork,
     model: &Model,
     parameters: &Parameters,
     stage: &PsfStage,
@@ -886,7 +891,8 @@ fn solve(
 ) -> Result<Solution> {
     let (h, domain) = (model.operator(), model.domain());
     match *parameters {
-        Parameters::Tv(ref tv_options) => tv::restore_tv(
+        Parameters::Tv(ref tv_options) => tv::restore_tv_in(
+            &mut work.tv,
             h,
             &Gradient::on(domain),
             z,
@@ -910,12 +916,19 @@ fn solve(
     }
 }
 
+/// The vectors the channels' (and tiles') solves and residuals are worked out in, kept from
+/// one to the next so that each after the first works in memory already mapped.
+#[derive(Default)]
+struct SolveWork {
+    tv: tv::TvWork,
+}
+
 /// `(||z - H u||^2, ||z||^2)` of channel `z` and its estimate `u`, against the model the solver
-/// used.
-fn score_residual(model: &Model, u: &[f32], z: &[f32]) -> (f64, f64) {
+/// used (`H u` formed in `work`).
+fn score_residual(work: &mut SolveWork, model: &Model, u: &[f32], z: &[f32]) -> (f64, f64) {
     let h = model.operator();
-    let mut hu = vec![0.0f32; h.range_len()];
-    h.apply(u, &mut hu);
+    let hu = work.tv.range_scratch(h.range_len());
+    h.apply(u, hu);
     use crate::operator::reduce;
     let res2 = reduce::sum_blocks(hu.len(), |r| {
         reduce::sum4(r, |i| ((hu[i] - z[i]) as f64).powi(2))
@@ -939,7 +952,7 @@ fn assemble(
     options: &RestoreOptions,
     solver: Solver,
     model: &Model,
-    channels: Vec<ChannelResult>,
+    mut channels: Vec<ChannelResult>,
     mut timings: Vec<StageTiming>,
 ) -> Restoration {
     let (w, h, nch) = (image.width, image.height, channels.len());
@@ -950,15 +963,15 @@ fn assemble(
     let mut warnings = stage.trajectory.report.warnings.clone();
     // What reading the image left out (an alpha channel, unreadable metadata).
     warnings.extend(image.metadata.warnings.iter().cloned());
+    // Each estimate cropped to the frame in its own memory.
     let planes: Vec<Vec<f32>> = channels
-        .iter()
-        .map(|c| model.domain().crop(&c.solution.u))
+        .iter_mut()
+        .map(|c| model.domain().crop_owned(std::mem::take(&mut c.solution.u)))
         .collect();
     let out_of_range = planes
-        .iter()
-        .flatten()
-        .filter(|v| !(0.0..=1.0).contains(*v))
-        .count();
+        .par_iter()
+        .map(|p| p.par_iter().filter(|v| !(0.0..=1.0).contains(*v)).count())
+        .sum::<usize>();
     if out_of_range * 1000 > nch * w * h {
         let total = nch * w * h;
         warnings.push(format!(

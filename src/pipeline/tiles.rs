@@ -24,7 +24,8 @@ use serde::Serialize;
 
 use super::{
     assemble, dispatch, model_psf_error, psf_timings, score_residual, solve, validate,
-    ChannelResult, Model, ModelKind, Parameters, Restoration, RestoreOptions, Solver, StageTiming,
+    ChannelResult, Model, ModelKind, Parameters, Restoration, RestoreOptions, SolveWork, Solver,
+    StageTiming,
 };
 use crate::io::image::Image;
 use crate::operator::{Domain, Planner, SvConv};
@@ -329,6 +330,7 @@ pub(super) fn run(
     let mut totals = vec![Solution::default(); nch];
     let mut operator_bytes = 0;
     let mut planner = Planner::default();
+    let mut work = SolveWork::default();
     let tiles = layout.tiles();
     let steps = (tiles.len() * nch) as f64;
     progress.update(0.0, "operator");
@@ -356,7 +358,16 @@ pub(super) fn run(
             let pre = preconditioner
                 .as_mut()
                 .map(|p| p as &mut dyn StepPreconditioner);
-            let solution = solve(&model, &parameters[c].1, stage, &z, pre, &sub, cancel)?;
+            let solution = solve(
+                &mut work,
+                &model,
+                &parameters[c].1,
+                stage,
+                &z,
+                pre,
+                &sub,
+                cancel,
+            )?;
             restore::check_finite(&solution.u, "restoration")?;
             tile.blend(&layout, pad, &solution.u, &mut planes[c]);
             let total = &mut totals[c];
@@ -402,7 +413,7 @@ pub(super) fn run(
         .zip(parameters)
         .zip(&image.channels)
         .map(|(((u, total), (noise_sigma, parameters)), z)| {
-            let residual = score_residual(&model, &u, z);
+            let residual = score_residual(&mut work, &model, &u, z);
             ChannelResult {
                 noise_sigma,
                 lambda: parameters.lambda(),
@@ -411,6 +422,7 @@ pub(super) fn run(
             }
         })
         .collect();
+    drop(work);
     progress.update(1.0, "done");
     let mut restoration = assemble(image, stage, options, solver, &model, channels, timings);
     restoration.report.operator_memory_bytes =

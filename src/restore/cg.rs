@@ -8,7 +8,7 @@
 
 use rayon::prelude::*;
 
-use crate::operator::{dot, reduce, LinearOperator};
+use crate::operator::{dot, reduce, reuse_buffer, LinearOperator};
 use crate::progress::CancelFlag;
 use crate::{Error, Result};
 
@@ -76,7 +76,9 @@ pub enum Residual {
 /// The vectors of one CG run (residual, preconditioned residual, direction, `A p`), owned by the
 /// caller so that a solver running CG once per outer step allocates them once. Without a
 /// preconditioner the preconditioned residual is the residual itself and takes no memory (a
-/// frame of the domain less at full frame).
+/// frame of the domain less at full frame). The default holds no vectors: the first run
+/// allocates them.
+#[derive(Default)]
 pub struct CgWork {
     r: Vec<f32>,
     z: Vec<f32>,
@@ -160,10 +162,10 @@ pub fn pcg_from(
         assert_eq!(r.len(), n, "{stage}: a carried residual of another length");
     }
     for v in [&mut *r, &mut *p, &mut *q] {
-        v.resize(n, 0.0);
+        *v = reuse_buffer(std::mem::take(v), n);
     }
     if m.is_some() {
-        z.resize(n, 0.0);
+        *z = reuse_buffer(std::mem::take(z), n);
     } else {
         *z = Vec::new();
     }

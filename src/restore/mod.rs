@@ -6,6 +6,8 @@ pub mod cg;
 pub mod lucy;
 pub mod tv;
 
+use rayon::prelude::*;
+
 use crate::{Error, Result};
 
 /// A solver's estimate and what it took.
@@ -51,9 +53,20 @@ pub enum TvStop {
     Roughening,
 }
 
-/// `Err(Error::Numerics)` naming `stage` if any value is NaN or infinite.
+/// `Err(Error::Numerics)` naming `stage` and the first element that is NaN or infinite. The
+/// frame is scanned in parallel blocks, each counted without a branch per value (so that it
+/// vectorises; a solver checks its estimate after every step), and only the first block with
+/// a bad value is searched for it.
 pub fn check_finite(v: &[f32], stage: &str) -> Result<()> {
-    match v.iter().position(|x| !x.is_finite()) {
+    use crate::operator::reduce::BLOCK;
+    let bad_block = v
+        .par_chunks(BLOCK)
+        .position_first(|block| block.iter().filter(|x| !x.is_finite()).count() > 0);
+    let first = bad_block.and_then(|b| {
+        let at = b * BLOCK;
+        v[at..].iter().position(|x| !x.is_finite()).map(|i| at + i)
+    });
+    match first {
         None => Ok(()),
         Some(i) => Err(Error::Numerics(format!(
             "{stage}: non-finite value at element {i}"
@@ -66,25 +79,30 @@ pub fn check_finite(v: &[f32], stage: &str) -> Result<()> {
 /// for [0, 1] images (the TV smoothing and the floor of its weight) are taken as multiples of
 /// it, so that scaling a float image scales its restoration by the same factor.
 pub fn full_scale(z: &[f32]) -> f64 {
-    z.iter()
+    z.par_iter()
         .filter(|v| v.is_finite())
-        .fold(1.0f64, |m, &v| m.max(v.abs() as f64))
+        .map(|&v| v.abs() as f64)
+        .reduce(|| 1.0, f64::max)
 }
 
 /// Noise standard deviation of a `width` x `height` image from the median absolute finest
 /// diagonal Haar coefficient (Donoho's estimator, `median |d| / 0.6745`); blur leaves that
 /// band to the noise.
 pub fn noise_sigma(z: &[f32], width: usize, height: usize) -> f64 {
-    let mut d: Vec<f64> = Vec::with_capacity(width * height / 4);
-    for y in (0..height.saturating_sub(1)).step_by(2) {
-        for x in (0..width.saturating_sub(1)).step_by(2) {
-            let i = y * width + x;
-            let v = (z[i] - z[i + 1] - z[i + width] + z[i + width + 1]) as f64 / 2.0;
-            if v.is_finite() {
-                d.push(v.abs());
-            }
-        }
-    }
+    // The coefficients of the row pairs in parallel, in order.
+    let mut d: Vec<f64> = (0..height.saturating_sub(1))
+        .into_par_iter()
+        .step_by(2)
+        .flat_map_iter(|y| {
+            (0..width.saturating_sub(1))
+                .step_by(2)
+                .filter_map(move |x| {
+                    let i = y * width + x;
+                    let v = (z[i] - z[i + 1] - z[i + width] + z[i + width + 1]) as f64 / 2.0;
+                    v.is_finite().then_some(v.abs())
+                })
+        })
+        .collect();
     if d.is_empty() {
         return 0.0;
     }
@@ -115,9 +133,12 @@ mod tests {
         assert!(check_finite(&z, "x").is_ok());
         let mut bad = z;
         bad[5] = f32::INFINITY;
-        assert!(check_finite(&bad, "stage")
-            .unwrap_err()
-            .to_string()
-            .contains("stage"));
+        bad[w * h - 3] = f32::NAN;
+        let message = check_finite(&bad, "stage").unwrap_err().to_string();
+        // The first bad element, wherever the parallel scan found one.
+        assert!(
+            message.contains("stage") && message.contains("element 5"),
+            "{message}"
+        );
     }
 }

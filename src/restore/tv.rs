@@ -63,8 +63,8 @@ use std::sync::Mutex;
 use rayon::prelude::*;
 
 use crate::operator::{
-    dot, fast_len, reduce, Domain, Fft2, Gradient, GradientGram, Gram, LinearOperator, Planner,
-    Timed, Work,
+    dot, fast_len, reduce, reuse_buffer, Domain, Fft2, Gradient, GradientGram, Gram,
+    LinearOperator, Planner, Timed, Work,
 };
 use crate::progress::{CancelFlag, Progress};
 use crate::psf::PsfGrid;
@@ -293,51 +293,47 @@ struct Reweighted {
 
 /// Eq. (8) weights `alpha (|grad u|^2 + eps^2)^((alpha - 2) / 2)` for `phi(t) = t^alpha`
 /// (`1 / sqrt(|grad u|^2 + eps^2)` for TV, alpha = 1) into `w`, scaled by `scale` (the ratio of
-/// the step's weight to `lambda`).
+/// the step's weight to `lambda`). One pass over the estimate's rows: each row's `|grad u|^2`
+/// ([`Gradient::squared_row`]) is formed in its row of `w` and weighed there.
 fn irls_weights(
     grad: &Gradient,
     u: &[f32],
     eps: f64,
     alpha: f64,
     scale: f64,
-    g: &mut [f32],
     w: &mut [f32],
 ) -> Reweighted {
-    grad.apply(u, g);
     let n = w.len();
     let eps2 = (eps * eps) as f32;
-    let (gx, gy) = g.split_at(n);
-    // Each block writes its weights and returns its sum of |grad u|^2 (in block order, so the
-    // same on any number of threads). Generic in the weight function, so that it inlines.
+    // Each row writes its weights and returns its sum of |grad u|^2 (in row order, so the same
+    // on any number of threads). Generic in the weight function, so that it inlines.
     fn weigh(
+        grad: &Gradient,
+        u: &[f32],
         w: &mut [f32],
-        gx: &[f32],
-        gy: &[f32],
         eps2: f32,
         weight: impl Fn(f32) -> f32 + Sync,
     ) -> f64 {
         let sums: Vec<f64> = w
-            .par_chunks_mut(reduce::BLOCK)
-            .zip(
-                gx.par_chunks(reduce::BLOCK)
-                    .zip(gy.par_chunks(reduce::BLOCK)),
-            )
-            .map(|(w, (gx, gy))| {
-                let m2 = |i: usize| gx[i] * gx[i] + gy[i] * gy[i];
-                for (i, w) in w.iter_mut().enumerate() {
-                    *w = weight(m2(i) + eps2);
+            .par_chunks_mut(grad.width)
+            .enumerate()
+            .map(|(y, w)| {
+                grad.squared_row(u, y, w);
+                let sum = reduce::sum4(0..w.len(), |i| w[i] as f64);
+                for w in w.iter_mut() {
+                    *w = weight(*w + eps2);
                 }
-                reduce::sum4(0..w.len(), |i| m2(i) as f64)
+                sum
             })
             .collect();
         sums.iter().sum()
     }
     let sum2 = if alpha == 1.0 {
         let scale = scale as f32;
-        weigh(w, gx, gy, eps2, |m2| scale / m2.sqrt())
+        weigh(grad, u, w, eps2, |m2| scale / m2.sqrt())
     } else {
         let (power, coefficient) = (((alpha - 2.0) / 2.0) as f32, (scale * alpha) as f32);
-        weigh(w, gx, gy, eps2, |m2| coefficient * m2.powf(power))
+        weigh(grad, u, w, eps2, |m2| coefficient * m2.powf(power))
     };
     let rms2 = sum2 / n as f64 + eps * eps;
     Reweighted {
@@ -345,25 +341,30 @@ fn irls_weights(
     }
 }
 
-/// The RMS of `sqrt(|grad u|^2 + eps^2)` (`g`: the gradient's scratch, `2 n`).
-fn rms_gradient(grad: &Gradient, u: &[f32], eps: f64, g: &mut [f32]) -> f64 {
-    grad.apply(u, g);
-    let n = g.len() / 2;
-    let (gx, gy) = g.split_at(n);
-    let sum2 = reduce::sum_blocks(n, |r| {
-        reduce::sum4(r, |i| (gx[i] * gx[i] + gy[i] * gy[i]) as f64)
-    });
-    (sum2 / n as f64 + eps * eps).sqrt()
+/// The RMS of `sqrt(|grad u|^2 + eps^2)`, each row's `|grad u|^2` formed in a row of scratch.
+fn rms_gradient(grad: &Gradient, u: &[f32], eps: f64) -> f64 {
+    let n = grad.domain_len();
+    let sums: Vec<f64> = (0..grad.height)
+        .into_par_iter()
+        .map_init(
+            || vec![0.0f32; grad.width],
+            |row, y| {
+                grad.squared_row(u, y, row);
+                reduce::sum4(0..row.len(), |i| row[i] as f64)
+            },
+        )
+        .collect();
+    (sums.iter().sum::<f64>() / n as f64 + eps * eps).sqrt()
 }
 
-/// Writes `|grad u|` into the first half of `g` (the gradient's scratch, `2 n`).
-fn gradient_magnitudes(grad: &Gradient, u: &[f32], g: &mut [f32]) {
-    grad.apply(u, g);
-    let n = g.len() / 2;
-    let (m, rest) = g.split_at_mut(n);
-    m.par_iter_mut()
-        .zip(rest.par_iter())
-        .for_each(|(a, b)| *a = (*a * *a + *b * *b).sqrt());
+/// Writes `|grad u|` into `m` (a frame of the gradient's domain), row by row in one pass.
+fn gradient_magnitudes(grad: &Gradient, u: &[f32], m: &mut [f32]) {
+    m.par_chunks_mut(grad.width)
+        .enumerate()
+        .for_each(|(y, row)| {
+            grad.squared_row(u, y, row);
+            row.iter_mut().for_each(|v| *v = v.sqrt());
+        });
 }
 
 /// The rank of the `q` quantile among `len > 0` values, `0 <= q <= 1`: `round((len - 1) q)`.
@@ -458,9 +459,60 @@ fn reweigh_residual(
         .for_each(|(r, (&old, &new))| *r += lambda * (old - new));
 }
 
+/// The vectors a TV solve works in besides its estimate: the right-hand side `H* z`, a frame of
+/// scratch (`|grad u|`, the gradient term), the previous estimate, conjugate gradients' vectors, the
+/// step system's `H p` and its weights; about eight frames of the domain. A caller restoring
+/// channels or tiles one after another keeps one [`TvWork`] for all of them
+/// ([`restore_tv_in`]), so that every solve after the first works in memory already mapped:
+/// at 20 MP a frame mapped afresh costs about 20 000 page faults, and one freed is unmapped.
+#[derive(Default)]
+pub struct TvWork {
+    rhs: Vec<f32>,
+    g: Vec<f32>,
+    previous: Vec<f32>,
+    cg: CgWork,
+    blurred: Vec<f32>,
+    weights: Vec<f32>,
+}
+
+impl TvWork {
+    /// The step system's `H p` vector, free between solves, as `n` values (a caller's scratch
+    /// of the blur's range, so that it need not map a frame of its own).
+    pub fn range_scratch(&mut self, n: usize) -> &mut [f32] {
+        self.blurred = reuse_buffer(std::mem::take(&mut self.blurred), n);
+        &mut self.blurred
+    }
+}
+
 /// Restores one channel `z` (frame) with the blur `h` from the start `u0` (on `h`'s domain,
 /// which `grad` is the gradient over), preconditioned by `preconditioner` if given.
 pub fn restore_tv(
+    h: &dyn LinearOperator,
+    grad: &Gradient,
+    z: &[f32],
+    u0: Vec<f32>,
+    options: &TvOptions,
+    preconditioner: Option<&mut dyn StepPreconditioner>,
+    progress: &dyn Progress,
+    cancel: &CancelFlag,
+) -> Result<Solution> {
+    let mut work = TvWork::default();
+    restore_tv_in(
+        &mut work,
+        h,
+        grad,
+        z,
+        u0,
+        options,
+        preconditioner,
+        progress,
+        cancel,
+    )
+}
+
+/// [`restore_tv`] in the vectors of `work`, which it leaves there for the next solve.
+pub fn restore_tv_in(
+    work: &mut TvWork,
     h: &dyn LinearOperator,
     grad: &Gradient,
     z: &[f32],
@@ -477,19 +529,38 @@ pub fn restore_tv(
     if let Some(p) = preconditioner.as_deref() {
         assert_eq!(p.domain_len(), n, "tv: the preconditioner's domain");
     }
-    let mut rhs = vec![0.0f32; n];
-    h.adjoint(z, &mut rhs);
-    check_finite(&rhs, "tv: H* z")?;
+    let TvWork {
+        rhs,
+        g,
+        previous,
+        cg: cg_work,
+        blurred,
+        weights,
+    } = work;
+    *rhs = reuse_buffer(std::mem::take(rhs), n);
+    h.adjoint(z, rhs);
+    check_finite(rhs, "tv: H* z")?;
+    let rhs = &*rhs;
     let lambda = options.lambda as f32;
-    let mut system = step_system(h, grad, lambda);
-    let mut cg_work = CgWork::new(n);
+    let mut system = StepSystem {
+        a: Gram::with_scratch(h, std::mem::take(blurred)),
+        b: GradientGram::with_weights(*grad, std::mem::take(weights)),
+        lambda,
+    };
+    assert_eq!(
+        grad.domain_len(),
+        n,
+        "tv: the gradient must be on the blur's domain"
+    );
     let cg_options = CgOptions {
         max_iter: options.cg_iterations,
         rel_tol: options.cg_tol,
     };
     let mut u = u0;
-    let mut g = vec![0.0f32; 2 * n];
-    let mut previous = u.clone();
+    *g = reuse_buffer(std::mem::take(g), n);
+    let g = &mut *g;
+    previous.clear();
+    previous.extend_from_slice(&u);
     let mut solution = Solution::default();
     // The prior's weight relative to lambda: TV's in the first step, then the prior's, matched
     // to TV at the RMS gradient of the first step's estimate.
@@ -518,21 +589,13 @@ pub fn restore_tv(
             let (_, old_term) = cg_work.residual_and_spare();
             system.b.apply(&u, old_term);
         }
-        let weights = irls_weights(
-            grad,
-            &u,
-            epsilon,
-            step_alpha,
-            scale,
-            &mut g,
-            system.b.weights_mut(),
-        );
+        let weights = irls_weights(grad, &u, epsilon, step_alpha, scale, system.b.weights_mut());
         if let Some(p) = preconditioner.as_deref_mut() {
             p.set_weight(options.lambda * weights.typical);
         }
         if carried {
             let (r, old_term) = cg_work.residual_and_spare();
-            reweigh_residual(&system.b, lambda, &u, r, old_term, &mut g[..n]);
+            reweigh_residual(&system.b, lambda, &u, r, old_term, g);
         }
         let stage = format!("tv step {}", outer + 1);
         let start = if carried {
@@ -543,12 +606,12 @@ pub fn restore_tv(
         let cg = pcg_from(
             &system,
             preconditioner.as_deref().map(|p| p as &dyn LinearOperator),
-            &rhs,
+            rhs,
             &mut u,
             &cg_options,
             &stage,
             cancel,
-            &mut cg_work,
+            cg_work,
             start,
         )?;
         check_finite(&u, &stage)?;
@@ -565,12 +628,12 @@ pub fn restore_tv(
         if switching {
             // From the TV estimate on, the prior's weights: lambda' / lambda =
             // g_rms^(1 - alpha) / alpha, g_rms of this estimate.
-            let g_rms = rms_gradient(grad, &u, epsilon, &mut g);
+            let g_rms = rms_gradient(grad, &u, epsilon);
             prior_scale = Some(g_rms.powf(1.0 - alpha) / alpha);
             solution.prior_weight = Some(options.lambda * g_rms.powf(1.0 - alpha) / alpha);
         }
-        gradient_magnitudes(grad, &u, &mut g);
-        let n_mag = g.len() / 2;
+        gradient_magnitudes(grad, &u, g);
+        let n_mag = g.len();
         // The typical pixel's |grad u| sets the smoothing; its upper decile watches for
         // amplified noise, which raises it over a large share of the frame where sharpened
         // points and edges raise it only where they are.
@@ -579,7 +642,7 @@ pub fn restore_tv(
             let floor = (0.1 * options.epsilon_min).max(last);
             if outer >= 2 && !switching && upper > floor * (1.0 + options.roughening) {
                 // The step amplified the noise: back to the previous estimate.
-                u.copy_from_slice(&previous);
+                u.copy_from_slice(previous);
                 solution.iterations = outer;
                 solution.rel_change = previous_change;
                 solution.stop = Some(TvStop::Roughening);
@@ -602,6 +665,8 @@ pub fn restore_tv(
         previous.copy_from_slice(&u);
     }
     progress.update(1.0, "tv");
+    *blurred = system.a.into_scratch();
+    *weights = system.b.into_weights();
     solution.u = u;
     solution.operator_seconds = timed.seconds();
     Ok(solution)
@@ -761,6 +826,84 @@ mod tests {
     }
 
     #[test]
+    fn weights_and_magnitudes_formed_row_by_row_are_the_gradient_planes_to_the_bit() {
+        // The one-pass forms against Eq. (8)'s weights and |grad u| from the gradient's planes.
+        let (w, h) = (37, 23);
+        let grad = Gradient {
+            width: w,
+            height: h,
+        };
+        let n = w * h;
+        let u: Vec<f32> = (0..n)
+            .map(|i| ((i * 41) % 29) as f32 / 29.0 + if i % 11 == 0 { 0.7 } else { 0.0 })
+            .collect();
+        let mut g = vec![0.0; 2 * n];
+        grad.apply(&u, &mut g);
+        let (gx, gy) = g.split_at(n);
+        let m2: Vec<f32> = (0..n).map(|i| gx[i] * gx[i] + gy[i] * gy[i]).collect();
+        let (eps, scale) = (0.03f64, 1.7f64);
+        let eps2 = (eps * eps) as f32;
+        let mut weights = vec![0.0; n];
+        let reweighted = irls_weights(&grad, &u, eps, 1.0, scale, &mut weights);
+        let expect: Vec<f32> = m2
+            .iter()
+            .map(|&m| scale as f32 / (m + eps2).sqrt())
+            .collect();
+        assert_eq!(weights, expect);
+        // The typical weight is the one at the RMS gradient.
+        let rms2 = m2.iter().map(|&m| m as f64).sum::<f64>() / n as f64 + eps * eps;
+        let typical = scale / rms2.sqrt();
+        assert!((reweighted.typical - typical).abs() <= 1e-12 * typical);
+        let alpha = 0.6;
+        irls_weights(&grad, &u, eps, alpha, scale, &mut weights);
+        let (power, coefficient) = (((alpha - 2.0) / 2.0) as f32, (scale * alpha) as f32);
+        let expect: Vec<f32> = m2
+            .iter()
+            .map(|&m| coefficient * (m + eps2).powf(power))
+            .collect();
+        assert_eq!(weights, expect);
+        let mut magnitudes = vec![0.0; n];
+        gradient_magnitudes(&grad, &u, &mut magnitudes);
+        let expect: Vec<f32> = m2.iter().map(|m| m.sqrt()).collect();
+        assert_eq!(magnitudes, expect);
+        let rms = rms_gradient(&grad, &u, eps);
+        assert!((rms - rms2.sqrt()).abs() <= 1e-12 * rms);
+    }
+
+    #[test]
+    fn solves_in_one_work_one_after_another_are_the_solves_each_in_its_own() {
+        // The vectors kept from one channel's solve (and left over from another size) do not
+        // leak into the next: the same estimates, to the bit, as solves in fresh work.
+        let o = TvOptions {
+            lambda: 0.003,
+            ..TvOptions::default()
+        };
+        let mut work = TvWork::default();
+        for (w, h) in [(40, 30), (40, 30), (24, 36), (40, 30)] {
+            let (_, op, _, z) = blurred_blocks(w, h, Boundary::Enlarged);
+            let grad = Gradient::on(op.domain());
+            let start = op.domain().extend(&z);
+            let fresh = tv_from(&op, op.domain(), &z, start.clone(), &o);
+            let kept = restore_tv_in(
+                &mut work,
+                &op,
+                &grad,
+                &z,
+                start,
+                &o,
+                None,
+                &NoProgress,
+                &CancelFlag::new(),
+            )
+            .unwrap();
+            assert!(fresh.operator_pairs > 1);
+            assert_eq!(kept.u, fresh.u, "{w} x {h}");
+            assert_eq!(kept.operator_pairs, fresh.operator_pairs);
+            assert_eq!(kept.stop, fresh.stop);
+        }
+    }
+
+    #[test]
     fn a_residual_carried_over_new_weights_is_the_new_systems_residual() {
         // The residual of the old weights, corrected by the gradient term alone, against the
         // residual of the new system computed through the blur.
@@ -772,19 +915,19 @@ mod tests {
         op.adjoint(&z, &mut b);
         let lambda = 0.05;
         let mut system = step_system(&op, &grad, lambda);
-        let mut g = vec![0.0; 2 * n];
+        let mut g = vec![0.0; n];
         let u: Vec<f32> = truth
             .iter()
             .enumerate()
             .map(|(i, v)| v + 0.02 * ((i * 31 % 17) as f32 - 8.0) / 8.0)
             .collect();
-        irls_weights(&grad, &u, 0.05, 1.0, 1.0, &mut g, system.b.weights_mut());
+        irls_weights(&grad, &u, 0.05, 1.0, 1.0, system.b.weights_mut());
         let mut r = residual(&system, &b, &u);
         let mut old_term = vec![0.0; n];
         system.b.apply(&u, &mut old_term);
         // New weights: another smoothing and the hyper-Laplacian's shape.
-        irls_weights(&grad, &u, 0.01, 0.7, 2.0, &mut g, system.b.weights_mut());
-        reweigh_residual(&system.b, lambda, &u, &mut r, &old_term, &mut g[..n]);
+        irls_weights(&grad, &u, 0.01, 0.7, 2.0, system.b.weights_mut());
+        reweigh_residual(&system.b, lambda, &u, &mut r, &old_term, &mut g);
         let expect = residual(&system, &b, &u);
         let scale = expect.iter().fold(0.0f32, |m, v| m.max(v.abs()));
         let worst = r
@@ -797,7 +940,7 @@ mod tests {
         let before = residual(
             &{
                 let mut s = step_system(&op, &grad, lambda);
-                irls_weights(&grad, &u, 0.05, 1.0, 1.0, &mut g, s.b.weights_mut());
+                irls_weights(&grad, &u, 0.05, 1.0, 1.0, s.b.weights_mut());
                 s
             },
             &b,
