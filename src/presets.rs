@@ -97,12 +97,12 @@ pub struct TimeModel {
 /// (smaller frames are expected high). Each row's time is `psf_seconds +
 /// tv_seconds + outputs_seconds`, its size `width * height / 1e6`; the line is the least-squares fit in relative
 /// error ([`TimeModel::fit`], through the origin if the free fit would cross zero), rounded
-/// to 3 decimals. The committed run: within 0.3 % of every one of those rows. `bench scale` prints
+/// to 3 decimals. The committed run: within 2.8 % of every one of those rows. `bench scale` prints
 /// this constant, fitted to the run it made, to paste here; a test checks it against the
 /// committed CSV.
 pub const BALANCED_TIME: TimeModel = TimeModel {
-    fixed_seconds: 0.623,
-    seconds_per_megapixel: 0.761,
+    fixed_seconds: 0.661,
+    seconds_per_megapixel: 0.655,
 };
 
 impl TimeModel {

@@ -395,7 +395,8 @@ pub(super) fn run(
         }
     }
     // The whole frame's operator scores the residual of the blended estimate, as on the
-    // whole-frame path.
+    // whole-frame path, in work of its own: the tiles' frames are freed first.
+    work = SolveWork::default();
     let started = Instant::now();
     let model = Model::build(ModelKind::Grid, stage, options.boundary);
     building += started.elapsed();
