@@ -169,14 +169,26 @@ impl LinearOperator for StepSystem<'_> {
 /// [`StepSystem`] from `h` and the gradient `d` on its domain, with the weights all 1 (set them
 /// with `system.b.weights_mut()`).
 pub fn step_system<'a>(h: &'a dyn LinearOperator, d: &'a Gradient, lambda: f32) -> StepSystem<'a> {
+    step_system_in(h, d, lambda, Vec::new(), vec![1.0; d.domain_len()])
+}
+
+/// [`step_system`] with `H p` formed in `blurred` ([`Gram::with_scratch`]) and the weights in
+/// `weights` ([`GradientGram::with_weights`]: what it holds where it holds the domain).
+fn step_system_in<'a>(
+    h: &'a dyn LinearOperator,
+    d: &'a Gradient,
+    lambda: f32,
+    blurred: Vec<f32>,
+    weights: Vec<f32>,
+) -> StepSystem<'a> {
     assert_eq!(
         d.domain_len(),
         h.domain_len(),
         "tv: the gradient must be on the blur's domain"
     );
     StepSystem {
-        a: Gram::new(h),
-        b: GradientGram::new(*d),
+        a: Gram::with_scratch(h, blurred),
+        b: GradientGram::with_weights(*d, weights),
         lambda,
     }
 }
@@ -542,15 +554,12 @@ pub fn restore_tv_in(
     check_finite(rhs, "tv: H* z")?;
     let rhs = &*rhs;
     let lambda = options.lambda as f32;
-    let mut system = StepSystem {
-        a: Gram::with_scratch(h, std::mem::take(blurred)),
-        b: GradientGram::with_weights(*grad, std::mem::take(weights)),
+    let mut system = step_system_in(
+        h,
+        grad,
         lambda,
-    };
-    assert_eq!(
-        grad.domain_len(),
-        n,
-        "tv: the gradient must be on the blur's domain"
+        std::mem::take(blurred),
+        std::mem::take(weights),
     );
     let cg_options = CgOptions {
         max_iter: options.cg_iterations,
